@@ -1,0 +1,1 @@
+"""Client library, dataset replay and load tester of the FAPC service."""

@@ -1,0 +1,65 @@
+"""The ``fapc`` command: one entry point, one subcommand per job.
+
+Each subcommand lives in its own module, exposing ``add_arguments(parser)`` and
+``run(args) -> int``; a module is imported only when its command runs, so
+``fapc --help`` stays fast. This is the composition root of the installed tools:
+``demo`` lives in the client package, the others in :mod:`fapc`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+from collections.abc import Sequence
+
+# (command words, module, one-line help)
+COMMANDS: tuple[tuple[str, str, str], ...] = (
+    ("data info", "fapc.data.info", "detect a dataset's format and describe it"),
+    ("data synth", "fapc.data.synthetic.cli", "render labelled synthetic scans (ScanNet layout)"),
+    ("train", "fapc.train", "train the networks on synthetic scans or ScanNet exports"),
+    ("evaluate", "fapc.evaluate", "evaluate a model on held-out scans (mIoU, ablations)"),
+    ("demo", "fapc.client.demo", "stream a scan through an embedded server and report"),
+)
+
+
+def _usage() -> str:
+    width = max(len(name) for name, _, _ in COMMANDS)
+    lines = ["usage: fapc [-v] COMMAND [ARGS]", "", "commands:"]
+    lines += [f"  {name:<{width}}  {help_text}" for name, _, help_text in COMMANDS]
+    lines += ["", "fapc COMMAND --help shows a command's arguments."]
+    return "\n".join(lines)
+
+
+def _match(argv: list[str]) -> tuple[str, str, str, list[str]] | None:
+    for name, module, help_text in COMMANDS:
+        words = name.split()
+        if argv[: len(words)] == words:
+            return name, module, help_text, argv[len(words):]
+    return None
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    verbose = False
+    while argv and argv[0] in ("-v", "--verbose"):
+        verbose, argv = True, argv[1:]
+    found = _match(argv)
+    if found is None:
+        print(_usage())
+        return 0 if argv[:1] in (["-h"], ["--help"]) else 2
+    name, module_name, help_text, rest = found
+    parser = argparse.ArgumentParser(prog=f"fapc {name}", description=help_text)
+    module = importlib.import_module(module_name)
+    module.add_arguments(parser)
+    args = parser.parse_args(rest)
+    logging.basicConfig(
+        level=logging.DEBUG if verbose else logging.INFO,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
+    return int(module.run(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,17 @@
+"""Frames, dataset readers, label maps and the synthetic scan generator."""
+
+from fapc.data.frame import Frame, Intrinsics, validate_frame, validate_pose
+from fapc.data.labels import CLASS_NAMES, IGNORE, NUM_CLASSES, PALETTE, colorize, nyu40_to_class
+
+__all__ = [
+    "CLASS_NAMES",
+    "IGNORE",
+    "NUM_CLASSES",
+    "PALETTE",
+    "Frame",
+    "Intrinsics",
+    "colorize",
+    "nyu40_to_class",
+    "validate_frame",
+    "validate_pose",
+]

@@ -1,0 +1,1 @@
+"""Labelled indoor RGB-D scans that the project renders itself."""

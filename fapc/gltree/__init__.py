@@ -1,0 +1,1 @@
+"""Global-local trees: the dynamic point map of one scan."""

@@ -1,0 +1,1 @@
+"""The FAPC gRPC service (grpc.aio): one stateful session per scan."""

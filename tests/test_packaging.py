@@ -1,0 +1,48 @@
+"""The installed package exposes every folder of the source tree under its import name."""
+
+from __future__ import annotations
+
+import importlib
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _package_folders() -> set[str]:
+    config = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    names = set()
+    for top, folder in config["package-dir"].items():
+        for init in (ROOT / folder).rglob("__init__.py"):
+            rel = init.parent.relative_to(ROOT / folder)
+            names.add(".".join([top, *rel.parts]))
+    return names
+
+
+def test_every_package_folder_is_listed_in_pyproject():
+    config = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    assert _package_folders() <= set(config["packages"]) | {"fapc.server", "fapc.client"}
+
+
+def test_import_names_resolve_to_their_folders():
+    for name, folder in [("fapc", "fapc"), ("fapc.server", "server"), ("fapc.client", "client")]:
+        module = importlib.import_module(name)
+        assert Path(module.__file__).resolve().parent == (ROOT / folder).resolve()
+
+
+def test_method_package_never_imports_the_service():
+    code = (
+        "import sys, fapc, fapc.data, fapc.geometry;"
+        "bad = [m for m in sys.modules if m.startswith(('fapc.server', 'fapc.client'))];"
+        "assert not bad, bad"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_cli_lists_commands():
+    out = subprocess.run(
+        [sys.executable, "-m", "fapc.cli", "--help"], capture_output=True, text=True, check=True
+    ).stdout
+    assert "data synth" in out and "demo" in out
