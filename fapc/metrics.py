@@ -1,0 +1,238 @@
+"""Segmentation metrics: confusion matrices, IoU, accuracy, accuracy by number of fusions.
+
+Everything here is a pure function of label arrays, so the same code scores projected
+2D label images, 3D map points and per-frame point outputs.
+
+Conventions:
+- labels are class indices 0..C-1 (the 20 ScanNet benchmark classes by default) or
+  :data:`~fapc.data.labels.IGNORE` (255);
+- a ground-truth ``IGNORE`` removes the element from every figure;
+- a predicted ``IGNORE`` means *no prediction* (e.g. a pixel onto which no map point
+  projects). Such elements are counted apart, in ``Confusion.missing``; by default they
+  are left out of accuracy and IoU and reported as ``coverage``; with
+  ``count_missing=True`` they count as wrong answers (false negatives of their class).
+- a class absent from both the ground truth and the prediction has IoU NaN and is
+  excluded from the mean IoU; a class predicted but absent from the ground truth has
+  IoU 0 and is included.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from fapc.data.labels import IGNORE, NUM_CLASSES
+
+
+def _check_labels(name: str, labels: np.ndarray, num_classes: int) -> np.ndarray:
+    labels = np.asarray(labels)
+    if labels.dtype.kind not in "iu":
+        raise ValueError(f"{name} must hold integer class indices, got dtype {labels.dtype}")
+    flat = labels.reshape(-1).astype(np.int64, copy=False)
+    bad = (flat < 0) | ((flat >= num_classes) & (flat != IGNORE))
+    if bad.any():
+        value = int(flat[np.flatnonzero(bad)[0]])
+        raise ValueError(
+            f"{name} holds {value}: class indices must lie in 0..{num_classes - 1} or be "
+            f"IGNORE ({IGNORE})"
+        )
+    return flat
+
+
+@dataclass(frozen=True, eq=False)
+class Confusion:
+    """Counts of (ground truth, prediction) pairs.
+
+    Attributes:
+        counts: (C, C) int64, ``counts[g, p]`` = elements of true class g predicted p.
+        missing: (C,) int64, elements of true class g with no prediction (IGNORE).
+    """
+
+    counts: np.ndarray
+    missing: np.ndarray
+
+    @classmethod
+    def empty(cls, num_classes: int = NUM_CLASSES) -> Confusion:
+        return cls(
+            np.zeros((num_classes, num_classes), np.int64), np.zeros(num_classes, np.int64)
+        )
+
+    @property
+    def num_classes(self) -> int:
+        return int(self.counts.shape[0])
+
+    def __add__(self, other: Confusion) -> Confusion:
+        if other.counts.shape != self.counts.shape:
+            raise ValueError(
+                f"cannot add confusions of {self.num_classes} and {other.num_classes} classes"
+            )
+        return Confusion(self.counts + other.counts, self.missing + other.missing)
+
+
+def confusion_matrix(
+    gt: np.ndarray, pred: np.ndarray, num_classes: int = NUM_CLASSES
+) -> Confusion:
+    """Count (ground truth, prediction) pairs.
+
+    Args:
+        gt: (...) integer class indices or IGNORE; IGNORE elements are dropped.
+        pred: (...) integer class indices or IGNORE (= no prediction), same shape as gt.
+    Returns:
+        :class:`Confusion` with ``counts`` (C, C) and ``missing`` (C,).
+    """
+    if np.shape(gt) != np.shape(pred):
+        raise ValueError(f"gt shape {np.shape(gt)} differs from pred shape {np.shape(pred)}")
+    g = _check_labels("gt", gt, num_classes)
+    p = _check_labels("pred", pred, num_classes)
+    keep = g != IGNORE
+    g, p = g[keep], p[keep]
+    have = p != IGNORE
+    counts = np.bincount(g[have] * num_classes + p[have], minlength=num_classes * num_classes)
+    missing = np.bincount(g[~have], minlength=num_classes)
+    return Confusion(counts.reshape(num_classes, num_classes).astype(np.int64), missing)
+
+
+@dataclass(frozen=True, eq=False)
+class Scores:
+    """Figures derived from a :class:`Confusion`.
+
+    Attributes:
+        accuracy: correct / scored elements (NaN when nothing was scored).
+        mean_iou: mean of ``iou`` over the classes where it is defined (NaN if none).
+        iou: (C,) float64 per-class IoU, NaN for classes absent from GT and prediction.
+        class_accuracy: (C,) float64 per-class recall, NaN for classes absent from GT.
+        present: (C,) bool, classes that count in ``mean_iou``.
+        coverage: elements with a prediction / elements with a ground truth (NaN if none).
+        scored: number of elements in ``accuracy``'s denominator.
+        count_missing: whether elements without a prediction counted as wrong.
+    """
+
+    accuracy: float
+    mean_iou: float
+    iou: np.ndarray
+    class_accuracy: np.ndarray
+    present: np.ndarray
+    coverage: float
+    scored: int
+    count_missing: bool
+
+
+def _ratio(num: np.ndarray, den: np.ndarray) -> np.ndarray:
+    num, den = np.asarray(num, np.float64), np.asarray(den, np.float64)
+    out = np.full(num.shape, np.nan)
+    np.divide(num, den, out=out, where=den > 0)
+    return out
+
+
+def _nanmean(values: np.ndarray) -> float:
+    values = values[~np.isnan(values)]
+    return float(values.mean()) if values.size else float("nan")
+
+
+def scores(conf: Confusion, *, count_missing: bool = False) -> Scores:
+    """Accuracy, per-class IoU and mean IoU of a confusion.
+
+    IoU_c = TP_c / (TP_c + FP_c + FN_c); with ``count_missing`` the elements of class c
+    without a prediction are added to FN_c and to the accuracy's denominator.
+    """
+    counts = conf.counts.astype(np.int64)
+    tp = np.diag(counts)
+    gt_total = counts.sum(axis=1) + (conf.missing if count_missing else 0)
+    pred_total = counts.sum(axis=0)
+    union = gt_total + pred_total - tp
+    iou = _ratio(tp, union)
+    predicted = int(counts.sum())
+    with_gt = predicted + int(conf.missing.sum())
+    scored = with_gt if count_missing else predicted
+    return Scores(
+        accuracy=float(_ratio(tp.sum(), scored)),
+        mean_iou=_nanmean(iou),
+        iou=iou,
+        class_accuracy=_ratio(tp, gt_total),
+        present=union > 0,
+        coverage=float(_ratio(predicted, with_gt)),
+        scored=scored,
+        count_missing=count_missing,
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class FusionCurve:
+    """Accuracy of point labels by how many times the point had been fused.
+
+    Bin b holds the predictions made when a point had been observed ``b + 1`` times
+    (the frame's own observation included); the last bin also holds every larger count.
+
+    Attributes:
+        correct: (B, C) int64 correct predictions per bin and true class.
+        total: (B, C) int64 scored predictions per bin and true class.
+    """
+
+    correct: np.ndarray
+    total: np.ndarray
+
+    @classmethod
+    def empty(cls, max_fusions: int, num_classes: int = NUM_CLASSES) -> FusionCurve:
+        if max_fusions < 1:
+            raise ValueError(f"max_fusions must be >= 1, got {max_fusions}")
+        zeros = np.zeros((max_fusions, num_classes), np.int64)
+        return cls(zeros, zeros.copy())
+
+    @property
+    def fusions(self) -> np.ndarray:
+        """(B,) int64 the observation count of each bin (the last one means ">=")."""
+        return np.arange(1, self.correct.shape[0] + 1)
+
+    @property
+    def accuracy(self) -> np.ndarray:
+        """(B,) float64 accuracy per bin over all classes (NaN for empty bins)."""
+        return _ratio(self.correct.sum(axis=1), self.total.sum(axis=1))
+
+    @property
+    def class_accuracy(self) -> np.ndarray:
+        """(B, C) float64 accuracy per bin and true class (NaN where empty)."""
+        return _ratio(self.correct, self.total)
+
+    def __add__(self, other: FusionCurve) -> FusionCurve:
+        if other.total.shape != self.total.shape:
+            raise ValueError(f"cannot add curves of shapes {self.total.shape}, {other.total.shape}")
+        return FusionCurve(self.correct + other.correct, self.total + other.total)
+
+
+def accuracy_by_fusions(
+    fusions: np.ndarray,
+    gt: np.ndarray,
+    pred: np.ndarray,
+    max_fusions: int,
+    num_classes: int = NUM_CLASSES,
+) -> FusionCurve:
+    """Bin point predictions by their fusion count.
+
+    Args:
+        fusions: (N,) integer >= 1, times each point had been observed when predicted.
+        gt: (N,) true class indices or IGNORE (dropped).
+        pred: (N,) predicted class indices (IGNORE = no prediction, counted wrong).
+        max_fusions: number of bins; counts above it go to the last bin.
+    Returns:
+        :class:`FusionCurve` with B = ``max_fusions`` bins.
+    """
+    fusions = np.asarray(fusions).reshape(-1)
+    if fusions.shape != np.shape(gt) or fusions.shape != np.shape(pred):
+        raise ValueError(
+            f"fusions {fusions.shape}, gt {np.shape(gt)} and pred {np.shape(pred)} must be (N,)"
+        )
+    if fusions.size and fusions.min() < 1:
+        raise ValueError(f"fusions must be >= 1, got {int(fusions.min())}")
+    if max_fusions < 1:
+        raise ValueError(f"max_fusions must be >= 1, got {max_fusions}")
+    g = _check_labels("gt", gt, num_classes)
+    p = _check_labels("pred", pred, num_classes)
+    keep = g != IGNORE
+    b = np.minimum(fusions[keep].astype(np.int64), max_fusions) - 1
+    cell = b * num_classes + g[keep]
+    size = max_fusions * num_classes
+    total = np.bincount(cell, minlength=size).reshape(max_fusions, num_classes)
+    correct = np.bincount(cell[p[keep] == g[keep]], minlength=size)
+    return FusionCurve(correct.reshape(max_fusions, num_classes).astype(np.int64),
+                       total.astype(np.int64))
