@@ -15,3 +15,8 @@ __all__ = [
     "validate_frame",
     "validate_pose",
 ]
+
+# Dataset readers (append-only below this line).
+from fapc.data.source import DatasetError, FrameSource, detect_format, open_source
+
+__all__ += ["DatasetError", "FrameSource", "detect_format", "open_source"]

@@ -1,0 +1,158 @@
+"""ScanNet exported folders: write -> read round trip, layout details and bad input."""
+
+from __future__ import annotations
+
+import logging
+
+import cv2
+import numpy as np
+import pytest
+
+from fapc.data import DatasetError, Frame, Intrinsics, detect_format, open_source
+from fapc.data.scannet import ScanNetReader, ScanNetWriter
+
+K = Intrinsics(60.0, 62.0, 31.5, 23.5, 64, 48)
+
+
+def _pose(t: float) -> np.ndarray:
+    c, s = np.cos(t), np.sin(t)
+    pose = np.eye(4)
+    pose[:3, :3] = [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]
+    pose[:3, 3] = [t, 2.0 * t, 1.5]
+    return pose
+
+
+def _frame(index: int, rng: np.random.Generator, pose="auto") -> Frame:
+    h, w = K.height, K.width
+    yy, xx = np.mgrid[0:h, 0:w]
+    # smooth colour (JPEG-friendly) that differs per frame
+    color = np.stack([xx * 4 + index, yy * 5, (xx + yy) * 2], axis=-1).clip(0, 255)
+    depth = (0.5 + rng.random((h, w)) * 4.0).astype(np.float32)
+    depth[rng.random((h, w)) < 0.1] = 0.0
+    label = rng.integers(0, 41, (h, w)).astype(np.uint16)
+    instance = rng.integers(0, 1000, (h, w)).astype(np.uint16)
+    return Frame(
+        color=color.astype(np.uint8), depth=depth, intrinsics=K,
+        pose=_pose(0.1 * index) if pose == "auto" else pose,
+        index=index, label=label, instance=instance,
+    )
+
+
+@pytest.fixture
+def scan(tmp_path):
+    rng = np.random.default_rng(0)
+    frames = [_frame(i, rng) for i in (0, 1, 2, 10)]
+    frames[2] = _frame(2, rng, pose=None)
+    with ScanNetWriter(tmp_path / "scene0000_00", K) as writer:
+        for f in frames:
+            writer.write(f)
+    return tmp_path / "scene0000_00", frames
+
+
+def test_round_trip(scan, caplog):
+    root, frames = scan
+    with caplog.at_level(logging.WARNING):
+        reader = ScanNetReader(root)
+    assert "1 of 4 frames have no valid pose" in caplog.text
+    assert len(reader) == 4 and reader.intrinsics == K and reader.has_labels
+    assert reader.invalid_pose_indices() == [2]
+    for got, want in zip(reader, frames, strict=True):
+        got.validate()
+        assert got.index == want.index
+        assert np.abs(got.depth - want.depth).max() <= 0.0005 + 1e-6
+        np.testing.assert_array_equal(got.depth == 0, want.depth == 0)
+        np.testing.assert_array_equal(got.label, want.label)
+        np.testing.assert_array_equal(got.instance, want.instance)
+        assert np.abs(got.color.astype(int) - want.color).mean() < 2.0
+        if want.pose is None:
+            assert got.pose is None
+        else:
+            np.testing.assert_allclose(got.pose, want.pose, atol=1e-6)
+    assert (root / "pose" / "2.txt").read_text().split()[0] == "-inf"
+
+
+def test_numeric_order_step_and_max(scan):
+    root, _ = scan
+    assert ScanNetReader(root).numbers == [0, 1, 2, 10]  # not "0 1 10 2"
+    assert [f.index for f in ScanNetReader(root, frame_step=2)] == [0, 2]
+    assert [f.index for f in ScanNetReader(root, max_frames=3)] == [0, 1, 2]
+    reader = ScanNetReader(root)
+    assert reader[-1].index == 10
+    with pytest.raises(IndexError):
+        reader[4]
+
+
+def test_colour_and_labels_at_colour_resolution_are_resized(scan):
+    root, frames = scan
+    big = cv2.resize(cv2.imread(str(root / "color/1.jpg")), (128, 96))
+    cv2.imwrite(str(root / "color/1.jpg"), big)
+    labels = cv2.resize(frames[1].label, (128, 96), interpolation=cv2.INTER_NEAREST)
+    cv2.imwrite(str(root / "label-filt/1.png"), labels)
+    got = ScanNetReader(root)[1]
+    assert got.color.shape == (48, 64, 3)
+    np.testing.assert_array_equal(got.label, frames[1].label)
+
+
+def test_intrinsics_from_colour_file_when_depth_file_missing(scan):
+    root, _ = scan
+    (root / "intrinsic/intrinsic_depth.txt").unlink()
+    big = cv2.resize(cv2.imread(str(root / "color/0.jpg")), (128, 96))
+    cv2.imwrite(str(root / "color/0.jpg"), big)
+    k = np.eye(4)
+    k[:3, :3] = K.scaled(128, 96).matrix
+    np.savetxt(root / "intrinsic/intrinsic_color.txt", k)
+    got = ScanNetReader(root).intrinsics
+    np.testing.assert_allclose(got.matrix, K.matrix, atol=1e-9)
+
+
+def test_detect_and_open(scan):
+    root, _ = scan
+    assert detect_format(root) == "scannet"
+    assert len(open_source(root, max_frames=2)) == 2
+    with pytest.raises(ValueError, match="folder of 1 scans, not one source"):
+        open_source(root.parent)
+
+
+def test_corrupt_jpeg_names_file_and_frame(scan):
+    root, _ = scan
+    (root / "color/1.jpg").write_bytes(b"\xff\xd8 not really a jpeg")
+    reader = ScanNetReader(root)
+    with pytest.raises(DatasetError, match=r"color/1\.jpg: frame 1: colour image is corrupt"):
+        reader[1]
+
+
+def test_missing_depth_png_names_file_and_frame(scan):
+    root, _ = scan
+    reader = ScanNetReader(root)
+    (root / "depth/10.png").unlink()
+    with pytest.raises(DatasetError, match=r"depth/10\.png: frame 10: depth file is missing"):
+        list(reader)
+
+
+def test_bad_pose_text_names_file_and_frame(scan):
+    root, _ = scan
+    (root / "pose/1.txt").write_text("1 0 0\n0 1 zero\n")
+    with pytest.raises(DatasetError, match=r"pose/1\.txt: frame 1: pose text is not numbers"):
+        ScanNetReader(root)
+    (root / "pose/1.txt").write_text("1 0 0 0\n0 1 0 0\n0 0 1 0\n")
+    with pytest.raises(DatasetError, match=r"pose/1\.txt: frame 1: .*16 numbers\), got 12"):
+        ScanNetReader(root)
+
+
+def test_non_rigid_pose_is_reported_invalid(scan):
+    root, _ = scan
+    np.savetxt(root / "pose/0.txt", np.diag([2.0, 1.0, 1.0, 1.0]))
+    reader = ScanNetReader(root)
+    assert reader.invalid_pose_indices() == [0, 2]
+    assert reader[0].pose is None
+
+
+def test_writer_rejects_bad_input(tmp_path):
+    writer = ScanNetWriter(tmp_path / "s", K)
+    frame = _frame(0, np.random.default_rng(1))
+    with pytest.raises(ValueError, match="exceeds"):
+        writer.write(Frame(**{**frame.__dict__, "depth": np.full((48, 64), 70.0, np.float32)}))
+    with pytest.raises(ValueError, match="intrinsics"):
+        writer.write(Frame(**{**frame.__dict__, "intrinsics": Intrinsics(1, 1, 0, 0, 64, 48)}))
+    with pytest.raises(ValueError, match="jpeg_quality"):
+        ScanNetWriter(tmp_path / "t", K, jpeg_quality=101)
