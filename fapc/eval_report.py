@@ -1,0 +1,276 @@
+"""Tables, JSON and plots of ``fapc evaluate`` (the figures themselves come from fapc.metrics).
+
+Kept apart from :mod:`fapc.evaluate` so that module holds only the measuring loop.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fapc.data.labels import CLASS_NAMES
+from fapc.metrics import Confusion, FusionCurve, scores
+
+WEIGHTS_DIR = Path(__file__).parent / "weights"
+
+PROTOCOL = {
+    "online_2d": "after frame i is fused, the map's labels are z-buffer projected into frame i "
+    "and compared per pixel with its ground-truth label image (the paper's protocol)",
+    "final_2d": "the finished map's labels projected into every frame of the scan",
+    "points_3d": "labels of the finished map's points vs the synthetic scene's surface label",
+    "fusion": "each point a frame touches, scored with the number of frames that have "
+    "observed it so far (last bin: that many or more)",
+    "mean_iou": "mean over classes present in the ground truth or the prediction; classes "
+    "absent from both are excluded",
+    "missing": "pixels with a ground-truth class but no projected map point are left out of "
+    "accuracy/IoU and reported as coverage; 'strict' counts them as errors",
+}
+
+
+def _num(value: float) -> float | None:
+    """JSON-safe float: NaN (undefined figure) becomes null."""
+    value = float(value)
+    return None if math.isnan(value) else round(value, 6)
+
+
+def scores_dict(conf: Confusion) -> dict[str, Any]:
+    s, strict = scores(conf), scores(conf, count_missing=True)
+    gt_pixels = conf.counts.sum(axis=1) + conf.missing
+    return {
+        "accuracy": _num(s.accuracy),
+        "mean_iou": _num(s.mean_iou),
+        "classes_in_mean": int(s.present.sum()),
+        "coverage": _num(s.coverage),
+        "scored": s.scored,
+        "strict_accuracy": _num(strict.accuracy),
+        "strict_mean_iou": _num(strict.mean_iou),
+        "iou": {n: _num(v) for n, v in zip(CLASS_NAMES, s.iou, strict=True)},
+        "class_accuracy": {n: _num(v) for n, v in zip(CLASS_NAMES, s.class_accuracy, strict=True)},
+        "gt_count": {n: int(v) for n, v in zip(CLASS_NAMES, gt_pixels, strict=True)},
+    }
+
+
+def curve_dict(curve: FusionCurve) -> dict[str, Any]:
+    per_class = curve.class_accuracy
+    return {
+        "fusions": curve.fusions.tolist(),
+        "accuracy": [_num(v) for v in curve.accuracy],
+        "points": curve.total.sum(axis=1).tolist(),
+        "class_accuracy": {
+            n: [_num(v) for v in per_class[:, c]] for c, n in enumerate(CLASS_NAMES)
+        },
+    }
+
+
+def _total(results, attr: str) -> Confusion | None:
+    parts = [getattr(r, attr) for r in results if getattr(r, attr) is not None]
+    if not parts:
+        return None
+    total = parts[0]
+    for part in parts[1:]:
+        total = total + part
+    return total
+
+
+def variant_dict(variant, results: Sequence) -> dict[str, Any]:
+    frames = sum(r.frames for r in results)
+    total_ms = sum(r.total_ms for r in results)
+    points = _total(results, "points")
+    curve = _total(results, "fusion")
+    return {
+        "switches": asdict(variant),
+        "online_2d": scores_dict(_total(results, "online")),
+        "final_2d": scores_dict(_total(results, "final")),
+        "points_3d": None if points is None else scores_dict(points),
+        "fusion": curve_dict(curve),
+        "frames": frames,
+        "skipped": [f"{r.name} {s}" for r in results for s in r.skipped],
+        "ms_per_frame": _num(total_ms / frames) if frames else None,
+        "scans": [
+            {
+                "name": r.name,
+                "frames": r.frames,
+                "map_points": r.map_points,
+                "online_mean_iou": _num(scores(r.online).mean_iou),
+                "final_mean_iou": _num(scores(r.final).mean_iou),
+                "points_mean_iou": None if r.points is None else _num(scores(r.points).mean_iou),
+            }
+            for r in results
+        ],
+    }
+
+
+def build_report(results, variants, config, data: dict, weights: Path | None) -> dict[str, Any]:
+    """Every figure of an evaluation as a JSON-ready dict."""
+    return {
+        "protocol": PROTOCOL,
+        "data": data,
+        "weights": str(weights) if weights else "shipped default (fapc.model.load_default_model)",
+        "config": asdict(config),
+        "classes": list(CLASS_NAMES),
+        "variants": {v.name: variant_dict(v, results[v.name]) for v in variants},
+    }
+
+
+# --- text tables -------------------------------------------------------------------------
+
+
+def _f(value: float | None, width: int = 6) -> str:
+    return f"{'-':>{width}}" if value is None else f"{value:>{width}.3f}"
+
+
+def _class_table(full: dict[str, Any]) -> list[str]:
+    p3 = full["points_3d"]
+    lines = [f"{'class':<16} {'pixels':>9} {'IoU 2D':>6} {'final':>6} {'IoU 3D':>6}"]
+    for name in CLASS_NAMES:
+        count = full["online_2d"]["gt_count"][name]
+        iou = full["online_2d"]["iou"][name]
+        if count == 0 and iou is None:
+            continue
+        final = full["final_2d"]["iou"][name]
+        iou3 = None if p3 is None else p3["iou"][name]
+        lines.append(f"{name:<16} {count:>9} {_f(iou)} {_f(final)} {_f(iou3)}")
+    return lines
+
+
+def _summary(name: str, v: dict[str, Any]) -> list[str]:
+    o, fin, p3 = v["online_2d"], v["final_2d"], v["points_3d"]
+    lines = [
+        f"[{name}] {v['frames']} frames, {len(v['skipped'])} skipped, "
+        f"{_f(v['ms_per_frame'], 0)} ms/frame (segmenter total)",
+        f"  2D online: pixel accuracy {_f(o['accuracy'], 0)}, mIoU {_f(o['mean_iou'], 0)} over "
+        f"{o['classes_in_mean']} classes, coverage {_f(o['coverage'], 0)} "
+        f"(strict: acc {_f(o['strict_accuracy'], 0)}, mIoU {_f(o['strict_mean_iou'], 0)})",
+        f"  2D final:  pixel accuracy {_f(fin['accuracy'], 0)}, mIoU {_f(fin['mean_iou'], 0)}, "
+        f"coverage {_f(fin['coverage'], 0)}",
+    ]
+    if p3 is not None:
+        lines.append(f"  3D points: accuracy {_f(p3['accuracy'], 0)}, mIoU {_f(p3['mean_iou'], 0)}")
+    return lines
+
+
+def _fusion_table(report: dict[str, Any]) -> list[str]:
+    names = list(report["variants"])
+    first = report["variants"][names[0]]["fusion"]
+    shorts = [report["variants"][n]["switches"]["short"] for n in names]
+    head = f"{'fusions':>7} {'points':>9} " + " ".join(f"{n:>9}" for n in shorts)
+    lines = ["accuracy of touched points by number of fusions", head]
+    for b, fus in enumerate(first["fusions"]):
+        label = f"{fus}" if b + 1 < len(first["fusions"]) else f">={fus}"
+        accs = " ".join(_f(report["variants"][n]["fusion"]["accuracy"][b], 9) for n in names)
+        lines.append(f"{label:>7} {first['points'][b]:>9} {accs}")
+    return lines
+
+
+def _ablation_table(report: dict[str, Any]) -> list[str]:
+    lines = [
+        "ablations (same weights, switch changed at test time)",
+        f"{'variant':<26} {'2D3D':>4} {'f2f':>4} {'nbhd':>9} {'acc':>6} {'mIoU':>6} "
+        f"{'final':>6} {'3D':>6} {'ms/fr':>6}",
+    ]
+    full = report["variants"][next(iter(report["variants"]))]["online_2d"]["mean_iou"]
+    for name, v in report["variants"].items():
+        sw, o, p3 = v["switches"], v["online_2d"], v["points_3d"]
+        lines.append(
+            f"{name:<26} {'on' if sw['fusion_2d3d'] else 'off':>4} "
+            f"{'on' if sw['fusion_f2f'] else 'off':>4} {sw['neighbourhood']:>9} "
+            f"{_f(o['accuracy'])} {_f(o['mean_iou'])} {_f(v['final_2d']['mean_iou'])} "
+            f"{_f(None if p3 is None else p3['mean_iou'])} {_f(v['ms_per_frame'], 6)}"
+        )
+    if full is not None:
+        worse = [n for n, v in list(report["variants"].items())[1:]
+                 if v["online_2d"]["mean_iou"] is not None
+                 and v["online_2d"]["mean_iou"] >= full]
+        lines.append("full beats every ablation (2D online mIoU)" if not worse
+                     else f"full does NOT beat: {', '.join(worse)}")
+    return lines
+
+
+def format_report(report: dict[str, Any]) -> str:
+    """The tables a person reads, as one string."""
+    names = list(report["variants"])
+    full = report["variants"][names[0]]
+    lines = [f"data: {json.dumps(report['data'])}", f"weights: {report['weights']}", ""]
+    lines += [*_summary(names[0], full), "", *_class_table(full), ""]
+    lines += _fusion_table(report)
+    if len(names) > 1:
+        lines += ["", *_ablation_table(report)]
+    return "\n".join(lines)
+
+
+# --- plot --------------------------------------------------------------------------------
+
+
+def plot_fusion_curves(results, variants, out: Path, min_points: int = 50) -> None:
+    """PNG: per-class accuracy (full model) and mean accuracy per variant by fusion count."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
+
+    curves = {v.name: _total(results[v.name], "fusion") for v in variants}
+    full = curves[variants[0].name]
+    fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4.2))
+    x = full.fusions
+    for c, name in enumerate(CLASS_NAMES):
+        ok = full.total[:, c] >= min_points
+        if ok.sum() >= 2:
+            left.plot(x[ok], full.class_accuracy[ok, c], marker=".", label=name)
+    left.set(title=f"per class ({variants[0].name})", xlabel="times fused", ylabel="accuracy")
+    left.legend(fontsize=7, ncol=2)
+    for name, curve in curves.items():
+        ok = curve.total.sum(axis=1) > 0
+        right.plot(curve.fusions[ok], curve.accuracy[ok], marker="o", label=name)
+    right.set(title="mean accuracy", xlabel="times fused (last point: or more)")
+    right.legend(fontsize=8)
+    for ax in (left, right):
+        ax.grid(alpha=0.3)
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
+# --- held-out check ----------------------------------------------------------------------
+
+
+def training_seeds(weights_dir: Path = WEIGHTS_DIR) -> set[int]:
+    """Scene seeds recorded by training in ``fapc/weights/*.json`` (empty if none)."""
+    seeds: set[int] = set()
+    for path in sorted(weights_dir.glob("*.json")):
+        seeds |= _seeds_in(json.loads(path.read_text()))
+    return seeds
+
+
+def _seeds_in(node: Any) -> set[int]:
+    found: set[int] = set()
+    if isinstance(node, dict):
+        for key, value in node.items():
+            if "seed" in str(key).lower():
+                found |= {int(v) for v in np.atleast_1d(value) if isinstance(v, int | np.integer)}
+            found |= _seeds_in(value)
+    elif isinstance(node, list):
+        for item in node:
+            found |= _seeds_in(item)
+    return found
+
+
+def check_held_out(seed: int, count: int, weights_dir: Path = WEIGHTS_DIR) -> None:
+    """Raise ``ValueError`` if a synthetic evaluation seed was used to train the weights."""
+    overlap = sorted(training_seeds(weights_dir) & set(range(seed, seed + count)))
+    if overlap:
+        raise ValueError(
+            f"--seed {seed}: seeds {overlap[:5]} were used in training ({weights_dir}); "
+            "pick a held-out range"
+        )
+
+
+__all__ = ["build_report", "check_held_out", "format_report", "plot_fusion_curves"]

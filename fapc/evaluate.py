@@ -1,0 +1,367 @@
+"""``fapc evaluate``: score a model on held-out scans, as the paper measures, plus ablations.
+
+What is measured (``docs/evaluation.md`` has the details):
+
+- **2D, online** (the paper's protocol): after each frame is fused, the labels of the
+  map points are projected into that frame with a z-buffer
+  (:meth:`OnlineSegmenter.render_labels`) and compared per pixel with the frame's
+  ground-truth label image (NYU40 -> 20 classes): pixel accuracy, per-class IoU, mean IoU.
+- **2D, final**: the same with the finished map projected into every frame of the scan.
+- **3D**: the labels of the finished map's points against the synthetic scene's ground
+  truth (``scene.labels_at``); only for sources that carry a scene.
+- **accuracy by number of fusions**: every point a frame touches is scored with the
+  number of frames that have observed it so far (the paper's temporal study).
+- **ablations**: the same model with 2D-3D fusion, frame-to-frame fusion or both switched
+  off, and Euclidean kNN instead of octree neighbourhoods (SegmenterConfig switches).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import time
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from fapc.data.frame import Frame
+from fapc.data.labels import IGNORE, nyu40_to_class
+from fapc.geometry.backproject import project
+from fapc.metrics import Confusion, FusionCurve, accuracy_by_fusions, confusion_matrix
+
+log = logging.getLogger(__name__)
+
+HELD_OUT_SEED = 10_000  # first seed of the default held-out synthetic set (training uses < 10k)
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One configuration of the segmenter to score (a row of the ablation table)."""
+
+    name: str  # row label
+    short: str  # column label of the fusion table
+    fusion_2d3d: bool = True  # max over all observations of a point's 2D features
+    fusion_f2f: bool = True  # max with the stored lowest-uncertainty feature
+    neighbourhood: str = "octree"  # "octree" n-ring or "euclidean" kNN
+
+
+FULL = Variant("full", "full")
+ABLATIONS: tuple[Variant, ...] = (
+    FULL,
+    Variant("no 2D-3D fusion", "-2D3D", fusion_2d3d=False),
+    Variant("no frame-to-frame fusion", "-f2f", fusion_f2f=False),
+    Variant("no fusion (vanilla)", "vanilla", fusion_2d3d=False, fusion_f2f=False),
+    Variant("euclidean kNN", "euclidean", neighbourhood="euclidean"),
+)
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Settings shared by every variant of one evaluation."""
+
+    points_per_frame: int = 4096  # pixels sampled per frame (the issue's target setting)
+    max_fusions: int = 10  # bins of the fusion curve; the last bin holds ">= max_fusions"
+    depth_tolerance: float = 0.05  # metres: a point projected onto a pixel of another depth
+    # has no ground truth in that frame (used when the source has no 3D scene)
+    device: str = "auto"  # "auto" | "cpu" | "cuda"
+    seed: int = 0  # segmenter sampling seed
+
+    def __post_init__(self) -> None:
+        if self.points_per_frame < 1:
+            raise ValueError(f"points_per_frame must be >= 1, got {self.points_per_frame}")
+        if self.max_fusions < 1:
+            raise ValueError(f"max_fusions must be >= 1, got {self.max_fusions}")
+        if self.depth_tolerance <= 0:
+            raise ValueError(f"depth_tolerance must be > 0, got {self.depth_tolerance}")
+
+
+@dataclass
+class ScanResult:
+    """Everything measured on one scan with one variant."""
+
+    name: str  # the source's name
+    online: Confusion  # pixels: map after frame i projected into frame i
+    final: Confusion  # pixels: finished map projected into every frame
+    points: Confusion | None  # finished map points vs the scene's 3D ground truth
+    fusion: FusionCurve  # touched points by the number of frames that observed them
+    frames: int = 0  # frames fused
+    skipped: list[str] = field(default_factory=list)  # "index: reason" of rejected frames
+    total_ms: float = 0.0  # sum of the segmenter's per-frame "total" timings
+    map_points: int = 0  # map size at the end
+
+
+# --- scoring helpers (pure, shared with the tests) ---------------------------------------
+
+
+def frame_confusion(frame: Frame, predicted: np.ndarray) -> Confusion:
+    """Score a predicted class image against a frame's ground-truth label image.
+
+    Args:
+        frame: with ``label`` (H, W) uint16 NYU40 ids.
+        predicted: (H, W) uint8 class indices, IGNORE (255) where nothing was predicted.
+    """
+    if frame.label is None:
+        raise ValueError(f"frame {frame.index} has no label image to score against")
+    if predicted.shape != frame.label.shape:
+        raise ValueError(
+            f"predicted label image is {predicted.shape}, frame {frame.index} is "
+            f"{frame.label.shape}"
+        )
+    return confusion_matrix(nyu40_to_class(frame.label), predicted)
+
+
+def point_ground_truth(
+    frame: Frame, xyz: np.ndarray, scene: object | None, depth_tolerance: float = 0.05
+) -> np.ndarray:
+    """Ground-truth classes of world points seen in ``frame``.
+
+    With a synthetic ``scene`` (``labels_at``) the exact surface label; otherwise the
+    label pixel the point projects onto, when the frame's depth there agrees with the
+    point's depth within ``depth_tolerance`` metres.
+
+    Args:
+        xyz: (N, 3) float32, world frame, metres.
+    Returns:
+        (N,) uint8 class indices or IGNORE.
+    """
+    if scene is not None:
+        return nyu40_to_class(scene.labels_at(np.asarray(xyz, np.float64)))
+    out = np.full(len(xyz), IGNORE, np.uint8)
+    if frame.label is None or frame.pose is None or len(xyz) == 0:
+        return out
+    proj = project(xyz, frame.intrinsics, frame.pose)
+    rows, cols = proj.rows[proj.visible], proj.cols[proj.visible]
+    seen = np.abs(frame.depth[rows, cols] - proj.depth[proj.visible]) < depth_tolerance
+    labels = nyu40_to_class(frame.label[rows, cols])
+    out[np.flatnonzero(proj.visible)[seen]] = labels[seen]
+    return out
+
+
+class FusionCounter:
+    """How many frames have touched each map point id so far."""
+
+    def __init__(self) -> None:
+        self._counts = np.zeros(1024, np.int32)
+
+    def observe(self, point_ids: np.ndarray) -> np.ndarray:
+        """Count one observation of each id; (N,) int64 ids -> (N,) int32 counts after it."""
+        ids = np.asarray(point_ids, np.int64)
+        if ids.size and ids.min() < 0:
+            raise ValueError("point_ids must be >= 0")
+        if ids.size and ids.max() >= self._counts.size:
+            grown = np.zeros(max(2 * self._counts.size, int(ids.max()) + 1), np.int32)
+            grown[: self._counts.size] = self._counts
+            self._counts = grown
+        self._counts[np.unique(ids)] += 1
+        return self._counts[ids]
+
+
+# --- running the segmenter ---------------------------------------------------------------
+
+
+def segmenter_config(variant: Variant, config: EvalConfig):
+    """The SegmenterConfig of a variant."""
+    from fapc.pipeline import SegmenterConfig
+
+    return SegmenterConfig(
+        points_per_frame=config.points_per_frame,
+        fusion_2d3d=variant.fusion_2d3d,
+        fusion_f2f=variant.fusion_f2f,
+        neighbourhood=variant.neighbourhood,
+        device=config.device,
+        seed=config.seed,
+    )
+
+
+def _online_step(seg, frame: Frame, result: ScanResult, counter: FusionCounter,
+                 scene: object | None, config: EvalConfig) -> None:
+    out = seg.step(frame)
+    result.frames += 1
+    result.total_ms += float(out.timings_ms.get("total", 0.0))
+    result.online += frame_confusion(frame, seg.render_labels(frame.intrinsics, frame.pose))
+    fusions = counter.observe(out.point_ids)
+    gt = point_ground_truth(frame, out.xyz, scene, config.depth_tolerance)
+    result.fusion += accuracy_by_fusions(fusions, gt, out.labels, config.max_fusions)
+
+
+def evaluate_scan(
+    name: str,
+    frames: Sequence[Frame],
+    variant: Variant,
+    config: EvalConfig,
+    model,
+    scene: object | None = None,
+) -> ScanResult:
+    """Run one variant over one scan's frames and score it."""
+    from fapc.pipeline import FrameError, OnlineSegmenter
+
+    seg = OnlineSegmenter(segmenter_config(variant, config), model=model)
+    result = ScanResult(
+        name, Confusion.empty(), Confusion.empty(), None, FusionCurve.empty(config.max_fusions)
+    )
+    counter = FusionCounter()
+    for frame in frames:
+        try:
+            _online_step(seg, frame, result, counter, scene, config)
+        except FrameError as err:
+            result.skipped.append(f"{frame.index}: {err}")
+    for frame in frames:
+        if frame.has_valid_pose and frame.label is not None:
+            result.final += frame_confusion(frame, seg.render_labels(frame.intrinsics, frame.pose))
+    mp = seg.map_points()
+    result.map_points = len(mp.xyz)
+    if scene is not None:
+        result.points = confusion_matrix(point_ground_truth(frames[0], mp.xyz, scene), mp.labels)
+    return result
+
+
+@dataclass(frozen=True)
+class Scan:
+    """A scan to evaluate: its name, decoded frames and (synthetic only) its scene."""
+
+    name: str
+    frames: list[Frame]
+    scene: object | None
+
+
+def synthetic_scans(count: int, seed: int, frames: int, width: int, height: int) -> Iterable[Scan]:
+    """Held-out synthetic scans with seeds ``seed .. seed + count - 1`` (lazily rendered)."""
+    from fapc.data.synthetic import SyntheticScan
+
+    for i in range(count):
+        scan = SyntheticScan(seed + i, num_frames=frames, width=width, height=height)
+        yield Scan(scan.name, list(scan), scan.scene)
+
+
+def dataset_scans(paths: Sequence[str], max_frames: int | None) -> Iterable[Scan]:
+    """Scans read from dataset paths; a folder of ScanNet scene folders is expanded."""
+    from fapc.data import open_source
+
+    for path in paths:
+        for source in _open_all(Path(path), open_source):
+            if not source.has_labels:
+                raise ValueError(f"--data {path}: {source.name} has no label images to score")
+            frames = []
+            for frame in source:
+                if max_frames is not None and len(frames) >= max_frames:
+                    break
+                frames.append(frame)
+            yield Scan(source.name, frames, None)
+
+
+def _open_all(path: Path, open_source) -> list:
+    try:
+        return [open_source(path)]
+    except ValueError:
+        if not path.is_dir():
+            raise
+    subdirs = sorted(p for p in path.iterdir() if p.is_dir())
+    sources = []
+    for sub in subdirs:
+        try:
+            sources.append(open_source(sub))
+        except ValueError:
+            log.warning("skipping %s: not a dataset folder", sub)
+    if not sources:
+        raise ValueError(f"--data {path}: neither a dataset nor a folder of datasets")
+    return sources
+
+
+def evaluate(
+    scans: Iterable[Scan], variants: Sequence[Variant], config: EvalConfig, model
+) -> dict[str, list[ScanResult]]:
+    """Every variant on every scan; scans are decoded once and shared by the variants."""
+    results: dict[str, list[ScanResult]] = {v.name: [] for v in variants}
+    for scan in scans:
+        for variant in variants:
+            t0 = time.perf_counter()
+            res = evaluate_scan(scan.name, scan.frames, variant, config, model, scan.scene)
+            results[variant.name].append(res)
+            log.info("%s / %s: %d frames in %.1f s", scan.name, variant.name, res.frames,
+                     time.perf_counter() - t0)
+    return results
+
+
+# --- CLI ---------------------------------------------------------------------------------
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    src = parser.add_argument_group("data (default: a held-out synthetic set)")
+    src.add_argument("--data", nargs="+", metavar="PATH",
+                     help="labelled dataset(s): ScanNet export, .sens, or a folder of scenes")
+    src.add_argument("--max-frames", type=int, default=None, help="frames per --data scan")
+    src.add_argument("--synthetic", type=int, default=4, metavar="N", help="synthetic scans")
+    src.add_argument("--seed", type=int, default=HELD_OUT_SEED,
+                     help=f"first synthetic seed (default {HELD_OUT_SEED}: not used in training)")
+    src.add_argument("--frames", type=int, default=40, help="frames per synthetic scan")
+    src.add_argument("--width", type=int, default=320)
+    src.add_argument("--height", type=int, default=240)
+    parser.add_argument("--weights", type=Path, default=None,
+                        help="weights file (default: the shipped light weights)")
+    parser.add_argument("--points", type=int, default=EvalConfig.points_per_frame,
+                        help="points sampled per frame")
+    parser.add_argument("--max-fusions", type=int, default=EvalConfig.max_fusions)
+    parser.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
+    parser.add_argument("--ablations", action="store_true",
+                        help="also run the ablations and print full vs each")
+    parser.add_argument("--json", type=Path, default=None, metavar="OUT",
+                        help="write every figure as JSON")
+    parser.add_argument("--plot", type=Path, default=None, metavar="OUT.png",
+                        help="PNG plot of accuracy by number of fusions")
+
+
+def _load_model(weights: Path | None, device: str):
+    from fapc.model import load_default_model
+
+    dev = None if device == "auto" else device
+    if weights is None:
+        return load_default_model(device=dev)
+    from fapc.model import load_model
+
+    return load_model(weights, device=dev)
+
+
+def run(args: argparse.Namespace) -> int:
+    from fapc import eval_report
+
+    config = EvalConfig(points_per_frame=args.points, max_fusions=args.max_fusions,
+                        device=args.device)
+    if args.data:
+        scans = dataset_scans(args.data, args.max_frames)
+        described = {"data": list(args.data), "max_frames": args.max_frames}
+    else:
+        eval_report.check_held_out(args.seed, args.synthetic)
+        scans = synthetic_scans(args.synthetic, args.seed, args.frames, args.width, args.height)
+        described = {"synthetic": args.synthetic, "seeds": [args.seed, args.seed + args.synthetic
+                     - 1], "frames": args.frames, "width": args.width, "height": args.height}
+    model = _load_model(args.weights, args.device)
+    variants = ABLATIONS if args.ablations else (FULL,)
+    results = evaluate(scans, variants, config, model)
+    report = eval_report.build_report(results, variants, config, described, args.weights)
+    print(eval_report.format_report(report))
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(report, indent=1, allow_nan=False) + "\n")
+        print(f"wrote {args.json}")
+    if args.plot is not None:
+        eval_report.plot_fusion_curves(results, variants, args.plot)
+        print(f"wrote {args.plot}")
+    return 0
+
+
+__all__ = [
+    "ABLATIONS",
+    "FULL",
+    "EvalConfig",
+    "FusionCounter",
+    "Scan",
+    "ScanResult",
+    "Variant",
+    "evaluate",
+    "evaluate_scan",
+    "frame_confusion",
+    "point_ground_truth",
+]
