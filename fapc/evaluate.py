@@ -333,7 +333,8 @@ def run(args: argparse.Namespace) -> int:
         scans = dataset_scans(args.data, args.max_frames)
         described = {"data": list(args.data), "max_frames": args.max_frames}
     else:
-        eval_report.check_held_out(args.seed, args.synthetic)
+        weights_dir = args.weights.parent if args.weights else eval_report.WEIGHTS_DIR
+        eval_report.check_held_out(args.seed, args.synthetic, weights_dir)
         scans = synthetic_scans(args.synthetic, args.seed, args.frames, args.width, args.height)
         described = {"synthetic": args.synthetic, "seeds": [args.seed, args.seed + args.synthetic
                      - 1], "frames": args.frames, "width": args.width, "height": args.height}
