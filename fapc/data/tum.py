@@ -1,0 +1,222 @@
+"""TUM RGB-D benchmark sequences: ``rgb.txt``, ``depth.txt``, ``groundtruth.txt``.
+
+Each depth image is paired with the colour image and the ground-truth pose nearest in
+time, each within ``max_dt`` seconds. A depth image with no colour image that close is
+left out (and counted in a log line); one with no pose that close is yielded with
+``pose=None`` and listed by ``invalid_pose_indices()``. Depth PNGs hold 5000 units per
+metre; colour is registered to depth, so both share the colour camera's intrinsics.
+Lens distortion is not undone (the benchmark's images are not rectified either).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterator
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+from fapc.data import _imageio as io
+from fapc.data.frame import Frame, Intrinsics
+from fapc.data.source import DatasetError, check_position, warn_invalid_poses
+
+logger = logging.getLogger(__name__)
+
+CAMERAS = {  # the benchmark's calibrated colour cameras, 640x480
+    "freiburg1": Intrinsics(517.3, 516.5, 318.6, 255.3, 640, 480),
+    "freiburg2": Intrinsics(520.9, 521.0, 325.1, 249.7, 640, 480),
+    "freiburg3": Intrinsics(535.4, 539.2, 320.1, 247.6, 640, 480),
+}
+_ALIASES = {"fr1": "freiburg1", "fr2": "freiburg2", "fr3": "freiburg3"}
+
+
+class TimedFiles(NamedTuple):
+    """A ``timestamp filename`` list."""
+
+    times: np.ndarray  # (N,) float64 seconds, ascending
+    files: list[Path]  # N paths
+
+
+class Trajectory(NamedTuple):
+    """A ground-truth trajectory."""
+
+    times: np.ndarray  # (M,) float64 seconds, ascending
+    poses: np.ndarray  # (M, 4, 4) float64 camera-to-world, metres
+
+
+class Association(NamedTuple):
+    """Which colour image and pose each kept depth image was paired with."""
+
+    depth: np.ndarray  # (N,) int64 row in depth.txt
+    rgb: np.ndarray  # (N,) int64 row in rgb.txt
+    pose: np.ndarray  # (N,) int64 row in groundtruth.txt, -1 = none within max_dt
+    dt_rgb: np.ndarray  # (N,) float64 |t_rgb - t_depth| seconds
+    dt_pose: np.ndarray  # (N,) float64 |t_pose - t_depth| seconds, inf where pose is -1
+
+
+def camera_intrinsics(camera: str | Intrinsics) -> Intrinsics:
+    """Intrinsics by name (``freiburg1``/``fr1``, 2, 3) or as given."""
+    if isinstance(camera, Intrinsics):
+        return camera
+    name = _ALIASES.get(str(camera).lower(), str(camera).lower())
+    if name not in CAMERAS:
+        raise ValueError(f"camera must be one of {sorted(CAMERAS)} or Intrinsics, got {camera!r}")
+    return CAMERAS[name]
+
+
+def _rows(path: Path, columns: int) -> list[tuple[int, list[str]]]:
+    if not path.is_file():
+        raise DatasetError("list file is missing", path=path)
+    rows = []
+    for number, line in enumerate(path.read_text().splitlines(), start=1):
+        fields = line.replace(",", " ").split()
+        if not fields or fields[0].startswith("#"):
+            continue
+        if len(fields) < columns:
+            raise DatasetError(f"line {number} has {len(fields)} fields, expected {columns}",
+                               path=path)
+        rows.append((number, fields))
+    return rows
+
+
+def _number(value: str, path: Path, line: int) -> float:
+    try:
+        return float(value)
+    except ValueError:
+        raise DatasetError(f"line {line}: {value!r} is not a number", path=path) from None
+
+
+def read_file_list(path: Path) -> TimedFiles:
+    """``timestamp filename`` lines (``#`` comments skipped), sorted by time."""
+    rows = _rows(path, 2)
+    times = np.array([_number(f[0], path, n) for n, f in rows], dtype=np.float64)
+    files = [path.parent / f[1] for _, f in rows]
+    order = np.argsort(times, kind="stable")
+    return TimedFiles(times[order], [files[i] for i in order])
+
+
+def quaternion_matrix(q: np.ndarray) -> np.ndarray:
+    """Unit quaternions (M, 4) as (qx, qy, qz, qw) -> rotations (M, 3, 3) float64."""
+    q = np.asarray(q, dtype=np.float64)
+    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    x, y, z, w = q.T
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+    ], axis=1)
+
+
+def read_trajectory(path: Path) -> Trajectory:
+    """``timestamp tx ty tz qx qy qz qw`` lines -> camera-to-world poses, sorted by time."""
+    rows = _rows(path, 8)
+    values = np.array([[_number(v, path, n) for v in f[:8]] for n, f in rows], dtype=np.float64)
+    values = values.reshape(-1, 8)
+    if np.any(np.linalg.norm(values[:, 4:8], axis=1) < 1e-6):
+        raise DatasetError("a quaternion has zero length", path=path)
+    values = values[np.argsort(values[:, 0], kind="stable")]
+    poses = np.tile(np.eye(4), (len(values), 1, 1))
+    poses[:, :3, :3] = quaternion_matrix(values[:, 4:8])
+    poses[:, :3, 3] = values[:, 1:4]
+    return Trajectory(values[:, 0], poses)
+
+
+def nearest(sorted_times: np.ndarray, queries: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Index into ``sorted_times`` (M,) nearest each query (N,), and the gap (N,) seconds."""
+    if len(sorted_times) == 0:
+        return np.full(len(queries), -1, np.int64), np.full(len(queries), np.inf)
+    last = len(sorted_times) - 1
+    right = np.searchsorted(sorted_times, queries).clip(0, last)
+    left = (right - 1).clip(0, last)
+    gap_l = np.abs(queries - sorted_times[left])
+    gap_r = np.abs(sorted_times[right] - queries)
+    pick = np.where(gap_r < gap_l, right, left).astype(np.int64)
+    return pick, np.minimum(gap_l, gap_r)
+
+
+def associate(depth: TimedFiles, rgb: TimedFiles, poses: Trajectory, max_dt: float) -> Association:
+    """Pair each depth image with the nearest colour image and pose within ``max_dt``."""
+    rgb_idx, dt_rgb = nearest(rgb.times, depth.times)
+    pose_idx, dt_pose = nearest(poses.times, depth.times)
+    keep = np.flatnonzero(dt_rgb <= max_dt)
+    no_pose = dt_pose[keep] > max_dt
+    return Association(
+        depth=keep,
+        rgb=rgb_idx[keep],
+        pose=np.where(no_pose, -1, pose_idx[keep]),
+        dt_rgb=dt_rgb[keep],
+        dt_pose=np.where(no_pose, np.inf, dt_pose[keep]),
+    )
+
+
+class TumReader:
+    """Frames of one TUM RGB-D sequence folder, decoded lazily.
+
+    Args:
+        root: the sequence folder (rgb.txt, depth.txt, optional groundtruth.txt).
+        camera: ``"freiburg1"``/``"freiburg2"``/``"freiburg3"`` (or ``fr1``..) or Intrinsics.
+        max_dt: largest time gap, seconds, between a depth image and its colour image/pose.
+        depth_factor: depth PNG units per metre.
+    """
+
+    def __init__(
+        self,
+        root: str | Path,
+        *,
+        camera: str | Intrinsics = "freiburg1",
+        max_dt: float = 0.02,
+        depth_factor: float = 5000.0,
+    ) -> None:
+        if not max_dt >= 0:
+            raise ValueError(f"max_dt must be >= 0 seconds, got {max_dt}")
+        if not depth_factor > 0:
+            raise ValueError(f"depth_factor must be positive, got {depth_factor}")
+        self.root = Path(root)
+        self.name = self.root.name
+        self.intrinsics = camera_intrinsics(camera)
+        self.depth_factor = float(depth_factor)
+        self.has_labels = False
+        self.depth_list = read_file_list(self.root / "depth.txt")
+        self.rgb_list = read_file_list(self.root / "rgb.txt")
+        gt = self.root / "groundtruth.txt"
+        empty = Trajectory(np.zeros(0), np.zeros((0, 4, 4)))
+        self.trajectory = read_trajectory(gt) if gt.is_file() else empty
+        self.association = associate(self.depth_list, self.rgb_list, self.trajectory, max_dt)
+        dropped = len(self.depth_list.times) - len(self)
+        if dropped:
+            logger.info("%s: %d depth images have no colour image within %.3f s; left out",
+                        self.root, dropped, max_dt)
+        self._invalid = np.flatnonzero(self.association.pose < 0).tolist()
+        warn_invalid_poses(str(self.root), self._invalid, len(self))
+
+    def invalid_pose_indices(self) -> list[int]:
+        """Positions of frames with no ground-truth pose within ``max_dt``."""
+        return list(self._invalid)
+
+    def __len__(self) -> int:
+        return len(self.association.depth)
+
+    def __getitem__(self, i: int) -> Frame:
+        j = check_position(i, len(self), self.name)
+        a = self.association
+        w, h = self.intrinsics.width, self.intrinsics.height
+        depth_path = self.depth_list.files[a.depth[j]]
+        raw = io.read_gray16(depth_path, j, "depth")
+        if raw.shape != (h, w):
+            raise DatasetError(f"depth is {raw.shape[1]}x{raw.shape[0]}, camera is {w}x{h}",
+                               path=depth_path, frame=j)
+        color = io.read_color(self.rgb_list.files[a.rgb[j]], j)
+        pose = None if a.pose[j] < 0 else self.trajectory.poses[a.pose[j]].copy()
+        return Frame(
+            color=io.resize_color(color, w, h),
+            depth=raw.astype(np.float32) / np.float32(self.depth_factor),
+            intrinsics=self.intrinsics,
+            pose=pose,
+            timestamp=float(self.depth_list.times[a.depth[j]]),
+            index=j,
+        )
+
+    def __iter__(self) -> Iterator[Frame]:
+        for j in range(len(self)):
+            yield self[j]

@@ -1,0 +1,177 @@
+"""TUM RGB-D sequences: the real freiburg1_xyz frames, association, poses, bad input."""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import re
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from fapc.data import DatasetError, Intrinsics, detect_format, open_source
+from fapc.data.tum import TumReader, camera_intrinsics, nearest, quaternion_matrix
+from fapc.geometry import backproject
+
+TUM = Path(__file__).resolve().parents[2] / "shared/data/tum_rgbd_fr1_xyz"
+needs_tum = pytest.mark.skipif(not TUM.is_dir(), reason=f"TUM sample sequence absent at {TUM}")
+
+
+@pytest.fixture(scope="module")
+def tum_frames():
+    if not TUM.is_dir():
+        pytest.skip(f"TUM sample sequence absent at {TUM}")
+    reader = TumReader(TUM)
+    return reader, list(reader)
+
+
+def _points(frame, pose):
+    flat = np.flatnonzero(frame.depth.reshape(-1) > 0)[::7]
+    return backproject(frame.depth, frame.intrinsics, pose, flat).points
+
+
+def _median_gap(a, b, transform=lambda p: p) -> float:
+    """Median distance from b's world points to their nearest neighbour in a's."""
+    tree = cKDTree(_points(a, transform(a.pose)))
+    return float(np.median(tree.query(_points(b, transform(b.pose)))[0]))
+
+
+@needs_tum
+def test_all_real_frames_decode_and_associate(tum_frames):
+    reader, frames = tum_frames
+    assert detect_format(TUM) == "tum" and len(reader) == 37 == len(frames)
+    assert reader.invalid_pose_indices() == []
+    assert reader.association.dt_rgb.max() <= 0.02
+    assert reader.association.dt_pose.max() <= 0.02
+    for frame in frames:
+        frame.validate()
+        assert frame.color.std() > 10  # real image content, not a blank decode
+        assert 0.3 < np.median(frame.depth[frame.depth > 0]) < 3.0  # metres, factor 5000
+    times = np.array([f.timestamp for f in frames])
+    assert np.all(np.diff(times) > 0)
+
+
+@needs_tum
+def test_consecutive_frames_overlap_in_world(tum_frames):
+    _, frames = tum_frames
+    gaps = [_median_gap(a, b) for a, b in itertools.pairwise(frames)]
+    assert max(gaps) < 0.02
+
+
+@needs_tum
+def test_wrong_pose_conventions_do_not_overlap(tum_frames):
+    """First and last frames lie ~0.4 m apart: only the right convention aligns them."""
+    _, frames = tum_frames
+    first, last = frames[0], frames[-1]
+    right = _median_gap(first, last)
+    inverted = _median_gap(first, last, np.linalg.inv)
+
+    def transposed(p):
+        q = p.copy()
+        q[:3, :3] = p[:3, :3].T
+        return q
+
+    assert right < 0.02
+    assert inverted > max(0.03, 4 * right)
+    assert _median_gap(first, last, transposed) > max(0.03, 4 * right)
+
+
+def test_quaternion_matches_scipy():
+    q = np.random.default_rng(0).normal(size=(50, 4))
+    want = Rotation.from_quat(q).as_matrix()  # scipy's order is (x, y, z, w) too
+    np.testing.assert_allclose(quaternion_matrix(q), want, atol=1e-12)
+
+
+def test_nearest_matches_brute_force():
+    rng = np.random.default_rng(1)
+    for m in (1, 2, 7, 100):
+        times = np.sort(rng.random(m) * 10)
+        queries = rng.random(40) * 12 - 1
+        idx, gap = nearest(times, queries)
+        gaps = np.abs(queries[:, None] - times[None, :])
+        np.testing.assert_allclose(gap, gaps.min(axis=1))
+        np.testing.assert_allclose(gaps[np.arange(40), idx], gaps.min(axis=1))
+
+
+def test_camera_names():
+    assert camera_intrinsics("fr2").fx == 520.9
+    assert camera_intrinsics("freiburg3").cy == 247.6
+    k = Intrinsics(1.0, 1.0, 0.0, 0.0, 640, 480)
+    assert camera_intrinsics(k) is k
+    with pytest.raises(ValueError, match="camera"):
+        camera_intrinsics("freiburg9")
+
+
+def _write_sequence(root: Path, n: int = 4, gt_times=None) -> None:
+    """A small TUM-layout folder with real PNGs (64x48 camera)."""
+    (root / "rgb").mkdir(parents=True)
+    (root / "depth").mkdir()
+    rgb_lines, depth_lines = ["# color images"], ["# depth maps"]
+    for i in range(n):
+        t_d, t_c = 100.0 + i / 30, 100.0 + i / 30 + 0.004
+        color = np.full((48, 64, 3), 40 * i, np.uint8)
+        depth = np.full((48, 64), 5000 + 1000 * i, np.uint16)
+        cv2.imwrite(str(root / f"rgb/{t_c:.6f}.png"), color)
+        cv2.imwrite(str(root / f"depth/{t_d:.6f}.png"), depth)
+        rgb_lines.append(f"{t_c:.6f} rgb/{t_c:.6f}.png")
+        depth_lines.append(f"{t_d:.6f} depth/{t_d:.6f}.png")
+    (root / "rgb.txt").write_text("\n".join(rgb_lines) + "\n")
+    (root / "depth.txt").write_text("\n".join(depth_lines) + "\n")
+    gt_times = [100.0 + i / 30 for i in range(n)] if gt_times is None else gt_times
+    lines = ["# timestamp tx ty tz qx qy qz qw"]
+    lines += [f"{t:.4f} {t - 100:.4f} 0 1 0 0 0.7071068 0.7071068" for t in gt_times]
+    (root / "groundtruth.txt").write_text("\n".join(lines) + "\n")
+
+
+SMALL = Intrinsics(50.0, 50.0, 31.5, 23.5, 64, 48)
+
+
+def test_small_sequence_values(tmp_path):
+    _write_sequence(tmp_path / "seq")
+    frames = list(open_source(tmp_path / "seq", camera=SMALL))
+    assert [f.index for f in frames] == [0, 1, 2, 3]
+    np.testing.assert_allclose([f.depth[0, 0] for f in frames], [1.0, 1.2, 1.4, 1.6])
+    assert [int(f.color[0, 0, 0]) for f in frames] == [0, 40, 80, 120]
+    rot_z90 = np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])
+    np.testing.assert_allclose(frames[1].pose[:3, :3], rot_z90, atol=1e-6)
+    np.testing.assert_allclose(frames[1].pose[:3, 3], [1 / 30, 0, 1], atol=1e-4)
+
+
+def test_frames_without_pose_are_reported_not_dropped(tmp_path, caplog):
+    _write_sequence(tmp_path / "seq", gt_times=[100.0, 100.1])  # covers frames 0 and 3
+    with caplog.at_level(logging.WARNING):
+        reader = TumReader(tmp_path / "seq", camera=SMALL)
+    assert len(reader) == 4 and reader.invalid_pose_indices() == [1, 2]
+    assert "2 of 4 frames have no valid pose" in caplog.text
+    assert reader[1].pose is None and reader[3].pose is not None
+
+
+def test_depth_without_colour_is_left_out(tmp_path):
+    _write_sequence(tmp_path / "seq")
+    text = (tmp_path / "seq/rgb.txt").read_text().splitlines()
+    (tmp_path / "seq/rgb.txt").write_text("\n".join(text[:3]) + "\n")  # colour of frames 0, 1
+    reader = TumReader(tmp_path / "seq", camera=SMALL, max_dt=0.01)
+    assert len(reader) == 2 and reader.association.depth.tolist() == [0, 1]
+
+
+def test_bad_input_names_file_and_frame(tmp_path):
+    _write_sequence(tmp_path / "seq")
+    seq = tmp_path / "seq"
+    depth_files = sorted((seq / "depth").iterdir())
+    depth_files[2].unlink()
+    (sorted((seq / "rgb").iterdir())[1]).write_bytes(b"\x89PNG broken")
+    reader = TumReader(seq, camera=SMALL)
+    with pytest.raises(DatasetError, match=r"\.png: frame 1: colour image is corrupt"):
+        reader[1]
+    missing = re.escape(f"{depth_files[2].name}: frame 2: depth file is missing")
+    with pytest.raises(DatasetError, match=missing):
+        reader[2]
+    with pytest.raises(DatasetError, match=r"depth is 64x48, camera is 640x480"):
+        TumReader(seq)[0]
+    (seq / "groundtruth.txt").write_text("100.0 0 0 x 0 0 0 1\n")
+    with pytest.raises(DatasetError, match=r"groundtruth\.txt: line 1: 'x' is not a number"):
+        TumReader(seq)
