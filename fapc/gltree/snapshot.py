@@ -1,0 +1,78 @@
+"""Exact snapshot of a GLTree to bytes and back (the service resumes sessions from it).
+
+Format: the magic ``FAPCGLT1`` followed by an uncompressed ``.npz`` (no pickles) holding the
+config as JSON, the counters, the live rows of every per-point array, the intervals and
+the cell hash table as they are. Loading restores the same ids, links and buckets, so a
+restored tree answers every later update and query exactly as the original would.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+
+import numpy as np
+
+from .config import GLTreeConfig
+
+MAGIC = b"FAPCGLT1"
+
+
+def dump(tree) -> bytes:
+    """Bytes of ``tree`` (a GLTree), slots included."""
+    n = tree.num_points
+    arrays: dict[str, np.ndarray] = {
+        "config": _json_bytes(dataclasses.asdict(tree.config)),
+        "counters": np.array([n, tree._cells, tree.refused_total, tree.frames], np.int64),
+        "count": tree._count.copy(),
+        "lo": tree._lo, "hi": tree._hi, "rank_id": tree._rank_id,
+        "keys": tree._keys, "heads": tree._heads,
+    }
+    for name, column in tree._points.columns.items():
+        arrays[f"point/{name}"] = column.data[:n]
+    meta = []
+    for name, column in tree._slots.columns.items():
+        arrays[f"slot/{name}"] = column.data[:n]
+        meta.append({"name": name, "shape": list(column.shape), "dtype": column.data.dtype.str,
+                     "fill": _plain(column.fill)})
+    arrays["slots"] = _json_bytes(meta)
+    buf = io.BytesIO()
+    buf.write(MAGIC)
+    np.savez(buf, **arrays)
+    return buf.getvalue()
+
+
+def load(data: bytes):
+    """The GLTree held by ``data`` (from ``dump``); ValueError if it is not a snapshot."""
+    from .tree import GLTree
+
+    if not isinstance(data, bytes | bytearray | memoryview) or bytes(data[:8]) != MAGIC:
+        raise ValueError("data is not a GLTree snapshot (bad magic)")
+    with np.load(io.BytesIO(bytes(data[8:])), allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    config = GLTreeConfig(**json.loads(arrays["config"].tobytes()))
+    n, cells, refused, frames = (int(v) for v in arrays["counters"])
+    tree = GLTree(dataclasses.replace(config, initial_capacity=max(n, 1)))
+    for name in tree._points.columns:
+        tree._points[name][:n] = arrays[f"point/{name}"]
+    for meta in json.loads(arrays["slots"].tobytes()):
+        tree._slots.add(meta["name"], tuple(meta["shape"]), np.dtype(meta["dtype"]),
+                        meta["fill"])
+        tree._slots[meta["name"]][:n] = arrays[f"slot/{meta['name']}"]
+    tree.config = config
+    tree._n, tree._cells, tree.refused_total, tree.frames = n, cells, refused, frames
+    tree._count = arrays["count"].astype(np.int64)
+    tree._lo, tree._hi = arrays["lo"].copy(), arrays["hi"].copy()
+    tree._rank_id = arrays["rank_id"].copy()
+    tree._keys, tree._heads = arrays["keys"].copy(), arrays["heads"].copy()
+    return tree
+
+
+def _json_bytes(obj) -> np.ndarray:
+    return np.frombuffer(json.dumps(obj).encode(), dtype=np.uint8)
+
+
+def _plain(value):
+    """A JSON-able fill value."""
+    return value.item() if isinstance(value, np.generic) else value

@@ -1,0 +1,302 @@
+"""GLTree: the dynamic point map of one scan (paper section 3.1), in flat arrays.
+
+Global part: one coordinate interval tree per axis (``intervals.py``) and an exact hash of
+the interval-id triple of a cell to its bucket of point ids (``hashgrid.py``), which is the
+intersection of the three interval nodes' point sets. A query gathers the buckets of every
+cell whose intervals overlap its search cube (the paper's "adjacent intervals", as many as
+the radius needs), so fusion, octant links and kNN are exact.
+
+Local part: per point, the nearest point in each of its 8 octants within
+``octant_threshold`` (``children``), kept exact under insertion by the reverse update.
+
+Point ids are stable: a point keeps its id, its row in every per-point array, for the life
+of the map (and across snapshots), which is what the feature memory of the network needs.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import NamedTuple
+
+import numpy as np
+
+from . import kernels, neighbours
+from .config import GLTreeConfig
+from .hashgrid import EMPTY, rehash
+from .intervals import MAX_INTERVALS
+from .storage import GROWTH, ColumnStore
+
+log = logging.getLogger(__name__)
+
+CORE_COLUMNS = ("xyz", "observations", "last_seen", "children", "next_id")
+_RULES = {"direction": neighbours.RULE_DIRECTION, "breadth": neighbours.RULE_BREADTH}
+
+
+class UpdateResult(NamedTuple):
+    """Outcome of ``GLTree.update`` for one frame of P points."""
+
+    ids: np.ndarray  # (P,) int64 map id of each frame point, -1 = refused by the point budget
+    is_new: np.ndarray  # (P,) bool, True where the frame point was inserted as a new map point
+    num_new: int  # points inserted
+    num_fused: int  # frame points fused with a map point (an observation counted each)
+    num_refused: int  # new points refused because the map holds max_points
+
+
+class Neighbourhood(NamedTuple):
+    """K neighbours per query; column 0 is the query itself, padding repeats it, invalid."""
+
+    index: np.ndarray  # (Q, K) int64 map ids
+    valid: np.ndarray  # (Q, K) bool, False on padding
+
+
+class GLTree:
+    """Global-local tree of one scan: fuse frames of world points, link octants, gather rings.
+
+    Per-point arrays are views of the live rows; re-read them after ``update`` (growth
+    reallocates). ``xyz``, ``observations`` and ``last_seen`` are read-only; slots are not.
+    """
+
+    def __init__(self, config: GLTreeConfig | None = None) -> None:
+        self.config = config if config is not None else GLTreeConfig()
+        if not isinstance(self.config, GLTreeConfig):
+            raise TypeError(f"config must be a GLTreeConfig, got {type(config).__name__}")
+        capacity = self.config.initial_capacity
+        if self.config.max_points is not None:
+            capacity = min(capacity, self.config.max_points)
+        self._points = ColumnStore(capacity)
+        self._points.add("xyz", (3,), np.float32, 0)
+        self._points.add("observations", (), np.int32, 0)
+        self._points.add("last_seen", (), np.int32, -1)
+        self._points.add("children", (8,), np.int32, -1)
+        self._points.add("next_id", (), np.int32, -1)
+        self._slots = ColumnStore(capacity)
+        self._n = 0
+        self._lo = np.zeros((3, 256), dtype=np.float64)
+        self._hi = np.zeros((3, 256), dtype=np.float64)
+        self._rank_id = np.zeros((3, 256), dtype=np.int32)
+        self._count = np.zeros(3, dtype=np.int64)
+        self._keys = np.full(1 << 12, EMPTY, dtype=np.int64)
+        self._heads = np.full(1 << 12, -1, dtype=np.int32)
+        self._cells = 0
+        self.refused_total = 0  # new points refused by the budget over the map's life
+        self.frames = 0  # updates applied
+
+    # ---- per-point views -------------------------------------------------------------
+    @property
+    def num_points(self) -> int:
+        return self._n
+
+    def _view(self, name: str) -> np.ndarray:
+        view = self._points[name][: self._n]
+        view.flags.writeable = False
+        return view
+
+    @property
+    def xyz(self) -> np.ndarray:
+        """(N, 3) float32, world metres, read-only."""
+        return self._view("xyz")
+
+    @property
+    def observations(self) -> np.ndarray:
+        """(N,) int32, frame points fused into each point (1 at insertion)."""
+        return self._view("observations")
+
+    @property
+    def last_seen(self) -> np.ndarray:
+        """(N,) int32, frame index of the latest observation of each point."""
+        return self._view("last_seen")
+
+    @property
+    def num_cells(self) -> int:
+        return self._cells
+
+    @property
+    def num_intervals(self) -> tuple[int, int, int]:
+        return tuple(int(c) for c in self._count)
+
+    # ---- update ----------------------------------------------------------------------
+    def update(self, points: np.ndarray, frame_index: int) -> UpdateResult:
+        """Fuse one frame of points into the map.
+
+        points: (P, 3) float, world frame, metres (stored as float32).
+        frame_index: int, recorded as ``last_seen`` of every point the frame touches.
+        Frame points are taken in order; a point within L1 < fuse_threshold of a map point
+        (inserted earlier in the same frame included) becomes the L1-nearest one (ties:
+        smaller id), otherwise it is inserted under the next id, or refused with id -1
+        when the map already holds ``max_points``.
+        """
+        pts = _validate_points(points)
+        frame = _validate_frame_index(frame_index)
+        self._reserve(pts.shape[0])
+        cfg = self.config
+        first_new = self._n
+        max_points = cfg.max_points if cfg.max_points is not None else np.iinfo(np.int64).max
+        p = self._points
+        ids, is_new, n, cells, refused = kernels.fuse_points(
+            pts, frame, p["xyz"], p["observations"], p["last_seen"], p["children"],
+            p["next_id"], self._n, max_points, self._lo, self._hi, self._rank_id, self._count,
+            self._keys, self._heads, cfg.interval_half_size, cfg.fuse_threshold)
+        self._n = int(n)
+        self._cells += int(cells)
+        kernels.link_octants(p["xyz"], p["children"], p["next_id"], first_new, self._n,
+                             self._lo, self._hi, self._rank_id, self._count, self._keys,
+                             self._heads, cfg.octant_threshold)
+        self.refused_total += int(refused)
+        self.frames += 1
+        num_new = self._n - first_new
+        return UpdateResult(ids, is_new, num_new, pts.shape[0] - num_new - int(refused),
+                            int(refused))
+
+    def _reserve(self, p_count: int) -> None:
+        """Capacity for p_count more points, intervals per axis and cells."""
+        needed = self._n + p_count
+        if self.config.max_points is not None:
+            needed = min(needed, self.config.max_points)
+        if self._points.reserve(needed):
+            self._slots.reserve(self._points.capacity)
+        if int(self._count.max()) + p_count > MAX_INTERVALS:
+            raise ValueError(f"points: the map would exceed {MAX_INTERVALS} intervals on an "
+                             "axis (scene extent too large for interval_half_size)")
+        if int(self._count.max()) + p_count > self._lo.shape[1]:
+            size = max(int(self._count.max()) + p_count, int(self._lo.shape[1] * GROWTH) + 1)
+            self._lo = _grow_cols(self._lo, size)
+            self._hi = _grow_cols(self._hi, size)
+            self._rank_id = _grow_cols(self._rank_id, size)
+        if 2 * (self._cells + p_count) > self._keys.shape[0]:
+            size = 1 << int(np.ceil(np.log2(2 * (self._cells + p_count))))
+            self._keys, self._heads = rehash(self._keys, self._heads, size)
+
+    # ---- neighbourhoods --------------------------------------------------------------
+    def ring_neighbours(self, ids: np.ndarray, k: int, rule: str | None = None) -> Neighbourhood:
+        """n-ring octree neighbourhoods (rules in ``neighbours.py``; default config.ring_rule).
+
+        ids: (Q,) int map ids. Returns index (Q, K) int64 and valid (Q, K) bool; column 0 is
+        the query, padding repeats the query id with valid False.
+        """
+        q = self._validate_ids(ids)
+        k = _validate_k(k)
+        rule = self.config.ring_rule if rule is None else rule
+        if rule not in _RULES:
+            raise ValueError(f"rule must be one of {tuple(_RULES)}, got {rule!r}")
+        index, valid = neighbours.ring_kernel(self._points["children"], q, k, _RULES[rule])
+        return Neighbourhood(index, valid)
+
+    def knn(self, ids: np.ndarray, k: int) -> Neighbourhood:
+        """Euclidean k nearest map points (the query first, then by distance, then id).
+
+        ids: (Q,) int map ids. Returns index (Q, K) int64 and valid (Q, K) bool; padded as
+        ``ring_neighbours`` when the map holds fewer than K points.
+        """
+        q = self._validate_ids(ids)
+        k = _validate_k(k)
+        if q.shape[0] == 0:
+            return Neighbourhood(np.empty((0, k), np.int64), np.empty((0, k), bool))
+        p = self._points
+        index, valid = neighbours.knn_kernel(
+            p["xyz"], p["next_id"], q, k, self._lo, self._hi, self._rank_id, self._count,
+            self._keys, self._heads, self.config.octant_threshold)
+        return Neighbourhood(index, valid)
+
+    def children(self, ids: np.ndarray) -> np.ndarray:
+        """Octant children of ``ids`` (Q,): (Q, 8) int64 map ids, -1 = no point in that octant.
+
+        Octant o of point p holds points q with bit 0 of o set iff q.x >= p.x, bit 1 iff
+        q.y >= p.y, bit 2 iff q.z >= p.z.
+        """
+        q = self._validate_ids(ids)
+        return self._points["children"][q].astype(np.int64)
+
+    def _validate_ids(self, ids: np.ndarray) -> np.ndarray:
+        arr = np.asarray(ids)
+        if arr.ndim != 1:
+            raise ValueError(f"ids must have shape (Q,), got {arr.shape}")
+        if arr.size and not np.issubdtype(arr.dtype, np.integer):
+            raise ValueError(f"ids must be integers, got dtype {arr.dtype}")
+        arr = arr.astype(np.int64, copy=False)
+        if arr.size and (arr.min() < 0 or arr.max() >= self._n):
+            raise ValueError(f"ids must lie in [0, {self._n}), got range "
+                             f"[{arr.min()}, {arr.max()}]")
+        return np.ascontiguousarray(arr)
+
+    # ---- slots -----------------------------------------------------------------------
+    def add_slot(self, name: str, shape: tuple[int, ...], dtype, fill=0) -> np.ndarray:
+        """Add per-point storage ``name`` of per-point ``shape`` and ``dtype``, grown with the
+        map; existing and future points start at ``fill``. Returns the (N, *shape) view."""
+        if not isinstance(name, str) or not name:
+            raise ValueError(f"slot name must be a non-empty str, got {name!r}")
+        if name in self._slots or name in CORE_COLUMNS:
+            raise ValueError(f"slot name {name!r} already exists")
+        shape = tuple(int(s) for s in shape)
+        if any(s < 1 for s in shape):
+            raise ValueError(f"slot shape must be positive, got {shape}")
+        self._slots.add(name, shape, np.dtype(dtype), fill)
+        return self.slot(name)
+
+    def slot(self, name: str) -> np.ndarray:
+        """(N, *shape) writable view of slot ``name``."""
+        if name not in self._slots:
+            raise ValueError(f"slot {name!r} does not exist; slots: {self.slot_names}")
+        return self._slots[name][: self._n]
+
+    @property
+    def slot_names(self) -> list[str]:
+        return list(self._slots.columns)
+
+    # ---- memory and snapshots --------------------------------------------------------
+    def nbytes(self, include_slots: bool = False) -> int:
+        """Bytes allocated by the map (per-point arrays incl. reserve, intervals, cell hash)."""
+        total = self._points.nbytes() + self._keys.nbytes + self._heads.nbytes
+        total += self._lo.nbytes + self._hi.nbytes + self._rank_id.nbytes + self._count.nbytes
+        return total + (self._slots.nbytes() if include_slots else 0)
+
+    def nbytes_per_point(self, include_slots: bool = False) -> float:
+        """Allocated map bytes per point; slots excluded unless ``include_slots``."""
+        return self.nbytes(include_slots) / max(self._n, 1)
+
+    def to_bytes(self) -> bytes:
+        """Exact snapshot of the whole structure, slots included (see ``snapshot.py``)."""
+        from .snapshot import dump
+
+        return dump(self)
+
+    @classmethod
+    def from_bytes(cls, data: bytes) -> GLTree:
+        """The tree a ``to_bytes`` snapshot holds."""
+        from .snapshot import load
+
+        return load(data)
+
+
+def _grow_cols(a: np.ndarray, size: int) -> np.ndarray:
+    new = np.zeros((a.shape[0], size), dtype=a.dtype)
+    new[:, : a.shape[1]] = a
+    return new
+
+
+def _validate_points(points: np.ndarray) -> np.ndarray:
+    arr = np.asarray(points)
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise ValueError(f"points must have shape (P, 3), got {arr.shape}")
+    if arr.size and not np.issubdtype(arr.dtype, np.number):
+        raise ValueError(f"points must be numeric, got dtype {arr.dtype}")
+    with np.errstate(over="ignore", invalid="ignore"):
+        pts = np.ascontiguousarray(arr, dtype=np.float32)
+    if pts.size and not np.isfinite(pts).all():
+        bad = np.nonzero(~np.isfinite(pts).all(axis=1))[0]
+        what = "NaN" if np.isnan(pts[bad[0]]).any() else "inf (or beyond float32 range)"
+        raise ValueError(f"points contain {what} in {bad.size} rows, first at row {bad[0]}")
+    return pts
+
+
+def _validate_frame_index(frame_index: int) -> int:
+    if isinstance(frame_index, bool) or not isinstance(frame_index, int | np.integer):
+        raise ValueError(f"frame_index must be an int, got {type(frame_index).__name__}")
+    if not -(2**31) <= int(frame_index) < 2**31:
+        raise ValueError(f"frame_index must fit int32, got {frame_index}")
+    return int(frame_index)
+
+
+def _validate_k(k: int) -> int:
+    if isinstance(k, bool) or not isinstance(k, int | np.integer) or k < 1:
+        raise ValueError(f"k must be an int >= 1, got {k!r}")
+    return int(k)
