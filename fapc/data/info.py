@@ -1,0 +1,79 @@
+"""``fapc data info PATH``: detect a dataset's format and describe the scan."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from fapc.data.source import FrameSource, detect_format, open_source
+
+
+@dataclass(frozen=True)
+class SourceInfo:
+    """What ``fapc data info`` reports about one scan."""
+
+    path: str
+    format: str  # "scannet", "sens" or "tum"
+    name: str
+    frames: int  # readable frames
+    width: int  # depth resolution, pixels
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    valid_poses: int  # frames with a usable camera-to-world pose
+    has_labels: bool
+    damage: str | None  # why a damaged file ends early (.sens), else None
+
+
+def describe(path: str | Path, **options: object) -> SourceInfo:
+    """Open the scan at ``path`` (reader ``options`` passed on) and summarise it."""
+    fmt = detect_format(path)
+    source: FrameSource = open_source(path, **options)
+    k = source.intrinsics
+    damage = getattr(source, "damage", None)
+    return SourceInfo(
+        path=str(path), format=fmt, name=source.name, frames=len(source),
+        width=k.width, height=k.height, fx=k.fx, fy=k.fy, cx=k.cx, cy=k.cy,
+        valid_poses=len(source) - len(source.invalid_pose_indices()),
+        has_labels=bool(source.has_labels), damage=None if damage is None else str(damage),
+    )
+
+
+def format_info(info: SourceInfo) -> str:
+    """The human-readable report."""
+    lines = [
+        f"path        {info.path}",
+        f"format      {info.format}",
+        f"name        {info.name}",
+        f"frames      {info.frames}",
+        f"resolution  {info.width}x{info.height} (depth; colour brought to it)",
+        f"intrinsics  fx {info.fx:.3f}  fy {info.fy:.3f}  cx {info.cx:.3f}  cy {info.cy:.3f}",
+        f"poses       {info.valid_poses} of {info.frames} valid",
+        f"labels      {'yes' if info.has_labels else 'no'}",
+    ]
+    if info.damage:
+        lines.append(f"damage      {info.damage}")
+    return "\n".join(lines)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("path", type=Path, help="ScanNet export folder, .sens file or TUM folder")
+    parser.add_argument("--camera", default=None,
+                        help="TUM only: freiburg1 (default), freiburg2 or freiburg3")
+    parser.add_argument("--json", action="store_true", help="print one JSON object instead")
+
+
+def run(args: argparse.Namespace) -> int:
+    options = {} if args.camera is None else {"camera": args.camera}
+    try:
+        info = describe(args.path, **options)
+    except (ValueError, TypeError) as err:
+        print(f"fapc data info: {err}", file=sys.stderr)
+        return 1
+    print(json.dumps(asdict(info)) if args.json else format_info(info))
+    return 0
