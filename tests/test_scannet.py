@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from fapc.data import DatasetError, Frame, Intrinsics, detect_format, open_source
+from fapc.data import DatasetError, Frame, FrameSource, Intrinsics, detect_format, open_source
 from fapc.data.scannet import ScanNetReader, ScanNetWriter
 
 K = Intrinsics(60.0, 62.0, 31.5, 23.5, 64, 48)
@@ -156,3 +156,28 @@ def test_writer_rejects_bad_input(tmp_path):
         writer.write(Frame(**{**frame.__dict__, "intrinsics": Intrinsics(1, 1, 0, 0, 64, 48)}))
     with pytest.raises(ValueError, match="jpeg_quality"):
         ScanNetWriter(tmp_path / "t", K, jpeg_quality=101)
+
+
+def test_label_map_from_scannet_tsv(scan):
+    """Real ScanNet label-filt ids are ScanNet categories; the .tsv maps them to NYU40."""
+    root, frames = scan
+    tsv = root.parent / "scannetv2-labels.combined.tsv"
+    rows = ["id\traw_category\tcategory\tcount\tnyuId\tnyu40id\teigen13id"]
+    rows += [f"{raw}\tthing{raw}\tthing\t1\t{raw}\t{(raw * 7) % 41}\t1" for raw in range(1, 41)]
+    rows += ["2000\tnew\tnew\t1\t\t\t"]  # no NYU40 id: unlabelled
+    tsv.write_text("\n".join(rows) + "\n")
+    got = ScanNetReader(root, label_map=tsv)[0].label
+    raw = frames[0].label.astype(np.int64)
+    want = np.where(raw >= 1, (raw * 7) % 41, 0)
+    np.testing.assert_array_equal(got, want)
+    table = np.zeros(41, np.uint16)
+    table[5] = 3
+    got = ScanNetReader(root, label_map=table)[0].label
+    np.testing.assert_array_equal(got, np.where(frames[0].label == 5, 3, 0))
+    tsv.write_text("id\tname\n1\tx\n")
+    with pytest.raises(DatasetError, match="nyu40id"):
+        ScanNetReader(root, label_map=tsv)
+
+
+def test_reader_is_a_frame_source(scan):
+    assert isinstance(ScanNetReader(scan[0]), FrameSource)

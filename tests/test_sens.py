@@ -9,7 +9,7 @@ import zlib
 import numpy as np
 import pytest
 
-from fapc.data import DatasetError, Frame, Intrinsics, detect_format, open_source
+from fapc.data import DatasetError, Frame, FrameSource, Intrinsics, detect_format, open_source
 from fapc.data.sens import SensReader, write_sens
 
 K = Intrinsics(40.0, 41.0, 15.5, 11.5, 32, 24)
@@ -139,3 +139,8 @@ def test_bad_headers(tmp_path):
         SensReader(tmp_path / "none.sens")
     with pytest.raises(ValueError, match="empty"):
         write_sens(path, [])
+
+
+def test_reader_is_a_frame_source(tmp_path):
+    write_sens(tmp_path / "a.sens", _frames(1))
+    assert isinstance(SensReader(tmp_path / "a.sens"), FrameSource)

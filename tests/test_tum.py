@@ -13,7 +13,7 @@ import pytest
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from fapc.data import DatasetError, Intrinsics, detect_format, open_source
+from fapc.data import DatasetError, FrameSource, Intrinsics, detect_format, open_source
 from fapc.data.tum import TumReader, camera_intrinsics, nearest, quaternion_matrix
 from fapc.geometry import backproject
 
@@ -175,3 +175,8 @@ def test_bad_input_names_file_and_frame(tmp_path):
     (seq / "groundtruth.txt").write_text("100.0 0 0 x 0 0 0 1\n")
     with pytest.raises(DatasetError, match=r"groundtruth\.txt: line 1: 'x' is not a number"):
         TumReader(seq)
+
+
+def test_reader_is_a_frame_source(tmp_path):
+    _write_sequence(tmp_path / "seq")
+    assert isinstance(TumReader(tmp_path / "seq", camera=SMALL), FrameSource)

@@ -15,6 +15,7 @@ Frames are numbered by the integer in the depth file names, sorted numerically.
 
 from __future__ import annotations
 
+import csv
 import logging
 from collections.abc import Iterator
 from pathlib import Path
@@ -47,6 +48,38 @@ def parse_matrix_text(path: Path, frame: int | None, what: str) -> np.ndarray:
     return values.reshape(4, 4)
 
 
+def load_label_map(spec: str | Path | np.ndarray) -> np.ndarray:
+    """A lookup table from the ids in ``label-filt`` images to NYU40 ids.
+
+    Real ScanNet ``label-filt`` images hold ScanNet's own category ids; their NYU40 ids
+    come from ``scannetv2-labels.combined.tsv`` (columns ``id`` and ``nyu40id``).
+
+    Args:
+        spec: that .tsv file, or a (L,) integer array indexed by the raw id.
+    Returns:
+        (L,) uint16, NYU40 id of each raw id (0 = unlabelled for ids not listed).
+    """
+    if isinstance(spec, np.ndarray):
+        if spec.ndim != 1 or spec.min(initial=0) < 0 or spec.max(initial=0) > 65535:
+            raise ValueError("label_map array must be 1-D with ids in 0..65535")
+        return spec.astype(np.uint16)
+    path = Path(spec)
+    if not path.is_file():
+        raise DatasetError("label map file is missing", path=path)
+    with path.open(newline="") as f:
+        rows = list(csv.DictReader(f, delimiter="\t"))
+    if not rows or not {"id", "nyu40id"} <= set(rows[0]):
+        raise DatasetError("label map needs tab-separated columns id and nyu40id", path=path)
+    try:
+        pairs = [(int(r["id"]), int(r["nyu40id"] or 0)) for r in rows]
+    except ValueError as err:
+        raise DatasetError(f"label map has a non-integer id ({err})", path=path) from None
+    table = np.zeros(max(raw for raw, _ in pairs) + 1, dtype=np.uint16)
+    for raw, nyu in pairs:
+        table[raw] = nyu
+    return table
+
+
 def _frame_numbers(depth_dir: Path) -> list[int]:
     numbers = []
     for p in depth_dir.glob("*.png"):
@@ -65,6 +98,9 @@ class ScanNetReader:
         max_frames: keep at most this many frames (after ``frame_step``).
         frame_step: keep every ``frame_step``-th frame.
         depth_scale: depth PNG units per metre.
+        label_map: ``None`` when ``label-filt`` holds NYU40 ids (as ``fapc data synth``
+            writes); for real ScanNet exports, ``scannetv2-labels.combined.tsv`` or a
+            lookup array (see :func:`load_label_map`).
     """
 
     def __init__(
@@ -74,6 +110,7 @@ class ScanNetReader:
         max_frames: int | None = None,
         frame_step: int = 1,
         depth_scale: float = 1000.0,
+        label_map: str | Path | np.ndarray | None = None,
     ) -> None:
         self.root = Path(root)
         if frame_step < 1:
@@ -93,6 +130,7 @@ class ScanNetReader:
         self.intrinsics = self._read_intrinsics()
         self.has_labels = (self.root / "label-filt").is_dir()
         self.has_instances = (self.root / "instance-filt").is_dir()
+        self.label_map = None if label_map is None else load_label_map(label_map)
         self._poses = [self._read_pose(n) for n in self.numbers]
         self._invalid = [i for i, pose in enumerate(self._poses) if pose is None]
         warn_invalid_poses(str(self.root), self._invalid, len(self.numbers))
@@ -127,6 +165,13 @@ class ScanNetReader:
         image = io.read_gray16(self._path(sub, number, ".png"), number, what)
         return io.resize_nearest(image, self.intrinsics.width, self.intrinsics.height)
 
+    def _read_labels(self, number: int) -> np.ndarray:
+        raw = self._read_ids("label-filt", number, "label")  # (H, W) uint16
+        if self.label_map is None:
+            return raw
+        lut = self.label_map
+        return np.where(raw < len(lut), lut[np.minimum(raw, len(lut) - 1)], 0).astype(np.uint16)
+
     def invalid_pose_indices(self) -> list[int]:
         """Positions of frames whose pose file is ``-inf``/NaN or not rigid."""
         return list(self._invalid)
@@ -143,7 +188,7 @@ class ScanNetReader:
             raise DatasetError(f"depth is {raw.shape[1]}x{raw.shape[0]}, expected {w}x{h}",
                                path=self._path("depth", number, ".png"), frame=number)
         color = io.resize_color(self._read_color(number), w, h)
-        label = self._read_ids("label-filt", number, "label") if self.has_labels else None
+        label = self._read_labels(number) if self.has_labels else None
         instance = (self._read_ids("instance-filt", number, "instance")
                     if self.has_instances else None)
         return Frame(
