@@ -1,1 +1,65 @@
-"""Client library, dataset replay and load tester of the FAPC service."""
+"""Client library, dataset replay and load tester of the FAPC service.
+
+Public API::
+
+    from fapc.client import Client, AsyncClient
+
+    with Client("localhost:50051") as client:
+        replay = client.replay("path/to/scan", fps=None, encoding="jpeg")  # or any frames
+        for result in replay:              # FrameResult: labels, xyz, confidence (numpy)
+            ...
+        client.get_map(replay.session_id).write_ply("map.ply")
+        client.close_session(replay.session_id)
+
+Errors are :class:`FapcError` subclasses (never ``grpc.RpcError``).
+"""
+
+from fapc.client._aio import AsyncClient
+from fapc.client._client import SESSION_HEADER, Client, Replay, channel_options
+from fapc.client._codec import (
+    FrameResult,
+    Limits,
+    MapData,
+    ServerInfo,
+    Session,
+    SessionInfo,
+    frame_request,
+    session_config,
+)
+from fapc.client._errors import (
+    Cancelled,
+    DeadlineExceeded,
+    FapcError,
+    InvalidFrame,
+    PreconditionFailed,
+    ServerBusy,
+    ServerUnavailable,
+    SessionNotFound,
+)
+from fapc.client.ply import read_ply, write_ply
+
+__all__ = [
+    "SESSION_HEADER",
+    "AsyncClient",
+    "Cancelled",
+    "Client",
+    "DeadlineExceeded",
+    "FapcError",
+    "FrameResult",
+    "InvalidFrame",
+    "Limits",
+    "MapData",
+    "PreconditionFailed",
+    "Replay",
+    "ServerBusy",
+    "ServerInfo",
+    "ServerUnavailable",
+    "Session",
+    "SessionInfo",
+    "SessionNotFound",
+    "channel_options",
+    "frame_request",
+    "read_ply",
+    "session_config",
+    "write_ply",
+]

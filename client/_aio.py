@@ -1,0 +1,179 @@
+"""The asyncio client (grpc.aio): the same calls as :class:`Client`, as coroutines."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from collections.abc import AsyncIterable, AsyncIterator, Callable, Iterable, Sequence
+from typing import Any
+
+import grpc
+
+from fapc.client import _codec as codec
+from fapc.client._client import (
+    DEFAULT_MAX_MESSAGE_BYTES,
+    DEFAULT_TIMEOUT_S,
+    MAP_TIMEOUT_S,
+    RETRY_ATTEMPTS,
+    RETRY_BACKOFF_S,
+    SESSION_HEADER,
+    SessionLike,
+    channel_options,
+    session_id,
+)
+from fapc.client._errors import ServerUnavailable, from_rpc_error
+from fapc.client.replay import Encoding, Pacer, SendClock, arequests, open_frames, source_intrinsics
+from fapc.data.frame import Frame, Intrinsics
+from fapc.v1 import service_pb2 as pb
+from fapc.v1 import service_pb2_grpc as pb_grpc
+
+logger = logging.getLogger(__name__)
+
+
+class AsyncClient:
+    """Asyncio client of a FAPC server: ``async with AsyncClient(target) as client: ...``.
+
+    Arguments as :class:`fapc.client.Client`. Create it inside the event loop that uses it.
+    """
+
+    def __init__(
+        self,
+        target: str,
+        *,
+        timeout: float = DEFAULT_TIMEOUT_S,
+        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+        credentials: grpc.ChannelCredentials | None = None,
+        metadata: Sequence[tuple[str, str]] = (),
+    ):
+        options = channel_options(max_message_bytes)
+        if credentials is None:
+            self._channel = grpc.aio.insecure_channel(target, options=options)
+        else:
+            self._channel = grpc.aio.secure_channel(target, credentials, options=options)
+        self._stub = pb_grpc.SegmentationServiceStub(self._channel)
+        self.target = target
+        self.timeout = timeout
+        self._metadata = tuple(metadata)
+
+    async def __aenter__(self) -> AsyncClient:
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.close()
+
+    async def close(self) -> None:
+        """Close the channel (open streams are cancelled)."""
+        await self._channel.close()
+
+    async def _call(
+        self, method: Callable[..., Any], request: Any, *, idempotent: bool, sid: str = ""
+    ) -> Any:
+        """One unary call: deadline, metadata, retries on UNAVAILABLE, errors mapped."""
+        metadata = self._metadata + (((SESSION_HEADER, sid),) if sid else ())
+        attempts = RETRY_ATTEMPTS if idempotent else 1
+        for attempt in range(attempts):
+            try:
+                return await method(request, timeout=self.timeout, metadata=metadata)
+            except grpc.RpcError as e:
+                error = from_rpc_error(e)
+            if not isinstance(error, ServerUnavailable) or attempt + 1 == attempts:
+                raise error from None
+            wait = RETRY_BACKOFF_S * 2**attempt
+            logger.debug("%s unavailable, retry in %.1f s: %s", self.target, wait, error.details)
+            await asyncio.sleep(wait)
+        raise AssertionError("unreachable")
+
+    async def create_session(self, intrinsics: Intrinsics, **config: Any) -> codec.Session:
+        """Open a session; ``config`` are :func:`fapc.client.session_config`'s keywords."""
+        request = codec.session_config(intrinsics, **config)
+        msg = await self._call(self._stub.CreateSession, request, idempotent=False)
+        return codec.session(msg)
+
+    async def get_session(self, session: SessionLike) -> codec.SessionInfo:
+        sid = session_id(session)
+        msg = await self._call(self._stub.GetSession, pb.SessionRef(session_id=sid),
+                               idempotent=True, sid=sid)
+        return codec.session_info(msg)
+
+    async def close_session(self, session: SessionLike) -> codec.SessionInfo:
+        sid = session_id(session)
+        msg = await self._call(self._stub.CloseSession, pb.SessionRef(session_id=sid),
+                               idempotent=False, sid=sid)
+        return codec.session_info(msg)
+
+    async def list_sessions(self) -> list[codec.SessionInfo]:
+        msg = await self._call(self._stub.ListSessions, pb.ListSessionsRequest(), idempotent=True)
+        return [codec.session_info(s) for s in msg.sessions]
+
+    async def server_info(self) -> codec.ServerInfo:
+        msg = await self._call(self._stub.GetServerInfo, pb.GetServerInfoRequest(),
+                               idempotent=True)
+        return codec.server_info(msg)
+
+    async def get_map(self, session: SessionLike, *, max_points_per_chunk: int = 0
+                      ) -> codec.MapData:
+        """The session's whole labelled map (``.write_ply(path)`` writes it)."""
+        sid = session_id(session)
+        request = pb.GetMapRequest(session_id=sid, max_points_per_chunk=max_points_per_chunk)
+        metadata = (*self._metadata, (SESSION_HEADER, sid))
+        try:
+            call = self._stub.GetMap(request, timeout=MAP_TIMEOUT_S, metadata=metadata)
+            chunks = [chunk async for chunk in call]
+        except grpc.RpcError as e:
+            raise from_rpc_error(e) from None
+        return codec.map_data(chunks)
+
+    async def stream(
+        self,
+        session: SessionLike,
+        frames: Iterable[Frame] | AsyncIterable[Frame],
+        *,
+        fps: float | None = None,
+        encoding: str = "jpeg",
+        depth_encoding: str = "png",
+        depth_scale: float = 0.001,
+        want_label_image: bool = False,
+        timeout: float | None = None,
+    ) -> AsyncIterator[codec.FrameResult]:
+        """As :meth:`Client.stream`: ``async for result in client.stream(session, frames)``."""
+        sid = session_id(session)
+        enc = Encoding(encoding, depth_encoding, depth_scale, want_label_image=want_label_image)
+        clock = SendClock()
+        metadata = (*self._metadata, (SESSION_HEADER, sid))
+        call = self._stub.StreamFrames(
+            arequests(frames, sid, enc, Pacer(fps), clock), timeout=timeout, metadata=metadata
+        )
+        try:
+            async for msg in call:
+                yield codec.frame_result(msg, clock.latency_ms(msg.index))
+        except grpc.RpcError as e:
+            raise from_rpc_error(e) from None
+        finally:
+            call.cancel()
+
+    async def replay(
+        self,
+        source: Any,
+        *,
+        session: SessionLike | None = None,
+        fps: float | None = None,
+        encoding: str = "jpeg",
+        depth_encoding: str = "png",
+        **config: Any,
+    ) -> tuple[SessionLike, AsyncIterator[codec.FrameResult]]:
+        """As :meth:`Client.replay`; returns ``(session, results)``:
+
+        ``session, results = await client.replay(scan); async for r in results: ...``
+        """
+        frames = open_frames(source)
+        if session is None:
+            intrinsics = source_intrinsics(frames)
+            if intrinsics is None:
+                frames = list(frames)
+                if not frames:
+                    raise ValueError("source has no frames")
+                intrinsics = frames[0].intrinsics
+            session = await self.create_session(intrinsics, **config)
+        results = self.stream(session, frames, fps=fps, encoding=encoding,
+                              depth_encoding=depth_encoding)
+        return session, results

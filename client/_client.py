@@ -1,0 +1,229 @@
+"""The synchronous client: a context manager that owns its gRPC channel."""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from typing import Any
+
+import grpc
+
+from fapc.client import _codec as codec
+from fapc.client._errors import ServerUnavailable, from_rpc_error
+from fapc.client.replay import Encoding, Pacer, SendClock, open_frames, requests, source_intrinsics
+from fapc.data.frame import Frame, Intrinsics
+from fapc.v1 import service_pb2 as pb
+from fapc.v1 import service_pb2_grpc as pb_grpc
+
+logger = logging.getLogger(__name__)
+
+SESSION_HEADER = "x-fapc-session"  # request metadata a proxy routes on
+DEFAULT_MAX_MESSAGE_BYTES = 64 * 1024 * 1024
+DEFAULT_TIMEOUT_S = 30.0  # deadline of unary calls
+MAP_TIMEOUT_S = 600.0  # deadline of GetMap (a big map is many chunks)
+RETRY_ATTEMPTS = 3  # tries of an idempotent call that met UNAVAILABLE
+RETRY_BACKOFF_S = 0.2  # first wait between tries, doubled each time
+
+SessionLike = str | codec.Session  # a session id or the Session create_session returned
+
+
+def channel_options(max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES) -> list[tuple[str, Any]]:
+    """Message size and keepalive options of every client channel (one place).
+
+    Keepalive pings every 30 s (even on an idle stream) detect a dead server or a
+    dropped NAT mapping within ~40 s; the server permits pings this often.
+    """
+    return [
+        ("grpc.max_send_message_length", max_message_bytes),
+        ("grpc.max_receive_message_length", max_message_bytes),
+        ("grpc.keepalive_time_ms", 30_000),
+        ("grpc.keepalive_timeout_ms", 10_000),
+        ("grpc.keepalive_permit_without_calls", 1),
+        ("grpc.http2.max_pings_without_data", 0),
+    ]
+
+
+def session_id(session: SessionLike) -> str:
+    return session.id if isinstance(session, codec.Session) else str(session)
+
+
+class Replay(Iterator[codec.FrameResult]):
+    """An iterator of results that also knows its session (for get_map afterwards).
+
+    ``session`` is the :class:`Session` (``None`` when replay was given a bare id);
+    ``session_id`` is always set.
+    """
+
+    def __init__(self, session: SessionLike, results: Iterator[codec.FrameResult]):
+        self.session = session if isinstance(session, codec.Session) else None
+        self.session_id = session_id(session)
+        self._results = results
+
+    def __next__(self) -> codec.FrameResult:
+        return next(self._results)
+
+
+class Client:
+    """Synchronous client of a FAPC server.
+
+    ``with Client("localhost:50051") as client: ...``; every method raises the
+    library's :class:`FapcError` subclasses, never ``grpc.RpcError``.
+
+    Args:
+        target: ``host:port``.
+        timeout: deadline of unary calls, seconds.
+        max_message_bytes: send/receive limit of the channel.
+        credentials: TLS channel credentials; ``None`` = plaintext.
+        metadata: extra metadata on every call (e.g. an auth token).
+    """
+
+    def __init__(
+        self,
+        target: str,
+        *,
+        timeout: float = DEFAULT_TIMEOUT_S,
+        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+        credentials: grpc.ChannelCredentials | None = None,
+        metadata: Sequence[tuple[str, str]] = (),
+    ):
+        options = channel_options(max_message_bytes)
+        if credentials is None:
+            self._channel = grpc.insecure_channel(target, options=options)
+        else:
+            self._channel = grpc.secure_channel(target, credentials, options=options)
+        self._stub = pb_grpc.SegmentationServiceStub(self._channel)
+        self.target = target
+        self.timeout = timeout
+        self._metadata = tuple(metadata)
+
+    def __enter__(self) -> Client:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Close the channel (open streams are cancelled)."""
+        self._channel.close()
+
+    def _call(
+        self, method: Callable[..., Any], request: Any, *, idempotent: bool, sid: str = ""
+    ) -> Any:
+        """One unary call: deadline, metadata, retries on UNAVAILABLE, errors mapped."""
+        metadata = self._metadata + (((SESSION_HEADER, sid),) if sid else ())
+        attempts = RETRY_ATTEMPTS if idempotent else 1
+        for attempt in range(attempts):
+            try:
+                return method(request, timeout=self.timeout, metadata=metadata)
+            except grpc.RpcError as e:
+                error = from_rpc_error(e)
+            if not isinstance(error, ServerUnavailable) or attempt + 1 == attempts:
+                raise error from None
+            wait = RETRY_BACKOFF_S * 2**attempt
+            logger.debug("%s unavailable, retry in %.1f s: %s", self.target, wait, error.details)
+            time.sleep(wait)
+        raise AssertionError("unreachable")
+
+    # ------------------------------------------------------------ sessions
+
+    def create_session(self, intrinsics: Intrinsics, **config: Any) -> codec.Session:
+        """Open a session; ``config`` are :func:`fapc.client.session_config`'s keywords."""
+        request = codec.session_config(intrinsics, **config)
+        return codec.session(self._call(self._stub.CreateSession, request, idempotent=False))
+
+    def get_session(self, session: SessionLike) -> codec.SessionInfo:
+        sid = session_id(session)
+        msg = self._call(self._stub.GetSession, pb.SessionRef(session_id=sid), idempotent=True,
+                         sid=sid)
+        return codec.session_info(msg)
+
+    def close_session(self, session: SessionLike) -> codec.SessionInfo:
+        """Close a session and release its memory on the server; its final counters."""
+        sid = session_id(session)
+        msg = self._call(self._stub.CloseSession, pb.SessionRef(session_id=sid),
+                         idempotent=False, sid=sid)
+        return codec.session_info(msg)
+
+    def list_sessions(self) -> list[codec.SessionInfo]:
+        msg = self._call(self._stub.ListSessions, pb.ListSessionsRequest(), idempotent=True)
+        return [codec.session_info(s) for s in msg.sessions]
+
+    def server_info(self) -> codec.ServerInfo:
+        msg = self._call(self._stub.GetServerInfo, pb.GetServerInfoRequest(), idempotent=True)
+        return codec.server_info(msg)
+
+    def get_map(self, session: SessionLike, *, max_points_per_chunk: int = 0) -> codec.MapData:
+        """The session's whole labelled map (``.write_ply(path)`` writes it)."""
+        sid = session_id(session)
+        request = pb.GetMapRequest(session_id=sid, max_points_per_chunk=max_points_per_chunk)
+        metadata = (*self._metadata, (SESSION_HEADER, sid))
+        try:
+            chunks = list(self._stub.GetMap(request, timeout=MAP_TIMEOUT_S, metadata=metadata))
+        except grpc.RpcError as e:
+            raise from_rpc_error(e) from None
+        return codec.map_data(chunks)
+
+    # ------------------------------------------------------------ frames
+
+    def stream(
+        self,
+        session: SessionLike,
+        frames: Iterable[Frame],
+        *,
+        fps: float | None = None,
+        encoding: str = "jpeg",
+        depth_encoding: str = "png",
+        depth_scale: float = 0.001,
+        want_label_image: bool = False,
+        timeout: float | None = None,
+    ) -> Iterator[codec.FrameResult]:
+        """Stream frames on one StreamFrames call; yields one result per frame, in order.
+
+        Frames are encoded (colour ``jpeg``/``png``/``raw``, depth ``png``/``raw``) and
+        sent at ``fps`` (``None`` = as fast as the server takes them). A bad frame raises
+        its :class:`FapcError` here after the results before it (unless the session was
+        created with ``frame_errors="report"``). Leaving the loop early cancels the call.
+        """
+        sid = session_id(session)
+        enc = Encoding(encoding, depth_encoding, depth_scale, want_label_image=want_label_image)
+        clock = SendClock()
+        metadata = (*self._metadata, (SESSION_HEADER, sid))
+        call = self._stub.StreamFrames(
+            requests(frames, sid, enc, Pacer(fps), clock), timeout=timeout, metadata=metadata
+        )
+        try:
+            for msg in call:
+                yield codec.frame_result(msg, clock.latency_ms(msg.index))
+        except grpc.RpcError as e:
+            raise from_rpc_error(e) from None
+        finally:
+            call.cancel()
+
+    def replay(
+        self,
+        source: Any,
+        *,
+        session: SessionLike | None = None,
+        fps: float | None = None,
+        encoding: str = "jpeg",
+        depth_encoding: str = "png",
+        **config: Any,
+    ) -> Replay:
+        """Replay a frame source (a dataset path, a reader, a SyntheticScan, frames).
+
+        Without ``session`` one is created from the source's camera with ``config``
+        (:func:`session_config` keywords); ``.session`` of the returned iterator has it.
+        """
+        frames = open_frames(source)
+        if session is None:
+            intrinsics = source_intrinsics(frames)
+            if intrinsics is None:
+                frames = list(frames)
+                if not frames:
+                    raise ValueError("source has no frames")
+                intrinsics = frames[0].intrinsics
+            session = self.create_session(intrinsics, **config)
+        results = self.stream(session, frames, fps=fps, encoding=encoding,
+                              depth_encoding=depth_encoding)
+        return Replay(session, results)

@@ -1,0 +1,308 @@
+"""Typed client-side records and their conversion from/to the ``fapc.v1`` messages."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from fapc.client._errors import FapcError, error_for
+from fapc.client.ply import write_ply
+from fapc.data.frame import Frame, Intrinsics
+from fapc.v1 import service_pb2 as pb
+from fapc.wire import (
+    DEFAULT_DEPTH_SCALE,
+    array_from_pb,
+    decode_label_image,
+    encode_color,
+    encode_depth,
+    intrinsics_to_pb,
+    pose_to_pb,
+)
+
+BACKLOGS = {"all": pb.BACKLOG_POLICY_ALL, "latest": pb.BACKLOG_POLICY_LATEST}
+FRAME_ERRORS = {
+    "end_stream": pb.FRAME_ERROR_POLICY_END_STREAM,
+    "report": pb.FRAME_ERROR_POLICY_REPORT,
+}
+STATUS_NAMES = {
+    pb.FRAME_STATUS_PROCESSED: "processed",
+    pb.FRAME_STATUS_DROPPED: "dropped",
+    pb.FRAME_STATUS_SKIPPED: "skipped",
+    pb.FRAME_STATUS_REJECTED: "rejected",
+}
+COLOR_ENCODINGS = ("jpeg", "png", "raw")
+DEPTH_ENCODINGS = ("png", "raw")
+
+
+@dataclass(frozen=True)
+class FrameResult:
+    """The server's answer to one frame, with numpy arrays."""
+
+    frame_index: int  # the frame's index
+    timestamp: float  # the frame's timestamp, echoed
+    status: str  # "processed", "dropped" (backlog latest), "skipped" (no pose), "rejected"
+    point_ids: np.ndarray  # (N,) int64 map ids touched by the frame
+    xyz: np.ndarray  # (N, 3) float32, world frame, metres
+    labels: np.ndarray  # (N,) uint8 class index 0..19
+    confidence: np.ndarray  # (N,) float32 in [0, 1]
+    label_image: np.ndarray | None  # (H, W) uint8 class per pixel, 255 = none; if asked for
+    timings_ms: dict[str, float]  # server time per stage (see FrameResult in the proto)
+    map_points: int  # map size after the frame
+    frames_dropped: int  # frames of the session dropped so far
+    error: FapcError | None = None  # why the frame was rejected (frame_errors="report")
+    latency_ms: float | None = None  # client-measured: frame handed to gRPC -> result read
+
+    @property
+    def num_points(self) -> int:
+        return len(self.point_ids)
+
+
+@dataclass(frozen=True)
+class MapData:
+    """A session's whole labelled map."""
+
+    xyz: np.ndarray  # (N, 3) float32, world frame, metres
+    color: np.ndarray  # (N, 3) uint8 RGB
+    labels: np.ndarray  # (N,) uint8 class index 0..19
+    confidence: np.ndarray  # (N,) float32 in [0, 1]
+    observations: np.ndarray  # (N,) int32 frames that observed each point
+
+    def __len__(self) -> int:
+        return len(self.xyz)
+
+    def write_ply(self, path: str | Path) -> Path:
+        """Binary PLY with x, y, z, red, green, blue, label, confidence per vertex."""
+        return write_ply(path, self.xyz, self.color, self.labels, self.confidence)
+
+
+@dataclass(frozen=True)
+class Limits:
+    """The limits a server enforces (``ServerLimits``)."""
+
+    max_sessions: int
+    max_message_bytes: int
+    idle_timeout_s: float
+    max_points_per_session: int
+    max_points_per_frame: int
+    max_queued_frames: int
+
+
+@dataclass(frozen=True)
+class Session:
+    """An open session as CreateSession returned it."""
+
+    id: str  # the session id
+    config: pb.SessionConfig  # the effective config, defaults filled in
+    limits: Limits
+
+    @property
+    def intrinsics(self) -> Intrinsics:
+        k = self.config.intrinsics
+        return Intrinsics(k.fx, k.fy, k.cx, k.cy, k.width, k.height)
+
+
+@dataclass(frozen=True)
+class SessionInfo:
+    """A session's counters (``SessionInfo``)."""
+
+    id: str
+    name: str
+    created_unix: float
+    last_active_unix: float
+    frames_processed: int
+    frames_dropped: int
+    frames_rejected: int
+    frames_skipped: int
+    map_points: int
+    last_frame_index: int  # -1 before the first fused frame
+    streaming: bool
+    memory_bytes: int
+
+
+@dataclass(frozen=True)
+class ServerInfo:
+    """What a server is and how loaded it is (``ServerInfo``)."""
+
+    version: str
+    model: str
+    device: str
+    limits: Limits
+    load: dict[str, int] = field(default_factory=dict)  # ServerLoad fields by name
+    workers: int = 0
+    torch_threads: int = 0
+    uptime_s: float = 0.0
+    serving: bool = True
+
+
+def session_config(
+    intrinsics: Intrinsics,
+    *,
+    depth_scale: float = DEFAULT_DEPTH_SCALE,
+    points_per_frame: int = 0,
+    backlog: str = "all",
+    points: bool = True,
+    label_image: bool = False,
+    frame_errors: str = "end_stream",
+    max_points: int = 0,
+    min_depth: float = 0.0,
+    max_depth: float = 0.0,
+    name: str = "",
+    model: str = "",
+) -> pb.SessionConfig:
+    """The ``SessionConfig`` message; 0 / "" = the server's default (see the proto)."""
+    if backlog not in BACKLOGS:
+        raise ValueError(f"backlog must be one of {sorted(BACKLOGS)}, got {backlog!r}")
+    if frame_errors not in FRAME_ERRORS:
+        choices = sorted(FRAME_ERRORS)
+        raise ValueError(f"frame_errors must be one of {choices}, got {frame_errors!r}")
+    return pb.SessionConfig(
+        intrinsics=intrinsics_to_pb(intrinsics),
+        depth_scale=depth_scale,
+        model=model,
+        points_per_frame=points_per_frame,
+        backlog=BACKLOGS[backlog],
+        results=pb.ResultOptions(points=points, label_image=label_image),
+        frame_errors=FRAME_ERRORS[frame_errors],
+        max_points=max_points,
+        min_depth=min_depth,
+        max_depth=max_depth,
+        name=name,
+    )
+
+
+def frame_request(
+    frame: Frame,
+    *,
+    encoding: str = "jpeg",
+    depth_encoding: str = "png",
+    depth_scale: float = DEFAULT_DEPTH_SCALE,
+    jpeg_quality: int = 90,
+    want_label_image: bool = False,
+    session_id: str = "",
+) -> pb.FrameRequest:
+    """Encode a :class:`Frame` (colour JPEG/PNG/raw, depth 16-bit PNG/raw with its scale)."""
+    if encoding not in COLOR_ENCODINGS:
+        raise ValueError(f"encoding must be one of {COLOR_ENCODINGS}, got {encoding!r}")
+    if depth_encoding not in DEPTH_ENCODINGS:
+        raise ValueError(f"depth_encoding must be one of {DEPTH_ENCODINGS}, got {depth_encoding!r}")
+    return pb.FrameRequest(
+        session_id=session_id,
+        index=int(frame.index),
+        timestamp=float(frame.timestamp),
+        color=encode_color(frame.color, encoding, jpeg_quality),
+        depth=encode_depth(frame.depth, depth_encoding, depth_scale),
+        pose=pose_to_pb(frame.pose),
+        intrinsics=intrinsics_to_pb(frame.intrinsics),
+        want_label_image=want_label_image,
+    )
+
+
+def _points(msg: pb.FrameResult) -> tuple[np.ndarray, ...]:
+    n = int(msg.num_points)
+    if not msg.HasField("point_ids"):
+        empty = np.zeros(0, np.float32)
+        return np.zeros(0, np.int64), np.zeros((0, 3), np.float32), np.zeros(0, np.uint8), empty
+    ids = array_from_pb(msg.point_ids, "point_ids", np.int64).reshape(n)
+    xyz = array_from_pb(msg.xyz, "xyz", np.float32).reshape(n, 3)
+    labels = array_from_pb(msg.labels, "labels", np.uint8).reshape(n)
+    conf = array_from_pb(msg.confidence, "confidence", np.float32).reshape(n)
+    return ids, xyz, labels, conf
+
+
+def frame_result(msg: pb.FrameResult, latency_ms: float | None = None) -> FrameResult:
+    """``FrameResult`` message -> :class:`FrameResult` with numpy arrays."""
+    ids, xyz, labels, conf = _points(msg)
+    error = None
+    if msg.status == pb.FRAME_STATUS_REJECTED:
+        error = error_for(msg.error.code, msg.error.message)
+    label_image = decode_label_image(msg.label_image) if msg.label_image.png else None
+    return FrameResult(
+        frame_index=int(msg.index),
+        timestamp=msg.timestamp,
+        status=STATUS_NAMES.get(msg.status, "unknown"),
+        point_ids=ids,
+        xyz=xyz,
+        labels=labels,
+        confidence=conf,
+        label_image=label_image,
+        timings_ms=dict(msg.timings_ms),
+        map_points=int(msg.map_points),
+        frames_dropped=int(msg.frames_dropped),
+        error=error,
+        latency_ms=latency_ms,
+    )
+
+
+def map_data(chunks: list[pb.MapChunk]) -> MapData:
+    """The chunks of one GetMap call -> :class:`MapData` (checked complete and in order)."""
+    total = chunks[0].total_points if chunks else 0
+    offset = 0
+    for chunk in chunks:
+        if chunk.offset != offset:
+            raise FapcError(f"map chunk at offset {chunk.offset}, expected {offset}")
+        offset += chunk.num_points
+    if offset != total:
+        raise FapcError(f"map has {total} points but the chunks hold {offset}")
+
+    def cat(name: str, dtype: type, width: int) -> np.ndarray:
+        parts = [array_from_pb(getattr(c, name), name, dtype) for c in chunks if c.num_points]
+        shape = (0, width) if width > 1 else (0,)
+        out = np.concatenate(parts) if parts else np.zeros(shape, dtype)
+        return out.reshape(-1, width) if width > 1 else out.reshape(-1)
+
+    return MapData(
+        xyz=cat("xyz", np.float32, 3),
+        color=cat("color", np.uint8, 3),
+        labels=cat("labels", np.uint8, 1),
+        confidence=cat("confidence", np.float32, 1),
+        observations=cat("observations", np.int32, 1),
+    )
+
+
+def limits(msg: pb.ServerLimits) -> Limits:
+    return Limits(
+        max_sessions=msg.max_sessions,
+        max_message_bytes=msg.max_message_bytes,
+        idle_timeout_s=msg.idle_timeout_s,
+        max_points_per_session=msg.max_points_per_session,
+        max_points_per_frame=msg.max_points_per_frame,
+        max_queued_frames=msg.max_queued_frames,
+    )
+
+
+def session(msg: pb.Session) -> Session:
+    return Session(id=msg.session_id, config=msg.config, limits=limits(msg.limits))
+
+
+def session_info(msg: pb.SessionInfo) -> SessionInfo:
+    return SessionInfo(
+        id=msg.session_id,
+        name=msg.name,
+        created_unix=msg.created_unix,
+        last_active_unix=msg.last_active_unix,
+        frames_processed=msg.frames_processed,
+        frames_dropped=msg.frames_dropped,
+        frames_rejected=msg.frames_rejected,
+        frames_skipped=msg.frames_skipped,
+        map_points=msg.map_points,
+        last_frame_index=msg.last_frame_index,
+        streaming=msg.streaming,
+        memory_bytes=msg.memory_bytes,
+    )
+
+
+def server_info(msg: pb.ServerInfo) -> ServerInfo:
+    load = {f.name: getattr(msg.load, f.name) for f in msg.load.DESCRIPTOR.fields}
+    return ServerInfo(
+        version=msg.version,
+        model=msg.model,
+        device=msg.device,
+        limits=limits(msg.limits),
+        load=load,
+        workers=msg.workers,
+        torch_threads=msg.torch_threads,
+        uptime_s=msg.uptime_s,
+        serving=msg.serving,
+    )

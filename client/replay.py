@@ -1,0 +1,133 @@
+"""Turning a frame source into a paced stream of ``FrameRequest`` messages.
+
+A source is anything of :mod:`fapc.data` (a ScanNet export, a ``.sens`` file, a TUM
+folder — given as a path, opened with :func:`fapc.data.open_source` — a
+:class:`~fapc.data.synthetic.SyntheticScan`) or any iterable of :class:`Frame`.
+Both clients use these pieces; only the sleeping differs (``time`` or ``asyncio``).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections.abc import AsyncIterable, AsyncIterator, Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from fapc.client._codec import frame_request
+from fapc.data.frame import Frame, Intrinsics
+from fapc.v1 import service_pb2 as pb
+
+
+def open_frames(source: Any) -> Iterable[Frame]:
+    """A path -> its dataset reader; anything else is taken as an iterable of frames."""
+    if isinstance(source, str | Path):
+        from fapc.data import open_source
+
+        return open_source(source)
+    return source
+
+
+def source_intrinsics(source: Any) -> Intrinsics | None:
+    """The source's camera when it declares one (every :class:`FrameSource` does)."""
+    k = getattr(source, "intrinsics", None)
+    return k if isinstance(k, Intrinsics) else None
+
+
+@dataclass
+class Pacer:
+    """Spaces frames 1/fps apart on a fixed schedule (late frames do not shift the rest)."""
+
+    fps: float | None  # target frames per second; None or <= 0 = as fast as possible
+    _start: float | None = None
+    _sent: int = 0
+
+    def delay(self) -> float:
+        """Seconds to wait before the next frame (0 when behind or unpaced)."""
+        if not self.fps or self.fps <= 0:
+            return 0.0
+        now = time.perf_counter()
+        if self._start is None:
+            self._start = now
+        due = self._start + self._sent / self.fps
+        self._sent += 1
+        return max(0.0, due - now)
+
+
+@dataclass
+class SendClock:
+    """When each frame index was handed to gRPC, for end-to-end latency."""
+
+    sent: dict[int, float] = field(default_factory=dict)
+
+    def mark(self, index: int) -> None:
+        self.sent[index] = time.perf_counter()
+
+    def latency_ms(self, index: int) -> float | None:
+        t = self.sent.pop(index, None)
+        return None if t is None else (time.perf_counter() - t) * 1000.0
+
+
+@dataclass(frozen=True)
+class Encoding:
+    """How frames go on the wire."""
+
+    color: str = "jpeg"  # jpeg, png or raw
+    depth: str = "png"  # png (16-bit) or raw uint16
+    depth_scale: float = 0.001  # metres per depth unit
+    jpeg_quality: int = 90
+    want_label_image: bool = False  # ask for every frame's label image
+
+
+def _encode(frame: Frame, session_id: str, first: bool, enc: Encoding) -> pb.FrameRequest:
+    return frame_request(
+        frame,
+        encoding=enc.color,
+        depth_encoding=enc.depth,
+        depth_scale=enc.depth_scale,
+        jpeg_quality=enc.jpeg_quality,
+        want_label_image=enc.want_label_image,
+        session_id=session_id if first else "",
+    )
+
+
+def requests(
+    frames: Iterable[Frame], session_id: str, enc: Encoding, pacer: Pacer, clock: SendClock
+) -> Iterator[pb.FrameRequest]:
+    """Encoded, paced requests; the session id rides in the first one."""
+    for i, frame in enumerate(frames):
+        request = _encode(frame, session_id, i == 0, enc)
+        wait = pacer.delay()
+        if wait:
+            time.sleep(wait)
+        clock.mark(request.index)
+        yield request
+
+
+async def arequests(
+    frames: Iterable[Frame] | AsyncIterable[Frame],
+    session_id: str,
+    enc: Encoding,
+    pacer: Pacer,
+    clock: SendClock,
+) -> AsyncIterator[pb.FrameRequest]:
+    """:func:`requests` for asyncio; ``frames`` may be a sync or an async iterable."""
+    i = 0
+    async for frame in _aiter(frames):
+        request = _encode(frame, session_id, i == 0, enc)
+        i += 1
+        wait = pacer.delay()
+        if wait:
+            await asyncio.sleep(wait)
+        clock.mark(request.index)
+        yield request
+
+
+async def _aiter(frames: Iterable[Frame] | AsyncIterable[Frame]) -> AsyncIterator[Frame]:
+    if isinstance(frames, AsyncIterable):
+        async for frame in frames:
+            yield frame
+    else:
+        for frame in frames:
+            yield frame
