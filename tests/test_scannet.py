@@ -8,7 +8,15 @@ import cv2
 import numpy as np
 import pytest
 
-from fapc.data import DatasetError, Frame, FrameSource, Intrinsics, detect_format, open_source
+from fapc.data import (
+    DatasetError,
+    Frame,
+    FrameSource,
+    Intrinsics,
+    detect_format,
+    open_source,
+    scan_paths,
+)
 from fapc.data.scannet import ScanNetReader, ScanNetWriter
 
 K = Intrinsics(60.0, 62.0, 31.5, 23.5, 64, 48)
@@ -181,3 +189,14 @@ def test_label_map_from_scannet_tsv(scan):
 
 def test_reader_is_a_frame_source(scan):
     assert isinstance(ScanNetReader(scan[0]), FrameSource)
+
+
+def test_scan_paths_expands_a_folder_of_scenes(scan, tmp_path):
+    root, frames = scan
+    with ScanNetWriter(tmp_path / "scene0001_00", K) as writer:
+        writer.write(frames[0])
+    assert scan_paths(root) == [root]
+    assert scan_paths(tmp_path) == [root, tmp_path / "scene0001_00"]
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ValueError, match="holds no scans"):
+        scan_paths(tmp_path / "empty")

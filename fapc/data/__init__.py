@@ -17,6 +17,6 @@ __all__ = [
 ]
 
 # Dataset readers (append-only below this line).
-from fapc.data.source import DatasetError, FrameSource, detect_format, open_source
+from fapc.data.source import DatasetError, FrameSource, detect_format, open_source, scan_paths
 
-__all__ += ["DatasetError", "FrameSource", "detect_format", "open_source"]
+__all__ += ["DatasetError", "FrameSource", "detect_format", "open_source", "scan_paths"]

@@ -120,6 +120,26 @@ def detect_format(path: str | Path) -> str:
     )
 
 
+def scan_paths(path: str | Path) -> list[Path]:
+    """``[path]`` when it is one scan, else the scans directly inside it, sorted by name.
+
+    For commands that accept either one scan or a folder of scans (``sceneXXXX_00/``...).
+    ``ValueError`` when ``path`` is neither.
+    """
+    path = Path(path)
+    try:
+        detect_format(path)
+        return [path]
+    except ValueError:
+        if not path.is_dir():
+            raise
+    found = [p for p in sorted(path.iterdir()) if _is_scannet(p) or _is_tum(p)]
+    found += sorted(p for p in path.glob("*.sens") if p.is_file())
+    if not found:
+        raise ValueError(f"dataset path {path} holds no scans (ScanNet, TUM or .sens)")
+    return found
+
+
 def open_source(path: str | Path, **options: Any) -> FrameSource:
     """Open the scan at ``path`` with the reader of its format; ``options`` go to the reader."""
     fmt = detect_format(path)
