@@ -162,6 +162,8 @@ def test_writer_rejects_bad_input(tmp_path):
         writer.write(Frame(**{**frame.__dict__, "depth": np.full((48, 64), 70.0, np.float32)}))
     with pytest.raises(ValueError, match="intrinsics"):
         writer.write(Frame(**{**frame.__dict__, "intrinsics": Intrinsics(1, 1, 0, 0, 64, 48)}))
+    with pytest.raises(ValueError, match="label-filt ids of frame 0"):
+        writer.write(Frame(**{**frame.__dict__, "label": np.full((48, 64), 70000, np.int64)}))
     with pytest.raises(ValueError, match="jpeg_quality"):
         ScanNetWriter(tmp_path / "t", K, jpeg_quality=101)
 

@@ -137,6 +137,13 @@ def test_bad_headers(tmp_path):
         SensReader(path)
     with pytest.raises(DatasetError, match="missing"):
         SensReader(tmp_path / "none.sens")
+    write_sens(path, _frames(1))
+    data = bytearray(path.read_bytes())
+    shift_at = 4 + 8 + len(b"fapc") + 256 + 24
+    data[shift_at : shift_at + 4] = struct.pack("<f", 0.0)
+    path.write_bytes(bytes(data))
+    with pytest.raises(DatasetError, match=r"depth_shift 0\.0 must be positive"):
+        SensReader(path)
     with pytest.raises(ValueError, match="empty"):
         write_sens(path, [])
 

@@ -273,6 +273,8 @@ class ScanNetWriter:
         }
         for sub, image in (("label-filt", frame.label), ("instance-filt", frame.instance)):
             if image is not None:
+                if image.min(initial=0) < 0 or image.max(initial=0) > 65535:
+                    raise ValueError(f"{sub} ids of frame {n} must lie in 0..65535 (uint16 PNG)")
                 (self.root / sub).mkdir(exist_ok=True)
                 files[self.root / sub / f"{n}.png"] = io.encode_png16(image)
         for path, data in files.items():

@@ -199,6 +199,8 @@ class SensReader:
                                path=self.path)
         if min(h.color_width, h.color_height, h.depth_width, h.depth_height) == 0:
             raise DatasetError("image sizes in the header are zero", path=self.path)
+        if not (np.isfinite(h.depth_shift) and h.depth_shift > 0):
+            raise DatasetError(f"depth_shift {h.depth_shift} must be positive", path=self.path)
 
     def invalid_pose_indices(self) -> list[int]:
         """Positions of frames whose stored pose is ``-inf``/NaN or not rigid."""
