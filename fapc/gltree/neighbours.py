@@ -39,6 +39,8 @@ def _ring_direction(child, p: int, row) -> int:
     k = row.shape[0]
     row[0] = p
     n = 1
+    if n == k:
+        return n
     cur = np.full(8, p, dtype=np.int64)
     for _ in range(k):
         alive = False
@@ -65,6 +67,8 @@ def _ring_breadth(child, p: int, row) -> int:
     k = row.shape[0]
     row[0] = p
     n = 1
+    if n == k:
+        return n
     start, end = 0, 1
     while start < end:
         for j in range(start, end):
