@@ -1,1 +1,38 @@
 """The networks: 2D encoders, the fusion-aware point convolution, the classifier."""
+
+from fapc.model.config import EncoderConfig, ModelConfig, PointConvConfig
+from fapc.model.encoder2d import (
+    FuseNetEncoder,
+    LightEncoder,
+    build_encoder,
+    prepare_inputs,
+    sample_pixel_features,
+)
+from fapc.model.fapc_net import FAPCNet, uncertainty
+from fapc.model.pointconv import FusionAwarePointConv
+from fapc.model.weights import (
+    DEFAULT_WEIGHTS,
+    load_default_model,
+    load_weights,
+    resolve_device,
+    save_weights,
+)
+
+__all__ = [
+    "DEFAULT_WEIGHTS",
+    "EncoderConfig",
+    "FAPCNet",
+    "FuseNetEncoder",
+    "FusionAwarePointConv",
+    "LightEncoder",
+    "ModelConfig",
+    "PointConvConfig",
+    "build_encoder",
+    "load_default_model",
+    "load_weights",
+    "prepare_inputs",
+    "resolve_device",
+    "sample_pixel_features",
+    "save_weights",
+    "uncertainty",
+]

@@ -1,0 +1,103 @@
+"""FAPCNet: the 2D encoder, the fusion-aware point convolution and the classifier.
+
+The network holds parameters only; the scan state (fused features, best features,
+uncertainties) lives in :class:`fapc.pipeline.OnlineSegmenter`, which calls the pieces
+in order: :meth:`FAPCNet.encode` per frame, :meth:`FAPCNet.point_features` on the
+gathered neighbourhoods, max with the stored best feature (frame-to-frame fusion),
+then :meth:`FAPCNet.classify` and :func:`uncertainty`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import nn
+
+from fapc.model.config import ModelConfig
+from fapc.model.encoder2d import build_encoder, prepare_inputs
+from fapc.model.pointconv import FusionAwarePointConv
+
+
+class FAPCNet(nn.Module):
+    """The whole network of one configuration.
+
+    Shapes:
+        encode: rgb (B, 3, h, w), depth (B, 1, h, w) -> (B, C2d, h', w').
+        aux_logits: (B, C2d, h', w') -> (B, classes, h', w').
+        point_features: rel_xyz (N, K, 3), features (N, K, C2d), valid (N, K) -> (N, D).
+        classify: (N, D) -> (N, classes) logits.
+    """
+
+    def __init__(self, config: ModelConfig | None = None) -> None:
+        super().__init__()
+        self.config = config or ModelConfig.light()
+        enc, pc = self.config.encoder, self.config.pointconv
+        self.encoder = build_encoder(enc)
+        self.aux_head = nn.Conv2d(enc.out_channels, self.config.num_classes, 1) \
+            if self.config.aux_head else None
+        self.point_conv = FusionAwarePointConv(
+            enc.out_channels, tuple(pc.weight_hidden), pc.weight_out, tuple(pc.fc),
+            pc.coord_scale_m,
+        )
+        self.classifier = nn.Linear(pc.feature_dim, self.config.num_classes)
+
+    @property
+    def feature_2d_dim(self) -> int:
+        return self.config.encoder.out_channels
+
+    @property
+    def feature_dim(self) -> int:
+        return self.config.pointconv.feature_dim
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.parameters()).device
+
+    def encode(self, rgb: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
+        return self.encoder(rgb, depth)
+
+    def encode_frame(self, color: np.ndarray, depth: np.ndarray) -> torch.Tensor:
+        """One frame -> (C2d, h', w') feature map on the model's device.
+
+        Args:
+            color: (H, W, 3) uint8 RGB; depth: (H, W) float32 metres.
+        """
+        rgb, d = prepare_inputs(color, depth, self.config.encoder, self.device)
+        return self.encode(rgb, d)[0]
+
+    def aux_logits(self, features: torch.Tensor) -> torch.Tensor:
+        if self.aux_head is None:
+            raise ValueError("this model has no aux_head (config.aux_head is False)")
+        return self.aux_head(features)
+
+    def point_features(
+        self, rel_xyz: torch.Tensor, features: torch.Tensor, valid: torch.Tensor
+    ) -> torch.Tensor:
+        return self.point_conv(rel_xyz, features, valid)
+
+    def classify(self, features: torch.Tensor) -> torch.Tensor:
+        return self.classifier(features)
+
+
+def uncertainty(logits: torch.Tensor, kind: str = "entropy") -> torch.Tensor:
+    """Per-point segmentation uncertainty; lower = more certain.
+
+    ``entropy``: softmax entropy divided by log(classes), in [0, 1].
+    ``top2_ratio``: log p1 / log p2 of the two most likely classes (the public code's
+    measure), in [0, 1]; 0 when p1 = 1, 1 when p1 = p2.
+
+    Args:
+        logits: (N, classes) float32.
+    Returns:
+        (N,) float32.
+    """
+    logp = torch.log_softmax(logits.float(), dim=-1)
+    if kind == "entropy":
+        ent = -(logp.exp() * logp).sum(dim=-1)
+        return ent / math.log(logits.shape[-1])
+    if kind == "top2_ratio":
+        top = logp.topk(2, dim=-1).values  # (N, 2), top[:, 0] >= top[:, 1]
+        return top[:, 0] / top[:, 1].clamp(max=-1e-12)
+    raise ValueError(f"uncertainty kind must be 'entropy' or 'top2_ratio', got {kind!r}")

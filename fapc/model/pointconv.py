@@ -1,0 +1,70 @@
+"""The fusion-aware point convolution (PointConv over a map neighbourhood).
+
+``FPC_p(W, F) = sum_{dp in Omega(p)} W(dp) F(p + dp)``: a weight net maps each
+neighbour's relative position to ``Cmid`` weights; the (C x K) neighbour features are
+multiplied by the (K x Cmid) weights and the flattened (C * Cmid) result goes through
+fully connected layers to the point feature.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+def mlp(sizes: tuple[int, ...], last_relu: bool = True) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for i in range(len(sizes) - 1):
+        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
+        if i < len(sizes) - 2 or last_relu:
+            layers.append(nn.ReLU(inplace=True))
+    return nn.Sequential(*layers)
+
+
+class FusionAwarePointConv(nn.Module):
+    """PointConv on fused 2D-3D features over an n-ring (or kNN) neighbourhood.
+
+    Args:
+        in_channels: C, the fused per-point 2D feature size.
+        weight_hidden: hidden sizes of the weight net on relative xyz (paper 8, 16, 16).
+        weight_out: Cmid, weights per neighbour (paper 32).
+        fc: sizes of the fully connected layers after the convolution (paper
+            1024, 256, 128); the last one is the output feature size D.
+        coord_scale_m: relative coordinates are divided by this before the weight net.
+
+    Shapes:
+        rel_xyz: (N, K, 3) float32 neighbour minus centre, metres.
+        features: (N, K, C) float32 neighbour features.
+        valid: (N, K) bool, False for padding neighbours (they contribute nothing).
+        returns (N, D) float32.
+
+    The sum over neighbours is divided by the number of valid ones (a mean), so points
+    with few neighbours (map borders) see features of the same scale as the others.
+    """
+
+    def __init__(
+        self,
+        in_channels: int,
+        weight_hidden: tuple[int, ...] = (8, 16, 16),
+        weight_out: int = 32,
+        fc: tuple[int, ...] = (1024, 256, 128),
+        coord_scale_m: float = 0.1,
+    ) -> None:
+        super().__init__()
+        self.in_channels, self.weight_out = in_channels, weight_out
+        self.coord_scale_m = coord_scale_m
+        self.weight_net = mlp((3, *weight_hidden, weight_out))
+        self.fc = mlp((in_channels * weight_out, *fc))
+
+    def forward(
+        self, rel_xyz: torch.Tensor, features: torch.Tensor, valid: torch.Tensor
+    ) -> torch.Tensor:
+        n, _, c = features.shape
+        if c != self.in_channels:
+            raise ValueError(f"features have {c} channels, the conv expects {self.in_channels}")
+        weights = self.weight_net(rel_xyz / self.coord_scale_m)  # (N, K, Cmid)
+        weights = weights * valid.unsqueeze(-1).to(weights.dtype)
+        conv = torch.bmm(features.transpose(1, 2), weights)  # (N, C, Cmid)
+        count = valid.sum(dim=1).clamp_min(1).to(conv.dtype).view(n, 1, 1)
+        conv = conv / count
+        return self.fc(conv.reshape(n, c * self.weight_out))  # (N, D)

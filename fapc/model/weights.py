@@ -1,0 +1,64 @@
+"""Saving and loading weights together with the configuration that shapes them.
+
+A weights file is a ``torch.save`` dict ``{"format": 1, "model_config": {...},
+"state_dict": {...}}``; the shipped light weights live in ``fapc/weights/`` with a JSON
+beside them recording how they were trained.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from fapc.model.config import ModelConfig
+from fapc.model.fapc_net import FAPCNet
+
+log = logging.getLogger(__name__)
+
+WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
+DEFAULT_WEIGHTS = WEIGHTS_DIR / "fapc_light.pt"
+FORMAT = 1
+
+
+def resolve_device(device: str | torch.device | None) -> torch.device:
+    """``None``/"auto" -> CUDA when available, else CPU; anything else as given."""
+    if device is None or (isinstance(device, str) and device == "auto"):
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    device = torch.device(device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError("device 'cuda' requested but CUDA is not available")
+    return device
+
+
+def save_weights(model: FAPCNet, path: str | Path, extra: dict[str, Any] | None = None) -> None:
+    """Write the model's config and parameters (on CPU) to ``path``."""
+    state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
+    blob = {"format": FORMAT, "model_config": model.config.to_dict(), "state_dict": state}
+    blob.update(extra or {})
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    torch.save(blob, path)
+
+
+def load_weights(path: str | Path, device: str | torch.device | None = None) -> FAPCNet:
+    """A model in eval mode from a file written by :func:`save_weights`."""
+    blob = torch.load(path, map_location="cpu", weights_only=True)
+    if blob.get("format") != FORMAT:
+        raise ValueError(f"{path}: unknown weights format {blob.get('format')!r}")
+    model = FAPCNet(ModelConfig.from_dict(blob["model_config"]))
+    model.load_state_dict(blob["state_dict"])
+    return model.to(resolve_device(device)).eval()
+
+
+def load_default_model(device: str | torch.device | None = None) -> FAPCNet:
+    """The shipped light weights (``fapc/weights/fapc_light.pt``), eval mode.
+
+    Args:
+        device: "cpu", "cuda", a ``torch.device``, or ``None``/"auto" (CUDA if present).
+    """
+    if not DEFAULT_WEIGHTS.exists():
+        raise FileNotFoundError(f"shipped weights missing: {DEFAULT_WEIGHTS}")
+    log.debug("loading %s", DEFAULT_WEIGHTS)
+    return load_weights(DEFAULT_WEIGHTS, device)

@@ -1,0 +1,75 @@
+"""The feature memory of one scan: per-point slots of the GLTree and their updates."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from fapc.data.labels import IGNORE
+from fapc.gltree import GLTree
+
+# slot name -> meaning (shapes per point)
+F2D = "f2d"  # (C2d,) max over every observation's 2D feature (2D-3D fusion), -inf = none
+BEST = "best"  # (D,) conv feature of the frame of lowest uncertainty (frame-to-frame)
+BEST_UNC = "best_unc"  # () float32 that frame's uncertainty, +inf = none yet
+LABEL = "label"  # () uint8 latest predicted class, IGNORE = never classified
+CONF = "conf"  # () float16 latest softmax probability of the label
+COLOR = "color"  # (3,) uint8 RGB of the latest observation
+SLOTS = (F2D, BEST, BEST_UNC, LABEL, CONF, COLOR)
+
+
+def add_slots(tree: GLTree, feature_2d: int, feature: int, dtype: str) -> None:
+    """Create the memory slots on a fresh tree."""
+    tree.add_slot(F2D, (feature_2d,), dtype, float("-inf"))
+    tree.add_slot(BEST, (feature,), dtype, 0.0)
+    tree.add_slot(BEST_UNC, (), np.float32, float("inf"))
+    tree.add_slot(LABEL, (), np.uint8, IGNORE)
+    tree.add_slot(CONF, (), np.float16, 0.0)
+    tree.add_slot(COLOR, (3,), np.uint8, 0)
+
+
+def check_slots(tree: GLTree, feature_2d: int, feature: int) -> None:
+    """ValueError when a restored tree's memory does not fit the model."""
+    missing = [s for s in SLOTS if s not in tree.slot_names]
+    if missing:
+        raise ValueError(f"state has no memory slot(s) {missing}")
+    have = (tree.slot(F2D).shape[1:], tree.slot(BEST).shape[1:])
+    if have != ((feature_2d,), (feature,)):
+        raise ValueError(f"state features are {have}, the model's ({feature_2d},), ({feature},)")
+
+
+def read_features(tree: GLTree, name: str, ids: np.ndarray, device: torch.device) -> torch.Tensor:
+    """(U, C) float32 tensor of slot ``name`` at ``ids``."""
+    return torch.from_numpy(tree.slot(name)[ids].astype(np.float32)).to(device)
+
+
+def write_features(tree: GLTree, name: str, ids: np.ndarray, values: torch.Tensor) -> None:
+    """Store (U, C) ``values`` (detached, cast to the slot dtype) at ``ids``."""
+    slot = tree.slot(name)
+    slot[ids] = values.detach().to("cpu", torch.float32).numpy().astype(slot.dtype)
+
+
+def record_predictions(
+    tree: GLTree,
+    ids: np.ndarray,
+    conv: torch.Tensor,
+    unc: np.ndarray,
+    labels: np.ndarray,
+    confidence: np.ndarray,
+    keep_best: bool,
+) -> None:
+    """Memory update after classification.
+
+    Args:
+        ids: (U,) int64 unique touched ids.
+        conv: (U, D) this frame's conv features (stored where ``unc`` beats the stored one).
+        unc: (U,) float32 uncertainty; labels: (U,) uint8; confidence: (U,) float32.
+        keep_best: frame-to-frame fusion on (store lower-uncertainty features).
+    """
+    if keep_best:
+        better = unc < tree.slot(BEST_UNC)[ids]  # strictly lower: keep the earlier on ties
+        if better.any():
+            write_features(tree, BEST, ids[better], conv[torch.from_numpy(better).to(conv.device)])
+            tree.slot(BEST_UNC)[ids[better]] = unc[better]
+    tree.slot(LABEL)[ids] = labels
+    tree.slot(CONF)[ids] = confidence.astype(np.float16)

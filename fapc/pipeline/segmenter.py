@@ -1,0 +1,212 @@
+"""OnlineSegmenter: one scan's map and feature memory, and its per-frame step."""
+
+from __future__ import annotations
+
+import time
+from typing import NamedTuple
+
+import numpy as np
+import torch
+
+from fapc.data.frame import Frame, Intrinsics
+from fapc.geometry import PixelPoints, backproject, valid_pixels
+from fapc.gltree import GLTree, GLTreeConfig
+from fapc.model import FAPCNet, load_default_model, resolve_device, sample_pixel_features
+from fapc.model.fapc_net import uncertainty
+from fapc.pipeline import memory
+from fapc.pipeline.checks import check_frame
+from fapc.pipeline.fusion import f2f_fuse, fuse_2d3d, gather_neighbourhood, scatter_max
+from fapc.pipeline.render import render_labels
+from fapc.pipeline.types import FrameOutput, MapPoints, SegmenterConfig, empty_points
+
+
+class _Step(NamedTuple):
+    """Internal result of the point stage for one frame."""
+
+    ids: np.ndarray  # (U,) int64 unique touched ids, ascending
+    inverse: np.ndarray  # (P',) int64 row in ids of each kept sampled pixel
+    kept: np.ndarray  # (P',) int64 index into the sampled pixels (budget-refused dropped)
+    logits: torch.Tensor  # (U, classes)
+    labels: np.ndarray  # (U,) uint8 argmax class
+    confidence: np.ndarray  # (U,) float32 softmax probability of the label
+    uncertainty: np.ndarray  # (U,) float32
+
+
+class TrainStep(NamedTuple):
+    """What a training step needs from one frame."""
+
+    logits: torch.Tensor  # (P', classes) per kept sampled pixel, differentiable
+    rows: np.ndarray  # (P',) int64 pixel rows of those pixels
+    cols: np.ndarray  # (P',) int64 pixel columns
+
+
+class OnlineSegmenter:
+    """Online semantic segmentation of one scan (paper section 3, Algorithm of Fig. 3).
+
+    ``step(frame)`` fuses one RGB-D frame into the map: 2D encoder, sampling of valid
+    depth pixels, GLTree update, 2D-3D fusion, n-ring neighbourhoods, fusion-aware point
+    convolution, frame-to-frame fusion, classification and memory update. The model may
+    be shared between segmenters (it holds no per-scan state).
+    """
+
+    def __init__(self, config: SegmenterConfig | None = None, model: FAPCNet | None = None):
+        self.config = config if config is not None else SegmenterConfig()
+        self.device = resolve_device(self.config.device)
+        self.model = model if model is not None else load_default_model(self.device)
+        if model is not None and self.config.device == "auto":
+            self.device = self.model.device
+        if self.model.device != self.device:
+            raise ValueError(f"device is {self.device} but the model is on {self.model.device}")
+        self.tree = GLTree(self._tree_config())
+        memory.add_slots(self.tree, self.model.feature_2d_dim, self.model.feature_dim,
+                         self.config.feature_dtype)
+        self.intrinsics: Intrinsics | None = self.config.intrinsics
+        self.frames_seen = 0
+
+    def _tree_config(self) -> GLTreeConfig:
+        c = self.config
+        return GLTreeConfig(
+            interval_half_size=c.interval_half_size, fuse_threshold=c.fuse_threshold,
+            octant_threshold=c.octant_threshold, max_points=c.max_points,
+            initial_capacity=max(4 * c.points_per_frame, 1024),
+        )
+
+    @property
+    def num_points(self) -> int:
+        return self.tree.num_points
+
+    # ---- the step ----------------------------------------------------------------------
+    def step(self, frame: Frame, label_image: bool = False) -> FrameOutput:
+        """Fuse one frame; raise :class:`FrameError` (map unchanged) for a bad frame."""
+        timings: dict[str, float] = {}
+        t0 = time.perf_counter()
+        check_frame(frame, self.intrinsics, self.config)
+        timings["decode"] = _ms(t0)
+        t = time.perf_counter()
+        pix = self._sample(frame)
+        timings["sampling"] = _ms(t)
+        with torch.inference_mode():
+            t = time.perf_counter()
+            fmap = self.model.encode_frame(frame.color, frame.depth)
+            timings["encoder2d"] = _ms(t)
+            out = self._point_stage(frame, pix, fmap, timings)
+        self._finish(frame)
+        image = self.render_labels(frame.intrinsics, frame.pose, frame.depth) \
+            if label_image else None
+        timings["total"] = _ms(t0)
+        return FrameOutput(
+            frame_index=int(frame.index), point_ids=out.ids, xyz=self.tree.xyz[out.ids].copy(),
+            labels=out.labels, confidence=out.confidence, uncertainty=out.uncertainty,
+            timings_ms=timings,
+            map_points=self.num_points, label_image=image,
+        )
+
+    def train_step(self, frame: Frame, features: torch.Tensor) -> TrainStep:
+        """The step with gradients, for training: ``features`` (C2d, h, w) from the encoder.
+
+        The map memory is updated with detached values, as in :meth:`step`.
+        """
+        check_frame(frame, self.intrinsics, self.config)
+        pix = self._sample(frame)
+        out = self._point_stage(frame, pix, features, {})
+        self._finish(frame)
+        inv = torch.from_numpy(out.inverse).to(out.logits.device)
+        return TrainStep(out.logits[inv], pix.rows[out.kept], pix.cols[out.kept])
+
+    def _sample(self, frame: Frame) -> PixelPoints:
+        """Up to ``points_per_frame`` valid-depth pixels, a function of (seed, frames seen)."""
+        c = self.config
+        flat = valid_pixels(frame.depth, c.min_depth, c.max_depth)
+        if flat.size > c.points_per_frame:
+            rng = np.random.default_rng([c.seed, self.frames_seen])
+            flat = flat[np.sort(rng.choice(flat.size, c.points_per_frame, replace=False))]
+        return backproject(frame.depth, frame.intrinsics, frame.pose, flat)
+
+    def _point_stage(
+        self, frame: Frame, pix: PixelPoints, fmap: torch.Tensor, timings: dict[str, float]
+    ) -> _Step:
+        c, tree, device = self.config, self.tree, fmap.device
+        pixel_feats = sample_pixel_features(fmap, pix.rows, pix.cols, frame.height, frame.width)
+        t = time.perf_counter()
+        res = tree.update(pix.points, int(frame.index))
+        kept = np.flatnonzero(res.ids >= 0)
+        ids, inverse = np.unique(res.ids[kept], return_inverse=True)
+        tree.slot(memory.COLOR)[res.ids[kept]] = frame.color[pix.rows[kept], pix.cols[kept]]
+        timings["tree_update"] = _ms(t)
+        t = time.perf_counter()
+        current = scatter_max(pixel_feats[torch.from_numpy(kept).to(device)], inverse, ids.size)
+        fused2d = fuse_2d3d(current, memory.read_features(tree, memory.F2D, ids, device),
+                            c.fusion_2d3d)
+        memory.write_features(tree, memory.F2D, ids, fused2d)
+        k = self.model.config.pointconv.neighbours + 1  # the point itself + K neighbours
+        nb = tree.ring_neighbours(ids, k) if c.neighbourhood == "octree" else tree.knn(ids, k)
+        gathered = gather_neighbourhood(ids, fused2d, nb.index, nb.valid, tree.xyz,
+                                        tree.slot(memory.F2D))
+        timings["neighbours"] = _ms(t)
+        t = time.perf_counter()
+        conv = self.model.point_features(*gathered)  # (U, D)
+        has_best = torch.from_numpy(np.isfinite(tree.slot(memory.BEST_UNC)[ids])).to(device)
+        best = memory.read_features(tree, memory.BEST, ids, device)
+        logits = self.model.classify(f2f_fuse(conv, best, has_best, c.fusion_f2f))
+        timings["point_conv"] = _ms(t)
+        t = time.perf_counter()
+        with torch.no_grad():
+            unc = uncertainty(logits, self.model.config.uncertainty).cpu().numpy()
+            confidence, labels = torch.softmax(logits.float(), dim=-1).max(dim=-1)
+        labels = labels.cpu().numpy().astype(np.uint8)
+        confidence = confidence.cpu().numpy().astype(np.float32)
+        memory.record_predictions(tree, ids, conv, unc, labels, confidence, c.fusion_f2f)
+        timings["memory_update"] = _ms(t)
+        return _Step(ids, inverse.astype(np.int64), kept, logits, labels, confidence,
+                     unc.astype(np.float32))
+
+    def _finish(self, frame: Frame) -> None:
+        if self.intrinsics is None:
+            self.intrinsics = frame.intrinsics
+        self.frames_seen += 1
+
+    # ---- the map -----------------------------------------------------------------------
+    def map_points(self) -> MapPoints:
+        """Copies of every map point's position, colour, label, confidence, observations."""
+        if self.num_points == 0:
+            return empty_points()
+        t = self.tree
+        return MapPoints(
+            t.xyz.copy(), t.slot(memory.COLOR).copy(), t.slot(memory.LABEL).copy(),
+            t.slot(memory.CONF).astype(np.float32), t.observations.astype(np.int32),
+        )
+
+    def render_labels(
+        self, intrinsics: Intrinsics, pose: np.ndarray, depth: np.ndarray | None = None
+    ) -> np.ndarray:
+        """(H, W) uint8 z-buffered projection of the map's labels (255 = none).
+
+        Args:
+            pose: (4, 4) camera-to-world. depth: optional (H, W) float32 metres of the
+                frame, to drop occluded points and fill only pixels with a reading.
+        """
+        c = self.config
+        return render_labels(self.tree.xyz, self.tree.slot(memory.LABEL), intrinsics, pose,
+                             depth, c.splat_size_m, c.occlusion_tolerance_m)
+
+    def bytes_per_point(self) -> float:
+        """Allocated map bytes per point (tree, reserve and feature memory included)."""
+        return float(self.tree.nbytes_per_point(include_slots=True))
+
+    # ---- snapshots ---------------------------------------------------------------------
+    def state_bytes(self) -> bytes:
+        """Exact snapshot of the scan state (not the model): see :mod:`.serialise`."""
+        from fapc.pipeline.serialise import dump_state
+
+        return dump_state(self)
+
+    @classmethod
+    def from_state_bytes(cls, data: bytes, model: FAPCNet | None = None) -> OnlineSegmenter:
+        """A segmenter continuing exactly where the snapshotted one stopped."""
+        from fapc.pipeline.serialise import load_state
+
+        return load_state(cls, data, model)
+
+
+def _ms(t0: float) -> float:
+    return (time.perf_counter() - t0) * 1000.0

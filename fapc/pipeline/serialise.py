@@ -1,0 +1,58 @@
+"""Snapshot of one scan's state: the segmenter's settings and counters, then the GLTree.
+
+Format: ``FAPCSEG1``, a little-endian uint32 header length, a UTF-8 JSON header
+(version, segmenter config, frames seen, session intrinsics, the model's config) and
+the GLTree snapshot (``GLTree.to_bytes``, feature memory slots included). The model
+itself is not saved: a restored segmenter is given the same model.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+from dataclasses import asdict
+from typing import Any
+
+from fapc.data.frame import Intrinsics
+from fapc.gltree import GLTree
+from fapc.pipeline import memory
+from fapc.pipeline.types import SegmenterConfig
+
+MAGIC = b"FAPCSEG1"
+VERSION = 1
+
+
+def dump_state(seg: Any) -> bytes:
+    header = {
+        "version": VERSION,
+        "config": seg.config.to_dict(),
+        "frames_seen": seg.frames_seen,
+        "intrinsics": asdict(seg.intrinsics) if seg.intrinsics is not None else None,
+        "model_config": seg.model.config.to_dict(),
+    }
+    blob = json.dumps(header).encode()
+    return MAGIC + struct.pack("<I", len(blob)) + blob + seg.tree.to_bytes()
+
+
+def load_state(cls: type, data: bytes, model: Any) -> Any:
+    """A ``cls`` (OnlineSegmenter) restored from :func:`dump_state` bytes."""
+    data = bytes(data)
+    if data[:8] != MAGIC or len(data) < 12:
+        raise ValueError("state bytes are not an OnlineSegmenter snapshot (bad magic)")
+    (size,) = struct.unpack("<I", data[8:12])
+    try:
+        header = json.loads(data[12:12 + size].decode())
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"state header is corrupt: {exc}") from None
+    if header.get("version") != VERSION:
+        raise ValueError(f"state version {header.get('version')!r} is not {VERSION}")
+    seg = cls(SegmenterConfig.from_dict(header["config"]), model=model)
+    if json.loads(json.dumps(seg.model.config.to_dict())) != header["model_config"]:
+        raise ValueError("state was made with a different model configuration")
+    tree = GLTree.from_bytes(data[12 + size:])
+    memory.check_slots(tree, seg.model.feature_2d_dim, seg.model.feature_dim)
+    seg.tree = tree
+    seg.frames_seen = int(header["frames_seen"])
+    if header["intrinsics"] is not None:
+        seg.intrinsics = Intrinsics(**header["intrinsics"])
+    return seg

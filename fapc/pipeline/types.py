@@ -1,0 +1,107 @@
+"""Settings, results and errors of the online segmenter."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from fapc.data.frame import Intrinsics
+
+NEIGHBOURHOODS = ("octree", "euclidean")
+FEATURE_DTYPES = ("float16", "float32")
+DEVICES = ("auto", "cpu", "cuda")
+TIMING_KEYS = (
+    "decode", "encoder2d", "sampling", "tree_update", "neighbours", "point_conv",
+    "memory_update", "total",
+)
+
+
+class FrameError(ValueError):
+    """A frame the segmenter cannot use; the map is left exactly as it was."""
+
+
+@dataclass(frozen=True)
+class SegmenterConfig:
+    """One scan's online segmentation settings (the network's own are in ModelConfig)."""
+
+    points_per_frame: int = 4096  # valid-depth pixels sampled per frame (paper train: 4096)
+    min_depth: float = 0.1  # metres; readings at or below are ignored
+    max_depth: float = 10.0  # metres; readings at or above are ignored
+    neighbourhood: str = "octree"  # "octree" (n-ring octants, paper) or "euclidean" (kNN)
+    fusion_2d3d: bool = True  # False: a point's 2D feature is only its latest observation
+    fusion_f2f: bool = True  # False: no max with the stored lowest-uncertainty feature
+    feature_dtype: str = "float16"  # storage of per-point features in the map
+    device: str = "auto"  # "auto" (CUDA when available), "cpu" or "cuda"
+    seed: int = 0  # pixel sampling is a function of (seed, frame count)
+    max_points: int | None = None  # map point budget; new points beyond it are dropped
+    intrinsics: Intrinsics | None = None  # None: taken from the first frame, then enforced
+    # global-local tree parameters (DESIGN.md: public code's values)
+    interval_half_size: float = 0.035  # metres
+    fuse_threshold: float = 0.04  # metres, L1
+    octant_threshold: float = 0.15  # metres
+    # label image: a map point covers this many metres when splatted (z-buffer fill)
+    splat_size_m: float = 0.04
+    # label image: a projected point further than this from the frame's depth is occluded
+    occlusion_tolerance_m: float = 0.1
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.points_per_frame, int) or self.points_per_frame < 1:
+            raise ValueError(f"points_per_frame must be an int >= 1, got {self.points_per_frame}")
+        if not 0 <= self.min_depth < self.max_depth:
+            raise ValueError(f"need 0 <= min_depth < max_depth, got {self.min_depth}, "
+                             f"{self.max_depth}")
+        for name, allowed in (("neighbourhood", NEIGHBOURHOODS),
+                              ("feature_dtype", FEATURE_DTYPES), ("device", DEVICES)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        if self.max_points is not None and self.max_points < 1:
+            raise ValueError(f"max_points must be None or >= 1, got {self.max_points}")
+        if self.splat_size_m <= 0 or self.occlusion_tolerance_m <= 0:
+            raise ValueError("splat_size_m and occlusion_tolerance_m must be > 0")
+
+    def to_dict(self) -> dict[str, Any]:
+        data = asdict(self)
+        if self.intrinsics is not None:
+            data["intrinsics"] = asdict(self.intrinsics)
+        return data
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> SegmenterConfig:
+        data = dict(data)
+        unknown = set(data) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise ValueError(f"unknown segmenter setting(s): {sorted(unknown)}")
+        if isinstance(data.get("intrinsics"), dict):
+            data["intrinsics"] = Intrinsics(**data["intrinsics"])
+        return cls(**data)
+
+
+class FrameOutput(NamedTuple):
+    """What one frame did to the map."""
+
+    frame_index: int  # the frame's own index (Frame.index)
+    point_ids: np.ndarray  # (N,) int64 map ids touched by the frame, ascending
+    xyz: np.ndarray  # (N, 3) float32 world metres (the map point positions)
+    labels: np.ndarray  # (N,) uint8 class index 0..19
+    confidence: np.ndarray  # (N,) float32 in [0, 1], softmax probability of the label
+    uncertainty: np.ndarray  # (N,) float32 the model's uncertainty (ModelConfig.uncertainty)
+    timings_ms: dict[str, float]  # TIMING_KEYS -> milliseconds
+    map_points: int  # map size after the frame
+    label_image: np.ndarray | None  # (H, W) uint8 class per pixel (255 = none) or None
+
+
+class MapPoints(NamedTuple):
+    """Every point of the map."""
+
+    xyz: np.ndarray  # (N, 3) float32 world metres
+    color: np.ndarray  # (N, 3) uint8 RGB of the latest observation
+    labels: np.ndarray  # (N,) uint8 class index (255 = never classified)
+    confidence: np.ndarray  # (N,) float32
+    observations: np.ndarray  # (N,) int32 times the point was fused from a frame pixel
+
+
+def empty_points() -> MapPoints:
+    return MapPoints(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8),
+                     np.zeros(0, np.uint8), np.zeros(0, np.float32), np.zeros(0, np.int32))

@@ -1,0 +1,272 @@
+"""OnlineSegmenter: outputs, fusions against brute-force references, bad frames, snapshots."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from fapc.data.frame import Frame, Intrinsics
+from fapc.data.labels import IGNORE
+from fapc.gltree import GLTree
+from fapc.model import EncoderConfig, FAPCNet, ModelConfig, PointConvConfig
+from fapc.model import sample_pixel_features as sample_feats
+from fapc.pipeline import (
+    TIMING_KEYS,
+    FrameError,
+    OnlineSegmenter,
+    SegmenterConfig,
+    render_labels,
+    zbuffer,
+)
+from fapc.pipeline import memory as mem
+
+W, H = 64, 48
+
+
+def room_frame(index: int, shift: float = 0.03, width: int = W, height: int = H) -> Frame:
+    """A camera moving along x, looking along +z at a wall (z = 2 m) above a floor (y = 1 m).
+
+    Depth is exact ray casting of the two planes; label and colour follow the plane.
+    """
+    rng = np.random.default_rng(index)
+    f = 0.9 * width
+    intr = Intrinsics(f, f, (width - 1) / 2, (height - 1) / 2, width, height)
+    rows, cols = np.mgrid[0:height, 0:width]
+    ray_y = (rows - intr.cy) / intr.fy
+    floor_t = np.where(ray_y > 0, 1.0 / np.maximum(ray_y, 1e-6), np.inf)
+    floor = floor_t < 2.0
+    depth = np.where(floor, floor_t, 2.0).astype(np.float32)
+    label = np.where(floor, 2, 1).astype(np.uint16)
+    base = np.where(floor[..., None], [120, 200, 90], [180, 180, 220]).astype(np.float64)
+    base[..., 0] += 40 * np.sin(cols / 5.0 + index * shift * f / 5.0)
+    color = np.clip(base + rng.normal(0, 6, base.shape), 0, 255).astype(np.uint8)
+    pose = np.eye(4)
+    pose[0, 3] = index * shift
+    return Frame(color=color, depth=depth, intrinsics=intr, pose=pose, index=index, label=label)
+
+
+def tiny_model(seed: int = 0, **pointconv) -> FAPCNet:
+    torch.manual_seed(seed)
+    config = ModelConfig(
+        encoder=EncoderConfig(kind="light", out_channels=8, input_width=0, input_height=0,
+                              widths=(8, 8, 16, 16)),
+        pointconv=PointConvConfig(weight_out=4, fc=(16, 12), **pointconv),
+    )
+    return FAPCNet(config).eval()
+
+
+def make_seg(model: FAPCNet | None = None, **config) -> OnlineSegmenter:
+    config.setdefault("points_per_frame", 500)
+    return OnlineSegmenter(SegmenterConfig(device="cpu", **config), model=model or tiny_model())
+
+
+def run(seg: OnlineSegmenter, frames: range) -> list:
+    return [seg.step(room_frame(i)) for i in frames]
+
+
+def test_step_outputs_follow_the_contract():
+    seg = make_seg(splat_size_m=0.1)  # 500 of 3072 pixels sampled: points ~3 px apart
+    out = seg.step(room_frame(0), label_image=True)
+    n = out.point_ids.size
+    assert 0 < n <= 500 and out.map_points == seg.num_points == n
+    assert out.point_ids.dtype == np.int64 and np.all(np.diff(out.point_ids) > 0)
+    assert out.xyz.shape == (n, 3) and out.xyz.dtype == np.float32
+    assert out.labels.dtype == np.uint8 and out.labels.max() < 20
+    assert out.confidence.dtype == np.float32
+    assert np.all((out.confidence > 0) & (out.confidence <= 1))
+    assert set(out.timings_ms) == set(TIMING_KEYS)
+    assert out.label_image.shape == (H, W) and out.label_image.dtype == np.uint8
+    assert (out.label_image != IGNORE).mean() > 0.9  # the map covers the frame it came from
+    assert out.frame_index == 0 and seg.frames_seen == 1
+    assert np.allclose(out.xyz, seg.tree.xyz[out.point_ids])
+    points = seg.map_points()
+    assert points.xyz.shape == (n, 3) and points.observations.min() >= 1
+    assert np.array_equal(points.labels[out.point_ids], out.labels)
+
+
+def test_same_seed_same_outputs_and_seed_changes_sampling():
+    a, b, c = make_seg(), make_seg(), make_seg(seed=1)
+    for i in range(3):
+        oa, ob = a.step(room_frame(i)), b.step(room_frame(i))
+        c.step(room_frame(i))
+        assert np.array_equal(oa.point_ids, ob.point_ids)
+        assert np.array_equal(oa.confidence, ob.confidence)
+    assert a.state_bytes() == b.state_bytes()
+    assert not np.array_equal(a.tree.xyz, c.tree.xyz)
+
+
+def test_2d3d_fusion_is_the_max_over_every_observation():
+    model = tiny_model()
+    seg = make_seg(model)
+    shadow = GLTree(seg.tree.config)  # same updates -> same ids for every sampled pixel
+    best: dict[int, np.ndarray] = {}
+    for i in range(6):
+        frame = room_frame(i)
+        pix = seg._sample(frame)  # the pixels step() is about to sample
+        with torch.inference_mode():
+            fmap = model.encode_frame(frame.color, frame.depth)
+            feats = sample_feats(fmap, pix.rows, pix.cols, H, W).numpy()
+        ids = shadow.update(pix.points, i).ids
+        for pid, f in zip(ids, feats, strict=True):  # brute force, one observation at a time
+            best[pid] = np.maximum(best.get(pid, np.full_like(f, -np.inf)), f)
+        seg.step(frame)
+    stored = seg.tree.slot(mem.F2D)
+    assert len(best) == seg.num_points
+    for pid, f in best.items():
+        np.testing.assert_array_equal(stored[pid], f.astype(np.float16))
+
+
+def test_without_2d3d_fusion_the_latest_observation_is_stored():
+    on, off = make_seg(), make_seg(fusion_2d3d=False)
+    run(on, range(4))
+    run(off, range(4))
+    seen_last = off.tree.last_seen == 3
+    assert seen_last.any()
+    # points observed several times: fused >= latest everywhere, and strictly somewhere
+    both = seen_last & (off.tree.observations > 1)
+    f_on, f_off = on.tree.slot(mem.F2D)[both], off.tree.slot(mem.F2D)[both]
+    assert np.all(f_on >= f_off) and np.any(f_on > f_off)
+
+
+def test_f2f_keeps_the_feature_of_the_lowest_uncertainty():
+    seg = make_seg()
+    lowest: dict[int, float] = {}
+    for out in run(seg, range(6)):
+        for pid, u in zip(out.point_ids, out.uncertainty, strict=True):
+            lowest[pid] = min(lowest.get(pid, np.inf), float(u))
+    stored = seg.tree.slot(mem.BEST_UNC)
+    for pid, u in lowest.items():
+        assert stored[pid] == np.float32(u)
+
+
+def test_record_predictions_replaces_only_strictly_lower_uncertainty():
+    seg = make_seg()
+    seg.step(room_frame(0))
+    tree, ids = seg.tree, np.arange(4)
+    before = tree.slot(mem.BEST)[ids].copy()
+    old = tree.slot(mem.BEST_UNC)[ids].copy()
+    conv = torch.full((4, seg.model.feature_dim), 7.0)
+    unc = old + np.array([-0.01, 0.0, 0.01, -0.5], np.float32)  # lower, tie, higher, lower
+    mem.record_predictions(tree, ids, conv, unc, np.zeros(4, np.uint8), np.ones(4), True)
+    after = tree.slot(mem.BEST)[ids]
+    assert np.all(after[[0, 3]] == 7.0)
+    np.testing.assert_array_equal(after[[1, 2]], before[[1, 2]])
+    np.testing.assert_array_equal(tree.slot(mem.BEST_UNC)[ids], np.minimum(old, unc))
+
+
+BAD_FRAMES = {
+    "no pose": lambda f: dataclasses.replace(f, pose=None),
+    "nan pose": lambda f: dataclasses.replace(f, pose=np.full((4, 4), np.nan)),
+    "no depth": lambda f: dataclasses.replace(f, depth=np.zeros_like(f.depth)),
+    "depth out of range": lambda f: dataclasses.replace(f, depth=f.depth + 20.0),
+    "resolution": lambda f: room_frame(f.index, width=W // 2, height=H // 2),
+    "camera": lambda f: dataclasses.replace(
+        f, intrinsics=dataclasses.replace(f.intrinsics, fx=f.intrinsics.fx * 2)),
+    "depth dtype": lambda f: dataclasses.replace(f, depth=f.depth.astype(np.float64)),
+    "nan depth": lambda f: dataclasses.replace(f, depth=np.full_like(f.depth, np.nan)),
+    "color shape": lambda f: dataclasses.replace(f, color=f.color[:, :-1]),
+}
+
+
+@pytest.mark.parametrize("name", sorted(BAD_FRAMES))
+def test_bad_frames_raise_and_leave_the_map_unchanged(name):
+    seg = make_seg()
+    run(seg, range(2))
+    state = seg.state_bytes()
+    with pytest.raises(FrameError):
+        seg.step(BAD_FRAMES[name](room_frame(2)))
+    assert seg.state_bytes() == state and seg.frames_seen == 2
+    fresh = make_seg()
+    run(fresh, range(3))
+    seg.step(room_frame(2))  # still usable, and as if the bad frame never came
+    assert seg.state_bytes() == fresh.state_bytes()
+
+
+def test_snapshot_round_trip_gives_identical_next_steps():
+    model = tiny_model()
+    seg = make_seg(model)
+    run(seg, range(3))
+    copy = OnlineSegmenter.from_state_bytes(seg.state_bytes(), model=model)
+    assert copy.num_points == seg.num_points and copy.frames_seen == 3
+    for i in range(3, 5):
+        a, b = seg.step(room_frame(i)), copy.step(room_frame(i))
+        np.testing.assert_array_equal(a.point_ids, b.point_ids)
+        np.testing.assert_array_equal(a.confidence, b.confidence)
+        np.testing.assert_array_equal(a.labels, b.labels)
+    assert seg.state_bytes() == copy.state_bytes()
+
+
+def test_snapshot_rejects_other_models_and_garbage():
+    seg = make_seg()
+    run(seg, range(1))
+    other = tiny_model(neighbours=4)
+    with pytest.raises(ValueError, match="model"):
+        OnlineSegmenter.from_state_bytes(seg.state_bytes(), model=other)
+    with pytest.raises(ValueError, match="magic"):
+        OnlineSegmenter.from_state_bytes(b"nonsense", model=seg.model)
+
+
+@pytest.mark.parametrize("switch", [{"neighbourhood": "euclidean"}, {"fusion_f2f": False},
+                                    {"fusion_2d3d": False, "fusion_f2f": False}])
+def test_ablation_switches_change_the_outputs(switch):
+    base, ablated = make_seg(), make_seg(**switch)
+    a, b = run(base, range(3))[-1], run(ablated, range(3))[-1]
+    np.testing.assert_array_equal(a.point_ids, b.point_ids)  # same map
+    assert not np.array_equal(a.confidence, b.confidence)
+
+
+def test_max_points_budget_is_respected():
+    seg = make_seg(max_points=300)
+    outs = run(seg, range(3))
+    assert seg.num_points == 300 and outs[-1].point_ids.max() < 300
+
+
+def test_bytes_per_point_counts_feature_memory():
+    seg = make_seg(points_per_frame=2000)
+    run(seg, range(4))
+    slot_bytes = sum(seg.tree.slot(s)[0].nbytes for s in mem.SLOTS)
+    assert seg.bytes_per_point() > slot_bytes + 12  # features + at least xyz
+
+
+def test_cuda_device_is_refused_without_cuda():
+    if torch.cuda.is_available():
+        pytest.skip("CUDA present")
+    with pytest.raises(ValueError, match="cuda"):
+        OnlineSegmenter(SegmenterConfig(device="cuda"), model=tiny_model())
+
+
+def zbuffer_reference(rows, cols, z, values, h, w):
+    image = np.full((h, w), IGNORE, np.uint8)
+    zmap = np.full((h, w), np.inf, np.float32)
+    for r, c, d, v in zip(rows, cols, z, values, strict=True):
+        if d < zmap[r, c]:
+            zmap[r, c], image[r, c] = d, v
+    return image, zmap
+
+
+@pytest.mark.parametrize("n", [0, 1, 7, 500])
+def test_zbuffer_matches_brute_force(n):
+    rng = np.random.default_rng(n)
+    rows, cols = rng.integers(0, 6, n), rng.integers(0, 5, n)
+    z = rng.choice(np.linspace(0.5, 3.0, 2 * n + 1), n, replace=False).astype(np.float32)
+    values = rng.integers(0, 20, n).astype(np.uint8)
+    got, want = zbuffer(rows, cols, z, values, 6, 5), zbuffer_reference(rows, cols, z, values, 6, 5)
+    np.testing.assert_array_equal(got[0], want[0])
+    np.testing.assert_array_equal(got[1], want[1])
+
+
+def test_render_labels_keeps_the_nearest_surface():
+    intr = Intrinsics(50.0, 50.0, 15.5, 15.5, 32, 32)
+    xs = np.linspace(-0.6, 0.6, 80)
+    grid = np.stack(np.meshgrid(xs, xs), -1).reshape(-1, 2)
+    far = np.c_[grid * 2, np.full(len(grid), 2.0)]
+    band = grid[np.abs(grid[:, 0]) < 0.2] * 0.5
+    near = np.c_[band, np.full(len(band), 0.5)]
+    xyz = np.concatenate([far, near]).astype(np.float32)
+    labels = np.r_[np.full(len(far), 1), np.full(len(near), 5)].astype(np.uint8)
+    image = render_labels(xyz, labels, intr, np.eye(4))
+    assert image[16, 16] == 5 and image[16, 1] == 1 and image[1, 16] == 5
+    assert (image != IGNORE).all()
