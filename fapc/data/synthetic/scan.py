@@ -1,0 +1,200 @@
+"""A synthetic scan as a frame source, and writing sets of them as ScanNet folders."""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from fapc.data.frame import Frame, Intrinsics
+from fapc.data.scannet import ScanNetWriter
+from fapc.data.source import check_position
+from fapc.data.synthetic.rooms import ROOM_TYPES
+from fapc.data.synthetic.scene import Scene, make_scene
+from fapc.data.synthetic.sensor import SensorConfig, noisy_color, noisy_depth, noisy_pose
+from fapc.data.synthetic.trajectory import TrajectoryConfig, scan_trajectory
+
+logger = logging.getLogger(__name__)
+
+FPS = 30.0  # frame rate the timestamps assume
+SCENES_PER_SEED = 1000  # write_dataset: scene numbers seed * 1000 + i
+
+
+def scannet_intrinsics(width: int, height: int) -> Intrinsics:
+    """ScanNet's depth camera (577.87 px focal length at 640 x 480) at ``width`` x ``height``."""
+    if width <= 0 or height <= 0:
+        raise ValueError(f"width and height must be positive, got {width}x{height}")
+    return Intrinsics(577.870605 * width / 640, 577.870605 * height / 480,
+                      (width - 1) / 2, (height - 1) / 2, int(width), int(height))
+
+
+class SyntheticScan:
+    """One scan of a procedural room: frames rendered lazily, with labels and instances.
+
+    Deterministic by ``seed``: the same arguments give identical arrays.
+
+    Args:
+        seed: picks the room, its furniture, the trajectory and the sensor noise.
+        num_frames: frames in the scan.
+        width, height: image size, pixels.
+        room_type: one of :data:`ROOM_TYPES`; ``None`` takes ``ROOM_TYPES[seed % 5]``, so
+            a scene number alone names a scene (``sceneNNNN_00`` of any written set).
+        sensor: sensor realism; ``None`` = :class:`SensorConfig` defaults.
+        trajectory: camera motion; ``None`` = :class:`TrajectoryConfig` defaults.
+
+    Attributes:
+        name: ``sceneNNNN_00`` with NNNN = seed.
+        scene: the :class:`Scene` (geometry, ``labels_at`` for 3D ground truth).
+        true_poses: (F, 4, 4) float64 camera-to-world poses the frames were rendered from
+            (each frame's ``pose`` carries the sensor's pose noise on top).
+    """
+
+    has_labels = True
+
+    def __init__(
+        self,
+        seed: int,
+        num_frames: int = 50,
+        width: int = 320,
+        height: int = 240,
+        room_type: str | None = None,
+        sensor: SensorConfig | None = None,
+        trajectory: TrajectoryConfig | None = None,
+    ) -> None:
+        if not isinstance(seed, int | np.integer) or seed < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+        if num_frames < 1:
+            raise ValueError(f"num_frames must be >= 1, got {num_frames}")
+        if room_type is not None and room_type not in ROOM_TYPES:
+            raise ValueError(f"room_type must be one of {ROOM_TYPES}, got {room_type!r}")
+        self.seed = int(seed)
+        self.name = f"scene{self.seed:04d}_00"
+        self.intrinsics = scannet_intrinsics(width, height)
+        self.sensor = sensor or SensorConfig()
+        rng = np.random.default_rng([self.seed, 0])
+        if room_type is None:
+            room_type = ROOM_TYPES[self.seed % len(ROOM_TYPES)]
+        self.scene: Scene = make_scene(rng, room_type)
+        self.true_poses = scan_trajectory(self.scene, int(num_frames), rng, trajectory)
+
+    @property
+    def room_type(self) -> str:
+        return self.scene.room_type
+
+    def __len__(self) -> int:
+        return len(self.true_poses)
+
+    def invalid_pose_indices(self) -> list[int]:
+        """Every synthetic pose is valid."""
+        return []
+
+    def __getitem__(self, i: int) -> Frame:
+        i = check_position(i, len(self), self.name)
+        pose = self.true_poses[i]
+        view = self.scene.render(self.intrinsics, pose)
+        rng = np.random.default_rng([self.seed, 1, i])
+        return Frame(
+            color=noisy_color(view.color, self.sensor, rng),
+            depth=noisy_depth(view.depth, view.cos_incidence, self.sensor, rng),
+            intrinsics=self.intrinsics,
+            pose=noisy_pose(pose, self.sensor, rng),
+            timestamp=i / FPS,
+            index=i,
+            label=view.label,
+            instance=view.instance,
+        )
+
+    def __iter__(self) -> Iterator[Frame]:
+        for i in range(len(self)):
+            yield self[i]
+
+
+def scene_numbers(scenes: int, seed: int) -> list[int]:
+    """Scene numbers of a set: ``seed * 1000 + i``, so sets with different seeds never
+    share a scene."""
+    if not 1 <= scenes <= SCENES_PER_SEED:
+        raise ValueError(f"scenes must be in 1..{SCENES_PER_SEED}, got {scenes}")
+    if seed < 0:
+        raise ValueError(f"seed must be >= 0, got {seed}")
+    return [seed * SCENES_PER_SEED + i for i in range(scenes)]
+
+
+def write_dataset(
+    out_dir: str | Path,
+    scenes: int,
+    frames: int,
+    width: int = 320,
+    height: int = 240,
+    seed: int = 0,
+    *,
+    sensor: SensorConfig | None = None,
+    room_types: Sequence[str] | None = None,
+    jpeg_quality: int = 95,
+    progress: bool = False,
+) -> list[Path]:
+    """Render ``scenes`` scans of ``frames`` frames into ScanNet folders under ``out_dir``.
+
+    Scene ``i`` is ``SyntheticScan(seed * 1000 + i, ...)`` written to
+    ``out_dir/scene{seed * 1000 + i:04d}_00/``; its room type cycles through
+    ``room_types`` (default ``None``: the scan's own, ``ROOM_TYPES[number % 5]``), so
+    every set is balanced over room types.
+    Each folder also gets ``synthetic.json`` describing how it was made.
+
+    Returns:
+        The scene folders, in order.
+    """
+    for t in room_types or ():
+        if t not in ROOM_TYPES:
+            raise ValueError(f"room_types must be drawn from {ROOM_TYPES}, got {t!r}")
+    types: list[str | None] = list(room_types) if room_types else [None]
+    numbers = scene_numbers(scenes, seed)
+    out_dir = Path(out_dir)
+    bar = _progress(scenes * frames, progress)
+    paths = []
+    for i, number in enumerate(numbers):
+        scan = SyntheticScan(number, frames, width, height, types[i % len(types)], sensor)
+        root = out_dir / scan.name
+        writer = ScanNetWriter(root, scan.intrinsics, jpeg_quality=jpeg_quality)
+        for frame in scan:
+            writer.write(frame)
+            bar.update(1)
+        _write_meta(root, scan)
+        logger.debug("wrote %s (%s, %d frames)", root, scan.room_type, len(scan))
+        paths.append(root)
+    bar.close()
+    return paths
+
+
+def _write_meta(root: Path, scan: SyntheticScan) -> None:
+    meta = {
+        "generator": "fapc.data.synthetic",
+        "seed": scan.seed,
+        "room_type": scan.room_type,
+        "frames": len(scan),
+        "width": scan.intrinsics.width,
+        "height": scan.intrinsics.height,
+        "room_size_m": [round(float(v), 4) for v in scan.scene.size],
+        "primitives": len(scan.scene.primitives),
+        "sensor": {k: None if v == math.inf else v for k, v in vars(scan.sensor).items()},
+    }
+    (root / "synthetic.json").write_text(json.dumps(meta, indent=2) + "\n")
+
+
+class _NoBar:
+    def update(self, n: int) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def _progress(total: int, show: bool):
+    if not show:
+        return _NoBar()
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit="frame", desc="synth")
