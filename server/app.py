@@ -1,0 +1,161 @@
+"""Building, running and stopping a server: ``create_server(config) -> (server, port)``.
+
+::
+
+    server, port = await create_server(ServerConfig(port=0))   # started, model loaded
+    ...
+    await server.stop()            # drain: NOT_SERVING, streams end, grace for in-flight
+
+``asyncio.run(serve(config))`` runs one until SIGTERM/SIGINT. The standard
+``grpc.health.v1`` service reports NOT_SERVING while the model loads and while the
+server drains; server reflection lists every service.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import signal
+from pathlib import Path
+from typing import Any
+
+import grpc
+import torch
+from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+from grpc_reflection.v1alpha import reflection
+
+from fapc.model import (
+    DEFAULT_WEIGHTS,
+    FAPCNet,
+    ModelConfig,
+    load_default_model,
+    load_weights,
+    resolve_device,
+)
+from fapc.server.config import ModelSettings, ServerConfig
+from fapc.server.service import SERVICE_NAME, SegmentationServicer
+from fapc.v1 import service_pb2_grpc as pb_grpc
+
+log = logging.getLogger(__name__)
+
+UNTRAINED = "untrained"
+
+
+def load_model(settings: ModelSettings) -> tuple[FAPCNet, str]:
+    """The shared network and its name: shipped weights, a weights file, or untrained.
+
+    ``untrained`` is a randomly initialised light network (seeded): real computation
+    with meaningless labels, for tests and service benchmarks that must not depend on a
+    weights file.
+    """
+    if settings.weights == UNTRAINED:
+        torch.manual_seed(settings.seed)
+        model = FAPCNet(ModelConfig.light()).to(resolve_device(settings.device)).eval()
+        return model, UNTRAINED
+    if settings.weights:
+        return load_weights(settings.weights, settings.device), Path(settings.weights).stem
+    return load_default_model(settings.device), DEFAULT_WEIGHTS.stem
+
+
+def server_options(config: ServerConfig) -> list[tuple[str, Any]]:
+    """Message size and keepalive of the server (matching the client's, see channel_options).
+
+    The server pings idle connections every 60 s so a client that vanished without
+    closing its TCP connection is noticed (its stream cancelled) within ~80 s, and
+    accepts client pings every 20 s or slower.
+    """
+    size = config.limits.max_message_bytes
+    return [
+        ("grpc.max_send_message_length", size),
+        ("grpc.max_receive_message_length", size),
+        ("grpc.keepalive_time_ms", 60_000),
+        ("grpc.keepalive_timeout_ms", 20_000),
+        ("grpc.keepalive_permit_without_calls", 1),
+        ("grpc.http2.min_recv_ping_interval_without_data_ms", 20_000),
+        ("grpc.http2.max_ping_strikes", 0),
+    ]
+
+
+class FapcServer:
+    """A running FAPC server: the grpc.aio server, the servicer, health and metrics."""
+
+    def __init__(self, config: ServerConfig):
+        self.config = config
+        self.grpc = grpc.aio.server(options=server_options(config))
+        self.servicer = SegmentationServicer(config)
+        self.health = health.aio.HealthServicer()
+        pb_grpc.add_SegmentationServiceServicer_to_server(self.servicer, self.grpc)
+        health_pb2_grpc.add_HealthServicer_to_server(self.health, self.grpc)
+        names = (SERVICE_NAME, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name,
+                 reflection.SERVICE_NAME)
+        reflection.enable_server_reflection(names, self.grpc)
+        self.port = self.grpc.add_insecure_port(f"{config.host}:{config.port}")
+        if self.port == 0:
+            raise RuntimeError(f"cannot listen on {config.host}:{config.port}")
+        self._reaper: asyncio.Task | None = None
+
+    async def _set_health(self, status: int) -> None:
+        for name in ("", SERVICE_NAME):
+            await self.health.set(name, status)
+
+    async def start(self, model: FAPCNet | None = None, model_name: str = "") -> None:
+        """Listen (health NOT_SERVING), load the model off the loop, then SERVING."""
+        await self._set_health(health_pb2.HealthCheckResponse.NOT_SERVING)
+        await self.grpc.start()
+        if model is None:
+            model, model_name = await asyncio.to_thread(load_model, self.config.model)
+        self.servicer.load(model, model_name or "custom")
+        self.servicer.metrics.serve_http(self.config.metrics.host, self.config.metrics.port)
+        self._reaper = asyncio.create_task(self.servicer.reap_forever())
+        await self._set_health(health_pb2.HealthCheckResponse.SERVING)
+        log.info("server ready", extra={"port": self.port, "model": model_name,
+                                        "device": self.servicer.device,
+                                        "workers": self.servicer.workers,
+                                        "torch_threads": self.servicer.torch_threads})
+
+    @property
+    def metrics_port(self) -> int | None:
+        return self.servicer.metrics.http_port
+
+    async def stop(self, grace: float | None = None) -> None:
+        """Drain: NOT_SERVING, no new sessions or streams, streams end after their frame
+        in progress (UNAVAILABLE); then stop, cancelling what remains after ``grace``."""
+        grace = self.config.grace_s if grace is None else grace
+        await self._set_health(health_pb2.HealthCheckResponse.NOT_SERVING)
+        self.servicer.drain()
+        if self._reaper is not None:
+            self._reaper.cancel()
+        await self.grpc.stop(grace)
+        self.servicer.shutdown()
+        log.info("server stopped", extra={"port": self.port})
+
+    async def wait_for_termination(self) -> None:
+        await self.grpc.wait_for_termination()
+
+
+async def create_server(
+    config: ServerConfig, *, model: FAPCNet | None = None, model_name: str = ""
+) -> tuple[FapcServer, int]:
+    """A started server and its port (``config.port = 0`` picks a free one).
+
+    Args:
+        model: share an already loaded network (tests, embedded servers); ``None`` loads
+            ``config.model``.
+    """
+    server = FapcServer(config)
+    await server.start(model, model_name)
+    return server, server.port
+
+
+async def serve(config: ServerConfig) -> None:
+    """Run a server until SIGTERM or SIGINT, then drain and stop within ``grace_s``."""
+    server, _port = await create_server(config)
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        with contextlib.suppress(NotImplementedError):
+            loop.add_signal_handler(sig, stop.set)
+    await stop.wait()
+    log.info("signal received: draining", extra={"grace_s": config.grace_s})
+    await server.stop()

@@ -1,0 +1,123 @@
+"""Server side of the wire: ``FrameRequest`` -> :class:`Frame`, pipeline output -> messages."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from fapc.data.frame import Frame, Intrinsics
+from fapc.pipeline import FrameOutput, MapPoints
+from fapc.v1 import service_pb2 as pb
+from fapc.wire import (
+    WireError,
+    array_to_pb,
+    decode_color,
+    decode_depth,
+    encode_label_image,
+    intrinsics_from_pb,
+    pose_from_pb,
+)
+
+MAP_BYTES_PER_POINT = 12 + 3 + 1 + 4 + 4  # xyz f32, colour u8, label u8, confidence, obs i32
+MESSAGE_OVERHEAD = 4096  # bytes kept free in each map chunk for framing and small fields
+
+
+class DecodedFrame(NamedTuple):
+    """A request decoded; ``frame.pose`` is ``None`` when the request marked it invalid."""
+
+    frame: Frame
+    pose_invalid: bool  # the client marked the pose invalid (answer SKIPPED)
+
+
+def decode_frame(
+    request: pb.FrameRequest, session_k: Intrinsics, depth_scale: float
+) -> DecodedFrame:
+    """Decode a frame of a session; :class:`WireError` naming the field when malformed.
+
+    Resolutions are checked against the session before images are decoded; the pose
+    only for shape here (finite and rigid is the pipeline's check).
+    """
+    expect = (session_k.width, session_k.height)
+    if not request.HasField("depth") or not request.depth.data:
+        raise WireError("depth", "is missing (empty frame?)")
+    if not request.HasField("color") or not request.color.data:
+        raise WireError("color", "is missing")
+    if not request.HasField("pose"):
+        raise WireError("pose", "is missing (set pose.invalid when the source has no pose)")
+    depth = decode_depth(request.depth, depth_scale, "depth", expect)
+    color = decode_color(request.color, "color", expect)
+    k = session_k
+    if request.HasField("intrinsics"):
+        k = intrinsics_from_pb(request.intrinsics, "intrinsics")
+        if (k.width, k.height) != expect:
+            raise WireError("intrinsics", f"are for {k.width}x{k.height}, the session is "
+                            f"{expect[0]}x{expect[1]}")
+    pose = pose_from_pb(request.pose, "pose")
+    frame = Frame(color=color, depth=depth, intrinsics=k, pose=pose,
+                  timestamp=float(request.timestamp), index=int(request.index))
+    return DecodedFrame(frame, pose is None)
+
+
+def frame_result(
+    request: pb.FrameRequest,
+    out: FrameOutput,
+    *,
+    points: bool,
+    frames_dropped: int,
+) -> pb.FrameResult:
+    """The answer to a fused frame; arrays only when the session asked for points."""
+    msg = pb.FrameResult(
+        index=request.index,
+        timestamp=request.timestamp,
+        status=pb.FRAME_STATUS_PROCESSED,
+        num_points=len(out.point_ids),
+        map_points=out.map_points,
+        frames_dropped=frames_dropped,
+    )
+    if points:
+        msg.point_ids.CopyFrom(array_to_pb(out.point_ids.astype(np.int64, copy=False)))
+        msg.xyz.CopyFrom(array_to_pb(out.xyz.astype(np.float32, copy=False)))
+        msg.labels.CopyFrom(array_to_pb(out.labels.astype(np.uint8, copy=False)))
+        msg.confidence.CopyFrom(array_to_pb(out.confidence.astype(np.float32, copy=False)))
+    if out.label_image is not None:
+        msg.label_image.CopyFrom(encode_label_image(out.label_image))
+    return msg
+
+
+def status_result(
+    request_index: int, timestamp: float, status: int, *, map_points: int,
+    frames_dropped: int, code: int = 0, message: str = "",
+) -> pb.FrameResult:
+    """A result without points: DROPPED, SKIPPED or REJECTED (with its error status)."""
+    msg = pb.FrameResult(index=request_index, timestamp=timestamp, status=status,
+                         map_points=map_points, frames_dropped=frames_dropped)
+    if status == pb.FRAME_STATUS_REJECTED:
+        msg.error.CopyFrom(pb.ErrorStatus(code=code, message=message))
+    return msg
+
+
+def map_chunk_points(max_message_bytes: int, requested: int) -> int:
+    """Points per GetMap chunk so that each chunk stays under the message limit."""
+    fit = max(1, (max_message_bytes - MESSAGE_OVERHEAD) // MAP_BYTES_PER_POINT)
+    return min(fit, requested) if requested > 0 else fit
+
+
+def map_chunks(points: MapPoints, per_chunk: int) -> list[pb.MapChunk]:
+    """The map as chunks of at most ``per_chunk`` points (one empty chunk for an empty map)."""
+    total = len(points.xyz)
+    chunks = []
+    for start in range(0, max(total, 1), per_chunk):
+        end = min(total, start + per_chunk)
+        part = slice(start, end)
+        chunks.append(pb.MapChunk(
+            offset=start,
+            num_points=end - start,
+            total_points=total,
+            xyz=array_to_pb(points.xyz[part].astype(np.float32, copy=False)),
+            color=array_to_pb(points.color[part].astype(np.uint8, copy=False)),
+            labels=array_to_pb(points.labels[part].astype(np.uint8, copy=False)),
+            confidence=array_to_pb(points.confidence[part].astype(np.float32, copy=False)),
+            observations=array_to_pb(points.observations[part].astype(np.int32, copy=False)),
+        ))
+    return chunks

@@ -1,0 +1,206 @@
+"""The server's configuration: one typed object from YAML, environment and flags.
+
+Precedence, lowest first: the dataclass defaults, a YAML file (``--config``), the
+environment (``FAPC_<SECTION>_<FIELD>``, e.g. ``FAPC_LIMITS_MAX_SESSIONS=8``; top-level
+fields as ``FAPC_<FIELD>``, e.g. ``FAPC_PORT``), then ``--set section.field=value``
+flags and the named flags of ``fapc-server``. Unknown keys are errors, not ignored.
+"""
+
+from __future__ import annotations
+
+import os
+import types
+import typing
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, fields, is_dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+ENV_PREFIX = "FAPC_"
+
+
+@dataclass(frozen=True)
+class LimitsConfig:
+    """What one client may ask of the server."""
+
+    max_sessions: int = 16  # open sessions at most; more: RESOURCE_EXHAUSTED
+    max_message_bytes: int = 16 * 1024 * 1024  # one gRPC message at most, either way
+    idle_timeout_s: float = 300.0  # a session without frames or calls this long is closed
+    max_points_per_session: int = 5_000_000  # per-session point budget (map size cap)
+    max_points_per_frame: int = 16384  # SessionConfig.points_per_frame at most
+    max_queued_frames: int = 4  # backlog "all": frames queued before flow control holds
+
+
+@dataclass(frozen=True)
+class WorkersConfig:
+    """How the CPU-bound frame steps share the machine."""
+
+    workers: int = 0  # sessions stepped in parallel (thread pool); 0 = one per CPU core
+    torch_threads: int = 0  # torch intra-op threads; 0 = max(1, cores // workers)
+
+
+@dataclass(frozen=True)
+class ModelSettings:
+    """Which network the sessions share."""
+
+    weights: str = ""  # "" = the shipped weights; a path = that file; "untrained" = random
+    device: str = "auto"  # "auto" (CUDA if present), "cpu", "cuda", "cuda:1", ...
+    seed: int = 0  # torch seed of the "untrained" network (tests, service benchmarks)
+
+
+@dataclass(frozen=True)
+class SegmenterDefaults:
+    """Per-session pipeline settings when a SessionConfig leaves them 0."""
+
+    points_per_frame: int = 4096  # depth pixels sampled per frame
+    min_depth: float = 0.1  # metres
+    max_depth: float = 10.0  # metres
+    neighbourhood: str = "octree"  # "octree" (paper) or "euclidean"
+    feature_dtype: str = "float16"  # per-point feature storage
+
+
+@dataclass(frozen=True)
+class MetricsConfig:
+    """The Prometheus endpoint."""
+
+    port: int = 9464  # HTTP port of /metrics; 0 = a free port; -1 = no endpoint
+    host: str = "0.0.0.0"  # address it listens on
+
+
+@dataclass(frozen=True)
+class ServerConfig:
+    """Everything ``fapc-server`` reads."""
+
+    host: str = "[::]"  # gRPC listen address
+    port: int = 50051  # gRPC port; 0 = a free port (tests)
+    grace_s: float = 10.0  # shutdown: seconds in-flight frames get to finish
+    log_level: str = "INFO"  # DEBUG, INFO, WARNING, ERROR
+    log_format: str = "json"  # "json" (one object a line) or "text"
+    limits: LimitsConfig = field(default_factory=LimitsConfig)
+    workers: WorkersConfig = field(default_factory=WorkersConfig)
+    model: ModelSettings = field(default_factory=ModelSettings)
+    segmenter: SegmenterDefaults = field(default_factory=SegmenterDefaults)
+    metrics: MetricsConfig = field(default_factory=MetricsConfig)
+
+    def __post_init__(self) -> None:
+        lim = self.limits
+        for name in ("max_sessions", "max_message_bytes", "max_points_per_session",
+                     "max_points_per_frame", "max_queued_frames"):
+            if getattr(lim, name) < 1:
+                raise ValueError(f"limits.{name} must be >= 1, got {getattr(lim, name)}")
+        if lim.idle_timeout_s <= 0:
+            raise ValueError(f"limits.idle_timeout_s must be > 0, got {lim.idle_timeout_s}")
+        if self.workers.workers < 0 or self.workers.torch_threads < 0:
+            raise ValueError("workers.workers and workers.torch_threads must be >= 0")
+        if self.log_format not in ("json", "text"):
+            raise ValueError(f"log_format must be 'json' or 'text', got {self.log_format!r}")
+        if not 0 <= self.port <= 65535:
+            raise ValueError(f"port must be in 0..65535, got {self.port}")
+        if self.grace_s < 0:
+            raise ValueError(f"grace_s must be >= 0, got {self.grace_s}")
+
+    def pool_sizes(self, cores: int | None = None) -> tuple[int, int]:
+        """(workers, torch threads per worker), so workers x threads <= cores."""
+        cores = cores or os.cpu_count() or 1
+        workers = self.workers.workers or cores
+        threads = self.workers.torch_threads or max(1, cores // workers)
+        return workers, threads
+
+
+def _field_type(cls: type, name: str) -> Any:
+    return typing.get_type_hints(cls)[name]
+
+
+def _coerce(value: Any, kind: Any, key: str) -> Any:
+    """A YAML/env/flag value -> the field's type; ``ValueError`` naming the key."""
+    if isinstance(kind, types.UnionType):  # no optional fields today; keep the error clear
+        raise ValueError(f"{key}: unsupported field type {kind}")
+    try:
+        if kind is bool:
+            if isinstance(value, str):
+                if value.lower() not in ("1", "0", "true", "false", "yes", "no", "on", "off"):
+                    raise ValueError(value)
+                return value.lower() in ("1", "true", "yes", "on")
+            return bool(value)
+        if kind is int:
+            if isinstance(value, float) and not value.is_integer():
+                raise ValueError(value)
+            return int(value)
+        if kind is float:
+            return float(value)
+        return str(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{key}: cannot read {value!r} as {kind.__name__}") from None
+
+
+def _apply(obj: Any, values: Mapping[str, Any], prefix: str = "") -> Any:
+    """A copy of dataclass ``obj`` with nested ``values`` (a YAML mapping) applied."""
+    names = {f.name: f for f in fields(obj)}
+    changes = {}
+    for key, value in values.items():
+        path = f"{prefix}{key}"
+        if key not in names:
+            raise ValueError(f"unknown setting {path!r} (known: {', '.join(sorted(names))})")
+        current = getattr(obj, key)
+        if is_dataclass(current):
+            if not isinstance(value, Mapping):
+                raise ValueError(f"{path}: expected a mapping of settings, got {value!r}")
+            changes[key] = _apply(current, value, f"{path}.")
+        else:
+            changes[key] = _coerce(value, _field_type(type(obj), key), path)
+    return replace(obj, **changes)
+
+
+def _nest(dotted: Mapping[str, Any]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in dotted.items():
+        *parents, leaf = key.split(".")
+        node = out
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[leaf] = value
+    return out
+
+
+def env_settings(env: Mapping[str, str]) -> dict[str, str]:
+    """``FAPC_*`` variables -> dotted keys (``FAPC_LIMITS_MAX_SESSIONS`` -> limits.max_sessions)."""
+    defaults = ServerConfig()
+    known: dict[str, str] = {}
+    for f in fields(defaults):
+        value = getattr(defaults, f.name)
+        if is_dataclass(value):
+            for sub in fields(value):
+                known[f"{ENV_PREFIX}{f.name}_{sub.name}".upper()] = f"{f.name}.{sub.name}"
+        else:
+            known[f"{ENV_PREFIX}{f.name}".upper()] = f.name
+    return {known[k]: v for k, v in env.items() if k in known}
+
+
+def parse_overrides(items: Sequence[str]) -> dict[str, str]:
+    """``["limits.max_sessions=8", ...]`` -> dotted keys; ``ValueError`` on a bad item."""
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise ValueError(f"--set expects section.field=value, got {item!r}")
+        out[key.strip()] = value
+    return out
+
+
+def load_config(
+    path: str | Path | None = None,
+    *,
+    env: Mapping[str, str] | None = None,
+    overrides: Mapping[str, Any] | None = None,
+) -> ServerConfig:
+    """Defaults <- YAML file <- ``FAPC_*`` environment <- dotted ``overrides``."""
+    config = ServerConfig()
+    if path is not None:
+        data = yaml.safe_load(Path(path).read_text()) or {}
+        if not isinstance(data, Mapping):
+            raise ValueError(f"{path}: the config file must be a mapping of settings")
+        config = _apply(config, data)
+    config = _apply(config, _nest(env_settings(os.environ if env is None else env)))
+    return _apply(config, _nest(dict(overrides or {})))

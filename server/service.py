@@ -1,0 +1,409 @@
+"""The ``fapc.v1.SegmentationService`` servicer (grpc.aio).
+
+Frames of a stream flow reader -> backlog -> worker loop: the reader pulls requests
+and applies the backlog policy; the worker loop (the handler's async generator) takes
+one item at a time and runs the CPU-bound step on the shared thread pool under the
+session's lock, then yields its result. Bad input is answered per
+``SessionConfig.frame_errors`` (end the call with the status, or a REJECTED result);
+either way the frame changes nothing in the map.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from collections.abc import AsyncIterator
+from concurrent.futures import ThreadPoolExecutor
+
+import grpc
+import torch
+
+import fapc
+from fapc.model import FAPCNet
+from fapc.pipeline import FrameError
+from fapc.server import codec
+from fapc.server.backlog import Backlog, Dropped, End, Fail, Pending, make_backlog
+from fapc.server.config import ServerConfig
+from fapc.server.metrics import Metrics
+from fapc.server.sessions import ServiceError, Session, SessionManager
+from fapc.v1 import service_pb2 as pb
+from fapc.v1 import service_pb2_grpc as pb_grpc
+from fapc.wire import WireError
+
+log = logging.getLogger(__name__)
+
+SESSION_HEADER = "x-fapc-session"
+SERVICE_NAME = pb.DESCRIPTOR.services_by_name["SegmentationService"].full_name
+
+
+class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
+    """Sessions of one server sharing ``model``; see the module docstring for the flow."""
+
+    def __init__(self, config: ServerConfig):
+        self.config = config
+        self.workers, self.torch_threads = config.pool_sizes()
+        torch.set_num_threads(self.torch_threads)  # process-wide: workers x threads <= cores
+        self.pool = ThreadPoolExecutor(self.workers, thread_name_prefix="fapc-step")
+        self._sessions: SessionManager | None = None  # set by load(): the model is ready
+        self.metrics = Metrics(
+            lambda: len(self._sessions or ()),
+            lambda: self._sessions.total_points() if self._sessions else 0,
+        )
+        self.device = ""
+        self.draining = False
+        self.busy = 0
+        self.frames_processed = 0
+        self.started = time.monotonic()
+        self._backlogs: dict[str, Backlog] = {}  # session id -> its attached stream's backlog
+
+    def load(self, model: FAPCNet, model_name: str) -> None:
+        """Serve sessions with ``model`` (shared by all of them)."""
+        self.device = str(model.device)
+        self._sessions = SessionManager(self.config, model, model_name)
+
+    @property
+    def ready(self) -> bool:
+        return self._sessions is not None
+
+    @property
+    def sessions(self) -> SessionManager:
+        if self._sessions is None:
+            raise ServiceError(grpc.StatusCode.UNAVAILABLE, "the model is still loading")
+        return self._sessions
+
+    # ------------------------------------------------------------ helpers
+
+    def _fail(self, method: str, code: grpc.StatusCode, message: str) -> None:
+        self.metrics.errors.labels(method, code.name).inc()
+        log.info("call failed", extra={"method": method, "code": code.name, "detail": message})
+
+    async def _abort(self, context: grpc.aio.ServicerContext, method: str,
+                     error: ServiceError) -> None:
+        self._fail(method, error.code, error.message)
+        await context.abort(error.code, error.message)
+
+    def _limits(self) -> pb.ServerLimits:
+        lim = self.config.limits
+        return pb.ServerLimits(
+            max_sessions=lim.max_sessions, max_message_bytes=lim.max_message_bytes,
+            idle_timeout_s=lim.idle_timeout_s, max_points_per_session=lim.max_points_per_session,
+            max_points_per_frame=lim.max_points_per_frame,
+            max_queued_frames=lim.max_queued_frames,
+        )
+
+    def _lookup(self, session_id: str) -> Session:
+        session = self.sessions.get(session_id)
+        session.touch()
+        return session
+
+    # ------------------------------------------------------------ unary calls
+
+    async def CreateSession(self, request: pb.SessionConfig,
+                            context: grpc.aio.ServicerContext) -> pb.Session:
+        try:
+            if self.draining:
+                raise ServiceError(grpc.StatusCode.UNAVAILABLE,
+                                   "server is draining: create the session on another replica")
+            session = self.sessions.create(request)
+        except ServiceError as e:
+            await self._abort(context, "CreateSession", e)
+        self.metrics.sessions_created.inc()
+        return pb.Session(session_id=session.id, config=session.config, limits=self._limits())
+
+    async def GetSession(self, request: pb.SessionRef,
+                         context: grpc.aio.ServicerContext) -> pb.SessionInfo:
+        try:
+            return self._lookup(request.session_id).info()
+        except ServiceError as e:
+            await self._abort(context, "GetSession", e)
+
+    async def CloseSession(self, request: pb.SessionRef,
+                           context: grpc.aio.ServicerContext) -> pb.SessionInfo:
+        try:
+            session = self._lookup(request.session_id)
+        except ServiceError as e:
+            await self._abort(context, "CloseSession", e)
+        await self.close_session(session, "closed by the client")
+        return session.info()
+
+    async def close_session(self, session: Session, reason: str) -> None:
+        """End the attached stream (after its frame in progress), then free the session."""
+        backlog = self._backlogs.get(session.id)
+        if backlog is not None:
+            backlog.interrupt(Fail(grpc.StatusCode.NOT_FOUND, f"session {session.id} was {reason}"))
+        async with session.lock:
+            info = session.info()
+            self.sessions.close(session, reason)
+        self.metrics.sessions_closed.labels(reason.split()[0]).inc()
+        log.debug("session final counters", extra={"session": session.id,
+                                                   "map_points": info.map_points})
+
+    async def ListSessions(self, request: pb.ListSessionsRequest,
+                           context: grpc.aio.ServicerContext) -> pb.ListSessionsResponse:
+        open_sessions = self._sessions.sessions() if self._sessions else []
+        return pb.ListSessionsResponse(sessions=[s.info() for s in open_sessions])
+
+    async def GetServerInfo(self, request: pb.GetServerInfoRequest,
+                            context: grpc.aio.ServicerContext) -> pb.ServerInfo:
+        manager = self._sessions
+        open_sessions = manager.sessions() if manager else []
+        load = pb.ServerLoad(
+            sessions=len(open_sessions),
+            streaming_sessions=sum(s.stream is not None for s in open_sessions),
+            queued_frames=sum(b.qsize() for b in list(self._backlogs.values())),
+            busy_workers=self.busy, frames_processed=self.frames_processed,
+            map_points=manager.total_points() if manager else 0,
+        )
+        return pb.ServerInfo(
+            version=fapc.__version__, model=manager.model_name if manager else "",
+            device=self.device,
+            limits=self._limits(), load=load, workers=self.workers,
+            torch_threads=self.torch_threads, uptime_s=time.monotonic() - self.started,
+            serving=self.ready and not self.draining,
+        )
+
+    async def GetMap(self, request: pb.GetMapRequest,
+                     context: grpc.aio.ServicerContext) -> AsyncIterator[pb.MapChunk]:
+        try:
+            session = self._lookup(request.session_id)
+            async with session.lock:
+                if session.segmenter is None:
+                    raise ServiceError(grpc.StatusCode.NOT_FOUND,
+                                       f"session {session.id} was {session.closed_reason}")
+                loop = asyncio.get_running_loop()
+                points = await loop.run_in_executor(self.pool, session.map_snapshot)
+        except ServiceError as e:
+            await self._abort(context, "GetMap", e)
+        per_chunk = codec.map_chunk_points(self.config.limits.max_message_bytes,
+                                           request.max_points_per_chunk)
+        for chunk in codec.map_chunks(points, per_chunk):
+            yield chunk
+
+    # ------------------------------------------------------------ the stream
+
+    async def StreamFrames(self, request_iterator: AsyncIterator[pb.FrameRequest],
+                           context: grpc.aio.ServicerContext) -> AsyncIterator[pb.FrameResult]:
+        try:
+            first = await self._first(request_iterator, context)
+            session = self._attach(first, context)
+        except ServiceError as e:
+            await self._abort(context, "StreamFrames", e)
+            return
+        if first is None:  # the client sent no frame
+            self._detach(session)
+            return
+        backlog = make_backlog(session.config.backlog, self.config.limits.max_queued_frames)
+        self._backlogs[session.id] = backlog
+        reader = asyncio.create_task(self._read(first, request_iterator, session, backlog))
+        log.info("stream attached", extra={"session": session.id, "peer": context.peer()})
+        try:
+            async for result in self._work(session, backlog):
+                yield result
+        except ServiceError as e:
+            await self._abort(context, "StreamFrames", e)
+        finally:
+            reader.cancel()
+            self._detach(session)
+            log.info("stream detached", extra={"session": session.id})
+
+    async def _first(self, requests: AsyncIterator[pb.FrameRequest],
+                     context: grpc.aio.ServicerContext) -> pb.FrameRequest | None:
+        try:
+            return await anext(requests)
+        except StopAsyncIteration:
+            return None
+
+    def _attach(self, first: pb.FrameRequest | None, context: grpc.aio.ServicerContext
+                ) -> Session:
+        header = dict(context.invocation_metadata() or ()).get(SESSION_HEADER, "")
+        sid = first.session_id if first is not None and first.session_id else header
+        if header and first is not None and first.session_id and header != first.session_id:
+            raise ServiceError(grpc.StatusCode.FAILED_PRECONDITION,
+                               f"session_id: the first frame names {first.session_id!r} but "
+                               f"{SESSION_HEADER} metadata names {header!r}")
+        if self.draining:
+            raise ServiceError(grpc.StatusCode.UNAVAILABLE,
+                               "server is draining: reconnect and resume the session elsewhere")
+        session = self._lookup(sid)
+        if session.stream is not None:
+            raise ServiceError(grpc.StatusCode.FAILED_PRECONDITION,
+                               f"session {sid} already has a stream attached; one at a time")
+        session.stream = context
+        return session
+
+    def _detach(self, session: Session) -> None:
+        session.stream = None
+        self._backlogs.pop(session.id, None)
+        session.touch()
+
+    async def _read(self, first: pb.FrameRequest, requests: AsyncIterator[pb.FrameRequest],
+                    session: Session, backlog: Backlog) -> None:
+        """Requests -> backlog, then End (or Fail on a stream-level error)."""
+        last = -1
+        try:
+            request: pb.FrameRequest | None = first
+            while request is not None:
+                if request.session_id and request.session_id != session.id:
+                    await backlog.put(Fail(grpc.StatusCode.FAILED_PRECONDITION,
+                                           f"session_id: changed mid-stream to "
+                                           f"{request.session_id!r}; one stream, one session"))
+                    return
+                if request.index <= last:
+                    await backlog.put(Fail(grpc.StatusCode.FAILED_PRECONDITION,
+                                           f"index: frame {request.index} after frame {last} in "
+                                           f"this stream; indices must increase"))
+                    return
+                last = request.index
+                session.touch()
+                await backlog.put(Pending(request))
+                request = await anext(requests, None)
+            await backlog.put(End())
+        except asyncio.CancelledError:
+            raise
+        except Exception as e:  # the transport failed (client gone, message too large)
+            log.info("stream reader ended", extra={"session": session.id, "error": repr(e)})
+            await backlog.put(Fail(grpc.StatusCode.CANCELLED, f"reading the stream failed: {e}"))
+
+    async def _work(self, session: Session, backlog: Backlog) -> AsyncIterator[pb.FrameResult]:
+        """Backlog items -> results, in order; raises ServiceError to end the call."""
+        while True:
+            item = await backlog.get()
+            if backlog.stop is not None:
+                item = backlog.stop
+            if isinstance(item, End):
+                return
+            if isinstance(item, Fail):
+                raise ServiceError(item.code, item.message)
+            if isinstance(item, Dropped):
+                yield self._dropped(session, item)
+                continue
+            result = await self._frame(session, item)
+            if result is not None:
+                yield result
+
+    def _dropped(self, session: Session, item: Dropped) -> pb.FrameResult:
+        session.frames_dropped += 1
+        session.last_index = max(session.last_index, item.index)
+        self.metrics.dropped.inc()
+        self.metrics.frames.labels("dropped").inc()
+        return codec.status_result(item.index, item.timestamp, pb.FRAME_STATUS_DROPPED,
+                                   map_points=session.map_points,
+                                   frames_dropped=session.frames_dropped)
+
+    async def _frame(self, session: Session, item: Pending) -> pb.FrameResult | None:
+        """Step one frame under the session's lock; bad frames per ``frame_errors``."""
+        try:
+            async with session.lock:
+                if session.segmenter is None:
+                    raise ServiceError(grpc.StatusCode.NOT_FOUND,
+                                       f"session {session.id} was {session.closed_reason}")
+                if item.request.index <= session.last_index:
+                    raise ServiceError(
+                        grpc.StatusCode.FAILED_PRECONDITION,
+                        f"index: frame {item.request.index} is not after the session's last "
+                        f"frame {session.last_index} (duplicate or out of order)")
+                queue_ms = (time.perf_counter() - item.received) * 1000.0
+                self.busy += 1
+                try:
+                    loop = asyncio.get_running_loop()
+                    result = await loop.run_in_executor(self.pool, self._step, session, item)
+                finally:
+                    self.busy -= 1
+        except ServiceError as e:
+            return self._rejected(session, item.request, e)
+        result.timings_ms["queue"] = queue_ms
+        result.timings_ms["server_total"] = (time.perf_counter() - item.received) * 1000.0
+        self.metrics.observe_timings(dict(result.timings_ms))
+        self.metrics.frames.labels(pb.FrameStatus.Name(result.status)[13:].lower()).inc()
+        return result
+
+    def _rejected(self, session: Session, request: pb.FrameRequest, error: ServiceError
+                  ) -> pb.FrameResult:
+        """A bad frame: REJECTED result (frame_errors REPORT) or re-raise to end the call."""
+        if error.code == grpc.StatusCode.NOT_FOUND:  # the session, not the frame
+            raise error
+        session.frames_rejected += 1
+        self.metrics.frames.labels("rejected").inc()
+        if session.config.frame_errors != pb.FRAME_ERROR_POLICY_REPORT:
+            raise error
+        self._fail("StreamFrames", error.code, error.message)
+        return codec.status_result(
+            request.index, request.timestamp, pb.FRAME_STATUS_REJECTED,
+            map_points=session.map_points, frames_dropped=session.frames_dropped,
+            code=error.code.value[0], message=error.message)
+
+    def _step(self, session: Session, item: Pending) -> pb.FrameResult:
+        """Worker thread: decode, fuse, encode the result.
+
+        Runs under the session's asyncio lock and its thread lock: the latter keeps the
+        step exclusive even when a cancelled stream released the former early.
+        """
+        with session.step_lock:
+            return self._step_locked(session, item)
+
+    def _step_locked(self, session: Session, item: Pending) -> pb.FrameResult:
+        request = item.request
+        if session.segmenter is None:
+            raise ServiceError(grpc.StatusCode.NOT_FOUND,
+                               f"session {session.id} was {session.closed_reason}")
+        t0 = time.perf_counter()
+        try:
+            decoded = codec.decode_frame(request, session.intrinsics, session.config.depth_scale)
+        except WireError as e:
+            raise ServiceError(grpc.StatusCode.INVALID_ARGUMENT,
+                               f"frame {request.index}: {e}") from None
+        decode_ms = (time.perf_counter() - t0) * 1000.0
+        if decoded.pose_invalid:
+            return self._skipped(session, request)
+        want_image = request.want_label_image or session.config.results.label_image
+        try:
+            out = session.segmenter.step(decoded.frame, label_image=want_image)
+        except FrameError as e:
+            raise ServiceError(grpc.StatusCode.INVALID_ARGUMENT, str(e)) from None
+        session.frames_processed += 1
+        session.last_index = int(request.index)
+        self.frames_processed += 1
+        t1 = time.perf_counter()
+        msg = codec.frame_result(request, out, points=session.config.results.points,
+                                 frames_dropped=session.frames_dropped)
+        msg.timings_ms.update(out.timings_ms)
+        msg.timings_ms["wire_decode"] = decode_ms
+        msg.timings_ms["result_encode"] = (time.perf_counter() - t1) * 1000.0
+        return msg
+
+    def _skipped(self, session: Session, request: pb.FrameRequest) -> pb.FrameResult:
+        session.frames_skipped += 1
+        session.last_index = int(request.index)
+        return codec.status_result(request.index, request.timestamp, pb.FRAME_STATUS_SKIPPED,
+                                   map_points=session.map_points,
+                                   frames_dropped=session.frames_dropped)
+
+    # ------------------------------------------------------------ life cycle
+
+    async def expire_idle(self) -> int:
+        """Close sessions idle past the timeout; returns how many."""
+        idle = self.sessions.idle()
+        for session in idle:
+            await self.close_session(session, "closed after the idle timeout")
+        return len(idle)
+
+    async def reap_forever(self) -> None:
+        period = min(5.0, self.config.limits.idle_timeout_s / 4)
+        while True:
+            await asyncio.sleep(period)
+            try:
+                await self.expire_idle()
+            except Exception:
+                log.exception("idle reaper failed")
+
+    def drain(self) -> None:
+        """No new sessions; every stream ends after its frame in progress (UNAVAILABLE)."""
+        self.draining = True
+        for backlog in list(self._backlogs.values()):
+            backlog.interrupt(Fail(grpc.StatusCode.UNAVAILABLE,
+                                   "server is draining: reconnect and resume the session"))
+
+    def shutdown(self) -> None:
+        self.pool.shutdown(wait=False, cancel_futures=True)
+        self.metrics.stop_http()

@@ -1,0 +1,208 @@
+"""Sessions: one :class:`OnlineSegmenter` per scan, sharing one model, and their registry.
+
+A session's state changes only under its ``lock`` (an ``asyncio.Lock``), held across
+the worker-thread step: frames, GetMap and close are serialised per session while
+different sessions run in parallel on the worker pool.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import secrets
+import threading
+import time
+from collections import OrderedDict
+from dataclasses import dataclass, field
+
+import grpc
+
+from fapc.data.frame import Intrinsics
+from fapc.model import FAPCNet
+from fapc.pipeline import MapPoints, OnlineSegmenter, SegmenterConfig
+from fapc.server.config import ServerConfig
+from fapc.v1 import service_pb2 as pb
+from fapc.wire import DEFAULT_DEPTH_SCALE, WireError, intrinsics_from_pb
+
+log = logging.getLogger(__name__)
+
+GONE_REMEMBERED = 1024  # closed session ids kept to tell "closed" from "unknown"
+MAX_NAME_BYTES = 200
+
+
+class ServiceError(Exception):
+    """A call or frame answered with a gRPC status (``code``) and a message."""
+
+    def __init__(self, code: grpc.StatusCode, message: str):
+        self.code = code
+        self.message = message
+        super().__init__(f"{code.name}: {message}")
+
+
+@dataclass
+class Session:
+    """One scan's state on the server."""
+
+    id: str
+    config: pb.SessionConfig  # effective (defaults filled in)
+    intrinsics: Intrinsics
+    segmenter: OnlineSegmenter | None  # None once closed (memory released)
+    created_unix: float = field(default_factory=time.time)
+    last_active: float = field(default_factory=time.monotonic)  # for the idle timeout
+    last_active_unix: float = field(default_factory=time.time)
+    frames_processed: int = 0
+    frames_dropped: int = 0
+    frames_rejected: int = 0
+    frames_skipped: int = 0
+    last_index: int = -1  # highest index fused, skipped or dropped; next must exceed it
+    stream: object | None = None  # the attached stream's token (at most one)
+    closed_reason: str = ""
+    lock: asyncio.Lock = field(default_factory=asyncio.Lock)  # orders frames, GetMap, close
+    step_lock: threading.Lock = field(default_factory=threading.Lock)  # worker-thread side
+
+    def touch(self) -> None:
+        self.last_active = time.monotonic()
+        self.last_active_unix = time.time()
+
+    @property
+    def map_points(self) -> int:
+        return self.segmenter.num_points if self.segmenter is not None else 0
+
+    def map_snapshot(self) -> MapPoints:
+        """Worker thread: a copy of every map point, taken between two frames."""
+        with self.step_lock:
+            if self.segmenter is None:
+                raise ServiceError(grpc.StatusCode.NOT_FOUND,
+                                   f"session {self.id} was {self.closed_reason}")
+            return self.segmenter.map_points()
+
+    def memory_bytes(self) -> int:
+        seg = self.segmenter
+        return int(seg.bytes_per_point() * seg.num_points) if seg is not None else 0
+
+    def info(self) -> pb.SessionInfo:
+        return pb.SessionInfo(
+            session_id=self.id, name=self.config.name, config=self.config,
+            created_unix=self.created_unix, last_active_unix=self.last_active_unix,
+            frames_processed=self.frames_processed, frames_dropped=self.frames_dropped,
+            frames_rejected=self.frames_rejected, frames_skipped=self.frames_skipped,
+            map_points=self.map_points, last_frame_index=self.last_index,
+            streaming=self.stream is not None, memory_bytes=self.memory_bytes(),
+        )
+
+
+def effective_config(request: pb.SessionConfig, config: ServerConfig, model_name: str
+                     ) -> tuple[pb.SessionConfig, Intrinsics]:
+    """The request with defaults filled in; ``ServiceError(INVALID_ARGUMENT)`` when bad."""
+    bad = grpc.StatusCode.INVALID_ARGUMENT
+    if not request.HasField("intrinsics"):
+        raise ServiceError(bad, "intrinsics: required (camera and resolution of the frames)")
+    try:
+        k = intrinsics_from_pb(request.intrinsics, "intrinsics")
+    except WireError as e:
+        raise ServiceError(bad, str(e)) from None
+    lim, seg = config.limits, config.segmenter
+    out = pb.SessionConfig()
+    out.CopyFrom(request)
+    if request.model and request.model != model_name:
+        raise ServiceError(bad, f"model: this server runs {model_name!r}, not {request.model!r}")
+    out.model = model_name
+    if request.depth_scale < 0 or request.depth_scale != request.depth_scale:
+        raise ServiceError(bad, f"depth_scale: must be > 0 metres, got {request.depth_scale}")
+    out.depth_scale = request.depth_scale or DEFAULT_DEPTH_SCALE
+    if request.points_per_frame > lim.max_points_per_frame:
+        raise ServiceError(bad, f"points_per_frame: {request.points_per_frame} is over the "
+                           f"server's limit {lim.max_points_per_frame}")
+    out.points_per_frame = request.points_per_frame or seg.points_per_frame
+    out.max_points = min(request.max_points or lim.max_points_per_session,
+                         lim.max_points_per_session)
+    out.min_depth = request.min_depth or seg.min_depth
+    out.max_depth = request.max_depth or seg.max_depth
+    if not 0 <= out.min_depth < out.max_depth:
+        raise ServiceError(bad, f"min_depth/max_depth: need 0 <= min < max, got "
+                           f"{out.min_depth}, {out.max_depth}")
+    if len(request.name.encode()) > MAX_NAME_BYTES:
+        raise ServiceError(bad, f"name: at most {MAX_NAME_BYTES} bytes")
+    out.backlog = request.backlog or pb.BACKLOG_POLICY_ALL
+    out.frame_errors = request.frame_errors or pb.FRAME_ERROR_POLICY_END_STREAM
+    out.results.points = request.results.points if request.results.HasField("points") else True
+    out.results.label_image = request.results.label_image
+    return out, k
+
+
+def segmenter_config(cfg: pb.SessionConfig, k: Intrinsics, config: ServerConfig
+                     ) -> SegmenterConfig:
+    seg = config.segmenter
+    return SegmenterConfig(
+        points_per_frame=int(cfg.points_per_frame), min_depth=cfg.min_depth,
+        max_depth=cfg.max_depth, neighbourhood=seg.neighbourhood,
+        feature_dtype=seg.feature_dtype, device="auto", max_points=int(cfg.max_points),
+        intrinsics=k,
+    )
+
+
+class SessionManager:
+    """The open sessions of one server: create, look up, close, expire."""
+
+    def __init__(self, config: ServerConfig, model: FAPCNet, model_name: str):
+        self.config = config
+        self.model = model
+        self.model_name = model_name
+        self._open: dict[str, Session] = {}
+        self._gone: OrderedDict[str, str] = OrderedDict()  # id -> why it is gone
+
+    def __len__(self) -> int:
+        return len(self._open)
+
+    def sessions(self) -> list[Session]:
+        return sorted(self._open.values(), key=lambda s: s.created_unix)
+
+    def total_points(self) -> int:
+        return sum(s.map_points for s in list(self._open.values()))
+
+    def create(self, request: pb.SessionConfig) -> Session:
+        limit = self.config.limits.max_sessions
+        if len(self._open) >= limit:
+            raise ServiceError(grpc.StatusCode.RESOURCE_EXHAUSTED,
+                               f"max_sessions: {limit} sessions are open; close one or retry later")
+        cfg, k = effective_config(request, self.config, self.model_name)
+        try:
+            seg = OnlineSegmenter(segmenter_config(cfg, k, self.config), model=self.model)
+        except ValueError as e:
+            raise ServiceError(grpc.StatusCode.INVALID_ARGUMENT, str(e)) from None
+        session = Session(id=secrets.token_urlsafe(18), config=cfg, intrinsics=k, segmenter=seg)
+        self._open[session.id] = session
+        log.info("session created", extra={"session": session.id, "name": cfg.name,
+                                           "resolution": f"{k.width}x{k.height}",
+                                           "points_per_frame": cfg.points_per_frame})
+        return session
+
+    def get(self, session_id: str) -> Session:
+        """The open session; ``ServiceError(NOT_FOUND)`` saying whether it was closed."""
+        session = self._open.get(session_id)
+        if session is not None:
+            return session
+        if not session_id:
+            raise ServiceError(grpc.StatusCode.NOT_FOUND, "session_id: missing")
+        why = self._gone.get(session_id)
+        if why:
+            raise ServiceError(grpc.StatusCode.NOT_FOUND, f"session {session_id} was {why}")
+        raise ServiceError(grpc.StatusCode.NOT_FOUND, f"session {session_id!r} is unknown")
+
+    def close(self, session: Session, reason: str) -> None:
+        """Forget the session and release its segmenter (call under its lock)."""
+        if self._open.pop(session.id, None) is None:
+            return
+        session.closed_reason = reason
+        session.segmenter = None  # a step still running in a worker keeps its own reference
+        self._gone[session.id] = reason
+        while len(self._gone) > GONE_REMEMBERED:
+            self._gone.popitem(last=False)
+        log.info("session closed", extra={"session": session.id, "reason": reason,
+                                          "frames": session.frames_processed})
+
+    def idle(self, now: float | None = None) -> list[Session]:
+        """Open sessions without frames or calls for longer than the idle timeout."""
+        now = time.monotonic() if now is None else now
+        timeout = self.config.limits.idle_timeout_s
+        return [s for s in list(self._open.values()) if now - s.last_active > timeout]
