@@ -1,0 +1,364 @@
+"""What a load test measured: per-frame samples -> statistics, a JSON report, a PNG plot.
+
+Definitions used throughout (docs/loadtest.md repeats them):
+
+- A *sample* is one result the client read: its session, frame index, the time it was
+  read (seconds since the run started), the client-measured end-to-end latency (frame
+  handed to gRPC -> its result read), its status and the server's per-stage timings.
+- The first ``warmup`` results of every session are recorded but left out of every figure.
+- A session's *window* runs from the read time of its last warm-up result (or from the
+  moment its stream started when ``warmup`` is 0) to the read time of its last result.
+  Its FPS is processed frames after warm-up / window length.
+- Aggregate FPS is every session's processed frames after warm-up / the union window
+  (earliest window start to latest window end), so staggered sessions are not
+  over-counted. ``fps_sum`` (the sum of the sessions' FPS) is reported beside it.
+- Latency percentiles are over processed frames after warm-up only (a dropped frame's
+  answer says nothing about how long processing takes).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections import Counter
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+
+REPORT_FORMAT = 1  # bumped when the JSON layout changes
+STATUSES = ("processed", "dropped", "skipped", "rejected")
+
+
+class Percentiles(NamedTuple):
+    """Summary of a set of values (NaN figures when it is empty)."""
+
+    count: int
+    mean: float
+    p50: float
+    p90: float
+    p99: float
+    max: float
+
+
+def percentiles(values: Iterable[float]) -> Percentiles:
+    """Linear-interpolation percentiles (numpy's default) of finite ``values``.
+
+    Args:
+        values: any iterable of numbers; None and NaN entries are left out.
+    """
+    arr = np.array([v for v in values if v is not None], np.float64)
+    arr = arr[np.isfinite(arr)]
+    if arr.size == 0:
+        nan = float("nan")
+        return Percentiles(0, nan, nan, nan, nan, nan)
+    p50, p90, p99 = np.percentile(arr, (50, 90, 99))
+    return Percentiles(int(arr.size), float(arr.mean()), float(p50), float(p90), float(p99),
+                       float(arr.max()))
+
+
+@dataclass(frozen=True)
+class Sample:
+    """One result as the client read it."""
+
+    session: int  # session number in the run, 0..N-1
+    index: int  # the frame's index
+    t_s: float  # when the result was read, seconds since the run started
+    latency_ms: float | None  # frame handed to gRPC -> result read
+    status: str  # processed, dropped, skipped, rejected
+    warmup: bool  # among the session's first ``warmup`` results
+    timings_ms: dict[str, float] = field(default_factory=dict)  # the server's stage times
+    error: str | None = None  # status code name of a rejected frame
+
+
+@dataclass
+class SessionLog:
+    """Everything one session of the run recorded."""
+
+    number: int  # 0..N-1
+    session_id: str = ""
+    started_s: float = math.nan  # when its stream started, seconds since the run started
+    frames_sent: int = 0  # frames handed to gRPC
+    samples: list[Sample] = field(default_factory=list)
+    stream_errors: Counter[str] = field(default_factory=Counter)  # code name -> calls ended
+    frames_dropped: int = 0  # the server's count in the last result
+
+    def measured(self) -> list[Sample]:
+        return [s for s in self.samples if not s.warmup]
+
+    def window(self) -> tuple[float, float] | None:
+        """(start, end) seconds of the measured part; None without measured results."""
+        measured = self.measured()
+        if not measured:
+            return None
+        warm = [s.t_s for s in self.samples if s.warmup]
+        start = max(warm) if warm else self.started_s
+        return start, measured[-1].t_s
+
+
+def _fps(frames: int, window: tuple[float, float] | None) -> float:
+    if window is None or frames == 0:
+        return 0.0
+    span = window[1] - window[0]
+    return frames / span if span > 0 else float("nan")
+
+
+def _status_counts(samples: Sequence[Sample]) -> dict[str, int]:
+    counts = Counter(s.status for s in samples)
+    return {name: counts.get(name, 0) for name in STATUSES}
+
+
+def _errors(samples: Sequence[Sample], stream_errors: Counter[str]) -> dict[str, int]:
+    errors = Counter(s.error for s in samples if s.error)
+    errors.update(stream_errors)
+    return dict(sorted(errors.items()))
+
+
+def stage_timings(samples: Sequence[Sample]) -> dict[str, dict[str, float]]:
+    """Stage name -> percentiles (as a dict) over the processed samples that report it."""
+    processed = [s for s in samples if s.status == "processed"]
+    names = sorted({k for s in processed for k in s.timings_ms})
+    return {name: percentiles(s.timings_ms.get(name) for s in processed)._asdict()
+            for name in names}
+
+
+def session_stats(log: SessionLog) -> dict[str, Any]:
+    """One session's figures (JSON-ready)."""
+    measured = log.measured()
+    counts = _status_counts(measured)
+    window = log.window()
+    latency = percentiles(s.latency_ms for s in measured if s.status == "processed")
+    return {
+        "number": log.number,
+        "session_id": log.session_id,
+        "frames_sent": log.frames_sent,
+        "results": len(log.samples),
+        "warmup": len(log.samples) - len(measured),
+        "measured": len(measured),
+        **counts,
+        "frames_dropped_server": log.frames_dropped,
+        "window_s": None if window is None else [window[0], window[1]],
+        "fps": _fps(counts["processed"], window),
+        "latency_ms": latency._asdict(),
+        "errors": _errors(log.samples, log.stream_errors),
+    }
+
+
+def aggregate_stats(logs: Sequence[SessionLog]) -> dict[str, Any]:
+    """Figures over every session of the run (JSON-ready)."""
+    measured = [s for log in logs for s in log.measured()]
+    counts = _status_counts(measured)
+    windows = [w for w in (log.window() for log in logs) if w is not None]
+    union = (min(w[0] for w in windows), max(w[1] for w in windows)) if windows else None
+    per_session = [session_stats(log) for log in logs]
+    errors: Counter[str] = Counter()
+    for stats in per_session:
+        errors.update(stats["errors"])
+    latency = percentiles(s.latency_ms for s in measured if s.status == "processed")
+    return {
+        "sessions": len(logs),
+        "frames_sent": sum(log.frames_sent for log in logs),
+        "results": sum(len(log.samples) for log in logs),
+        "measured": len(measured),
+        **counts,
+        "window_s": None if union is None else [union[0], union[1]],
+        "fps": _fps(counts["processed"], union),
+        "fps_sum": float(sum(s["fps"] for s in per_session)),
+        "drop_fraction": counts["dropped"] / len(measured) if measured else 0.0,
+        "latency_ms": latency._asdict(),
+        "errors": dict(sorted(errors.items())),
+    }
+
+
+def _samples_columns(logs: Sequence[SessionLog]) -> dict[str, list[Any]]:
+    rows = [s for log in logs for s in log.samples]
+    return {
+        "session": [s.session for s in rows],
+        "index": [s.index for s in rows],
+        "t_s": [round(s.t_s, 6) for s in rows],
+        "latency_ms": [None if s.latency_ms is None else round(s.latency_ms, 3) for s in rows],
+        "status": [s.status for s in rows],
+        "warmup": [s.warmup for s in rows],
+    }
+
+
+def build_report(
+    logs: Sequence[SessionLog],
+    *,
+    config: dict[str, Any],
+    server: dict[str, Any],
+    machine: dict[str, Any],
+    duration_s: float,
+) -> dict[str, Any]:
+    """The whole report: settings, figures, per-session figures and every sample."""
+    measured = [s for log in logs for s in log.measured()]
+    return {
+        "format": REPORT_FORMAT,
+        "config": config,
+        "server": server,
+        "machine": machine,
+        "duration_s": duration_s,
+        "aggregate": aggregate_stats(logs),
+        "server_timings_ms": stage_timings(measured),
+        "sessions": [session_stats(log) for log in logs],
+        "samples": _samples_columns(logs),
+    }
+
+
+def _json_safe(value: Any) -> Any:
+    """NaN/inf -> None (JSON has no NaN), recursively."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_safe(v) for v in value]
+    return value
+
+
+def write_json(report: dict[str, Any], path: str | Path) -> Path:
+    """Write ``report`` as indented JSON (NaN written as null)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(_json_safe(report), indent=1) + "\n")
+    return path
+
+
+def read_json(path: str | Path) -> dict[str, Any]:
+    """A report :func:`write_json` wrote; ``ValueError`` naming the file if it is not one."""
+    data = json.loads(Path(path).read_text())
+    if not isinstance(data, dict) or data.get("format") != REPORT_FORMAT:
+        raise ValueError(f"{path}: not a fapc-loadtest report (format {REPORT_FORMAT})")
+    return data
+
+
+# ---------------------------------------------------------------- text
+
+def _num(value: Any, digits: int = 1) -> str:
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "-"
+    if isinstance(value, int):
+        return str(value)
+    return f"{value:.{digits}f}"
+
+
+def _errors_text(errors: dict[str, int]) -> str:
+    return ", ".join(f"{k} {v}" for k, v in errors.items()) or "none"
+
+
+def summary_text(report: dict[str, Any]) -> str:
+    """What a person reads after a run: aggregate, per session, server stages."""
+    agg = report["aggregate"]
+    lat = agg["latency_ms"]
+    lines = [
+        f"sessions {agg['sessions']}  frames measured {agg['measured']} "
+        f"(processed {agg['processed']}, dropped {agg['dropped']}, skipped {agg['skipped']}, "
+        f"rejected {agg['rejected']})",
+        f"aggregate FPS {_num(agg['fps'])} (sum of sessions {_num(agg['fps_sum'])})",
+        f"latency ms  p50 {_num(lat['p50'])}  p90 {_num(lat['p90'])}  p99 {_num(lat['p99'])}  "
+        f"max {_num(lat['max'])}",
+        f"errors: {_errors_text(agg['errors'])}",
+        "",
+        f"{'session':>7} {'processed':>9} {'dropped':>7} {'fps':>7} {'p50 ms':>8} "
+        f"{'p99 ms':>8} errors",
+    ]
+    for s in report["sessions"]:
+        sl = s["latency_ms"]
+        lines.append(f"{s['number']:>7} {s['processed']:>9} {s['dropped']:>7} "
+                     f"{_num(s['fps']):>7} {_num(sl['p50']):>8} {_num(sl['p99']):>8} "
+                     f"{_errors_text(s['errors'])}")
+    stages = report.get("server_timings_ms") or {}
+    if stages:
+        lines += ["", f"{'server stage':<14} {'mean ms':>8} {'p50 ms':>8} {'p99 ms':>8}"]
+        for name, t in stages.items():
+            lines.append(f"{name:<14} {_num(t['mean'], 2):>8} {_num(t['p50'], 2):>8} "
+                         f"{_num(t['p99'], 2):>8}")
+    return "\n".join(lines)
+
+
+def _compare_rows(report: dict[str, Any]) -> dict[str, Any]:
+    agg, cfg = report["aggregate"], report.get("config", {})
+    rows: dict[str, Any] = {
+        "sessions": agg["sessions"],
+        "policy": cfg.get("policy"),
+        "encoding": cfg.get("encoding"),
+        "target fps / session": cfg.get("fps"),
+        "frames processed": agg["processed"],
+        "frames dropped": agg["dropped"],
+        "frames rejected": agg["rejected"],
+        "aggregate FPS": agg["fps"],
+    }
+    for key in ("p50", "p90", "p99", "max"):
+        rows[f"latency {key} ms"] = agg["latency_ms"][key]
+    for name, t in (report.get("server_timings_ms") or {}).items():
+        rows[f"server {name} ms (mean)"] = t["mean"]
+    rows["errors"] = _errors_text(agg["errors"])
+    return rows
+
+
+def compare_text(a: dict[str, Any], b: dict[str, Any], names: tuple[str, str] = ("A", "B")
+                 ) -> str:
+    """Two reports side by side, with B / A for the numeric rows."""
+    ra, rb = _compare_rows(a), _compare_rows(b)
+    keys = list(ra) + [k for k in rb if k not in ra]
+    width = max(len(k) for k in keys)
+    col = max(12, *(len(n) for n in names))
+    lines = [f"{'':<{width}}  {names[0]:>{col}}  {names[1]:>{col}}  {'B/A':>7}"]
+    for key in keys:
+        va, vb = ra.get(key), rb.get(key)
+        ratio = ""
+        numeric = all(isinstance(v, int | float) and not isinstance(v, bool) for v in (va, vb))
+        if numeric and va and math.isfinite(va) and math.isfinite(vb):
+            ratio = f"{vb / va:.2f}"
+        fa = _num(va, 2) if numeric or va is None else str(va)
+        fb = _num(vb, 2) if numeric or vb is None else str(vb)
+        lines.append(f"{key:<{width}}  {fa:>{col}}  {fb:>{col}}  {ratio:>7}")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------- plot
+
+def plot_report(report: dict[str, Any], path: str | Path) -> Path:
+    """PNG: latency over time per session (left), FPS per session (right)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cols = report["samples"]
+    session = np.asarray(cols["session"], np.int64)
+    t = np.asarray(cols["t_s"], np.float64)
+    latency = np.array([np.nan if v is None else v for v in cols["latency_ms"]], np.float64)
+    status = np.asarray(cols["status"], dtype=object)
+    warm = np.asarray(cols["warmup"], bool)
+    fig, (ax_lat, ax_fps) = plt.subplots(1, 2, figsize=(12, 4.5),
+                                         gridspec_kw={"width_ratios": [2.2, 1]})
+    for n in range(report["aggregate"]["sessions"]):
+        ok = (session == n) & (status == "processed")
+        line, = ax_lat.plot(t[ok & ~warm], latency[ok & ~warm], ".-", ms=3, lw=0.6,
+                            label=f"session {n}")
+        ax_lat.plot(t[ok & warm], latency[ok & warm], ".", ms=3, color=line.get_color(),
+                    alpha=0.3)
+        dropped = (session == n) & (status == "dropped")
+        if dropped.any():
+            ax_lat.plot(t[dropped], np.zeros(int(dropped.sum())), "x", ms=4,
+                        color=line.get_color())
+    ax_lat.set_xlabel("time since start (s)")
+    ax_lat.set_ylabel("end-to-end latency (ms)")
+    ax_lat.set_title("latency over time (faint: warm-up, x: dropped)")
+    if report["aggregate"]["sessions"] <= 10:
+        ax_lat.legend(fontsize=7, loc="upper right")
+    fps = [s["fps"] or 0.0 for s in report["sessions"]]
+    ax_fps.bar([str(s["number"]) for s in report["sessions"]], fps, color="tab:blue")
+    agg_fps = report["aggregate"]["fps"] or 0.0
+    ax_fps.set_title(f"FPS per session (aggregate {agg_fps:.1f})")
+    ax_fps.set_xlabel("session")
+    ax_fps.set_ylabel("processed frames / s")
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -1,0 +1,351 @@
+"""``fapc-loadtest``: N concurrent sessions replaying a scan against a FAPC server.
+
+    fapc-loadtest --embedded --synthetic --sessions 4 --frames 60 --warmup 10 \\
+        --json run.json --plot run.png
+    fapc-loadtest --target host:50051 --data scans/scene0000_00 --fps 15 --policy latest
+    fapc-loadtest --compare a.json b.json
+
+Every session streams the same frames (read or rendered once, before the clock starts)
+on its own channel, with index numbers 0..M-1; a source shorter than ``--frames`` is
+replayed from its start again. Frames are encoded as they are sent, so the client's
+encoding is part of the measured path. What the figures mean: :mod:`fapc.client._report`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import logging
+import os
+import platform
+import sys
+import time
+from collections.abc import Iterator, Sequence
+from dataclasses import asdict, dataclass, replace
+from typing import Any
+
+import cv2
+import numpy as np
+
+from fapc.client import _report as report_mod
+from fapc.client._aio import AsyncClient
+from fapc.client._codec import COLOR_ENCODINGS, DEPTH_ENCODINGS, FrameResult
+from fapc.client._errors import FapcError
+from fapc.client._report import Sample, SessionLog
+from fapc.data.frame import Frame
+
+logger = logging.getLogger(__name__)
+
+POLICIES = ("all", "latest")
+
+
+@dataclass(frozen=True)
+class LoadConfig:
+    """One load test run."""
+
+    sessions: int = 1  # concurrent sessions, each on its own channel
+    frames: int = 50  # frames streamed per session, warm-up included
+    warmup: int = 5  # first results of each session left out of the figures
+    fps: float | None = None  # target frames per second per session; None = as fast as it can
+    policy: str = "all"  # the sessions' backlog policy: "all" or "latest"
+    encoding: str = "jpeg"  # colour on the wire: jpeg, png, raw
+    depth_encoding: str = "png"  # depth on the wire: png (16-bit), raw
+    points_per_frame: int = 0  # SessionConfig.points_per_frame; 0 = the server's default
+    data: str | None = None  # a ScanNet export, .sens file or TUM folder; None = synthetic
+    seed: int = 0  # synthetic scan seed
+    width: int = 0  # frames resized to width x height (synthetic: rendered); 0 = native
+    height: int = 0
+    progress: bool = True  # live progress bar on stderr
+
+    def __post_init__(self) -> None:
+        if self.sessions < 1:
+            raise ValueError(f"sessions must be >= 1, got {self.sessions}")
+        if self.frames < 1:
+            raise ValueError(f"frames must be >= 1, got {self.frames}")
+        if not 0 <= self.warmup < self.frames:
+            raise ValueError(f"warmup must be in 0..frames-1, got {self.warmup}")
+        if self.fps is not None and self.fps <= 0:
+            raise ValueError(f"fps must be > 0 or None (as fast as possible), got {self.fps}")
+        for name, value, allowed in (("policy", self.policy, POLICIES),
+                                     ("encoding", self.encoding, COLOR_ENCODINGS),
+                                     ("depth_encoding", self.depth_encoding, DEPTH_ENCODINGS)):
+            if value not in allowed:
+                raise ValueError(f"{name} must be one of {allowed}, got {value!r}")
+        if (self.width == 0) != (self.height == 0) or self.width < 0 or self.height < 0:
+            raise ValueError(f"width and height must both be > 0 or both 0, got "
+                             f"{self.width}x{self.height}")
+
+
+# ---------------------------------------------------------------- frames
+
+def resize_frame(frame: Frame, width: int, height: int) -> Frame:
+    """The frame at ``width`` x ``height``: colour area-averaged, depth and labels nearest."""
+    if (frame.intrinsics.width, frame.intrinsics.height) == (width, height):
+        return frame
+    size = (width, height)
+
+    def nearest(img: np.ndarray | None) -> np.ndarray | None:
+        return None if img is None else cv2.resize(img, size, interpolation=cv2.INTER_NEAREST)
+
+    return replace(
+        frame,
+        color=cv2.resize(frame.color, size, interpolation=cv2.INTER_AREA),
+        depth=nearest(frame.depth),
+        label=nearest(frame.label),
+        instance=nearest(frame.instance),
+        intrinsics=frame.intrinsics.scaled(width, height),
+    )
+
+
+def open_scan(config: LoadConfig, num_frames: int) -> Any:
+    """The frame source: the dataset at ``config.data`` or a synthetic scan."""
+    if config.data is not None:
+        from fapc.data import open_source
+
+        return open_source(config.data)
+    from fapc.data.synthetic import SyntheticScan
+
+    width, height = (config.width, config.height) if config.width else (320, 240)
+    return SyntheticScan(seed=config.seed, num_frames=num_frames, width=width, height=height)
+
+
+def load_frames(config: LoadConfig) -> list[Frame]:
+    """``config.frames`` frames numbered 0..M-1 (the source replayed if it is shorter)."""
+    source = open_scan(config, config.frames)
+    if len(source) == 0:
+        raise ValueError(f"{config.data or 'synthetic scan'} has no frames")
+    base = [source[i] for i in range(min(len(source), config.frames))]
+    if config.width:
+        base = [resize_frame(f, config.width, config.height) for f in base]
+    period = base[-1].timestamp - base[0].timestamp + 1.0 / 30.0
+    frames = []
+    for i in range(config.frames):
+        f = base[i % len(base)]
+        t = f.timestamp + (i // len(base)) * period
+        frames.append(replace(f, index=i, timestamp=t))
+    return frames
+
+
+# ---------------------------------------------------------------- the run
+
+@dataclass
+class _Progress:
+    """Live display: a tqdm bar on stderr with aggregate FPS and recent latency."""
+
+    total: int
+    enabled: bool
+
+    def __post_init__(self) -> None:
+        from tqdm import tqdm
+
+        self._bar = tqdm(total=self.total, unit="frame", disable=not self.enabled,
+                         file=sys.stderr, dynamic_ncols=True, desc="loadtest")
+        self._recent: list[float] = []
+        self._last = 0.0
+
+    def update(self, result: FrameResult, dropped: int) -> None:
+        if result.latency_ms is not None and result.status == "processed":
+            self._recent = [*self._recent[-49:], result.latency_ms]
+        self._bar.update(1)
+        now = time.perf_counter()
+        if now - self._last > 0.25 and self._recent:
+            self._last = now
+            self._bar.set_postfix(p50_ms=f"{np.median(self._recent):.0f}", dropped=dropped,
+                                  refresh=False)
+
+    def close(self) -> None:
+        self._bar.close()
+
+
+def _counting(frames: Sequence[Frame], log: SessionLog) -> Iterator[Frame]:
+    for frame in frames:
+        log.frames_sent += 1
+        yield frame
+
+
+def _sample(log: SessionLog, result: FrameResult, t0: float, warmup: int) -> Sample:
+    code = result.error.code.name if result.error is not None and result.error.code else None
+    if result.error is not None and code is None:
+        code = "UNKNOWN"
+    return Sample(
+        session=log.number, index=result.frame_index, t_s=time.perf_counter() - t0,
+        latency_ms=result.latency_ms, status=result.status,
+        warmup=len(log.samples) < warmup, timings_ms=result.timings_ms, error=code,
+    )
+
+
+async def _run_session(target: str, config: LoadConfig, frames: Sequence[Frame],
+                       log: SessionLog, t0: float, progress: _Progress) -> None:
+    """One session: create, stream every frame, record each result, close."""
+    async with AsyncClient(target) as client:
+        try:
+            session = await client.create_session(
+                frames[0].intrinsics, backlog=config.policy, frame_errors="report",
+                points_per_frame=config.points_per_frame, name=f"loadtest-{log.number}")
+        except FapcError as e:
+            log.stream_errors[e.code.name if e.code else "UNKNOWN"] += 1
+            return
+        log.session_id = session.id
+        log.started_s = time.perf_counter() - t0
+        try:
+            async for result in client.stream(session, _counting(frames, log), fps=config.fps,
+                                              encoding=config.encoding,
+                                              depth_encoding=config.depth_encoding):
+                log.samples.append(_sample(log, result, t0, config.warmup))
+                log.frames_dropped = result.frames_dropped
+                progress.update(result, log.frames_dropped)
+        except FapcError as e:
+            log.stream_errors[e.code.name if e.code else "UNKNOWN"] += 1
+        finally:
+            with contextlib.suppress(FapcError):
+                await client.close_session(session)
+
+
+def _machine() -> dict[str, Any]:
+    return {"cpu_count": os.cpu_count(), "platform": platform.platform(),
+            "python": platform.python_version(), "load_average": list(os.getloadavg())}
+
+
+async def _server_info(target: str) -> dict[str, Any]:
+    async with AsyncClient(target) as client:
+        info = await client.server_info()
+    return {"target": target, "version": info.version, "model": info.model,
+            "device": info.device, "workers": info.workers,
+            "torch_threads": info.torch_threads}
+
+
+async def run_load(target: str, config: LoadConfig, frames: Sequence[Frame] | None = None
+                   ) -> dict[str, Any]:
+    """Run the load test against ``target`` and return its report (see :mod:`_report`)."""
+    frames = list(frames) if frames is not None else load_frames(config)
+    if len(frames) != config.frames:
+        raise ValueError(f"frames: expected {config.frames}, got {len(frames)}")
+    server = await _server_info(target)
+    logs = [SessionLog(number=n) for n in range(config.sessions)]
+    progress = _Progress(config.sessions * config.frames, config.progress)
+    t0 = time.perf_counter()
+    try:
+        await asyncio.gather(*(_run_session(target, config, frames, log, t0, progress)
+                               for log in logs))
+    finally:
+        progress.close()
+    duration = time.perf_counter() - t0
+    settings = {**asdict(config), "width": frames[0].intrinsics.width,
+                "height": frames[0].intrinsics.height}
+    return report_mod.build_report(logs, config=settings, server=server, machine=_machine(),
+                                   duration_s=duration)
+
+
+# ---------------------------------------------------------------- the command
+
+def _fps_arg(value: str) -> float | None:
+    if value == "max":
+        return None
+    try:
+        fps = float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--fps takes a number or 'max', got {value!r}") from None
+    if fps <= 0:
+        raise argparse.ArgumentTypeError(f"--fps must be > 0, got {value}")
+    return fps
+
+
+def _size_arg(value: str) -> tuple[int, int]:
+    w, sep, h = value.lower().partition("x")
+    if not sep or not w.isdigit() or not h.isdigit() or int(w) < 1 or int(h) < 1:
+        raise argparse.ArgumentTypeError(f"--size takes WIDTHxHEIGHT, e.g. 320x240, got {value!r}")
+    return int(w), int(h)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="fapc-loadtest",
+        description="Concurrent sessions replaying a scan against a FAPC server: FPS, "
+                    "latency percentiles, server stage timings, drops and errors.")
+    where = p.add_mutually_exclusive_group()
+    where.add_argument("--target", metavar="HOST:PORT", help="the server to load")
+    where.add_argument("--embedded", action="store_true",
+                       help="start a server in a subprocess on a free port and load it")
+    what = p.add_mutually_exclusive_group()
+    what.add_argument("--data", metavar="PATH", help="ScanNet export, .sens file or TUM folder")
+    what.add_argument("--synthetic", action="store_true",
+                      help="render a synthetic scan (the default when --data is not given)")
+    p.add_argument("--seed", type=int, default=0, help="synthetic scan seed")
+    p.add_argument("--size", type=_size_arg, default=None, metavar="WxH",
+                   help="resize frames (synthetic: render size; default 320x240)")
+    p.add_argument("--sessions", type=int, default=1, help="concurrent sessions")
+    p.add_argument("--fps", type=_fps_arg, default=None, metavar="F|max",
+                   help="target FPS per session (default: max)")
+    p.add_argument("--frames", type=int, default=50, help="frames per session, warm-up included")
+    p.add_argument("--warmup", type=int, default=5, help="first results per session not counted")
+    p.add_argument("--policy", choices=POLICIES, default="all", help="backlog policy")
+    p.add_argument("--encoding", choices=COLOR_ENCODINGS, default="jpeg", help="colour encoding")
+    p.add_argument("--depth-encoding", choices=DEPTH_ENCODINGS, default="png")
+    p.add_argument("--points-per-frame", type=int, default=0,
+                   help="points sampled per frame (0 = the server's default)")
+    p.add_argument("--json", metavar="OUT", help="write the report as JSON")
+    p.add_argument("--plot", metavar="OUT.png", help="write latency/FPS plots as PNG")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--weights", default=None,
+                   help="--embedded: weights file or 'untrained' (default: the shipped ones)")
+    p.add_argument("--workers", type=int, default=0,
+                   help="--embedded: worker pool size (0 = the server's default)")
+    p.add_argument("--compare", nargs=2, metavar=("A.json", "B.json"),
+                   help="print two reports side by side and exit")
+    return p
+
+
+def config_from_args(args: argparse.Namespace) -> LoadConfig:
+    width, height = args.size or (0, 0)
+    return LoadConfig(
+        sessions=args.sessions, frames=args.frames, warmup=args.warmup, fps=args.fps,
+        policy=args.policy, encoding=args.encoding, depth_encoding=args.depth_encoding,
+        points_per_frame=args.points_per_frame, data=args.data, seed=args.seed,
+        width=width, height=height, progress=not args.quiet,
+    )
+
+
+def _compare(paths: Sequence[str]) -> int:
+    a, b = (report_mod.read_json(p) for p in paths)
+    print(f"A = {paths[0]}\nB = {paths[1]}\n")
+    print(report_mod.compare_text(a, b))
+    return 0
+
+
+def _run(args: argparse.Namespace, config: LoadConfig) -> dict[str, Any]:
+    frames = load_frames(config)
+    if args.target:
+        return asyncio.run(run_load(args.target, config, frames))
+    from fapc.client._embedded import EmbeddedServer, embedded_config
+
+    server_config = embedded_config(weights=args.weights, workers=args.workers,
+                                    max_sessions=max(16, config.sessions))
+    with EmbeddedServer(server_config, mode="process") as server:
+        return asyncio.run(run_load(server.target, config, frames))
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    if args.compare:
+        return _compare(args.compare)
+    if not args.target and not args.embedded:
+        parser.error("give --target HOST:PORT or --embedded (or --compare A.json B.json)")
+    try:
+        config = config_from_args(args)
+    except ValueError as e:
+        parser.error(str(e))
+    report = _run(args, config)
+    print(report_mod.summary_text(report))
+    if args.json:
+        print(f"report: {report_mod.write_json(report, args.json)}")
+    if args.plot:
+        print(f"plot: {report_mod.plot_report(report, args.plot)}")
+    agg = report["aggregate"]
+    return 0 if agg["processed"] > 0 and not agg["errors"] else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
