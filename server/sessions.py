@@ -161,11 +161,11 @@ class SessionManager:
         return sum(s.map_points for s in list(self._open.values()))
 
     def create(self, request: pb.SessionConfig) -> Session:
+        cfg, k = effective_config(request, self.config, self.model_name)  # bad config first
         limit = self.config.limits.max_sessions
         if len(self._open) >= limit:
             raise ServiceError(grpc.StatusCode.RESOURCE_EXHAUSTED,
                                f"max_sessions: {limit} sessions are open; close one or retry later")
-        cfg, k = effective_config(request, self.config, self.model_name)
         try:
             seg = OnlineSegmenter(segmenter_config(cfg, k, self.config), model=self.model)
         except ValueError as e:

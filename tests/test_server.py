@@ -1,0 +1,384 @@
+"""The server through its real gRPC surface: life cycle, parallel sessions, bad input.
+
+A real grpc.aio server on port 0, the generated stub (the contract itself, so malformed
+requests can be sent), real JPEG/PNG frames of synthetic scans, and the untrained light
+network (real computation; the tests check the service, not accuracy).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+from dataclasses import replace
+
+import grpc
+import numpy as np
+import pytest
+
+from fapc.client import frame_request, session_config
+from fapc.data.synthetic import SyntheticScan
+from fapc.pipeline import OnlineSegmenter, SegmenterConfig
+from fapc.server import LimitsConfig, MetricsConfig, ServerConfig, WorkersConfig, create_server
+from fapc.server.app import load_model
+from fapc.server.config import ModelSettings
+from fapc.v1 import service_pb2 as pb
+from fapc.v1 import service_pb2_grpc as pb_grpc
+from fapc.wire import decode_color, decode_depth
+
+W, H = 80, 60
+POINTS = 256
+HEADER = "x-fapc-session"
+
+
+@pytest.fixture(scope="module")
+def model():
+    return load_model(ModelSettings(weights="untrained"))[0]
+
+
+@pytest.fixture(scope="module")
+def scan():
+    return SyntheticScan(3, num_frames=6, width=W, height=H)
+
+
+@pytest.fixture(scope="module")
+def frames(scan):
+    return list(scan)
+
+
+def make_config(**limits) -> ServerConfig:
+    return ServerConfig(
+        host="127.0.0.1", port=0, grace_s=1.0, metrics=MetricsConfig(port=-1),
+        workers=WorkersConfig(workers=2, torch_threads=1), limits=LimitsConfig(**limits),
+    )
+
+
+class Served:
+    def __init__(self, server, port):
+        self.server, self.port = server, port
+        self.channel = grpc.aio.insecure_channel(f"127.0.0.1:{port}")
+        self.stub = pb_grpc.SegmentationServiceStub(self.channel)
+
+
+@contextlib.asynccontextmanager
+async def serving(model, config: ServerConfig | None = None):
+    server, port = await create_server(config or make_config(), model=model,
+                                       model_name="untrained")
+    served = Served(server, port)
+    try:
+        yield served
+    finally:
+        await served.channel.close()
+        await server.stop(0)
+
+
+async def new_session(stub, scan, **kw) -> str:
+    kw.setdefault("points_per_frame", POINTS)
+    return (await stub.CreateSession(session_config(scan.intrinsics, **kw))).session_id
+
+
+def request(frame, sid="", **kw) -> pb.FrameRequest:
+    return frame_request(frame, session_id=sid, **kw)
+
+
+async def stream(stub, sid, requests):
+    """(results, error or None) of one StreamFrames call."""
+    call = stub.StreamFrames(iter(list(requests)), metadata=((HEADER, sid),))
+    results = []
+    try:
+        async for r in call:
+            results.append(r)
+    except grpc.aio.AioRpcError as e:
+        return results, e
+    return results, None
+
+
+async def get_map(stub, sid, per_chunk=0) -> dict[str, np.ndarray]:
+    chunks = [c async for c in stub.GetMap(pb.GetMapRequest(session_id=sid,
+                                                            max_points_per_chunk=per_chunk))]
+    out = {}
+    for name, dtype in (("xyz", "<f4"), ("color", "u1"), ("labels", "u1"),
+                        ("confidence", "<f4"), ("observations", "<i4")):
+        parts = [np.frombuffer(getattr(c, name).data, dtype) for c in chunks]
+        out[name] = np.concatenate(parts) if parts else np.zeros(0, dtype)
+    out["chunks"] = np.array([c.num_points for c in chunks])
+    return out
+
+
+def arrays(result: pb.FrameResult):
+    n = result.num_points
+    return (np.frombuffer(result.point_ids.data, "<i8"), np.frombuffer(result.xyz.data,
+            "<f4").reshape(n, 3), np.frombuffer(result.labels.data, "u1"),
+            np.frombuffer(result.confidence.data, "<f4"))
+
+
+def same_map(a, b) -> bool:
+    return all(np.array_equal(a[k], b[k]) for k in ("xyz", "color", "labels", "confidence",
+                                                     "observations"))
+
+
+# ---------------------------------------------------------------- life cycle
+
+
+async def test_session_life_cycle_matches_the_pipeline_in_process(model, scan, frames):
+    async with serving(model) as s:
+        created = await s.stub.CreateSession(session_config(scan.intrinsics,
+                                                            points_per_frame=POINTS, name="x"))
+        sid = created.session_id
+        assert len(sid) >= 20 and created.config.points_per_frame == POINTS
+        assert created.limits.max_sessions == LimitsConfig().max_sessions
+        reqs = [request(f, sid) for f in frames[:3]]
+        results, error = await stream(s.stub, sid, reqs)
+        assert error is None and [r.index for r in results] == [0, 1, 2]
+        assert all(r.status == pb.FRAME_STATUS_PROCESSED for r in results)
+
+        # the same decoded frames through the pipeline in this process: identical answers
+        seg = OnlineSegmenter(SegmenterConfig(points_per_frame=POINTS, max_points=5_000_000,
+                                              intrinsics=scan.intrinsics), model=model)
+        for req, frame, res in zip(reqs, frames[:3], results, strict=True):
+            decoded = replace(frame, color=decode_color(req.color),
+                              depth=decode_depth(req.depth, 0.001))
+            ref = seg.step(decoded)
+            ids, xyz, labels, conf = arrays(res)
+            assert res.num_points == len(ref.point_ids) > 0
+            np.testing.assert_array_equal(ids, ref.point_ids)
+            np.testing.assert_array_equal(xyz, ref.xyz)
+            np.testing.assert_array_equal(labels, ref.labels)
+            np.testing.assert_array_equal(conf, ref.confidence)
+            assert res.map_points == ref.map_points
+            assert {"queue", "wire_decode", "encoder2d", "total", "server_total"} <= set(
+                res.timings_ms)
+
+        info = await s.stub.GetSession(pb.SessionRef(session_id=sid))
+        assert (info.frames_processed, info.last_frame_index, info.name) == (3, 2, "x")
+        assert info.map_points == seg.num_points and info.memory_bytes > 0
+        whole = await get_map(s.stub, sid)
+        ref_map = seg.map_points()
+        np.testing.assert_array_equal(whole["xyz"].reshape(-1, 3), ref_map.xyz)
+        np.testing.assert_array_equal(whole["labels"], ref_map.labels)
+        chunked = await get_map(s.stub, sid, per_chunk=100)
+        assert same_map(whole, chunked) and chunked["chunks"].max() == 100
+
+        listed = await s.stub.ListSessions(pb.ListSessionsRequest())
+        assert [x.session_id for x in listed.sessions] == [sid]
+        closed = await s.stub.CloseSession(pb.SessionRef(session_id=sid))
+        assert closed.frames_processed == 3
+        with pytest.raises(grpc.aio.AioRpcError) as e:
+            await s.stub.GetSession(pb.SessionRef(session_id=sid))
+        assert e.value.code() == grpc.StatusCode.NOT_FOUND and "closed" in e.value.details()
+        assert not (await s.stub.ListSessions(pb.ListSessionsRequest())).sessions
+
+
+async def test_four_parallel_sessions_equal_one_at_a_time(model):
+    scans = [list(SyntheticScan(seed, num_frames=3, width=W, height=H)) for seed in range(4)]
+    k = SyntheticScan(0, num_frames=1, width=W, height=H).intrinsics
+
+    async def run(stub, frames):
+        sid = (await stub.CreateSession(session_config(k, points_per_frame=POINTS))).session_id
+        results, error = await stream(stub, sid, [request(f, sid) for f in frames])
+        assert error is None
+        return [(arrays(r)[0].tolist(), arrays(r)[2].tolist()) for r in results]
+
+    async with serving(model) as s:
+        parallel = await asyncio.gather(*(run(s.stub, f) for f in scans))
+        sequential = [await run(s.stub, f) for f in scans]
+    assert parallel == sequential
+    assert all(len(r) == 3 and r[0][0] for r in parallel)
+
+
+async def test_label_image_and_invalid_pose(model, scan, frames):
+    async with serving(model) as s:
+        sid = await new_session(s.stub, scan, label_image=True)
+        skipped = request(frames[1], sid)
+        skipped.pose.Clear()
+        skipped.pose.invalid = True
+        results, error = await stream(s.stub, sid, [request(frames[0], sid), skipped])
+        assert error is None
+        image = results[0].label_image
+        assert (image.width, image.height) == (W, H) and image.png.startswith(b"\x89PNG")
+        assert results[1].status == pb.FRAME_STATUS_SKIPPED and results[1].num_points == 0
+        assert results[1].map_points == results[0].map_points
+
+
+# ---------------------------------------------------------------- bad input
+
+
+def _corrupt_jpeg(r):
+    r.color.data = b"\xff\xd8\xff\xe0" + bytes(range(256)) * 4
+
+
+def _corrupt_png(r):
+    r.depth.data = r.depth.data[:40] + b"\x00" * 200
+
+
+def _nan_pose(r):
+    r.pose.matrix[5] = float("nan")
+
+
+def _non_rigid(r):
+    r.pose.matrix[0] = 2.0
+
+
+def _short_pose(r):
+    del r.pose.matrix[5:]
+
+
+BAD_FRAMES = {
+    "corrupt jpeg": (_corrupt_jpeg, grpc.StatusCode.INVALID_ARGUMENT, "color: corrupt JPEG"),
+    "corrupt png": (_corrupt_png, grpc.StatusCode.INVALID_ARGUMENT, "depth"),
+    "nan pose": (_nan_pose, grpc.StatusCode.INVALID_ARGUMENT, "pose has NaN"),
+    "non-rigid pose": (_non_rigid, grpc.StatusCode.INVALID_ARGUMENT, "rigid"),
+    "short pose": (_short_pose, grpc.StatusCode.INVALID_ARGUMENT, "pose.matrix"),
+    "empty frame": (lambda r: (r.ClearField("color"), r.ClearField("depth")),
+                    grpc.StatusCode.INVALID_ARGUMENT, "depth: is missing"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_FRAMES))
+async def test_bad_frame_ends_the_call_and_leaves_the_map_unchanged(model, scan, frames, case):
+    spoil, code, text = BAD_FRAMES[case]
+    async with serving(model) as s:
+        sid = await new_session(s.stub, scan)
+        ok, error = await stream(s.stub, sid, [request(f, sid) for f in frames[:2]])
+        assert error is None and len(ok) == 2
+        before = await get_map(s.stub, sid)
+        bad = request(frames[2], sid)
+        spoil(bad)
+        results, error = await stream(s.stub, sid, [bad, request(frames[3], sid)])
+        assert results == [] and error is not None
+        assert error.code() == code and text in error.details(), error.details()
+        assert same_map(before, await get_map(s.stub, sid))
+        # the session stays usable: the same index, sent correctly, is fused
+        results, error = await stream(s.stub, sid, [request(frames[2], sid)])
+        assert error is None and results[0].status == pb.FRAME_STATUS_PROCESSED
+        assert results[0].map_points >= before["labels"].size
+
+
+async def test_resolution_mismatch_and_all_zero_depth(model, scan, frames):
+    big = SyntheticScan(3, num_frames=1, width=2 * W, height=2 * H)[0]
+    zero = replace(frames[1], depth=np.zeros_like(frames[1].depth))
+    async with serving(model) as s:
+        sid = await new_session(s.stub, scan)
+        await stream(s.stub, sid, [request(frames[0], sid)])
+        before = await get_map(s.stub, sid)
+        for frame, text in ((replace(big, index=1), "does not match the session's 80x60"),
+                            (zero, "no valid reading")):
+            results, error = await stream(s.stub, sid, [request(frame, sid)])
+            assert error.code() == grpc.StatusCode.INVALID_ARGUMENT and text in error.details()
+            assert same_map(before, await get_map(s.stub, sid))
+
+
+async def test_frames_before_a_bad_one_are_answered_and_later_ones_discarded(model, scan,
+                                                                               frames):
+    async with serving(model) as s:
+        sid = await new_session(s.stub, scan)
+        bad = request(frames[1], sid)
+        _corrupt_jpeg(bad)
+        results, error = await stream(s.stub, sid, [request(frames[0], sid), bad,
+                                                    request(frames[2], sid)])
+        assert [r.index for r in results] == [0]
+        assert error.code() == grpc.StatusCode.INVALID_ARGUMENT
+        info = await s.stub.GetSession(pb.SessionRef(session_id=sid))
+        assert (info.frames_processed, info.frames_rejected, info.last_frame_index) == (1, 1, 0)
+
+
+async def test_report_policy_answers_bad_frames_in_stream(model, scan, frames):
+    async with serving(model) as s:
+        sid = await new_session(s.stub, scan, frame_errors="report")
+        bad = request(frames[1], sid)
+        _nan_pose(bad)
+        dup = request(frames[1], sid)
+        dup.index = 0
+        results, error = await stream(s.stub, sid, [request(frames[0], sid), bad,
+                                                    request(frames[2], sid)])
+        assert error is None
+        assert [pb.FrameStatus.Name(r.status) for r in results] == [
+            "FRAME_STATUS_PROCESSED", "FRAME_STATUS_REJECTED", "FRAME_STATUS_PROCESSED"]
+        assert results[1].error.code == grpc.StatusCode.INVALID_ARGUMENT.value[0]
+        assert "pose" in results[1].error.message and results[1].num_points == 0
+        results, error = await stream(s.stub, sid, [dup])
+        assert results[0].error.code == grpc.StatusCode.FAILED_PRECONDITION.value[0]
+
+
+@pytest.mark.parametrize("index", [1, 0])  # duplicate, out of order
+async def test_duplicate_or_out_of_order_index(model, scan, frames, index):
+    async with serving(model) as s:
+        sid = await new_session(s.stub, scan)
+        await stream(s.stub, sid, [request(f, sid) for f in frames[:2]])
+        before = await get_map(s.stub, sid)
+        again = replace(frames[2], index=index)
+        results, error = await stream(s.stub, sid, [request(again, sid)])
+        assert error.code() == grpc.StatusCode.FAILED_PRECONDITION
+        assert "index" in error.details() and "after the session's last frame 1" in (
+            error.details())
+        assert same_map(before, await get_map(s.stub, sid))
+        # within one stream, too
+        results, error = await stream(s.stub, sid, [request(frames[3], sid),
+                                                    request(frames[3], sid)])
+        assert [r.index for r in results] == [3]
+        assert error.code() == grpc.StatusCode.FAILED_PRECONDITION
+
+
+async def test_unknown_and_closed_session_ids(model, scan, frames):
+    async with serving(model) as s:
+        results, error = await stream(s.stub, "no-such-session",
+                                      [request(frames[0], "no-such-session")])
+        assert error.code() == grpc.StatusCode.NOT_FOUND and "unknown" in error.details()
+        sid = await new_session(s.stub, scan)
+        await s.stub.CloseSession(pb.SessionRef(session_id=sid))
+        results, error = await stream(s.stub, sid, [request(frames[0], sid)])
+        assert error.code() == grpc.StatusCode.NOT_FOUND and "closed" in error.details()
+        with pytest.raises(grpc.aio.AioRpcError) as e:
+            await s.stub.GetMap(pb.GetMapRequest(session_id=sid)).read()
+        assert e.value.code() == grpc.StatusCode.NOT_FOUND
+
+
+async def test_oversized_message_is_refused_and_the_session_survives(model, scan, frames):
+    config = make_config(max_message_bytes=64 * 1024)
+    async with serving(model, config) as s:
+        sid = await new_session(s.stub, scan)
+        await stream(s.stub, sid, [request(frames[0], sid)])
+        before = await get_map(s.stub, sid)
+        huge = request(frames[1], sid, encoding="raw")
+        huge.color.data = bytes(100 * 1024)
+        results, error = await stream(s.stub, sid, [huge])
+        assert error.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+        assert "larger than max" in error.details()
+        assert same_map(before, await get_map(s.stub, sid))
+        results, error = await stream(s.stub, sid, [request(frames[1], sid)])
+        assert error is None and results[0].status == pb.FRAME_STATUS_PROCESSED
+
+
+async def test_max_sessions_and_bad_session_config(model, scan):
+    async with serving(model, make_config(max_sessions=2)) as s:
+        await new_session(s.stub, scan)
+        await new_session(s.stub, scan)
+        with pytest.raises(grpc.aio.AioRpcError) as e:
+            await new_session(s.stub, scan)
+        assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+        assert "max_sessions" in e.value.details()
+        for bad, text in ((pb.SessionConfig(), "intrinsics"),
+                          (session_config(scan.intrinsics, model="other"), "model"),
+                          (session_config(scan.intrinsics, points_per_frame=10**6),
+                           "points_per_frame")):
+            with pytest.raises(grpc.aio.AioRpcError) as e:
+                await s.stub.CreateSession(bad)
+            assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+            assert text in e.value.details()
+
+
+async def test_second_stream_on_a_session_is_refused(model, scan, frames):
+    async with serving(model) as s:
+        sid = await new_session(s.stub, scan)
+        gate = asyncio.Event()
+
+        async def slow():
+            yield request(frames[0], sid)
+            await gate.wait()
+
+        first = s.stub.StreamFrames(slow(), metadata=((HEADER, sid),))
+        assert (await first.read()).index == 0
+        results, error = await stream(s.stub, sid, [request(frames[1], sid)])
+        assert error.code() == grpc.StatusCode.FAILED_PRECONDITION
+        assert "already has a stream" in error.details()
+        gate.set()
+        assert await first.read() == grpc.aio.EOF
