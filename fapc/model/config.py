@@ -103,6 +103,15 @@ class ModelConfig:
             pointconv=PointConvConfig(weight_out=32, fc=(1024, 256, 128)),
         )
 
+    @classmethod
+    def preset(cls, name: str, overrides: dict[str, Any] | None = None) -> ModelConfig:
+        """``"light"`` or ``"paper"``, with nested ``overrides`` (as in a YAML file) applied."""
+        presets = {"light": cls.light, "paper": cls.paper}
+        if name not in presets:
+            raise ValueError(f"model preset must be one of {sorted(presets)}, got {name!r}")
+        merged = _merge(presets[name]().to_dict(), overrides or {}, "model")
+        return cls.from_dict(merged)
+
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
@@ -110,6 +119,18 @@ class ModelConfig:
     def from_dict(cls, data: dict[str, Any]) -> ModelConfig:
         """Inverse of :meth:`to_dict`; unknown keys raise ``ValueError`` naming them."""
         return _from_dict(cls, data, "model")
+
+
+def _merge(base: dict[str, Any], overrides: dict[str, Any], where: str) -> dict[str, Any]:
+    out = dict(base)
+    for key, value in overrides.items():
+        if key not in base:
+            raise ValueError(f"unknown {where} setting {key!r}")
+        if isinstance(base[key], dict) and isinstance(value, dict):
+            out[key] = _merge(base[key], value, f"{where}.{key}")
+        else:
+            out[key] = value
+    return out
 
 
 def _from_dict(cls: type, data: dict[str, Any], where: str) -> Any:

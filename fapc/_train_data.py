@@ -1,0 +1,104 @@
+"""Training data: scans, random consecutive-frame sequences, augmentation."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import cv2
+import numpy as np
+
+from fapc.data.frame import Frame
+from fapc.data.source import open_source, scan_paths
+
+
+class Augment(NamedTuple):
+    """One sequence's photometric augmentation (the same on all its frames)."""
+
+    gain: np.ndarray  # (3,) per-channel colour gain
+    contrast: float
+    seed: int  # noise of frame t is drawn from (seed, t)
+
+
+class Sequence(NamedTuple):
+    scan: int  # scan number in the bank
+    indices: list[int]  # frame positions in the scan, consecutive up to a stride
+    augment: Augment
+
+
+class ScanBank:
+    """The scans under a path, opened lazily; frames decoded on demand.
+
+    Args:
+        path: one scan or a folder of scans (any format ``fapc.data.open_source`` reads).
+        frame_step: keep every n-th frame.
+        label_map: passed to ScanNet readers (real exports), None for NYU40 label images.
+    """
+
+    def __init__(self, path: str, frame_step: int = 1, label_map: str | None = None):
+        self.paths = scan_paths(path)
+        options = {"frame_step": frame_step}
+        if label_map:
+            options["label_map"] = label_map
+        self.sources = [open_source(p, **options) for p in self.paths]
+
+    def __len__(self) -> int:
+        return len(self.sources)
+
+    def length(self, scan: int) -> int:
+        return len(self.sources[scan])
+
+    def frame(self, scan: int, index: int) -> Frame:
+        return self.sources[scan][index]
+
+    def sample(self, rng: np.random.Generator, scenes: int, frames: int,
+               max_stride: int) -> list[Sequence]:
+        """``scenes`` sequences of ``frames`` frames with valid poses, distinct scans if
+        there are enough."""
+        picks = rng.choice(len(self), scenes, replace=scenes > len(self))
+        out = []
+        for scan in picks:
+            n = self.length(int(scan))
+            stride = int(rng.integers(1, max_stride + 1))
+            stride = max(1, min(stride, (n - 1) // max(frames - 1, 1)))
+            start = int(rng.integers(0, max(1, n - (frames - 1) * stride)))
+            indices = [min(start + t * stride, n - 1) for t in range(frames)]
+            out.append(Sequence(int(scan), indices, _draw_augment(rng)))
+        return out
+
+
+def _draw_augment(rng: np.random.Generator) -> Augment:
+    u = rng.uniform(-1.0, 1.0, 4)
+    return Augment(gain=u[:3], contrast=float(u[3]), seed=int(rng.integers(2**31)))
+
+
+def frame_at_size(frame: Frame, width: int, height: int) -> Frame:
+    """The frame resized to width x height (intrinsics scaled); 0 or same size: as is."""
+    if width == 0 or (frame.width, frame.height) == (width, height):
+        return frame
+    size = (width, height)
+    label = frame.label
+    if label is not None:
+        label = cv2.resize(label, size, interpolation=cv2.INTER_NEAREST)
+    return dataclasses.replace(
+        frame,
+        color=cv2.resize(frame.color, size, interpolation=cv2.INTER_AREA),
+        depth=cv2.resize(frame.depth, size, interpolation=cv2.INTER_NEAREST),
+        intrinsics=frame.intrinsics.scaled(width, height),
+        label=label, instance=None,
+    )
+
+
+def augment(frame: Frame, aug: Augment, config) -> Frame:
+    """Colour gain/brightness/contrast, colour noise and depth noise (AugmentConfig)."""
+    rng = np.random.default_rng([aug.seed, frame.index])
+    color = frame.color.astype(np.float32)
+    gain = (1.0 + config.channel_gain * aug.gain) * (1.0 + config.brightness * aug.gain.mean())
+    mean = color.mean()
+    color = (color - mean) * (1.0 + config.contrast * aug.contrast) + mean
+    color = color * gain + rng.normal(0.0, config.noise_std, color.shape)
+    depth = frame.depth
+    if config.depth_noise > 0:
+        noise = rng.normal(1.0, config.depth_noise, depth.shape).astype(np.float32)
+        depth = np.where(depth > 0, depth * noise, 0.0).astype(np.float32)
+    return dataclasses.replace(frame, color=np.clip(color, 0, 255).astype(np.uint8), depth=depth)

@@ -1,0 +1,258 @@
+"""The training loop behind ``fapc train`` (settings in :mod:`fapc.train`)."""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from pathlib import Path
+from typing import NamedTuple
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+import yaml
+
+from fapc._train_data import ScanBank, Sequence, augment, frame_at_size
+from fapc.data.labels import IGNORE, NUM_CLASSES, nyu40_to_class
+from fapc.metrics import Confusion, confusion_matrix, scores
+from fapc.model import FAPCNet, ModelConfig, prepare_inputs, resolve_device, save_weights
+from fapc.pipeline import FrameError, OnlineSegmenter, SegmenterConfig
+from fapc.train import TrainConfig
+
+log = logging.getLogger(__name__)
+
+
+class FitResult(NamedTuple):
+    steps: int
+    seconds: float
+    final_loss: float
+    best_miou: float
+    best_path: Path
+    final_path: Path
+
+
+class StepLoss(NamedTuple):
+    loss: float  # total loss of the update
+    point: float  # cross-entropy of the point labels
+    aux: float  # cross-entropy of the per-pixel 2D head
+    point_acc: float  # accuracy of the point labels
+
+
+class Validation(NamedTuple):
+    miou: float  # 2D mIoU of projected map labels vs ground truth (20 classes)
+    accuracy: float
+    coverage: float  # labelled pixels that received a prediction
+    frames: int
+
+
+class Trainer:
+    """One training run in ``config.out``."""
+
+    def __init__(self, config: TrainConfig, resume: bool = False, progress: bool = True):
+        self.config, self.progress = config, progress
+        self.out = Path(config.out)
+        self.out.mkdir(parents=True, exist_ok=True)
+        if config.threads > 0:
+            torch.set_num_threads(config.threads)
+        self.device = resolve_device(config.device)
+        torch.manual_seed(config.seed)
+        self.model_config = ModelConfig.preset(config.preset, config.model)
+        self.model = FAPCNet(self.model_config).to(self.device)
+        self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=config.schedule.lr,
+                                           weight_decay=config.schedule.weight_decay)
+        d = config.data
+        self.train_bank = ScanBank(d.train, d.frame_step, d.label_map)
+        self.val_bank = ScanBank(d.val, config.val.frame_step, d.label_map) if d.val else None
+        self.step, self.best_miou, self.last_loss = 0, float("nan"), float("nan")
+        if resume:
+            self._load_checkpoint()
+        else:
+            (self.out / "config.yaml").write_text(yaml.safe_dump(_plain(config.to_dict()),
+                                                                 sort_keys=False))
+            (self.out / "log.jsonl").write_text("")
+
+    # ---- schedule ----------------------------------------------------------------------
+    def lr_at(self, step: int) -> float:
+        s = self.config.schedule
+        if step < s.warmup_steps:
+            return s.lr * (step + 1) / s.warmup_steps
+        t = (step - s.warmup_steps) / max(1, s.steps - s.warmup_steps)
+        return s.lr * 0.5 * (1.0 + math.cos(math.pi * min(t, 1.0)))
+
+    def fit(self) -> FitResult:
+        s, start = self.config.schedule, time.perf_counter()
+        bar = _progress(self.progress, s.steps, self.step)
+        while self.step < s.steps:
+            loss = self.train_step(self.step)
+            self.step += 1
+            self.last_loss = loss.loss
+            self._log({"step": self.step, "lr": self.lr_at(self.step - 1), **loss._asdict()})
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(loss=f"{loss.loss:.3f}", acc=f"{loss.point_acc:.2f}",
+                                val=f"{self.best_miou:.3f}")
+            if self.val_bank is not None and (self.step % self.config.val.every == 0
+                                              or self.step == s.steps):
+                self._validate_and_keep_best()
+            if self.step % self.config.checkpoint_every == 0 or self.step == s.steps:
+                self._save_checkpoint()
+        if bar is not None:
+            bar.close()
+        final = self.out / "final.pt"
+        save_weights(self.model, final, {"train_steps": self.step})
+        best = self.out / "best.pt"
+        if not best.exists():
+            save_weights(self.model, best, {"train_steps": self.step})
+        return FitResult(self.step, time.perf_counter() - start, self.last_loss,
+                         self.best_miou, best, final)
+
+    # ---- one update ----------------------------------------------------------------------
+    def train_step(self, step: int) -> StepLoss:
+        """Forward ``scenes_per_batch`` sequences frame by frame, then update the weights."""
+        c, s = self.config, self.config.schedule
+        rng = np.random.default_rng([c.seed, step])
+        sequences = self.train_bank.sample(rng, s.scenes_per_batch, s.frames_per_sequence,
+                                           s.max_stride)
+        for group in self.optimizer.param_groups:
+            group["lr"] = self.lr_at(step)
+        self.model.train()
+        self.optimizer.zero_grad(set_to_none=True)
+        seg_config = SegmenterConfig(points_per_frame=s.points_per_frame, seed=c.seed + step,
+                                     device="auto")
+        segs = [OnlineSegmenter(seg_config, model=self.model) for _ in sequences]
+        totals = np.zeros(4)
+        for t in range(s.frames_per_sequence):
+            frames = [self._frame(seq, t) for seq in sequences]
+            totals += self._frame_losses(segs, frames) / s.frames_per_sequence
+        torch.nn.utils.clip_grad_norm_(self.model.parameters(), s.grad_clip)
+        self.optimizer.step()
+        return StepLoss(*(float(v) for v in totals))
+
+    def _frame(self, seq: Sequence, t: int):
+        d = self.config.data
+        frame = frame_at_size(self.train_bank.frame(seq.scan, seq.indices[t]), d.width, d.height)
+        return augment(frame, seq.augment, self.config.augment)
+
+    def _frame_losses(self, segs: list[OnlineSegmenter], frames: list) -> np.ndarray:
+        """Backward of one time step of every sequence; (loss, point, aux, acc) floats."""
+        enc = self.model_config.encoder
+        inputs = [prepare_inputs(f.color, f.depth, enc, self.device) for f in frames]
+        fmap = self.model.encode(torch.cat([i[0] for i in inputs]),
+                                 torch.cat([i[1] for i in inputs]))  # (S, C, h, w)
+        point_loss, aux_loss, correct, counted = 0.0, 0.0, 0, 0
+        for b, (seg, frame) in enumerate(zip(segs, frames, strict=True)):
+            if frame.label is None:
+                raise ValueError(f"training frame {frame.index} has no label image")
+            gt = torch.from_numpy(nyu40_to_class(frame.label).astype(np.int64)).to(self.device)
+            try:
+                out = seg.train_step(frame, fmap[b])
+            except FrameError as exc:  # e.g. a frame without a valid pose: skipped
+                log.debug("skipping a training frame: %s", exc)
+                continue
+            target = gt[torch.from_numpy(out.rows), torch.from_numpy(out.cols)]
+            if (target != IGNORE).any():
+                point_loss = point_loss + F.cross_entropy(out.logits, target,
+                                                          ignore_index=IGNORE)
+                keep = target != IGNORE
+                correct += int((out.logits.argmax(-1)[keep] == target[keep]).sum())
+                counted += int(keep.sum())
+            if self.config.schedule.aux_weight > 0 and (gt != IGNORE).any():
+                aux = self.model.aux_logits(fmap[b: b + 1])
+                aux = F.interpolate(aux, size=gt.shape, mode="bilinear", align_corners=False)
+                aux_loss = aux_loss + F.cross_entropy(aux, gt[None], ignore_index=IGNORE)
+        n = len(frames)
+        loss = (point_loss + self.config.schedule.aux_weight * aux_loss) / n
+        scale = 1.0 / self.config.schedule.frames_per_sequence
+        if torch.is_tensor(loss):
+            (loss * scale).backward()
+        return np.array([_f(loss), _f(point_loss) / n, _f(aux_loss) / n,
+                         correct / max(counted, 1)])
+
+    # ---- validation ----------------------------------------------------------------------
+    @torch.no_grad()
+    def validate(self) -> Validation:
+        """2D mIoU of the map's labels projected into held-out frames (as evaluation does)."""
+        v = self.config.val
+        self.model.eval()
+        total, frames = Confusion.empty(NUM_CLASSES), 0
+        seg_config = SegmenterConfig(points_per_frame=v.points_per_frame, seed=self.config.seed,
+                                     device="auto")
+        for scan in range(min(v.max_scans, len(self.val_bank))):
+            seg = OnlineSegmenter(seg_config, model=self.model)
+            for i in range(min(v.max_frames, self.val_bank.length(scan))):
+                frame = self.val_bank.frame(scan, i)
+                if frame.pose is None or frame.label is None:
+                    continue
+                out = seg.step(frame, label_image=True)
+                gt = nyu40_to_class(_label_at(frame))
+                total = total + confusion_matrix(gt, out.label_image, NUM_CLASSES)
+                frames += 1
+        sc = scores(total)
+        return Validation(float(sc.mean_iou), float(sc.accuracy), float(sc.coverage), frames)
+
+    def _validate_and_keep_best(self) -> None:
+        val = self.validate()
+        self._log({"step": self.step, **{f"val_{k}": x for k, x in val._asdict().items()}})
+        log.info("step %d: validation mIoU %.4f acc %.4f coverage %.3f", self.step, val.miou,
+                 val.accuracy, val.coverage)
+        if not val.miou <= self.best_miou:  # also when best is NaN
+            self.best_miou = val.miou
+            save_weights(self.model, self.out / "best.pt",
+                         {"train_steps": self.step, "val_miou": val.miou})
+
+    # ---- files -----------------------------------------------------------------------------
+    def _log(self, record: dict) -> None:
+        with (self.out / "log.jsonl").open("a") as f:
+            f.write(json.dumps(record) + "\n")
+
+    def _save_checkpoint(self) -> None:
+        blob = {"step": self.step, "best_miou": self.best_miou,
+                "model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
+                "model_config": self.model_config.to_dict()}
+        tmp = self.out / "checkpoint.pt.tmp"
+        torch.save(blob, tmp)
+        tmp.replace(self.out / "checkpoint.pt")
+
+    def _load_checkpoint(self) -> None:
+        path = self.out / "checkpoint.pt"
+        if not path.exists():
+            raise FileNotFoundError(f"--resume: {path} does not exist")
+        blob = torch.load(path, map_location=self.device, weights_only=True)
+        self.model.load_state_dict(blob["model"])
+        self.optimizer.load_state_dict(blob["optimizer"])
+        self.step, self.best_miou = int(blob["step"]), float(blob["best_miou"])
+        log.info("resumed %s at step %d", path, self.step)
+
+
+def _label_at(frame) -> np.ndarray:
+    """The frame's label image at the frame's resolution (ScanNet's may be larger)."""
+    if frame.label.shape == frame.depth.shape:
+        return frame.label
+    return cv2.resize(frame.label, (frame.width, frame.height), interpolation=cv2.INTER_NEAREST)
+
+
+def _progress(enabled: bool, total: int, initial: int):
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=initial, desc="train", unit="upd", dynamic_ncols=True)
+
+
+def _plain(obj):
+    """YAML-safe copy (tuples to lists)."""
+    if isinstance(obj, dict):
+        return {k: _plain(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_plain(v) for v in obj]
+    return obj
+
+
+__all__ = ["FitResult", "StepLoss", "Trainer", "Validation"]
+
+
+def _f(value) -> float:
+    return float(value.detach()) if torch.is_tensor(value) else float(value)

@@ -1,0 +1,171 @@
+"""``fapc train``: train the networks on sequences of consecutive frames (paper section 3.3).
+
+Each weight update sees ``scenes_per_batch`` scans x ``frames_per_sequence`` consecutive
+frames; every scan keeps its own map from frame to frame (stored features detached),
+the losses of the whole sequence are accumulated and the weights updated after it
+(the paper: 8 scenes x 8 frames). Settings come from the dataclasses below, a YAML file
+(``--config``) and flags, in that order; the run folder records all of them in
+``config.yaml`` and holds ``checkpoint.pt`` (``--resume``), ``best.pt``, ``final.pt``
+and ``log.jsonl``.
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import asdict, dataclass, field, fields, is_dataclass
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+
+@dataclass
+class DataConfig:
+    train: str = ""  # a scan folder or a folder of scans (ScanNet export, .sens, TUM)
+    val: str = ""  # held-out scans for the validation mIoU ("" = none)
+    width: int = 160  # training frames are resized to width x height (0 = as stored)
+    height: int = 120
+    frame_step: int = 1  # keep every n-th frame of each scan
+    label_map: str | None = None  # scannetv2-labels.combined.tsv for real ScanNet exports
+
+
+@dataclass
+class ScheduleConfig:
+    steps: int = 1200  # weight updates
+    scenes_per_batch: int = 4  # scans per update (paper 8)
+    frames_per_sequence: int = 8  # consecutive frames per scan per update (paper 8)
+    max_stride: int = 3  # frames between sequence frames drawn in 1..max_stride
+    points_per_frame: int = 2048  # sampled pixels per training frame (paper 4096)
+    lr: float = 2e-3  # AdamW peak learning rate (linear warm-up, cosine decay)
+    warmup_steps: int = 30
+    weight_decay: float = 1e-4
+    aux_weight: float = 0.5  # weight of the per-pixel 2D loss on the encoder (0 = off)
+    grad_clip: float = 5.0  # max gradient norm
+
+
+@dataclass
+class AugmentConfig:
+    brightness: float = 0.25  # colour scaled by 1 +- this (per sequence)
+    contrast: float = 0.25  # contrast about the mean scaled by 1 +- this
+    channel_gain: float = 0.1  # per-channel gain 1 +- this
+    noise_std: float = 3.0  # additive Gaussian colour noise, 0..255 units
+    depth_noise: float = 0.005  # multiplicative depth noise (std, fraction)
+
+
+@dataclass
+class ValConfig:
+    every: int = 100  # validate every n updates (and at the end)
+    frame_step: int = 4  # every n-th frame of each held-out scan
+    max_frames: int = 40  # frames per held-out scan
+    max_scans: int = 4
+    points_per_frame: int = 4096
+
+
+@dataclass
+class TrainConfig:
+    preset: str = "light"  # model preset: "light" or "paper"
+    model: dict[str, Any] = field(default_factory=dict)  # ModelConfig overrides
+    data: DataConfig = field(default_factory=DataConfig)
+    schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+    val: ValConfig = field(default_factory=ValConfig)
+    out: str = "runs/light"  # run folder
+    seed: int = 0  # batches, augmentation and initialisation are functions of it
+    device: str = "auto"  # "auto", "cpu" or "cuda"
+    threads: int = 0  # torch CPU threads (0 = torch's default)
+    checkpoint_every: int = 25  # updates between checkpoints
+
+    def validate(self) -> None:
+        s = self.schedule
+        for name in ("steps", "scenes_per_batch", "frames_per_sequence", "max_stride",
+                     "points_per_frame"):
+            if getattr(s, name) < 1:
+                raise ValueError(f"schedule.{name} must be >= 1, got {getattr(s, name)}")
+        if s.lr <= 0:
+            raise ValueError(f"schedule.lr must be > 0, got {s.lr}")
+        if not self.data.train:
+            raise ValueError("data.train is required (--data)")
+        if (self.data.width == 0) != (self.data.height == 0):
+            raise ValueError("data.width and data.height must both be 0 or both > 0")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def config_from_dict(data: dict[str, Any]) -> TrainConfig:
+    """A TrainConfig from nested dicts (a YAML file); unknown keys raise ValueError."""
+    return _build(TrainConfig, data or {}, "train")
+
+
+def _build(cls: type, data: dict[str, Any], where: str) -> Any:
+    known = {f.name: f for f in fields(cls)}
+    unknown = set(data) - set(known)
+    if unknown:
+        raise ValueError(f"unknown {where} setting(s): {sorted(unknown)}")
+    default = cls()
+    values = {}
+    for name, value in data.items():
+        current = getattr(default, name)
+        values[name] = (_build(type(current), value, f"{where}.{name}")
+                        if is_dataclass(current) else value)
+    return cls(**values)
+
+
+# flag -> (section, field)
+FLAGS: dict[str, tuple[str | None, str, type]] = {
+    "data": ("data", "train", str), "val_data": ("data", "val", str),
+    "width": ("data", "width", int), "height": ("data", "height", int),
+    "steps": ("schedule", "steps", int), "scenes": ("schedule", "scenes_per_batch", int),
+    "frames": ("schedule", "frames_per_sequence", int),
+    "points": ("schedule", "points_per_frame", int), "lr": ("schedule", "lr", float),
+    "aux_weight": ("schedule", "aux_weight", float), "val_every": ("val", "every", int),
+    "preset": (None, "preset", str), "out": (None, "out", str), "seed": (None, "seed", int),
+    "device": (None, "device", str), "threads": (None, "threads", int),
+}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", type=Path, help="YAML file of settings (see fapc/train.py)")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue the run in --out from its checkpoint.pt")
+    parser.add_argument("--no-progress", action="store_true", help="no tqdm progress bar")
+    for flag, (section, name, kind) in FLAGS.items():
+        where = f"{section}.{name}" if section else name
+        parser.add_argument(f"--{flag.replace('_', '-')}", dest=flag, type=kind, default=None,
+                            help=f"sets {where}")
+
+
+def config_from_args(args: argparse.Namespace) -> TrainConfig:
+    data: dict[str, Any] = {}
+    if args.config is not None:
+        data = yaml.safe_load(args.config.read_text()) or {}
+    for flag, (section, name, _) in FLAGS.items():
+        value = getattr(args, flag, None)
+        if value is None:
+            continue
+        if section is None:
+            data[name] = value
+        else:
+            data.setdefault(section, {})[name] = value
+    return config_from_dict(data)
+
+
+def run(args: argparse.Namespace) -> int:
+    from fapc._training import Trainer
+
+    config = config_from_args(args)
+    if args.resume:
+        saved = Path(config.out) / "config.yaml"
+        if not saved.exists():
+            raise SystemExit(f"--resume: {saved} does not exist")
+        steps = config.schedule.steps
+        config = config_from_dict(yaml.safe_load(saved.read_text()))
+        if args.steps is not None:
+            config.schedule.steps = steps
+    config.validate()
+    trainer = Trainer(config, resume=args.resume, progress=not args.no_progress)
+    result = trainer.fit()
+    print(f"trained {result.steps} updates in {result.seconds:.0f} s; "
+          f"final loss {result.final_loss:.4f}; best validation mIoU {result.best_miou:.4f}")
+    print(f"weights: {result.best_path} (best), {result.final_path} (final)")
+    return 0
