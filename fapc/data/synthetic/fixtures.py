@@ -204,10 +204,11 @@ def night_stand(rng: np.random.Generator) -> Item:
     return item
 
 
-def other_furniture(rng: np.random.Generator) -> Item:
-    """One of: ottoman, bench, trash bin, TV stand, coat rack (NYU40 otherfurniture)."""
+def other_furniture(rng: np.random.Generator, kinds: tuple[int, ...] = (0, 1, 2, 3, 4)) -> Item:
+    """One of ``kinds``: 0 ottoman, 1 bench, 2 trash bin, 3 TV stand (with a television),
+    4 coat rack (NYU40 otherfurniture)."""
     mat = random_material(rng, "otherfurniture")
-    kind = int(rng.integers(0, 5))
+    kind = int(rng.choice(kinds))
     if kind == 0:  # ottoman
         h, w = rng.uniform(0.35, 0.45), rng.uniform(0.2, 0.35)
         item = Item("otherfurniture", w, w, h)

@@ -181,11 +181,14 @@ def _living_room(lay: Layout, rng: np.random.Generator) -> None:
 
 
 def _kitchen(lay: Layout, rng: np.random.Generator) -> None:
-    wall = int(rng.integers(0, 4))
-    length = lay.wall_length(wall) * rng.uniform(0.55, 0.85)
-    run = fixtures.kitchen_counter(rng, length, uppers=rng.random() < 0.7)
-    lay.against_wall(run, walls=(wall,))
-    if rng.random() < 0.4:
+    wall = None
+    for attempt in range(8):  # a run of counters along one wall, shorter if it won't fit
+        wall = int(rng.integers(0, 4))
+        length = lay.wall_length(wall) * rng.uniform(0.5, 0.85) * 0.9**attempt
+        run = fixtures.kitchen_counter(rng, max(length, 1.0), uppers=rng.random() < 0.7)
+        if lay.against_wall(run, walls=(wall,), tries=10) is not None:
+            break
+    if wall is not None and rng.random() < 0.4:
         side = (wall + 1) % 4
         run2 = fixtures.kitchen_counter(rng, lay.wall_length(side) * rng.uniform(0.3, 0.5), False)
         lay.against_wall(run2, walls=(side, (wall + 3) % 4))
@@ -206,7 +209,7 @@ def _bathroom(lay: Layout, rng: np.random.Generator) -> None:
     if rng.random() < 0.4:
         lay.against_wall(furniture.cabinet(rng))
     if rng.random() < 0.4:
-        lay.against_wall(fixtures.other_furniture(rng))
+        lay.against_wall(fixtures.other_furniture(rng, kinds=(0, 1, 2)))
 
 
 _PROGRAMS: dict[str, Callable[[Layout, np.random.Generator], None]] = {
@@ -230,7 +233,7 @@ def build_room(rng: np.random.Generator, room_type: str) -> Room:
     _door(lay)
     bath = room_type == "bathroom"
     windows = int(rng.integers(0, 2) if bath else rng.integers(1, 3))
-    _windows(lay, windows, 0.2 if room_type in ("kitchen", "bathroom") else 0.7,
+    _windows(lay, windows, 0.3 if room_type in ("kitchen", "bathroom") else 0.85,
              (1.2, 1.5) if bath else (0.6, 1.0))
     _PROGRAMS[room_type](lay, rng)
     _decorate(lay, int(rng.integers(0, 2) if bath else rng.integers(1, 5)))

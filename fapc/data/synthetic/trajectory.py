@@ -1,8 +1,8 @@
 """Camera paths like a person scanning a room with a hand-held depth camera.
 
 Waypoints go round the room at head height, clear of furniture; a closed Catmull-Rom
-spline through them gives smooth positions, and a second spline through look-at targets
-(furniture and the room centre, below eye level) gives smooth viewing directions.
+spline through them gives smooth positions, and a second one through unit viewing
+directions (towards furniture ahead of the person, below eye level) smooth turns.
 """
 
 from __future__ import annotations
@@ -96,21 +96,31 @@ def _waypoints(scene: Scene, rng: np.random.Generator, cfg: TrajectoryConfig) ->
 
 def _targets(scene: Scene, rng: np.random.Generator, cfg: TrajectoryConfig,
              eyes: np.ndarray) -> np.ndarray:
-    """(K, 3) look-at targets: furniture centres or the room centre, low, one per eye."""
+    """(K, 3) look-at targets, one per eye: the person faces into the room (towards the
+    centre, give or take 45 degrees) and looks at the furniture nearest that direction,
+    so targets move round the room with the eyes and the view turns smoothly."""
     a = scene.arrays
     furniture = (a.center[:, 2] < 1.5) & (a.center[:, 2] > 0.05) & (a.half.max(axis=1) < 1.5)
-    candidates = a.center[furniture] if np.any(furniture) else scene.size[None] / 2
+    centres = a.center[furniture]
+    mid = scene.size[:2] / 2
     out = []
+    previous = None
     for eye in eyes:
-        if rng.random() < 0.3:
-            t = np.array([scene.size[0] / 2, scene.size[1] / 2, 0.0])
-        else:
-            far = np.linalg.norm(candidates[:, :2] - eye[:2], axis=1) > 1.0
-            pool = candidates[far] if np.any(far) else candidates
-            t = pool[rng.integers(0, len(pool))].copy()
-        t[:2] += rng.normal(0.0, 0.2, size=2)
-        t[2] = rng.uniform(*cfg.target_height)
-        out.append(t)
+        inward = np.arctan2(*(mid - eye[:2])[::-1]) + rng.uniform(-0.6, 0.6)
+        heading = np.array([np.cos(inward), np.sin(inward)])
+        target = eye[:2] + heading * rng.uniform(1.5, 2.5)
+        if len(centres) and rng.random() < 0.7:
+            rel = centres[:, :2] - eye[:2]
+            dist = np.linalg.norm(rel, axis=1)
+            cos = rel @ heading / np.maximum(dist, 1e-9)
+            ok = (cos > np.cos(np.deg2rad(35))) & (dist > 1.0)
+            if np.any(ok):
+                target = centres[ok][np.argmin(dist[ok]), :2]
+        way = target - eye[:2]
+        if previous is not None and way @ previous < np.cos(np.deg2rad(100)) * np.linalg.norm(way):
+            target = eye[:2] + heading * 2.0  # turning too far from the last view
+        previous = (target - eye[:2]) / np.linalg.norm(target - eye[:2])
+        out.append([target[0], target[1], rng.uniform(*cfg.target_height)])
     return np.array(out)
 
 
@@ -123,22 +133,14 @@ def scan_trajectory(scene: Scene, num_frames: int, rng: np.random.Generator,
     eyes = _waypoints(scene, rng, cfg)
     targets = _targets(scene, rng, cfg, eyes)
     path = catmull_rom(eyes, num_frames)  # (F, 3)
-    look = catmull_rom(targets, num_frames)  # (F, 3)
-    look = _keep_ahead(path, look, 1.0)
+    views = targets - eyes
+    views /= np.linalg.norm(views, axis=1, keepdims=True)
+    forward = catmull_rom(views, num_frames)  # (F, 3) viewing directions, then normalised
+    forward /= np.linalg.norm(forward, axis=1, keepdims=True)
     lo = np.array([0.15, 0.15, 0.3])
     path = np.clip(path, lo, scene.size - lo)
     rolls = catmull_rom(rng.normal(0.0, np.deg2rad(cfg.roll_deg), (cfg.waypoints, 1)),
                         num_frames)[:, 0]
+    look = path + forward
     return np.stack([look_at(p, t, r) for p, t, r in zip(path, look, rolls, strict=True)])
 
-
-def _keep_ahead(path: np.ndarray, look: np.ndarray, min_dist: float) -> np.ndarray:
-    """Move look-at targets (F, 3) at least ``min_dist`` metres from their eyes (F, 3)
-    on the floor plane, so the camera never looks straight down."""
-    d = look[:, :2] - path[:, :2]
-    n = np.linalg.norm(d, axis=1)
-    unit = np.where(n[:, None] > 1e-6, d / np.maximum(n, 1e-6)[:, None], [1.0, 0.0])
-    out = look.copy()
-    near = n < min_dist
-    out[near, :2] = path[near, :2] + unit[near] * min_dist
-    return out
