@@ -21,7 +21,7 @@ import os
 import platform
 import sys
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import AsyncIterator, Sequence
 from dataclasses import asdict, dataclass, replace
 from typing import Any
 
@@ -51,6 +51,8 @@ class LoadConfig:
     policy: str = "all"  # the sessions' backlog policy: "all" or "latest"
     encoding: str = "jpeg"  # colour on the wire: jpeg, png, raw
     depth_encoding: str = "png"  # depth on the wire: png (16-bit), raw
+    in_flight: int = 0  # frames sent but unanswered at most per session (closed loop);
+    #                     0 = no client limit (gRPC flow control and the server's queue only)
     points_per_frame: int = 0  # SessionConfig.points_per_frame; 0 = the server's default
     data: str | None = None  # a ScanNet export, .sens file or TUM folder; None = synthetic
     seed: int = 0  # synthetic scan seed
@@ -65,6 +67,8 @@ class LoadConfig:
             raise ValueError(f"frames must be >= 1, got {self.frames}")
         if not 0 <= self.warmup < self.frames:
             raise ValueError(f"warmup must be in 0..frames-1, got {self.warmup}")
+        if self.in_flight < 0:
+            raise ValueError(f"in_flight must be >= 0, got {self.in_flight}")
         if self.fps is not None and self.fps <= 0:
             raise ValueError(f"fps must be > 0 or None (as fast as possible), got {self.fps}")
         for name, value, allowed in (("policy", self.policy, POLICIES),
@@ -158,8 +162,12 @@ class _Progress:
         self._bar.close()
 
 
-def _counting(frames: Sequence[Frame], log: SessionLog) -> Iterator[Frame]:
+async def _window(frames: Sequence[Frame], log: SessionLog,
+                  slots: asyncio.Semaphore | None) -> AsyncIterator[Frame]:
+    """The frames, each waiting for a free in-flight slot (released per result)."""
     for frame in frames:
+        if slots is not None:
+            await slots.acquire()
         log.frames_sent += 1
         yield frame
 
@@ -188,10 +196,13 @@ async def _run_session(target: str, config: LoadConfig, frames: Sequence[Frame],
             return
         log.session_id = session.id
         log.started_s = time.perf_counter() - t0
+        slots = asyncio.Semaphore(config.in_flight) if config.in_flight else None
         try:
-            async for result in client.stream(session, _counting(frames, log), fps=config.fps,
-                                              encoding=config.encoding,
+            async for result in client.stream(session, _window(frames, log, slots),
+                                              fps=config.fps, encoding=config.encoding,
                                               depth_encoding=config.depth_encoding):
+                if slots is not None:
+                    slots.release()
                 log.samples.append(_sample(log, result, t0, config.warmup))
                 log.frames_dropped = result.frames_dropped
                 progress.update(result, log.frames_dropped)
@@ -284,6 +295,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--depth-encoding", choices=DEPTH_ENCODINGS, default="png")
     p.add_argument("--points-per-frame", type=int, default=0,
                    help="points sampled per frame (0 = the server's default)")
+    p.add_argument("--in-flight", type=int, default=0, metavar="K",
+                   help="at most K unanswered frames per session (0 = no client limit)")
     p.add_argument("--json", metavar="OUT", help="write the report as JSON")
     p.add_argument("--plot", metavar="OUT.png", help="write latency/FPS plots as PNG")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -301,8 +314,8 @@ def config_from_args(args: argparse.Namespace) -> LoadConfig:
     return LoadConfig(
         sessions=args.sessions, frames=args.frames, warmup=args.warmup, fps=args.fps,
         policy=args.policy, encoding=args.encoding, depth_encoding=args.depth_encoding,
-        points_per_frame=args.points_per_frame, data=args.data, seed=args.seed,
-        width=width, height=height, progress=not args.quiet,
+        in_flight=args.in_flight, points_per_frame=args.points_per_frame, data=args.data,
+        seed=args.seed, width=width, height=height, progress=not args.quiet,
     )
 
 

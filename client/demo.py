@@ -1,0 +1,468 @@
+"""``fapc demo``: one scan through an embedded server over the real gRPC path.
+
+    fapc demo                          # a small synthetic scan, about a minute on 2 cores
+    fapc demo --data scans/scene0000_00 --out demo-scannet
+    fapc demo --data /work/shared/data/tum_rgbd_fr1_xyz   # no labels: no mIoU
+
+It starts a server on a free local port (the production server, in a thread of this
+process), streams the scan's frames with a progress bar, and prints FPS, end-to-end
+latency and the 2D mIoU: each frame's label image (the map's labels projected into the
+frame with a z-buffer, after the frame was fused: the paper's online protocol) against
+the frame's ground truth, over the 20 ScanNet classes (classes absent from both are left
+out of the mean). Into ``--out`` it writes ``map.ply`` (the labelled map), ``topview.png``
+(the map seen from above, coloured by label, beside the ground truth) and
+``demo.json`` (every printed figure).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import threading
+import time
+from collections.abc import Iterator, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fapc.client._client import Client
+from fapc.client._codec import COLOR_ENCODINGS, FrameResult, MapData, Session
+from fapc.client._errors import FapcError
+from fapc.client._report import percentiles
+from fapc.data.frame import Frame
+from fapc.data.labels import CLASS_NAMES, IGNORE, NUM_CLASSES, nyu40_to_class
+from fapc.metrics import Confusion, confusion_matrix, scores
+
+DEFAULT_OUT = "fapc-demo"
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    """What the demo streams and where it writes."""
+
+    data: str | None = None  # ScanNet export, .sens or TUM folder; None = synthetic scan
+    frames: int = 60  # frames streamed at most (synthetic: frames rendered)
+    stride: int = 1  # --data: every stride-th frame
+    width: int = 320  # synthetic render size; --data: resized to it when `resize`
+    height: int = 240
+    resize: bool = False  # --data: resize frames to width x height
+    seed: int = 0  # synthetic scan seed
+    fps: float | None = None  # target FPS; None = as fast as the server answers
+    in_flight: int = 2  # frames sent but unanswered at most (0 = no client limit)
+    encoding: str = "jpeg"  # colour on the wire
+    points_per_frame: int = 0  # 0 = the server's default
+    weights: str | None = None  # None = the shipped weights (untrained if missing)
+    out: str = DEFAULT_OUT  # output folder
+    cut_height: float = 1.8  # top view: points higher than this above the floor are cut
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.frames < 1 or self.stride < 1:
+            raise ValueError(f"frames and stride must be >= 1, got {self.frames}, {self.stride}")
+        if self.width < 8 or self.height < 8:
+            raise ValueError(f"width and height must be >= 8, got {self.width}x{self.height}")
+        if self.in_flight < 0:
+            raise ValueError(f"in_flight must be >= 0, got {self.in_flight}")
+        if self.encoding not in COLOR_ENCODINGS:
+            raise ValueError(f"encoding must be one of {COLOR_ENCODINGS}, got {self.encoding!r}")
+
+
+@dataclass
+class StreamStats:
+    """What streaming the scan measured."""
+
+    results: list[FrameResult] = field(default_factory=list)
+    confusion: Confusion = field(default_factory=Confusion.empty)
+    labelled_frames: int = 0  # frames whose label image was scored against ground truth
+    seconds: float = 0.0  # first frame sent -> last result read
+    error: str | None = None  # what ended the stream early
+
+
+# ---------------------------------------------------------------- the scan
+
+def open_demo_source(config: DemoConfig) -> Any:
+    """The frame source: the dataset at ``config.data`` or a synthetic scan."""
+    if config.data is not None:
+        from fapc.data import open_source
+
+        return open_source(config.data)
+    from fapc.data.synthetic import SyntheticScan
+
+    return SyntheticScan(seed=config.seed, num_frames=config.frames, width=config.width,
+                         height=config.height)
+
+
+def load_frames(source: Any, config: DemoConfig) -> list[Frame]:
+    """The frames to stream, read or rendered up front so the FPS is the service's."""
+    from tqdm import tqdm
+
+    from fapc.client.loadtest import resize_frame
+
+    positions = range(0, len(source), config.stride)[: config.frames]
+    frames = []
+    for i in tqdm(positions, desc="reading scan" if config.data else "rendering scan",
+                  unit="frame", disable=not config.progress, leave=False):
+        frame = source[i]
+        if config.resize:
+            frame = resize_frame(frame, config.width, config.height)
+        frames.append(frame)
+    if not frames:
+        raise ValueError(f"{config.data or 'the synthetic scan'} has no frames")
+    return frames
+
+
+# ---------------------------------------------------------------- streaming
+
+@dataclass
+class Window:
+    """At most ``limit`` frames sent and not yet answered (0 = no limit).
+
+    gRPC pulls requests from its own thread; :meth:`frames` blocks that thread until
+    :meth:`answered` frees a slot, and gives up once :meth:`close` was called.
+    """
+
+    limit: int
+    _slots: threading.Semaphore | None = None
+    _closed: bool = False
+
+    def __post_init__(self) -> None:
+        self._slots = threading.Semaphore(self.limit) if self.limit else None
+
+    def frames(self, frames: Sequence[Frame]) -> Iterator[Frame]:
+        for frame in frames:
+            while self._slots is not None and not self._slots.acquire(timeout=0.1):
+                if self._closed:
+                    return
+            yield frame
+
+    def answered(self) -> None:
+        if self._slots is not None:
+            self._slots.release()
+
+    def close(self) -> None:
+        self._closed = True
+
+
+def _score(stats: StreamStats, result: FrameResult, frame: Frame | None) -> None:
+    if result.label_image is None or frame is None or frame.label is None:
+        return
+    gt = nyu40_to_class(frame.label)
+    stats.confusion = stats.confusion + confusion_matrix(gt, result.label_image)
+    stats.labelled_frames += 1
+
+
+def stream_scan(client: Client, session: Session, frames: Sequence[Frame],
+                config: DemoConfig) -> StreamStats:
+    """Stream ``frames`` on ``session`` (a label image with each) and score them."""
+    from tqdm import tqdm
+
+    by_index = {f.index: f for f in frames}
+    stats = StreamStats()
+    bar = tqdm(total=len(frames), desc="streaming", unit="frame", disable=not config.progress)
+    window = Window(config.in_flight)
+    t0 = time.perf_counter()
+    try:
+        for result in client.stream(session, window.frames(frames), fps=config.fps,
+                                    encoding=config.encoding, want_label_image=True):
+            window.answered()
+            stats.results.append(result)
+            _score(stats, result, by_index.get(result.frame_index))
+            bar.update(1)
+            if result.latency_ms is not None:
+                bar.set_postfix(latency_ms=f"{result.latency_ms:.0f}",
+                                points=result.map_points, refresh=False)
+    except FapcError as e:
+        stats.error = str(e)
+    finally:
+        window.close()
+        bar.close()
+    stats.seconds = time.perf_counter() - t0
+    return stats
+
+
+# ---------------------------------------------------------------- the picture
+
+def top_view(xyz: np.ndarray, rgb: np.ndarray, bounds: np.ndarray, cell: float
+             ) -> np.ndarray:
+    """The highest point per ``cell`` x ``cell`` square of the x-y plane, as an image.
+
+    Args:
+        xyz: (N, 3) float32 world points, metres (z up).
+        rgb: (N, 3) uint8 colour of each point.
+        bounds: (2, 2) float64 [[x0, y0], [x1, y1]] the area shown, metres.
+    Returns:
+        (H, W, 3) uint8, white where no point lies; +y up in the image.
+    """
+    size = np.maximum(np.ceil((bounds[1] - bounds[0]) / cell).astype(np.int64), 1)
+    image = np.full((size[1], size[0], 3), 255, np.uint8)
+    if len(xyz) == 0:
+        return image
+    ij = np.floor((xyz[:, :2] - bounds[0]) / cell).astype(np.int64)
+    inside = np.all((ij >= 0) & (ij < size), axis=1)
+    ij, z, rgb = ij[inside], xyz[inside, 2], rgb[inside]
+    flat = (size[1] - 1 - ij[:, 1]) * size[0] + ij[:, 0]  # (n,) row-major, +y up
+    order = np.lexsort((-z, flat))  # by cell, highest first
+    first = order[np.unique(flat[order], return_index=True)[1]]
+    image.reshape(-1, 3)[flat[first]] = rgb[first]
+    return image
+
+
+def _cut(xyz: np.ndarray, cut_height: float) -> np.ndarray:
+    """(N,) bool: points no higher than ``cut_height`` above the floor (1st percentile z)."""
+    if len(xyz) == 0 or cut_height <= 0:
+        return np.ones(len(xyz), bool)
+    floor = np.percentile(xyz[:, 2], 1)
+    return xyz[:, 2] <= floor + cut_height
+
+
+def ground_truth_points(source: Any, frames: Sequence[Frame], map_xyz: np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray] | None:
+    """Ground-truth classes for the top view: (xyz (M, 3), classes (M,) uint8) or None.
+
+    A synthetic scene labels the map's own points (nearest surface); other labelled
+    sources contribute their frames' label images back-projected with depth and pose.
+    """
+    scene = getattr(source, "scene", None)
+    if scene is not None and hasattr(scene, "labels_at"):
+        return map_xyz, nyu40_to_class(scene.labels_at(map_xyz)).astype(np.uint8)
+    from fapc.geometry import backproject, valid_pixels
+
+    points, classes = [], []
+    rng = np.random.default_rng(0)
+    for f in frames:
+        if f.label is None or f.pose is None:
+            continue
+        flat = valid_pixels(f.depth, 0.1, 10.0)
+        flat = rng.choice(flat, min(len(flat), 4000), replace=False) if len(flat) else flat
+        pix = backproject(f.depth, f.intrinsics, f.pose, flat_index=flat)
+        points.append(pix.points)
+        classes.append(nyu40_to_class(f.label[pix.rows, pix.cols]).astype(np.uint8))
+    if not points:
+        return None
+    return np.concatenate(points), np.concatenate(classes)
+
+
+def write_picture(path: Path, map_data: MapData, truth: tuple[np.ndarray, np.ndarray] | None,
+                  cut_height: float, title: str) -> Path:
+    """PNG: the map from above coloured by label, beside the ground truth (or the colour)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Patch
+
+    from fapc.data.labels import colorize
+
+    keep = _cut(map_data.xyz, cut_height)
+    xyz, labels = map_data.xyz[keep], map_data.labels[keep]
+    panels = [("prediction (map labels)", xyz, colorize(labels))]
+    shown = set(np.unique(labels).tolist())
+    if truth is not None:
+        t_keep = _cut(truth[0], cut_height)
+        t_xyz, t_cls = truth[0][t_keep], truth[1][t_keep]
+        valid = t_cls != IGNORE
+        panels.append(("ground truth", t_xyz[valid], colorize(t_cls[valid])))
+        shown |= set(np.unique(t_cls[valid]).tolist())
+    else:
+        panels.append(("colour (the scan has no labels)", xyz, map_data.color[keep]))
+    every = np.concatenate([p[1][:, :2] for p in panels if len(p[1])] or [np.zeros((1, 2))])
+    bounds = np.stack([every.min(axis=0) - 0.05, every.max(axis=0) + 0.05])
+    cell = max(float((bounds[1] - bounds[0]).max()) / 220.0, 0.02)
+    fig, axes = plt.subplots(1, 2, figsize=(12, 6.2))
+    extent = (bounds[0, 0], bounds[1, 0], bounds[0, 1], bounds[1, 1])
+    for ax, (name, pts, rgb) in zip(axes, panels, strict=True):
+        ax.imshow(top_view(pts, rgb, bounds, cell), extent=extent, interpolation="nearest")
+        ax.set_title(name)
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
+    classes = sorted(c for c in shown if c < NUM_CLASSES)
+    handles = [Patch(color=colorize(np.array([c]))[0] / 255.0, label=CLASS_NAMES[c])
+               for c in classes]
+    if handles:
+        fig.legend(handles=handles, loc="lower center", ncol=min(len(handles), 7), fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout(rect=(0, 0.08 if handles else 0, 1, 1))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+# ---------------------------------------------------------------- figures
+
+def _nan_none(value: float) -> float | None:
+    return None if value is None or not math.isfinite(value) else float(value)
+
+
+def _iou_figures(conf: Confusion) -> dict[str, Any] | None:
+    if int(conf.counts.sum()) + int(conf.missing.sum()) == 0:
+        return None
+    s = scores(conf)
+    return {
+        "miou": _nan_none(s.mean_iou),
+        "pixel_accuracy": _nan_none(s.accuracy),
+        "coverage": _nan_none(s.coverage),
+        "iou": {CLASS_NAMES[c]: float(s.iou[c]) for c in range(len(s.iou)) if s.present[c]},
+    }
+
+
+def figures(stats: StreamStats, map_data: MapData, truth_3d: np.ndarray | None
+            ) -> dict[str, Any]:
+    """Everything the demo prints (JSON-ready)."""
+    by_status = {k: sum(r.status == k for r in stats.results)
+                 for k in ("processed", "skipped", "rejected", "dropped")}
+    processed = [r for r in stats.results if r.status == "processed"]
+    latency = percentiles(r.latency_ms for r in processed)
+    pipeline = percentiles(r.timings_ms.get("total") for r in processed)
+    iou_3d = None
+    if truth_3d is not None:
+        iou_3d = _iou_figures(confusion_matrix(truth_3d, map_data.labels))
+    return {
+        "results": len(stats.results),
+        **by_status,
+        "seconds": stats.seconds,
+        "fps": by_status["processed"] / stats.seconds if stats.seconds > 0 else None,
+        "latency_ms": {k: _nan_none(v) for k, v in latency._asdict().items() if k != "count"},
+        "server_pipeline_ms": _nan_none(pipeline.mean),
+        "map_points": len(map_data),
+        "labelled_frames": stats.labelled_frames,
+        "iou_2d": _iou_figures(stats.confusion) if stats.labelled_frames else None,
+        "iou_3d": iou_3d,
+        "error": stats.error,
+        "rejections": [str(r.error) for r in stats.results if r.error is not None][:5],
+    }
+
+
+def _fmt(value: float | None, spec: str = ".1f") -> str:
+    return "-" if value is None else format(value, spec)
+
+
+def summary_lines(fig: dict[str, Any]) -> list[str]:
+    lat = fig["latency_ms"]
+    lines = [
+        f"frames   {fig['processed']} processed, {fig['skipped']} skipped (no pose), "
+        f"{fig['rejected']} rejected",
+        f"speed    {_fmt(fig['fps'])} FPS; end-to-end latency p50 {_fmt(lat['p50'], '.0f')} ms, "
+        f"p90 {_fmt(lat['p90'], '.0f')}, p99 {_fmt(lat['p99'], '.0f')}, "
+        f"max {_fmt(lat['max'], '.0f')}; server pipeline {_fmt(fig['server_pipeline_ms'])} "
+        "ms/frame",
+        f"map      {fig['map_points']} points",
+    ]
+    iou = fig["iou_2d"]
+    if iou is None:
+        lines.append("2D mIoU  - (the scan has no ground-truth labels)")
+    else:
+        lines.append(f"2D mIoU  {_fmt(iou['miou'], '.3f')} (pixel accuracy "
+                     f"{_fmt(iou['pixel_accuracy'], '.3f')}, coverage "
+                     f"{_fmt(iou['coverage'], '.3f')}, {fig['labelled_frames']} frames)")
+        per_class = ", ".join(f"{k} {v:.2f}" for k, v in iou["iou"].items())
+        lines.append(f"         per class: {per_class}")
+    if fig["iou_3d"] is not None:
+        lines.append(f"3D mIoU  {_fmt(fig['iou_3d']['miou'], '.3f')} (map points against the "
+                     "synthetic scene's surfaces)")
+    if fig["error"]:
+        lines.append(f"stream ended early: {fig['error']}")
+    lines += [f"rejected: {text}" for text in fig["rejections"]]
+    return lines
+
+
+# ---------------------------------------------------------------- the command
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--data", metavar="PATH",
+                        help="ScanNet export, .sens file or TUM folder (default: a synthetic scan)")
+    parser.add_argument("--frames", type=int, default=60, help="frames to stream at most")
+    parser.add_argument("--stride", type=int, default=1, help="--data: every N-th frame")
+    parser.add_argument("--size", default=None, metavar="WxH",
+                        help="synthetic render size (default 320x240); with --data: resize")
+    parser.add_argument("--seed", type=int, default=0, help="synthetic scan seed")
+    parser.add_argument("--fps", type=float, default=None, help="target FPS (default: max)")
+    parser.add_argument("--in-flight", type=int, default=2, metavar="K",
+                        help="at most K unanswered frames (0 = no client limit; default 2)")
+    parser.add_argument("--encoding", choices=COLOR_ENCODINGS, default="jpeg")
+    parser.add_argument("--points-per-frame", type=int, default=0,
+                        help="points sampled per frame (0 = the server's default)")
+    parser.add_argument("--weights", default=None,
+                        help="weights file or 'untrained' (default: the shipped weights)")
+    parser.add_argument("--out", default=DEFAULT_OUT, help="output folder (default ./fapc-demo)")
+    parser.add_argument("--cut-height", type=float, default=1.8,
+                        help="top view: leave out points this far above the floor (0 = none)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def config_from_args(args: argparse.Namespace) -> DemoConfig:
+    width, height, resize = 320, 240, False
+    if args.size:
+        w, sep, h = args.size.lower().partition("x")
+        if not sep or not w.isdigit() or not h.isdigit():
+            raise ValueError(f"--size takes WIDTHxHEIGHT, e.g. 320x240, got {args.size!r}")
+        width, height, resize = int(w), int(h), args.data is not None
+    return DemoConfig(
+        data=args.data, frames=args.frames, stride=args.stride, width=width, height=height,
+        resize=resize, seed=args.seed, fps=args.fps, in_flight=args.in_flight,
+        encoding=args.encoding,
+        points_per_frame=args.points_per_frame, weights=args.weights, out=args.out,
+        cut_height=args.cut_height, progress=not args.no_progress,
+    )
+
+
+def _describe(source: Any, frames: Sequence[Frame], config: DemoConfig) -> str:
+    k = frames[0].intrinsics
+    kind = f"synthetic, seed {config.seed}" if config.data is None else config.data
+    return f"{getattr(source, 'name', 'scan')} ({kind}), {len(frames)} frames {k.width}x{k.height}"
+
+
+def run_demo(config: DemoConfig) -> dict[str, Any]:
+    """The whole demo; prints as it goes and returns what it wrote into ``demo.json``."""
+    from fapc.client._embedded import EmbeddedServer, embedded_config
+
+    t_start = time.perf_counter()
+    out = Path(config.out)
+    source = open_demo_source(config)
+    frames = load_frames(source, config)
+    scan = _describe(source, frames, config)
+    print(f"scan     {scan}")
+    server_config = embedded_config(weights=config.weights, max_sessions=4)
+    with EmbeddedServer(server_config, mode="thread") as server, Client(server.target) as client:
+        session = client.create_session(frames[0].intrinsics, frame_errors="report",
+                                        points_per_frame=config.points_per_frame,
+                                        name="fapc-demo")
+        info = client.server_info()
+        model = session.config.model  # the effective config names the server's model
+        untrained = model == "untrained"
+        print(f"server   {server.target} ready in {server.start_s:.1f} s: model {model}"
+              f"{' (UNTRAINED: labels are meaningless)' if untrained else ''} on {info.device}, "
+              f"{info.workers} workers x {info.torch_threads} torch threads")
+        stats = stream_scan(client, session, frames, config)
+        map_data = client.get_map(session)
+        client.close_session(session)
+    truth = ground_truth_points(source, frames, map_data.xyz)
+    truth_3d = truth[1] if truth is not None and truth[0] is map_data.xyz else None
+    fig = figures(stats, map_data, truth_3d)
+    for line in summary_lines(fig):
+        print(line)
+    ply = map_data.write_ply(out / "map.ply")
+    png = write_picture(out / "topview.png", map_data, truth, config.cut_height,
+                        f"{scan}: 2D mIoU "
+                        f"{_fmt(fig['iou_2d']['miou'] if fig['iou_2d'] else None, '.3f')}")
+    record = {"scan": scan, "config": asdict(config), "server": {
+        "model": model, "device": info.device, "workers": info.workers,
+        "torch_threads": info.torch_threads, "start_s": server.start_s}, **fig,
+        "total_s": time.perf_counter() - t_start}
+    (out / "demo.json").write_text(json.dumps(record, indent=1) + "\n")
+    print(f"wrote    {ply}, {png}, {out / 'demo.json'} ({record['total_s']:.0f} s in all)")
+    return record
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        config = config_from_args(args)
+    except ValueError as e:
+        print(f"fapc demo: {e}")
+        return 2
+    record = run_demo(config)
+    return 0 if record["processed"] > 0 and record["error"] is None else 1
+
