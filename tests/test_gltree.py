@@ -10,13 +10,18 @@ import numpy as np
 import pytest
 
 from fapc.gltree import GLTree, GLTreeConfig
+from fapc.gltree.intervals import cell_order, frame_offsets
 from fapc.gltree.stream import HallStreamConfig, hall_stream
 
 # ---- brute-force references ----------------------------------------------------------
 
 
 def reference_fuse(frames, cfg: GLTreeConfig):
-    """Replay ``frames`` point by point; returns per-frame (ids, is_new) and the map arrays."""
+    """Replay ``frames`` point by point; returns per-frame (ids, is_new) and the map arrays.
+
+    Points of a frame are taken in the documented order (Z-order of their lattice cell
+    relative to the first point's cell, then frame order); each decision is brute force.
+    """
     cap = sum(len(f) for f in frames) + 1
     xyz = np.zeros((cap, 3), np.float32)
     obs = np.zeros(cap, np.int64)
@@ -24,11 +29,17 @@ def reference_fuse(frames, cfg: GLTreeConfig):
     n = 0
     results = []
     limit = cfg.max_points if cfg.max_points is not None else cap
+    step = 2 * cfg.interval_half_size
+    origin = None
     for f, pts in enumerate(frames):
         pts = np.asarray(pts, np.float32)
         ids = np.full(len(pts), -1, np.int64)
         new = np.zeros(len(pts), bool)
-        for i, p in enumerate(pts):
+        if origin is None and len(pts):
+            origin = np.floor(pts[0].astype(np.float64) / step + 0.5).astype(np.int64)
+        order = cell_order(frame_offsets(pts, step, origin)) if len(pts) else []
+        for i in order:
+            p = pts[i]
             d = np.abs(xyz[:n].astype(np.float64) - p.astype(np.float64))
             l1 = (d[:, 0] + d[:, 1]) + d[:, 2]
             near = np.nonzero(l1 < cfg.fuse_threshold)[0]
@@ -183,7 +194,8 @@ def test_fuse_threshold_is_strict_on_exact_values():
 def test_points_of_one_frame_fuse_with_each_other():
     pts = np.array([[1, 1, 1], [1.01, 1, 1], [1.5, 1, 1], [1.0, 1.0, 1.02]], np.float32)
     res = GLTree().update(pts, 7)
-    np.testing.assert_array_equal(res.ids, [0, 0, 1, 0])
+    assert res.ids[0] == res.ids[1] == res.ids[3] != res.ids[2]
+    assert res.is_new.sum() == 2 and res.num_fused == 2
 
 
 # ---- octant children -----------------------------------------------------------------

@@ -1,9 +1,11 @@
-"""Exact hash of the interval-id triple (ix, iy, iz) of a cell to its bucket of point ids.
+"""Exact hash of the interval triple (kx, ky, kz) of a cell to its bucket of point ids.
 
 This realises the paper's intersection of the three interval nodes' point sets: the
-points whose x, y and z fall in intervals ix, iy and iz are exactly the bucket of that
-key. Open addressing with linear probing, table size a power of two, load <= 1/2.
-A bucket is a singly linked list through the per-point ``next`` array.
+points whose x, y and z fall in intervals kx, ky and kz are exactly the bucket of that
+key. Open addressing with linear probing, table size a power of two, load <= 1/2. The
+slot of a cell is the hash of its 4x4x4 block of cells plus its place in the block, so the
+cells a query visits sit near each other in memory. A bucket is a singly linked list
+through the per-point ``next_id`` array.
 
 Arrays:
     keys: (S,) int64, packed cell key, -1 = empty slot
@@ -16,22 +18,31 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from .intervals import KEY_BITS, MAX_OFFSET
+
 EMPTY = -1
+_MASK = (1 << KEY_BITS) - 1
+_BIAS = MAX_OFFSET + 1
 
 
 @njit(cache=True)
-def pack_key(ix: int, iy: int, iz: int) -> int:
-    """One int64 key from three interval ids of at most 21 bits each."""
-    return np.int64(ix) | (np.int64(iy) << 21) | (np.int64(iz) << 42)
+def pack_key(kx: int, ky: int, kz: int) -> int:
+    """One non-negative int64 key from three relative interval indices |k| <= MAX_OFFSET."""
+    return (np.int64(kx + _BIAS) | (np.int64(ky + _BIAS) << KEY_BITS)
+            | (np.int64(kz + _BIAS) << (2 * KEY_BITS)))
 
 
 @njit(cache=True)
 def _slot_of(key: int, mask: int) -> int:
-    k = np.int64(key)
-    k ^= k >> 31
-    k *= np.int64(-49064778989728563)  # 0xff51afd7ed558ccd, wraps in int64
-    k ^= k >> 29
-    return k & mask
+    ux = key & _MASK
+    uy = (key >> KEY_BITS) & _MASK
+    uz = key >> (2 * KEY_BITS)
+    local = (ux & 3) | ((uy & 3) << 2) | ((uz & 3) << 4)
+    b = (ux >> 2) | ((uy >> 2) << 19) | ((uz >> 2) << 38)
+    b ^= b >> 31
+    b *= np.int64(-49064778989728563)  # 0xff51afd7ed558ccd, wraps in int64
+    b ^= b >> 29
+    return ((b << 6) | local) & mask
 
 
 @njit(cache=True)

@@ -1,99 +1,99 @@
 """Global coordinate interval trees, one per axis, as flat sorted arrays (numba kernels).
 
-Each axis holds non-overlapping half-open intervals ``[lo, hi)`` kept in rank order
-(sorted by ``lo``; as they never overlap, ``hi`` is sorted too), plus the stable id of the
-interval at each rank (ids are given in creation order and never change, ranks do).
-A coordinate ``x`` that falls in no interval creates ``[x - h, x + h)`` clipped to its
-neighbours, as in the paper (section 3.1, supplement algorithm 1).
+Each axis holds non-overlapping intervals of width ``step = 2 * interval_half_size``,
+created when a point arrives in a gap (paper section 3.1, supplement algorithm 1). The
+paper centres a new interval on its first point, ``[x - h, x + h]``, which then has to be
+clipped to its neighbours and leaves slivers; here a new interval is the lattice interval
+``[(k - 1/2) step, (k + 1/2) step)`` that contains x, ``k = floor(x / step + 1/2)``, so every
+interval has the full width, an interval is named exactly by its integer k, and fewer
+intervals cover a search radius. Which interval a point falls in never changes.
 
-This is the balanced tree of the paper realised as a sorted array: lookup is a binary
-search, O(log n) in the number of intervals; insertion adds an O(n) shift of the ranks,
-which is a few hundred entries per axis for a room and a few thousand for a building, so
-it costs less than the pointer chasing of a red-black tree.
+The balanced tree of the paper is realised as a sorted array of the existing k per axis:
+lookup is a binary search, O(log n) in the number of intervals; insertion adds an O(n)
+shift, a few hundred entries per axis for a room and a few thousand for a building, cheaper
+than the pointer chasing of a red-black tree. k is stored relative to the interval of the
+first point (``origin``), so coordinates far from 0 (1e6 m) need no more key bits.
 
 Arrays (``cap`` = allocated intervals per axis):
-    lo, hi: (3, cap) float64, world metres, rank order
-    rank_id: (3, cap) int32, interval id at each rank
+    ks: (3, cap) int64, relative interval index k of each existing interval, ascending
     count: (3,) int64, intervals per axis
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numba import njit
 
-MAX_INTERVALS = 1 << 21  # ids are packed 21 bits per axis into one int64 cell key
+KEY_BITS = 21  # bits per axis of a packed cell key
+MAX_OFFSET = (1 << (KEY_BITS - 1)) - 1  # |k| limit: about 73 km from the first point at h=3.5cm
 
 
 @njit(cache=True)
-def upper_rank(lo: np.ndarray, axis: int, n: int, x: float) -> int:
-    """Largest rank r with lo[axis, r] <= x, or -1."""
-    a, b = 0, n
-    while a < b:
-        m = (a + b) >> 1
-        if lo[axis, m] <= x:
-            a = m + 1
-        else:
-            b = m
-    return a - 1
+def lattice_index(x: float, step: float, origin: int) -> int:
+    """Relative index k of the lattice interval containing coordinate x."""
+    return np.int64(math.floor(x / step + 0.5)) - origin
 
 
 @njit(cache=True)
-def first_rank_above(hi: np.ndarray, axis: int, n: int, x: float) -> int:
-    """Smallest rank r with hi[axis, r] > x, or n."""
+def lower_rank(ks: np.ndarray, axis: int, n: int, k: int) -> int:
+    """Smallest rank r with ks[axis, r] >= k, or n."""
     a, b = 0, n
     while a < b:
         m = (a + b) >> 1
-        if hi[axis, m] > x:
-            b = m
-        else:
+        if ks[axis, m] < k:
             a = m + 1
+        else:
+            b = m
     return a
 
 
 @njit(cache=True)
-def find_interval(lo: np.ndarray, hi: np.ndarray, rank_id: np.ndarray, count: np.ndarray,
-                  axis: int, x: float) -> int:
-    """Id of the interval of ``axis`` that contains x, or -1 if x lies in a gap."""
-    r = upper_rank(lo, axis, count[axis], x)
-    if r >= 0 and x < hi[axis, r]:
-        return rank_id[axis, r]
-    return -1
-
-
-@njit(cache=True)
-def find_or_insert(lo: np.ndarray, hi: np.ndarray, rank_id: np.ndarray, count: np.ndarray,
-                   axis: int, x: float, half: float) -> int:
-    """Id of the interval containing x, creating ``[x-half, x+half)`` clipped to the gap.
-
-    The caller guarantees capacity for one more interval on ``axis``.
-    """
+def insert_interval(ks: np.ndarray, count: np.ndarray, axis: int, k: int) -> None:
+    """Ensure interval k exists on ``axis``; the caller guarantees capacity for one more."""
     n = count[axis]
-    r = upper_rank(lo, axis, n, x)
-    if r >= 0 and x < hi[axis, r]:
-        return rank_id[axis, r]
-    new_lo = x - half
-    new_hi = x + half
-    if r >= 0 and hi[axis, r] > new_lo:
-        new_lo = hi[axis, r]
-    if r + 1 < n and lo[axis, r + 1] < new_hi:
-        new_hi = lo[axis, r + 1]
-    if not new_hi > x:  # x + half rounds to x at huge coordinates: keep the interval non-empty
-        new_hi = np.nextafter(x, np.inf)
-    for k in range(n, r + 1, -1):
-        lo[axis, k] = lo[axis, k - 1]
-        hi[axis, k] = hi[axis, k - 1]
-        rank_id[axis, k] = rank_id[axis, k - 1]
-    lo[axis, r + 1] = new_lo
-    hi[axis, r + 1] = new_hi
-    rank_id[axis, r + 1] = n
+    r = lower_rank(ks, axis, n, k)
+    if r < n and ks[axis, r] == k:
+        return
+    for j in range(n, r, -1):
+        ks[axis, j] = ks[axis, j - 1]
+    ks[axis, r] = k
     count[axis] = n + 1
-    return n
 
 
 @njit(cache=True)
-def overlap_ranks(lo: np.ndarray, hi: np.ndarray, count: np.ndarray, axis: int,
-                  a: float, b: float) -> tuple[int, int]:
-    """Rank range [r0, r1] of the intervals of ``axis`` that overlap [a, b] (empty if r1<r0)."""
+def overlap_ranks(ks: np.ndarray, count: np.ndarray, axis: int, ka: int, kb: int
+                  ) -> tuple[int, int]:
+    """Rank range [r0, r1) of the existing intervals with ka <= k <= kb."""
     n = count[axis]
-    return first_rank_above(hi, axis, n, a), upper_rank(lo, axis, n, b)
+    return lower_rank(ks, axis, n, ka), lower_rank(ks, axis, n, kb + 1)
+
+
+def frame_offsets(points: np.ndarray, step: float, origin: np.ndarray) -> np.ndarray:
+    """(P, 3) int64 relative interval indices of ``points`` (P, 3) (vectorised check helper)."""
+    return np.floor(points.astype(np.float64) / step + 0.5).astype(np.int64) - origin
+
+
+def _spread_bits(v: np.ndarray) -> np.ndarray:
+    """Insert two zero bits after each of the low 21 bits of v (uint64)."""
+    v = v & np.uint64(0x1FFFFF)
+    v = (v | (v << np.uint64(32))) & np.uint64(0x1F00000000FFFF)
+    v = (v | (v << np.uint64(16))) & np.uint64(0x1F0000FF0000FF)
+    v = (v | (v << np.uint64(8))) & np.uint64(0x100F00F00F00F00F)
+    v = (v | (v << np.uint64(4))) & np.uint64(0x10C30C30C30C30C3)
+    return (v | (v << np.uint64(2))) & np.uint64(0x1249249249249249)
+
+
+def cell_order(offsets: np.ndarray) -> np.ndarray:
+    """Order in which a frame's points are fused: Z-order (Morton) of their cell, then frame
+    order. Points that are near each other get near ids, so the per-point rows a query
+    touches share cache lines.
+
+    offsets: (P, 3) int64 relative interval indices (``frame_offsets``), |k| <= MAX_OFFSET.
+    Returns (P,) int64 permutation.
+    """
+    u = (offsets + (MAX_OFFSET + 1)).astype(np.uint64)
+    code = (_spread_bits(u[:, 0]) | (_spread_bits(u[:, 1]) << np.uint64(1))
+            | (_spread_bits(u[:, 2]) << np.uint64(2)))
+    return np.argsort(code, kind="stable")

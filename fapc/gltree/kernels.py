@@ -13,33 +13,54 @@ import numpy as np
 from numba import njit
 
 from .hashgrid import find_slot, insert_slot, pack_key
-from .intervals import find_or_insert, overlap_ranks
+from .intervals import insert_interval, lattice_index, overlap_ranks
 
-SEARCH_SLACK = 1e-6  # search boxes are widened by this fraction so rounding never drops a point
+SEARCH_SLACK = 1e-6  # search balls are widened by this fraction so rounding never drops a point
 
 
 @njit(cache=True)
-def box_heads(lo, hi, rank_id, count, keys, heads, x, y, z, r, buf):
-    """First point ids of the non-empty cells that overlap the cube [p - r, p + r].
+def _gap(c: float, k: int, origin: int, step: float) -> float:
+    """Distance from coordinate c to lattice interval k (0 inside)."""
+    lo = (k + origin - 0.5) * step
+    hi = lo + step
+    return max(0.0, lo - c, c - hi)
 
-    Returns (buf, n): buf (>= n,) int32, possibly reallocated when too small.
+
+@njit(cache=True)
+def box_heads(ks, count, origin, step, keys, heads, x, y, z, r, l1, buf):
+    """First point ids of the non-empty cells within distance r of (x, y, z).
+
+    Cells are the existing interval triples whose box is within r (L1 if ``l1`` else
+    Euclidean) of the point. Returns (buf, n): buf (>= n,) int32, reallocated if too small.
     """
     r = r * (1.0 + SEARCH_SLACK)
-    x0, x1 = overlap_ranks(lo, hi, count, 0, x - r, x + r)
-    y0, y1 = overlap_ranks(lo, hi, count, 1, y - r, y + r)
-    z0, z1 = overlap_ranks(lo, hi, count, 2, z - r, z + r)
-    if x1 < x0 or y1 < y0 or z1 < z0:
-        return buf, 0
-    need = (x1 - x0 + 1) * (y1 - y0 + 1) * (z1 - z0 + 1)
+    x0, x1 = overlap_ranks(ks, count, 0, lattice_index(x - r, step, origin[0]),
+                           lattice_index(x + r, step, origin[0]))
+    y0, y1 = overlap_ranks(ks, count, 1, lattice_index(y - r, step, origin[1]),
+                           lattice_index(y + r, step, origin[1]))
+    z0, z1 = overlap_ranks(ks, count, 2, lattice_index(z - r, step, origin[2]),
+                           lattice_index(z + r, step, origin[2]))
+    need = (x1 - x0) * (y1 - y0) * (z1 - z0)
     if need > buf.shape[0]:
         buf = np.empty(2 * need, dtype=np.int32)
+    lim = r if l1 else r * r
     n = 0
-    for a in range(x0, x1 + 1):
-        kx = pack_key(rank_id[0, a], 0, 0)
-        for b in range(y0, y1 + 1):
-            kxy = kx | pack_key(0, rank_id[1, b], 0)
-            for c in range(z0, z1 + 1):
-                s = find_slot(keys, kxy | pack_key(0, 0, rank_id[2, c]))
+    for a in range(x0, x1):
+        kx = ks[0, a]
+        gx = _gap(x, kx, origin[0], step)
+        gx = gx if l1 else gx * gx
+        for b in range(y0, y1):
+            ky = ks[1, b]
+            gy = _gap(y, ky, origin[1], step)
+            gxy = gx + (gy if l1 else gy * gy)
+            if gxy > lim:
+                continue
+            for c in range(z0, z1):
+                kz = ks[2, c]
+                gz = _gap(z, kz, origin[2], step)
+                if gxy + (gz if l1 else gz * gz) > lim:
+                    continue
+                s = find_slot(keys, pack_key(kx, ky, kz))
                 if s >= 0:
                     buf[n] = heads[s]
                     n += 1
@@ -62,33 +83,44 @@ def dist2(xyz, p: int, q: int) -> float:
 
 
 @njit(cache=True)
-def _nearest_l1(pts, i, xyz, nxt, bucket_heads, nh, tau):
-    """Map point nearest in L1 to frame point i with L1 < tau (ties: smaller id), or -1."""
-    x = np.float64(pts[i, 0])
-    y = np.float64(pts[i, 1])
-    z = np.float64(pts[i, 2])
-    best = -1
-    best_d = np.inf
-    for h in range(nh):
-        q = bucket_heads[h]
-        while q >= 0:
-            d = (abs(np.float64(xyz[q, 0]) - x) + abs(np.float64(xyz[q, 1]) - y)
-                 + abs(np.float64(xyz[q, 2]) - z))
-            if d < tau and (d < best_d or (d == best_d and q < best)):
-                best = q
-                best_d = d
-            q = nxt[q]
-    return best
+def _scan_l1(xyz, nxt, q, x, y, z, tau, best, best_d):
+    """Fold the bucket starting at q into (best, best_d): L1 < tau, nearest, smaller id."""
+    while q >= 0:
+        d = (abs(np.float64(xyz[q, 0]) - x) + abs(np.float64(xyz[q, 1]) - y)
+             + abs(np.float64(xyz[q, 2]) - z))
+        if d < tau and (d < best_d or (d == best_d and q < best)):
+            best = q
+            best_d = d
+        q = nxt[q]
+    return best, best_d
 
 
 @njit(cache=True)
-def fuse_points(pts, frame, xyz, obs, last, child, nxt, n_points, max_points,
-                lo, hi, rank_id, count, keys, heads, half, tau):
-    """Fuse each frame point, in frame order, with its L1-nearest map point or insert it.
+def _nearest_l1(x, y, z, own_slot, xyz, nxt, ks, count, origin, step, keys, heads, tau, buf):
+    """Map point L1-nearest to (x, y, z) with L1 < tau (ties: smaller id), or -1.
 
-    pts: (P, 3) float32 world metres. Points inserted earlier in the same frame are map
-    points for the later ones. Capacity for P more points, P more intervals per axis and
-    P more cells at load <= 1/2 is guaranteed by the caller.
+    The point's own cell is scanned first; the search of the other cells then only needs
+    the radius of the best distance found there. Returns (best, buf).
+    """
+    best = -1
+    best_d = np.inf
+    if own_slot >= 0:
+        best, best_d = _scan_l1(xyz, nxt, heads[own_slot], x, y, z, tau, best, best_d)
+    r = min(tau, best_d)
+    buf, nh = box_heads(ks, count, origin, step, keys, heads, x, y, z, r, True, buf)
+    for h in range(nh):
+        best, best_d = _scan_l1(xyz, nxt, buf[h], x, y, z, tau, best, best_d)
+    return best, buf
+
+
+@njit(cache=True)
+def fuse_points(pts, order, frame, xyz, obs, last, child, nxt, n_points, max_points,
+                ks, count, origin, step, keys, heads, tau):
+    """Fuse each frame point, in ``order``, with its L1-nearest map point or insert it.
+
+    pts: (P, 3) float32 world metres; order: (P,) int64 permutation. Points inserted earlier
+    in the same frame are map points for the later ones. The caller guarantees capacity
+    for P more points, P more intervals per axis and P more cells at load <= 1/2.
     Returns (ids (P,) int64, is_new (P,) bool, n_points, cells_created, refused).
     """
     p_count = pts.shape[0]
@@ -97,12 +129,17 @@ def fuse_points(pts, frame, xyz, obs, last, child, nxt, n_points, max_points,
     buf = np.empty(64, dtype=np.int32)
     cells = 0
     refused = 0
-    for i in range(p_count):
+    for j in range(p_count):
+        i = order[j]
         x = np.float64(pts[i, 0])
         y = np.float64(pts[i, 1])
         z = np.float64(pts[i, 2])
-        buf, nh = box_heads(lo, hi, rank_id, count, keys, heads, x, y, z, tau, buf)
-        best = _nearest_l1(pts, i, xyz, nxt, buf, nh, tau)
+        kx = lattice_index(x, step, origin[0])
+        ky = lattice_index(y, step, origin[1])
+        kz = lattice_index(z, step, origin[2])
+        key = pack_key(kx, ky, kz)
+        best, buf = _nearest_l1(x, y, z, find_slot(keys, key), xyz, nxt, ks, count, origin,
+                                step, keys, heads, tau, buf)
         if best >= 0:
             ids[i] = best
             obs[best] += 1
@@ -111,10 +148,10 @@ def fuse_points(pts, frame, xyz, obs, last, child, nxt, n_points, max_points,
         if n_points >= max_points:
             refused += 1
             continue
-        ix = find_or_insert(lo, hi, rank_id, count, 0, x, half)
-        iy = find_or_insert(lo, hi, rank_id, count, 1, y, half)
-        iz = find_or_insert(lo, hi, rank_id, count, 2, z, half)
-        s, created = insert_slot(keys, heads, pack_key(ix, iy, iz))
+        insert_interval(ks, count, 0, kx)
+        insert_interval(ks, count, 1, ky)
+        insert_interval(ks, count, 2, kz)
+        s, created = insert_slot(keys, heads, key)
         cells += created
         p = n_points
         nxt[p] = heads[s]
@@ -144,7 +181,7 @@ def _offer(child, xyz, q: int, o: int, p: int, d2: float) -> None:
 
 
 @njit(cache=True)
-def link_octants(xyz, child, nxt, first_new, n_points, lo, hi, rank_id, count, keys, heads,
+def link_octants(xyz, child, nxt, first_new, n_points, ks, count, origin, step, keys, heads,
                  threshold):
     """Octant children of the new points [first_new, n_points) and the reverse update.
 
@@ -160,7 +197,8 @@ def link_octants(xyz, child, nxt, first_new, n_points, lo, hi, rank_id, count, k
         x = np.float64(xyz[p, 0])
         y = np.float64(xyz[p, 1])
         z = np.float64(xyz[p, 2])
-        buf, nh = box_heads(lo, hi, rank_id, count, keys, heads, x, y, z, threshold, buf)
+        buf, nh = box_heads(ks, count, origin, step, keys, heads, x, y, z, threshold, False,
+                            buf)
         best[:] = np.inf
         for h in range(nh):
             q = buf[h]

@@ -118,14 +118,14 @@ def _insert_sorted(best_d, best_i, n: int, d: float, q: int) -> int:
 
 
 @njit(cache=True)
-def _knn_one(xyz, nxt, p, lo, hi, rank_id, count, keys, heads, radius, best_d, best_i, buf):
+def _knn_one(xyz, nxt, p, ks, count, origin, step, keys, heads, radius, best_d, best_i, buf):
     """K nearest of point p into best_d/best_i; grows the search cube until exact."""
     x = np.float64(xyz[p, 0])
     y = np.float64(xyz[p, 1])
     z = np.float64(xyz[p, 2])
     k = best_d.shape[0]
     while True:
-        buf, nh = box_heads(lo, hi, rank_id, count, keys, heads, x, y, z, radius, buf)
+        buf, nh = box_heads(ks, count, origin, step, keys, heads, x, y, z, radius, False, buf)
         n = 0
         inside = 0
         r2 = radius * radius
@@ -142,15 +142,16 @@ def _knn_one(xyz, nxt, p, lo, hi, rank_id, count, keys, heads, radius, best_d, b
         covers_all = True
         for a in range(3):
             c = np.float64(xyz[p, a])
-            span = max(c - lo[a, 0], hi[a, count[a] - 1] - c)
-            covers_all = covers_all and radius >= span
+            lo = (ks[a, 0] + origin[a] - 0.5) * step
+            hi = (ks[a, count[a] - 1] + origin[a] + 0.5) * step
+            covers_all = covers_all and radius >= max(c - lo, hi - c)
         if inside >= k or covers_all:
             return n, buf
         radius *= 2.0
 
 
 @njit(cache=True)
-def knn_kernel(xyz, nxt, ids, k, lo, hi, rank_id, count, keys, heads, radius):
+def knn_kernel(xyz, nxt, ids, k, ks, count, origin, step, keys, heads, radius):
     """Euclidean kNN of ``ids`` (Q,) -> (index (Q, K) int64, valid (Q, K) bool).
 
     Order: distance, then id; the query itself (distance 0) comes first.
@@ -163,7 +164,7 @@ def knn_kernel(xyz, nxt, ids, k, lo, hi, rank_id, count, keys, heads, radius):
     buf = np.empty(256, dtype=np.int32)
     for i in range(q_count):
         p = ids[i]
-        n, buf = _knn_one(xyz, nxt, p, lo, hi, rank_id, count, keys, heads, radius,
+        n, buf = _knn_one(xyz, nxt, p, ks, count, origin, step, keys, heads, radius,
                           best_d, best_i, buf)
         index[i, :n] = best_i[:n]
         index[i, n:] = p

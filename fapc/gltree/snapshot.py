@@ -26,7 +26,7 @@ def dump(tree) -> bytes:
         "config": _json_bytes(dataclasses.asdict(tree.config)),
         "counters": np.array([n, tree._cells, tree.refused_total, tree.frames], np.int64),
         "count": tree._count.copy(),
-        "lo": tree._lo, "hi": tree._hi, "rank_id": tree._rank_id,
+        "ks": tree._ks, "origin": tree._origin,
         "keys": tree._keys, "heads": tree._heads,
     }
     for name, column in tree._points.columns.items():
@@ -63,8 +63,7 @@ def load(data: bytes):
     tree.config = config
     tree._n, tree._cells, tree.refused_total, tree.frames = n, cells, refused, frames
     tree._count = arrays["count"].astype(np.int64)
-    tree._lo, tree._hi = arrays["lo"].copy(), arrays["hi"].copy()
-    tree._rank_id = arrays["rank_id"].copy()
+    tree._ks, tree._origin = arrays["ks"].copy(), arrays["origin"].astype(np.int64)
     tree._keys, tree._heads = arrays["keys"].copy(), arrays["heads"].copy()
     return tree
 

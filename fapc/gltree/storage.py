@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-GROWTH = 1.5  # capacity factor on growth: bounds the unused tail at a third of the arrays
+GROWTH = 1.25  # capacity factor on growth: the unused tail stays under a fifth of the arrays
 
 
 @dataclass

@@ -32,18 +32,32 @@ class HallStreamConfig:
     seed: int = 0
 
 
-def _boxes(seed: int, length: float) -> np.ndarray:
-    """(B, 2, 3) float64 axis-aligned boxes (min, max corners) along the hall."""
-    rng = np.random.default_rng(seed)
+SEGMENT = 20.0  # metres of hall whose boxes are drawn together
+
+
+def _segment_boxes(seed: int, segment: int) -> np.ndarray:
+    """(B, 2, 3) float64 axis-aligned boxes (min, max corners) of hall segment ``segment``."""
+    rng = np.random.default_rng([seed, segment + (1 << 20)])  # segments from -1 on
     boxes = []
-    x = 0.5
-    while x < length:
+    x = segment * SEGMENT + 0.5
+    while x < (segment + 1) * SEGMENT - 1.6:
         w, d, h = rng.uniform(0.4, 1.6), rng.uniform(0.4, 1.2), rng.uniform(0.4, 2.0)
         side = rng.integers(2)
         y0 = 0.05 if side == 0 else HALL_WIDTH - 0.05 - d
         boxes.append([[x, y0, 0.0], [x + w, y0 + d, h]])
         x += w + rng.uniform(0.3, 1.5)
     return np.asarray(boxes, dtype=np.float64)
+
+
+def _boxes_near(seed: int, x: float, cache: dict[int, np.ndarray]) -> np.ndarray:
+    """Boxes of the segments within one segment of position x (segments drawn lazily)."""
+    here = int(np.floor(x / SEGMENT))
+    for old in [k for k in cache if abs(k - here) > 1]:
+        del cache[old]
+    for seg in (here - 1, here, here + 1):
+        if seg not in cache:
+            cache[seg] = _segment_boxes(seed, seg)
+    return np.concatenate([cache[seg] for seg in (here - 1, here, here + 1)])
 
 
 def _ray_hits(origin: np.ndarray, dirs: np.ndarray, boxes: np.ndarray) -> np.ndarray:
@@ -55,8 +69,7 @@ def _ray_hits(origin: np.ndarray, dirs: np.ndarray, boxes: np.ndarray) -> np.nda
             for plane in (0.0, far):
                 tp = (plane - origin[axis]) * inv[:, axis]
                 t = np.where((tp > 1e-6) & (tp < t), tp, t)
-        near = boxes[np.abs(boxes[:, 0, 0] - origin[0]) < 10.0]
-        for lo, hi in near:
+        for lo, hi in boxes[np.abs(boxes[:, 0, 0] - origin[0]) < 10.0]:
             t0 = (lo - origin) * inv
             t1 = (hi - origin) * inv
             tmin = np.nanmax(np.minimum(t0, t1), axis=1)
@@ -86,9 +99,10 @@ def hall_stream(num_frames: int, cfg: HallStreamConfig | None = None) -> Iterato
     """
     cfg = cfg if cfg is not None else HallStreamConfig()
     rng = np.random.default_rng(cfg.seed + 1)
-    boxes = _boxes(cfg.seed, num_frames * cfg.step + 20.0)
+    cache: dict[int, np.ndarray] = {}
     for i in range(num_frames):
         origin = np.array([i * cfg.step, HALL_WIDTH / 2, 1.5])
+        boxes = _boxes_near(cfg.seed, origin[0], cache)
         yaw = 1.2 * np.sin(i * 0.05)
         pitch = -0.25 + 0.2 * np.sin(i * 0.031)
         dirs = _camera_rays(cfg, yaw, pitch)
@@ -97,3 +111,22 @@ def hall_stream(num_frames: int, cfg: HallStreamConfig | None = None) -> Iterato
         pick = rng.choice(valid, size=min(cfg.points_per_frame, valid.size), replace=False)
         depth = t[pick] * (1.0 + rng.normal(0.0, cfg.noise, pick.size) * t[pick])
         yield (origin + dirs[pick] * depth[:, None]).astype(np.float32)
+
+
+def frame_points(frames, points_per_frame: int, seed: int = 0,
+                 offset: np.ndarray | None = None) -> Iterator[np.ndarray]:
+    """World points of RGB-D frames (``fapc.data.frame.Frame`` with a pose), P per frame.
+
+    Samples ``points_per_frame`` valid depth pixels per frame (all if fewer), back-projects
+    them with the frame's intrinsics and pose, and adds ``offset`` (3,) metres if given.
+    Yields (P, 3) float32 world metres.
+    """
+    from fapc.geometry.backproject import backproject, valid_pixels
+
+    rng = np.random.default_rng(seed)
+    shift = np.zeros(3) if offset is None else np.asarray(offset, dtype=np.float64)
+    for frame in frames:
+        flat = valid_pixels(frame.depth)
+        pick = rng.choice(flat, size=min(points_per_frame, flat.size), replace=False)
+        pts = backproject(frame.depth, frame.intrinsics, frame.pose, np.sort(pick)).points
+        yield (pts.astype(np.float64) + shift).astype(np.float32)

@@ -23,7 +23,7 @@ import numpy as np
 from . import kernels, neighbours
 from .config import GLTreeConfig
 from .hashgrid import EMPTY, rehash
-from .intervals import MAX_INTERVALS
+from .intervals import MAX_OFFSET, cell_order, frame_offsets
 from .storage import GROWTH, ColumnStore
 
 log = logging.getLogger(__name__)
@@ -71,10 +71,10 @@ class GLTree:
         self._points.add("next_id", (), np.int32, -1)
         self._slots = ColumnStore(capacity)
         self._n = 0
-        self._lo = np.zeros((3, 256), dtype=np.float64)
-        self._hi = np.zeros((3, 256), dtype=np.float64)
-        self._rank_id = np.zeros((3, 256), dtype=np.int32)
+        self._step = 2.0 * self.config.interval_half_size
+        self._ks = np.zeros((3, 256), dtype=np.int64)  # interval trees, see intervals.py
         self._count = np.zeros(3, dtype=np.int64)
+        self._origin = np.zeros(3, dtype=np.int64)  # absolute k of the first point's intervals
         self._keys = np.full(1 << 12, EMPTY, dtype=np.int64)
         self._heads = np.full(1 << 12, -1, dtype=np.int32)
         self._cells = 0
@@ -127,25 +127,39 @@ class GLTree:
         """
         pts = _validate_points(points)
         frame = _validate_frame_index(frame_index)
+        order = cell_order(self._check_extent(pts))
         self._reserve(pts.shape[0])
         cfg = self.config
         first_new = self._n
         max_points = cfg.max_points if cfg.max_points is not None else np.iinfo(np.int64).max
         p = self._points
         ids, is_new, n, cells, refused = kernels.fuse_points(
-            pts, frame, p["xyz"], p["observations"], p["last_seen"], p["children"],
-            p["next_id"], self._n, max_points, self._lo, self._hi, self._rank_id, self._count,
-            self._keys, self._heads, cfg.interval_half_size, cfg.fuse_threshold)
+            pts, order, frame, p["xyz"], p["observations"], p["last_seen"], p["children"],
+            p["next_id"], self._n, max_points, self._ks, self._count, self._origin, self._step,
+            self._keys, self._heads, cfg.fuse_threshold)
         self._n = int(n)
         self._cells += int(cells)
         kernels.link_octants(p["xyz"], p["children"], p["next_id"], first_new, self._n,
-                             self._lo, self._hi, self._rank_id, self._count, self._keys,
+                             self._ks, self._count, self._origin, self._step, self._keys,
                              self._heads, cfg.octant_threshold)
         self.refused_total += int(refused)
         self.frames += 1
         num_new = self._n - first_new
         return UpdateResult(ids, is_new, num_new, pts.shape[0] - num_new - int(refused),
                             int(refused))
+
+    def _check_extent(self, pts: np.ndarray) -> np.ndarray:
+        """(P, 3) int64 relative interval indices of ``pts``; the origin is fixed at the first
+        point ever given; frames beyond the key range are refused."""
+        if pts.shape[0] == 0:
+            return np.zeros((0, 3), np.int64)
+        if self._n == 0 and self._count.max() == 0:
+            self._origin = frame_offsets(pts[:1], self._step, np.zeros(3, np.int64))[0]
+        k = frame_offsets(pts, self._step, self._origin)
+        if np.abs(k).max() > MAX_OFFSET:
+            raise ValueError(f"points lie more than {MAX_OFFSET} intervals "
+                             f"({MAX_OFFSET * self._step:.0f} m) from the map's first point")
+        return k
 
     def _reserve(self, p_count: int) -> None:
         """Capacity for p_count more points, intervals per axis and cells."""
@@ -154,14 +168,9 @@ class GLTree:
             needed = min(needed, self.config.max_points)
         if self._points.reserve(needed):
             self._slots.reserve(self._points.capacity)
-        if int(self._count.max()) + p_count > MAX_INTERVALS:
-            raise ValueError(f"points: the map would exceed {MAX_INTERVALS} intervals on an "
-                             "axis (scene extent too large for interval_half_size)")
-        if int(self._count.max()) + p_count > self._lo.shape[1]:
-            size = max(int(self._count.max()) + p_count, int(self._lo.shape[1] * GROWTH) + 1)
-            self._lo = _grow_cols(self._lo, size)
-            self._hi = _grow_cols(self._hi, size)
-            self._rank_id = _grow_cols(self._rank_id, size)
+        if int(self._count.max()) + p_count > self._ks.shape[1]:
+            size = max(int(self._count.max()) + p_count, int(self._ks.shape[1] * GROWTH) + 1)
+            self._ks = _grow_cols(self._ks, size)
         if 2 * (self._cells + p_count) > self._keys.shape[0]:
             size = 1 << int(np.ceil(np.log2(2 * (self._cells + p_count))))
             self._keys, self._heads = rehash(self._keys, self._heads, size)
@@ -193,7 +202,7 @@ class GLTree:
             return Neighbourhood(np.empty((0, k), np.int64), np.empty((0, k), bool))
         p = self._points
         index, valid = neighbours.knn_kernel(
-            p["xyz"], p["next_id"], q, k, self._lo, self._hi, self._rank_id, self._count,
+            p["xyz"], p["next_id"], q, k, self._ks, self._count, self._origin, self._step,
             self._keys, self._heads, self.config.octant_threshold)
         return Neighbourhood(index, valid)
 
@@ -246,7 +255,7 @@ class GLTree:
     def nbytes(self, include_slots: bool = False) -> int:
         """Bytes allocated by the map (per-point arrays incl. reserve, intervals, cell hash)."""
         total = self._points.nbytes() + self._keys.nbytes + self._heads.nbytes
-        total += self._lo.nbytes + self._hi.nbytes + self._rank_id.nbytes + self._count.nbytes
+        total += self._ks.nbytes + self._count.nbytes + self._origin.nbytes
         return total + (self._slots.nbytes() if include_slots else 0)
 
     def nbytes_per_point(self, include_slots: bool = False) -> float:
