@@ -27,7 +27,7 @@ class LimitsConfig:
 
     max_sessions: int = 16  # open sessions at most; more: RESOURCE_EXHAUSTED
     max_message_bytes: int = 16 * 1024 * 1024  # one gRPC message at most, either way
-    idle_timeout_s: float = 300.0  # a session without frames or calls this long is closed
+    idle_timeout_s: float = 300.0  # a session without frames/streams/GetMap this long closes
     max_points_per_session: int = 5_000_000  # per-session point budget (map size cap)
     max_points_per_frame: int = 16384  # SessionConfig.points_per_frame at most
     max_queued_frames: int = 4  # backlog "all": frames queued before flow control holds

@@ -92,9 +92,12 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
             max_queued_frames=lim.max_queued_frames,
         )
 
-    def _lookup(self, session_id: str) -> Session:
+    def _lookup(self, session_id: str, *, touch: bool = True) -> Session:
+        """The open session; ``touch`` counts the call as activity for the idle timeout
+        (frames, streams and GetMap do; GetSession/CloseSession, mere monitoring, do not)."""
         session = self.sessions.get(session_id)
-        session.touch()
+        if touch:
+            session.touch()
         return session
 
     # ------------------------------------------------------------ unary calls
@@ -114,14 +117,14 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
     async def GetSession(self, request: pb.SessionRef,
                          context: grpc.aio.ServicerContext) -> pb.SessionInfo:
         try:
-            return self._lookup(request.session_id).info()
+            return self._lookup(request.session_id, touch=False).info()
         except ServiceError as e:
             await self._abort(context, "GetSession", e)
 
     async def CloseSession(self, request: pb.SessionRef,
                            context: grpc.aio.ServicerContext) -> pb.SessionInfo:
         try:
-            session = self._lookup(request.session_id)
+            session = self._lookup(request.session_id, touch=False)
         except ServiceError as e:
             await self._abort(context, "CloseSession", e)
         await self.close_session(session, "closed by the client")

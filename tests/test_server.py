@@ -262,7 +262,7 @@ async def test_resolution_mismatch_and_all_zero_depth(model, scan, frames):
         before = await get_map(s.stub, sid)
         for frame, text in ((replace(big, index=1), "does not match the session's 80x60"),
                             (zero, "no valid reading")):
-            results, error = await stream(s.stub, sid, [request(frame, sid)])
+            _, error = await stream(s.stub, sid, [request(frame, sid)])
             assert error.code() == grpc.StatusCode.INVALID_ARGUMENT and text in error.details()
             assert same_map(before, await get_map(s.stub, sid))
 
@@ -320,12 +320,12 @@ async def test_duplicate_or_out_of_order_index(model, scan, frames, index):
 
 async def test_unknown_and_closed_session_ids(model, scan, frames):
     async with serving(model) as s:
-        results, error = await stream(s.stub, "no-such-session",
-                                      [request(frames[0], "no-such-session")])
+        _, error = await stream(s.stub, "no-such-session",
+                                [request(frames[0], "no-such-session")])
         assert error.code() == grpc.StatusCode.NOT_FOUND and "unknown" in error.details()
         sid = await new_session(s.stub, scan)
         await s.stub.CloseSession(pb.SessionRef(session_id=sid))
-        results, error = await stream(s.stub, sid, [request(frames[0], sid)])
+        _, error = await stream(s.stub, sid, [request(frames[0], sid)])
         assert error.code() == grpc.StatusCode.NOT_FOUND and "closed" in error.details()
         with pytest.raises(grpc.aio.AioRpcError) as e:
             await s.stub.GetMap(pb.GetMapRequest(session_id=sid)).read()
@@ -377,7 +377,7 @@ async def test_second_stream_on_a_session_is_refused(model, scan, frames):
 
         first = s.stub.StreamFrames(slow(), metadata=((HEADER, sid),))
         assert (await first.read()).index == 0
-        results, error = await stream(s.stub, sid, [request(frames[1], sid)])
+        _, error = await stream(s.stub, sid, [request(frames[1], sid)])
         assert error.code() == grpc.StatusCode.FAILED_PRECONDITION
         assert "already has a stream" in error.details()
         gate.set()
