@@ -7,12 +7,11 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from collections.abc import Sequence
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
-
-import numpy as np
 
 from fapc.data.labels import CLASS_NAMES
 from fapc.metrics import Confusion, FusionCurve, scores
@@ -224,7 +223,8 @@ def plot_fusion_curves(results, variants, out: Path, min_points: int = 50) -> No
         if ok.sum() >= 2:
             left.plot(x[ok], full.class_accuracy[ok, c], marker=".", label=name)
     left.set(title=f"per class ({variants[0].name})", xlabel="times fused", ylabel="accuracy")
-    left.legend(fontsize=7, ncol=2)
+    if left.get_legend_handles_labels()[0]:
+        left.legend(fontsize=7, ncol=2)
     for name, curve in curves.items():
         ok = curve.total.sum(axis=1) > 0
         right.plot(curve.fusions[ok], curve.accuracy[ok], marker="o", label=name)
@@ -241,36 +241,67 @@ def plot_fusion_curves(results, variants, out: Path, min_points: int = 50) -> No
 
 # --- held-out check ----------------------------------------------------------------------
 
+_SCENE_NAME = re.compile(r"scene(\d{4,})_\d\d")
+
 
 def training_seeds(weights_dir: Path = WEIGHTS_DIR) -> set[int]:
-    """Scene seeds recorded by training in ``fapc/weights/*.json`` (empty if none)."""
+    """Seeds of the synthetic scenes the weights in ``weights_dir`` were trained on.
+
+    Read from the ``*.json`` records training writes beside its weights: every
+    ``sceneNNNN_00`` name in them, and every folder they name that exists here (the
+    ``synthetic.json`` seed, else the ``sceneNNNN`` name, of each scan in it).
+    """
     seeds: set[int] = set()
     for path in sorted(weights_dir.glob("*.json")):
-        seeds |= _seeds_in(json.loads(path.read_text()))
+        for text in _strings(json.loads(path.read_text())):
+            seeds |= {int(m) for m in _SCENE_NAME.findall(text)}
+            seeds |= _folder_seeds(text)
     return seeds
 
 
-def _seeds_in(node: Any) -> set[int]:
-    found: set[int] = set()
+def _strings(node: Any) -> list[str]:
+    if isinstance(node, str):
+        return [node]
     if isinstance(node, dict):
-        for key, value in node.items():
-            if "seed" in str(key).lower():
-                found |= {int(v) for v in np.atleast_1d(value) if isinstance(v, int | np.integer)}
-            found |= _seeds_in(value)
-    elif isinstance(node, list):
-        for item in node:
-            found |= _seeds_in(item)
-    return found
+        node = list(node.values())
+    if isinstance(node, list):
+        return [s for item in node for s in _strings(item)]
+    return []
 
 
-def check_held_out(seed: int, count: int, weights_dir: Path = WEIGHTS_DIR) -> None:
-    """Raise ``ValueError`` if a synthetic evaluation seed was used to train the weights."""
-    overlap = sorted(training_seeds(weights_dir) & set(range(seed, seed + count)))
+def _folder_seeds(text: str) -> set[int]:
+    from fapc.data.source import scan_paths
+
+    if "\n" in text or len(text) > 4096 or not Path(text).is_dir():
+        return set()
+    try:
+        scans = scan_paths(text)
+    except ValueError:
+        return set()
+    seeds = set()
+    for scan in scans:
+        record = scan / "synthetic.json"
+        if record.is_file():
+            seeds.add(int(json.loads(record.read_text())["seed"]))
+        elif match := _SCENE_NAME.fullmatch(scan.name):
+            seeds.add(int(match.group(1)))
+    return seeds
+
+
+def check_held_out(seed: int, count: int, weights_dir: Path = WEIGHTS_DIR) -> int:
+    """Raise ``ValueError`` if a synthetic evaluation seed was used to train the weights.
+
+    Returns:
+        how many training scene seeds the check knew of (0: it could not verify).
+    """
+    known = training_seeds(weights_dir)
+    overlap = sorted(known & set(range(seed, seed + count)))
     if overlap:
         raise ValueError(
-            f"--seed {seed}: seeds {overlap[:5]} were used in training ({weights_dir}); "
+            f"--seed {seed}: scenes {overlap[:5]} were used in training ({weights_dir}); "
             "pick a held-out range"
         )
+    return len(known)
 
 
 __all__ = ["build_report", "check_held_out", "format_report", "plot_fusion_curves"]

@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import sys
 import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
@@ -181,7 +182,8 @@ def _online_step(seg, frame: Frame, result: ScanResult, counter: FusionCounter,
     out = seg.step(frame)
     result.frames += 1
     result.total_ms += float(out.timings_ms.get("total", 0.0))
-    result.online += frame_confusion(frame, seg.render_labels(frame.intrinsics, frame.pose))
+    predicted = seg.render_labels(frame.intrinsics, frame.pose, frame.depth)
+    result.online += frame_confusion(frame, predicted)
     fusions = counter.observe(out.point_ids)
     gt = point_ground_truth(frame, out.xyz, scene, config.depth_tolerance)
     result.fusion += accuracy_by_fusions(fusions, gt, out.labels, config.max_fusions)
@@ -210,7 +212,8 @@ def evaluate_scan(
             result.skipped.append(f"{frame.index}: {err}")
     for frame in frames:
         if frame.has_valid_pose and frame.label is not None:
-            result.final += frame_confusion(frame, seg.render_labels(frame.intrinsics, frame.pose))
+            predicted = seg.render_labels(frame.intrinsics, frame.pose, frame.depth)
+            result.final += frame_confusion(frame, predicted)
     mp = seg.map_points()
     result.map_points = len(mp.xyz)
     if scene is not None:
@@ -237,11 +240,12 @@ def synthetic_scans(count: int, seed: int, frames: int, width: int, height: int)
 
 
 def dataset_scans(paths: Sequence[str], max_frames: int | None) -> Iterable[Scan]:
-    """Scans read from dataset paths; a folder of ScanNet scene folders is expanded."""
-    from fapc.data import open_source
+    """Scans read from dataset paths; a folder of scans (``sceneXXXX_00/`` ...) is expanded."""
+    from fapc.data import open_source, scan_paths
 
     for path in paths:
-        for source in _open_all(Path(path), open_source):
+        for scan_path in scan_paths(path):
+            source = open_source(scan_path)
             if not source.has_labels:
                 raise ValueError(f"--data {path}: {source.name} has no label images to score")
             frames = []
@@ -252,22 +256,16 @@ def dataset_scans(paths: Sequence[str], max_frames: int | None) -> Iterable[Scan
             yield Scan(source.name, frames, None)
 
 
-def _open_all(path: Path, open_source) -> list:
-    try:
-        return [open_source(path)]
-    except ValueError:
-        if not path.is_dir():
-            raise
-    subdirs = sorted(p for p in path.iterdir() if p.is_dir())
-    sources = []
-    for sub in subdirs:
+def warm_up(frame: Frame, variants: Sequence[Variant], config: EvalConfig, model) -> None:
+    """One throwaway step per variant, so compiled kernels and lazy initialisation do not
+    land in the first measured variant's timings."""
+    from fapc.pipeline import FrameError, OnlineSegmenter
+
+    for variant in variants:
         try:
-            sources.append(open_source(sub))
-        except ValueError:
-            log.warning("skipping %s: not a dataset folder", sub)
-    if not sources:
-        raise ValueError(f"--data {path}: neither a dataset nor a folder of datasets")
-    return sources
+            OnlineSegmenter(segmenter_config(variant, config), model=model).step(frame)
+        except FrameError:
+            return
 
 
 def evaluate(
@@ -275,7 +273,9 @@ def evaluate(
 ) -> dict[str, list[ScanResult]]:
     """Every variant on every scan; scans are decoded once and shared by the variants."""
     results: dict[str, list[ScanResult]] = {v.name: [] for v in variants}
-    for scan in scans:
+    for i, scan in enumerate(scans):
+        if i == 0 and scan.frames:
+            warm_up(scan.frames[0], variants, config, model)
         for variant in variants:
             t0 = time.perf_counter()
             res = evaluate_scan(scan.name, scan.frames, variant, config, model, scan.scene)
@@ -314,30 +314,42 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _load_model(weights: Path | None, device: str):
-    from fapc.model import load_default_model
+    from fapc.model import load_default_model, load_weights
 
     dev = None if device == "auto" else device
-    if weights is None:
-        return load_default_model(device=dev)
-    from fapc.model import load_model
+    return load_default_model(device=dev) if weights is None else load_weights(weights, dev)
 
-    return load_model(weights, device=dev)
+
+def _scans(args: argparse.Namespace) -> tuple[Iterable[Scan], dict]:
+    """The scans to evaluate and a description of them for the report."""
+    from fapc import eval_report
+
+    if args.data:
+        described = {"data": list(args.data), "max_frames": args.max_frames}
+        return dataset_scans(args.data, args.max_frames), described
+    weights_dir = args.weights.parent if args.weights else eval_report.WEIGHTS_DIR
+    known = eval_report.check_held_out(args.seed, args.synthetic, weights_dir)
+    if not known:
+        log.warning("no training scenes recorded in %s: held-out status unverified", weights_dir)
+    described = {
+        "synthetic": args.synthetic, "seeds": [args.seed, args.seed + args.synthetic - 1],
+        "frames": args.frames, "width": args.width, "height": args.height,
+        "training_scenes_checked": known,
+    }
+    scans = synthetic_scans(args.synthetic, args.seed, args.frames, args.width, args.height)
+    return scans, described
 
 
 def run(args: argparse.Namespace) -> int:
     from fapc import eval_report
 
-    config = EvalConfig(points_per_frame=args.points, max_fusions=args.max_fusions,
-                        device=args.device)
-    if args.data:
-        scans = dataset_scans(args.data, args.max_frames)
-        described = {"data": list(args.data), "max_frames": args.max_frames}
-    else:
-        weights_dir = args.weights.parent if args.weights else eval_report.WEIGHTS_DIR
-        eval_report.check_held_out(args.seed, args.synthetic, weights_dir)
-        scans = synthetic_scans(args.synthetic, args.seed, args.frames, args.width, args.height)
-        described = {"synthetic": args.synthetic, "seeds": [args.seed, args.seed + args.synthetic
-                     - 1], "frames": args.frames, "width": args.width, "height": args.height}
+    try:
+        config = EvalConfig(points_per_frame=args.points, max_fusions=args.max_fusions,
+                            device=args.device)
+        scans, described = _scans(args)
+    except ValueError as err:  # bad settings or a seed range used in training
+        print(f"fapc evaluate: error: {err}", file=sys.stderr)
+        return 2
     model = _load_model(args.weights, args.device)
     variants = ABLATIONS if args.ablations else (FULL,)
     results = evaluate(scans, variants, config, model)
@@ -365,4 +377,5 @@ __all__ = [
     "evaluate_scan",
     "frame_confusion",
     "point_ground_truth",
+    "warm_up",
 ]

@@ -2,20 +2,24 @@ import json
 
 import numpy as np
 import pytest
+import torch
 
-from fapc import eval_report
+from fapc import cli, eval_report
 from fapc.data.frame import Frame, Intrinsics
 from fapc.data.labels import IGNORE, NUM_CLASSES, NYU40, nyu40_to_class
+from fapc.data.synthetic import SensorConfig, SyntheticScan
 from fapc.evaluate import (
     ABLATIONS,
     EvalConfig,
     FusionCounter,
     ScanResult,
+    evaluate_scan,
     frame_confusion,
     point_ground_truth,
 )
 from fapc.geometry.backproject import backproject
 from fapc.metrics import Confusion, FusionCurve, accuracy_by_fusions, confusion_matrix, scores
+from fapc.model import FAPCNet, ModelConfig, load_weights, save_weights
 
 
 def step_frame(w=32, h=24, seed=0) -> Frame:
@@ -138,11 +142,111 @@ def test_empty_confusions_report_null_not_nan():
     eval_report.format_report(report)
 
 
-def test_held_out_check_reads_training_seeds(tmp_path):
-    record = {"data": {"synth": {"seed": 100, "scene_seeds": [100, 101, 102]}}, "epochs": 3}
-    (tmp_path / "light.json").write_text(json.dumps(record))
-    assert eval_report.training_seeds(tmp_path) == {100, 101, 102}
-    eval_report.check_held_out(10_000, 4, tmp_path)
-    with pytest.raises(ValueError, match="used in training"):
-        eval_report.check_held_out(98, 4, tmp_path)
+def test_held_out_check_reads_training_records(tmp_path):
+    weights = tmp_path / "weights"
+    weights.mkdir()
+    data = tmp_path / "train"
+    for number in (1000, 1001):  # a folder of ScanNet-layout scans, as fapc data synth writes
+        scan = data / f"scene{number:04d}_00"
+        for sub in ("color", "depth", "pose"):
+            (scan / sub).mkdir(parents=True)
+        (scan / "synthetic.json").write_text(json.dumps({"seed": number}))
+    record = {"data": {"train": str(data), "val": "runs/val/scene2000_00"}, "seed": 0}
+    (weights / "light.json").write_text(json.dumps(record))
+    assert eval_report.training_seeds(weights) == {1000, 1001, 2000}
+    assert eval_report.check_held_out(10_000, 4, weights) == 3
+    with pytest.raises(ValueError, match=r"scenes \[1001\] were used in training"):
+        eval_report.check_held_out(1001, 4, weights)
+    assert eval_report.check_held_out(0, 4, tmp_path / "none") == 0
 
+
+CLEAN = SensorConfig(depth_noise_a=0, depth_noise_b=0, grazing_deg=90, grazing_ramp_deg=0,
+                     edge_dropout=0, speckle=0, color_noise=0, pose_noise_m=0, pose_noise_deg=0)
+
+
+@pytest.mark.parametrize("sensor", [CLEAN, None])
+def test_synthetic_ground_truth_paths_agree(sensor):
+    """GT label image, scene surface labels and projection give the same answer."""
+    scan = SyntheticScan(20_001, num_frames=2, width=64, height=48, sensor=sensor)
+    frame = scan[1]
+    perfect = scores(frame_confusion(frame, nyu40_to_class(frame.label)))
+    assert perfect.mean_iou == 1.0 and perfect.accuracy == 1.0 and perfect.present.sum() >= 2
+    pts = backproject(frame.depth, frame.intrinsics, frame.pose)
+    pixel_gt = nyu40_to_class(frame.label[pts.rows, pts.cols])
+    scene_gt = point_ground_truth(frame, pts.points, scan.scene)
+    projected_gt = point_ground_truth(frame, pts.points, None)
+    agree = (scene_gt == pixel_gt).mean()
+    if sensor is CLEAN:
+        assert agree == 1.0 and np.array_equal(projected_gt, pixel_gt)
+    else:  # the reported pose is noisy: only edge pixels may disagree
+        assert agree > 0.95 and (projected_gt == pixel_gt).mean() > 0.8
+    s3d = scores(confusion_matrix(scene_gt, scene_gt))
+    assert s3d.mean_iou == 1.0
+
+
+@pytest.fixture(scope="module")
+def random_weights(tmp_path_factory):
+    """A real (untrained, seeded) light model saved as a weights file."""
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("weights") / "light.pt"
+    save_weights(FAPCNet(ModelConfig.light()), path)
+    return path
+
+
+def test_evaluate_scan_accounts_for_every_labelled_pixel_and_point(random_weights):
+    model = load_weights(random_weights, "cpu")
+    scan = SyntheticScan(20_002, num_frames=3, width=64, height=48)
+    frames = list(scan)
+    config = EvalConfig(points_per_frame=300, max_fusions=3, device="cpu")
+    res = evaluate_scan(scan.name, frames, ABLATIONS[0], config, model, scan.scene)
+    labelled = sum(int((nyu40_to_class(f.label) != IGNORE).sum()) for f in frames)
+    for conf in (res.online, res.final):
+        assert conf.counts.sum() + conf.missing.sum() == labelled
+        assert 0 < conf.counts.sum() < labelled  # some pixels covered, not all
+    assert res.frames == 3 and not res.skipped and res.map_points > 300
+    assert res.points.counts.sum() + res.points.missing.sum() <= res.map_points
+    assert res.fusion.total[0].sum() > 0 and res.fusion.total.sum() <= 3 * 300
+
+
+def test_bad_frames_are_skipped_and_reported(random_weights):
+    model = load_weights(random_weights, "cpu")
+    scan = SyntheticScan(20_003, num_frames=3, width=48, height=36)
+    frames = list(scan)
+    frames[1] = frames[1].with_pose(None)
+    config = EvalConfig(points_per_frame=200, max_fusions=2, device="cpu")
+    res = evaluate_scan(scan.name, frames, ABLATIONS[0], config, model, scan.scene)
+    assert res.frames == 2 and len(res.skipped) == 1 and res.skipped[0].startswith("1: ")
+
+
+def test_fapc_evaluate_end_to_end(tmp_path, random_weights, capsys):
+    out_json, out_png = tmp_path / "eval.json", tmp_path / "fusions.png"
+    argv = ["evaluate", "--synthetic", "1", "--seed", "20000", "--frames", "3", "--width", "64",
+            "--height", "48", "--points", "256", "--max-fusions", "3", "--weights",
+            str(random_weights), "--device", "cpu", "--ablations", "--json", str(out_json),
+            "--plot", str(out_png)]
+    assert cli.main(argv) == 0
+    printed = capsys.readouterr().out
+    assert "2D online" in printed and "ablations" in printed and "by number of fusions" in printed
+    report = json.loads(out_json.read_text())
+    assert report["data"]["seeds"] == [20000, 20000]
+    assert list(report["variants"]) == [v.name for v in ABLATIONS]
+    for v in report["variants"].values():
+        assert v["frames"] == 3
+        for key in ("online_2d", "final_2d", "points_3d"):
+            fig = v[key]
+            ious = [x for x in fig["iou"].values() if x is not None]
+            assert 0.0 <= fig["mean_iou"] <= 1.0 and 0.0 <= fig["accuracy"] <= 1.0
+            assert fig["mean_iou"] == pytest.approx(np.mean(ious), abs=1e-5)
+            assert len(ious) == fig["classes_in_mean"]
+        assert 0.0 < v["online_2d"]["coverage"] <= 1.0
+        assert sum(v["fusion"]["points"]) > 0 and v["ms_per_frame"] > 0
+    assert out_png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_training_scenes_are_refused(tmp_path, random_weights, capsys):
+    weights = tmp_path / "w.pt"
+    weights.write_bytes(random_weights.read_bytes())
+    (tmp_path / "w.json").write_text(json.dumps({"scenes": ["scene0005_00"]}))
+    argv = ["evaluate", "--synthetic", "2", "--seed", "4", "--weights", str(weights)]
+    assert cli.main(argv) == 2
+    assert "scenes [5] were used in training" in capsys.readouterr().err
