@@ -139,7 +139,7 @@ def test_trajectory_is_smooth_at_head_height_and_clear_of_furniture():
         for pose in poses:
             np.testing.assert_allclose(pose[:3, :3].T @ pose[:3, :3], np.eye(3), atol=1e-9)
         eyes = poses[:, :3, 3]
-        assert np.all((eyes[:, 2] > 1.2) & (eyes[:, 2] < 1.8))
+        assert np.all((eyes[:, 2] >= 1.3) & (eyes[:, 2] <= 1.7))
         steps = np.linalg.norm(np.diff(eyes, axis=0), axis=1)
         assert steps.max() < 0.4 and steps.max() < 4 * np.median(steps) + 0.05
         turn = np.einsum("fi,fi->f", poses[1:, :3, 2], poses[:-1, :3, 2])

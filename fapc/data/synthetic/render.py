@@ -33,6 +33,7 @@ class RayHits(NamedTuple):
 
     depth: np.ndarray  # (H, W) float64 metres along the optical axis, inf = no hit
     primitive: np.ndarray  # (H, W) int32 primitive index, -1 = no hit
+    local: np.ndarray  # (3, H, W) float64 hit point in its primitive's frame, metres
 
 
 class RenderResult(NamedTuple):
@@ -137,16 +138,24 @@ def screen_window(
     return r0, r1, c0, c1
 
 
-def cast_rays(arrays: PrimitiveArrays, intrinsics: Intrinsics, pose: np.ndarray) -> RayHits:
-    """Nearest primitive along every pixel's ray (pose: (4, 4) camera-to-world)."""
+def cast_rays(
+    arrays: PrimitiveArrays, intrinsics: Intrinsics, pose: np.ndarray, cull: bool = True
+) -> RayHits:
+    """Nearest primitive along every pixel's ray (pose: (4, 4) camera-to-world).
+
+    ``cull=False`` tests every ray against every primitive (the benchmark's baseline)."""
     pose = np.asarray(pose, dtype=np.float64)
     dirs = np.ascontiguousarray(np.moveaxis(camera_rays(intrinsics) @ pose[:3, :3].T, -1, 0))
     origin = pose[:3, 3]  # dirs: (3, H, W) world frame, one plane per component
     depth = np.full((intrinsics.height, intrinsics.width), np.inf)
     prim = np.full((intrinsics.height, intrinsics.width), -1, dtype=np.int32)
+    local_hit = np.zeros((3, intrinsics.height, intrinsics.width))
     for j in range(len(arrays.kind)):
         rot, centre, half = arrays.rotation[j], arrays.center[j], arrays.half[j]
-        window = screen_window(box_corners(centre, rot, half), intrinsics, pose)
+        window = (
+            screen_window(box_corners(centre, rot, half), intrinsics, pose)
+            if cull else (0, intrinsics.height, 0, intrinsics.width)
+        )
         if window is None:
             continue
         r0, r1, c0, c1 = window
@@ -157,9 +166,14 @@ def cast_rays(arrays: PrimitiveArrays, intrinsics: Intrinsics, pose: np.ndarray)
         t = hit(local_origin, local, half)  # (h, w)
         zbuf = depth[r0:r1, c0:c1]
         closer = t < zbuf
-        zbuf[closer] = t[closer]
+        if not closer.any():
+            continue
+        tc = t[closer]
+        zbuf[closer] = tc
         prim[r0:r1, c0:c1][closer] = j
-    return RayHits(depth, prim)
+        for k in range(3):
+            local_hit[k, r0:r1, c0:c1][closer] = local_origin[k] + tc * local[k][closer]
+    return RayHits(depth, prim, local_hit)
 
 
 def _dot3(d: np.ndarray, axis: np.ndarray) -> np.ndarray:
@@ -185,19 +199,21 @@ def surface_normals(arrays: PrimitiveArrays, prim: np.ndarray, local: np.ndarray
     half = arrays.half[prim]  # (M, 3)
     excess = np.abs(local) - half  # (M, 3): the face a point lies on has excess ~ 0
     axis = excess.argmax(axis=1)
-    normal = np.zeros_like(local)
     rows = np.arange(len(prim))
-    normal[rows, axis] = np.sign(local[rows, axis])
-    cyl = arrays.kind[prim] == CYLINDER
-    if np.any(cyl):
-        radial = np.hypot(local[cyl, 0], local[cyl, 1])
-        side = (radial - half[cyl, 0]) > (np.abs(local[cyl, 2]) - half[cyl, 2])
+    sign = np.sign(local[rows, axis])
+    normal = arrays.rotation[prim, :, axis] * sign[:, None]  # (M, 3) = R e_axis * sign
+    cyl = np.flatnonzero(arrays.kind[prim] == CYLINDER)
+    if len(cyl):
+        lc, hc, pc = local[cyl], half[cyl], prim[cyl]
+        radial = np.hypot(lc[:, 0], lc[:, 1])
+        side = (radial - hc[:, 0]) > (np.abs(lc[:, 2]) - hc[:, 2])
         safe = np.maximum(radial, 1e-12)
-        side_n = np.stack([local[cyl, 0] / safe, local[cyl, 1] / safe, np.zeros_like(safe)], 1)
-        cap_n = np.zeros_like(side_n)
-        cap_n[:, 2] = np.sign(local[cyl, 2])
-        normal[cyl] = np.where(side[:, None], side_n, cap_n)
-    return np.einsum("mj,mkj->mk", normal, arrays.rotation[prim])  # R @ n
+        n_local = np.where(side[:, None],
+                           np.stack([lc[:, 0] / safe, lc[:, 1] / safe, np.zeros_like(safe)], 1),
+                           np.stack([np.zeros_like(safe), np.zeros_like(safe),
+                                     np.sign(lc[:, 2])], 1))
+        normal[cyl] = np.einsum("mj,mkj->mk", n_local, arrays.rotation[pc])  # R @ n
+    return normal
 
 
 def albedo(arrays: PrimitiveArrays, prim: np.ndarray, local: np.ndarray) -> np.ndarray:
@@ -258,14 +274,12 @@ def render(
     h, w = hits.depth.shape
     flat = np.flatnonzero(hits.primitive.reshape(-1) >= 0)
     prim = hits.primitive.reshape(-1)[flat]
-    dirs = (camera_rays(intrinsics).reshape(-1, 3)[flat]) @ pose[:3, :3].T  # (M, 3) world
     t = hits.depth.reshape(-1)[flat]
-    points = pose[:3, 3] + t[:, None] * dirs  # (M, 3) world hit points
-    local = np.einsum("mk,mkj->mj", points - arrays.center[prim], arrays.rotation[prim])
-    normal = surface_normals(arrays, prim, local)
-    unit_dirs = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
-    facing = np.sum(normal * unit_dirs, axis=1)
-    normal = np.where((facing > 0)[:, None], -normal, normal)
+    local = hits.local.reshape(3, -1)[:, flat].T  # (M, 3) primitive frames
+    normal = surface_normals(arrays, prim, local)  # (M, 3) world
+    rays = camera_rays(intrinsics).reshape(-1, 3)[flat]  # (M, 3) camera frame, z = 1
+    facing = np.sum((normal @ pose[:3, :3]) * rays, axis=1) / np.linalg.norm(rays, axis=1)
+    normal[facing > 0] *= -1.0
     cos_inc = np.abs(facing)
     rgb = shade(albedo(arrays, prim, local), normal, cos_inc, light, ambient)
     return RenderResult(

@@ -139,6 +139,7 @@ def scan_trajectory(scene: Scene, num_frames: int, rng: np.random.Generator,
     forward /= np.linalg.norm(forward, axis=1, keepdims=True)
     lo = np.array([0.15, 0.15, 0.3])
     path = np.clip(path, lo, scene.size - lo)
+    path[:, 2] = np.clip(path[:, 2], *cfg.height)  # the spline overshoots a little
     rolls = catmull_rom(rng.normal(0.0, np.deg2rad(cfg.roll_deg), (cfg.waypoints, 1)),
                         num_frames)[:, 0]
     look = path + forward
