@@ -184,8 +184,11 @@ def _sample(log: SessionLog, result: FrameResult, t0: float, warmup: int) -> Sam
 
 
 async def _run_session(target: str, config: LoadConfig, frames: Sequence[Frame],
-                       log: SessionLog, t0: float, progress: _Progress) -> None:
-    """One session: create, stream every frame, record each result, close."""
+                       log: SessionLog, t0: float, progress: _Progress) -> str:
+    """One session: create, stream every frame, record each result, close.
+
+    Returns the model the session ran (its effective config names it).
+    """
     async with AsyncClient(target) as client:
         try:
             session = await client.create_session(
@@ -193,7 +196,7 @@ async def _run_session(target: str, config: LoadConfig, frames: Sequence[Frame],
                 points_per_frame=config.points_per_frame, name=f"loadtest-{log.number}")
         except FapcError as e:
             log.stream_errors[e.code.name if e.code else "UNKNOWN"] += 1
-            return
+            return ""
         log.session_id = session.id
         log.started_s = time.perf_counter() - t0
         slots = asyncio.Semaphore(config.in_flight) if config.in_flight else None
@@ -211,6 +214,7 @@ async def _run_session(target: str, config: LoadConfig, frames: Sequence[Frame],
         finally:
             with contextlib.suppress(FapcError):
                 await client.close_session(session)
+    return session.config.model
 
 
 def _machine() -> dict[str, Any]:
@@ -237,11 +241,12 @@ async def run_load(target: str, config: LoadConfig, frames: Sequence[Frame] | No
     progress = _Progress(config.sessions * config.frames, config.progress)
     t0 = time.perf_counter()
     try:
-        await asyncio.gather(*(_run_session(target, config, frames, log, t0, progress)
-                               for log in logs))
+        models = await asyncio.gather(*(_run_session(target, config, frames, log, t0, progress)
+                                        for log in logs))
     finally:
         progress.close()
     duration = time.perf_counter() - t0
+    server["model"] = server["model"] or next((m for m in models if m), "")
     settings = {**asdict(config), "width": frames[0].intrinsics.width,
                 "height": frames[0].intrinsics.height}
     return report_mod.build_report(logs, config=settings, server=server, machine=_machine(),

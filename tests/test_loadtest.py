@@ -1,0 +1,233 @@
+"""fapc-loadtest: statistics against hand computations, and real runs against a real server."""
+
+from __future__ import annotations
+
+import json
+import math
+from collections import Counter
+from dataclasses import replace
+from itertools import pairwise
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fapc.client._embedded import EmbeddedServer, embedded_config
+from fapc.client._report import (
+    Sample,
+    SessionLog,
+    aggregate_stats,
+    percentiles,
+    read_json,
+    session_stats,
+)
+from fapc.client.loadtest import LoadConfig, load_frames, main, resize_frame, run_load
+from fapc.data import open_source
+from fapc.data.synthetic import SyntheticScan
+
+SIZE = ["--size", "80x60"]
+TUM = Path(__file__).resolve().parents[2] / "shared/data/tum_rgbd_fr1_xyz"
+
+
+def reference_percentile(values: list[float], q: float) -> float:
+    """Linear interpolation between closest ranks, written out by hand."""
+    s = sorted(values)
+    pos = (len(s) - 1) * q / 100.0
+    lo = math.floor(pos)
+    hi = min(lo + 1, len(s) - 1)
+    return s[lo] + (s[hi] - s[lo]) * (pos - lo)
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 10, 101])
+def test_percentiles_match_a_hand_written_reference(n: int) -> None:
+    rng = np.random.default_rng(n)
+    values = list(rng.exponential(20.0, n))
+    got = percentiles([*values, None, float("nan")])  # None and NaN are left out
+    assert got.count == n
+    for q, value in ((50, got.p50), (90, got.p90), (99, got.p99)):
+        assert value == pytest.approx(reference_percentile(values, q))
+    assert got.max == max(values)
+    assert got.mean == pytest.approx(sum(values) / n)
+    assert got.p50 <= got.p90 <= got.p99 <= got.max
+
+
+def test_percentiles_of_nothing_are_nan() -> None:
+    got = percentiles([])
+    assert got.count == 0 and all(math.isnan(v) for v in got[1:])
+
+
+def _log(number: int, started: float, times: list[float], warmup: int,
+         statuses: list[str] | None = None) -> SessionLog:
+    log = SessionLog(number=number, started_s=started, frames_sent=len(times))
+    statuses = statuses or ["processed"] * len(times)
+    for i, (t, status) in enumerate(zip(times, statuses, strict=True)):
+        log.samples.append(Sample(number, i, t, 10.0 * (i + 1), status, i < warmup,
+                                  {"total": 5.0}, "INVALID_ARGUMENT" if status == "rejected"
+                                  else None))
+    return log
+
+
+def test_fps_counts_processed_frames_after_warmup_over_the_window() -> None:
+    # warm-up ends at t=1.0; 4 measured results up to t=3.0, one of them dropped
+    log = _log(0, 0.2, [0.5, 1.0, 1.5, 2.0, 2.5, 3.0], warmup=2,
+               statuses=["processed", "processed", "processed", "dropped", "processed",
+                         "rejected"])
+    stats = session_stats(log)
+    assert stats["window_s"] == [1.0, 3.0]
+    assert (stats["processed"], stats["dropped"], stats["rejected"]) == (2, 1, 1)
+    assert stats["fps"] == pytest.approx(2 / 2.0)
+    # latencies of processed measured frames only: frames 2 and 4 -> 30 and 50 ms
+    assert stats["latency_ms"]["count"] == 2
+    assert stats["latency_ms"]["max"] == 50.0
+    assert stats["errors"] == {"INVALID_ARGUMENT": 1}
+
+
+def test_without_warmup_the_window_starts_with_the_stream() -> None:
+    stats = session_stats(_log(0, 0.5, [1.0, 1.5, 2.5], warmup=0))
+    assert stats["window_s"] == [0.5, 2.5]
+    assert stats["fps"] == pytest.approx(3 / 2.0)
+
+
+def test_aggregate_fps_uses_the_union_window() -> None:
+    a = _log(0, 0.0, [1.0, 2.0, 3.0], warmup=1)  # window 1..3, 2 frames
+    b = _log(1, 0.0, [2.0, 4.0, 5.0], warmup=1)  # window 2..5, 2 frames
+    b.stream_errors["UNAVAILABLE"] += 1
+    agg = aggregate_stats([a, b])
+    assert agg["window_s"] == [1.0, 5.0]
+    assert agg["fps"] == pytest.approx(4 / 4.0)
+    assert agg["fps_sum"] == pytest.approx(2 / 2.0 + 2 / 3.0)
+    assert agg["errors"] == {"UNAVAILABLE": 1}
+
+
+def test_config_names_the_bad_field() -> None:
+    for kwargs, field in (({"sessions": 0}, "sessions"), ({"warmup": 5, "frames": 5}, "warmup"),
+                          ({"policy": "newest"}, "policy"), ({"fps": 0.0}, "fps"),
+                          ({"encoding": "webp"}, "encoding"), ({"width": 80}, "width"),
+                          ({"in_flight": -1}, "in_flight")):
+        with pytest.raises(ValueError, match=field):
+            LoadConfig(**kwargs)
+
+
+def test_synthetic_frames_are_the_scan_s_frames() -> None:
+    scan = SyntheticScan(seed=3, num_frames=3, width=64, height=48)
+    frames = load_frames(LoadConfig(frames=3, warmup=0, seed=3, width=64, height=48))
+    assert [f.index for f in frames] == [0, 1, 2]
+    for got, want in zip(frames, scan, strict=True):
+        np.testing.assert_array_equal(got.color, want.color)
+        np.testing.assert_array_equal(got.depth, want.depth)
+
+
+@pytest.mark.skipif(not TUM.is_dir(), reason=f"TUM sample sequence absent at {TUM}")
+def test_a_short_source_is_replayed_renumbered_and_resized() -> None:
+    n = len(open_source(TUM))
+    frames = load_frames(LoadConfig(frames=n + 2, warmup=0, data=str(TUM), width=80, height=60))
+    assert [f.index for f in frames] == list(range(n + 2))
+    assert all(b.timestamp > a.timestamp for a, b in pairwise(frames))
+    np.testing.assert_array_equal(frames[n].color, frames[0].color)  # second pass
+    assert frames[0].color.shape == (60, 80, 3) and frames[0].depth.shape == (60, 80)
+    assert frames[0].intrinsics.width == 80 and frames[0].intrinsics.fx == pytest.approx(
+        open_source(TUM).intrinsics.fx / 8)
+
+
+def test_resize_takes_nearest_labels_and_scales_intrinsics() -> None:
+    frame = SyntheticScan(seed=2, num_frames=1, width=64, height=48)[0]
+    small = resize_frame(frame, 32, 24)
+    assert small.color.shape == (24, 32, 3) and small.depth.shape == (24, 32)
+    assert small.intrinsics.fx == pytest.approx(frame.intrinsics.fx / 2)
+    assert set(np.unique(small.label)) <= set(np.unique(frame.label))  # no blended ids
+    assert set(np.unique(small.depth)) <= set(np.unique(frame.depth))
+
+
+# ---------------------------------------------------------------- real server
+
+@pytest.fixture(scope="module")
+def server():
+    with EmbeddedServer(embedded_config(weights="untrained"), mode="thread") as s:
+        yield s
+
+
+def _consistent(report: dict, sessions: int, frames: int, warmup: int) -> None:
+    agg = report["aggregate"]
+    assert agg["sessions"] == sessions == len(report["sessions"])
+    assert agg["frames_sent"] == agg["results"] == sessions * frames
+    assert agg["measured"] == sessions * (frames - warmup)
+    parts = agg["processed"] + agg["dropped"] + agg["skipped"] + agg["rejected"]
+    assert parts == agg["measured"]
+    for key in ("processed", "dropped", "measured"):
+        assert sum(s[key] for s in report["sessions"]) == agg[key]
+    lat = agg["latency_ms"]
+    assert lat["count"] == agg["processed"]
+    assert 0 < lat["p50"] <= lat["p90"] <= lat["p99"] <= lat["max"]
+    assert agg["fps"] > 0
+    assert len(report["samples"]["index"]) == agg["results"]
+    stages = report["server_timings_ms"]
+    assert {"total", "encoder2d", "tree_update"} <= set(stages)
+    assert stages["total"]["count"] == agg["processed"]
+
+
+def test_cli_two_sessions_json_and_plot(server, tmp_path, capsys) -> None:
+    out, png = tmp_path / "run.json", tmp_path / "run.png"
+    rc = main(["--target", server.target, "--synthetic", *SIZE, "--sessions", "2",
+               "--frames", "5", "--warmup", "1", "--json", str(out), "--plot", str(png),
+               "--quiet"])
+    assert rc == 0
+    report = read_json(out)
+    _consistent(report, sessions=2, frames=5, warmup=1)
+    assert report["aggregate"]["errors"] == {} and report["aggregate"]["processed"] == 8
+    assert report["config"]["width"] == 80 and report["server"]["model"] == "untrained"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    import matplotlib.image
+
+    assert matplotlib.image.imread(png).shape[1] > 600
+    text = capsys.readouterr().out
+    assert "aggregate FPS" in text and "server_total" in text
+
+
+async def test_rejected_frames_are_counted_by_status_code(server) -> None:
+    config = LoadConfig(sessions=2, frames=4, warmup=0, seed=1, width=80, height=60,
+                        in_flight=1, progress=False)
+    frames = load_frames(config)
+    frames[2] = replace(frames[2], depth=np.zeros_like(frames[2].depth))  # nothing to fuse
+    report = await run_load(server.target, config, frames)
+    _consistent(report, sessions=2, frames=4, warmup=0)
+    agg = report["aggregate"]
+    assert agg["rejected"] == 2 and agg["processed"] == 6
+    assert agg["errors"] == {"INVALID_ARGUMENT": 2}
+    assert all(s["errors"] == {"INVALID_ARGUMENT": 1} for s in report["sessions"])
+    status = Counter(report["samples"]["status"])
+    assert status == Counter({"processed": 6, "rejected": 2})
+
+
+def test_compare_prints_both_reports(server, tmp_path, capsys) -> None:
+    paths = []
+    for policy in ("all", "latest"):
+        path = tmp_path / f"{policy}.json"
+        assert main(["--target", server.target, *SIZE, "--frames", "4", "--warmup", "1",
+                     "--policy", policy, "--fps", "20", "--json", str(path), "--quiet"]) == 0
+        paths.append(path)
+    capsys.readouterr()
+    assert main(["--compare", str(paths[0]), str(paths[1])]) == 0
+    text = capsys.readouterr().out
+    assert str(paths[0]) in text and str(paths[1]) in text
+    policy_row = next(line for line in text.splitlines() if line.startswith("policy"))
+    assert policy_row.split()[1:] == ["all", "latest"]
+    fps_row = next(line for line in text.splitlines() if line.startswith("aggregate FPS"))
+    values = [json.loads(path.read_text())["aggregate"]["fps"] for path in paths]
+    assert fps_row.split()[2:4] == [f"{v:.2f}" for v in values]
+
+
+def test_compare_refuses_a_file_that_is_not_a_report(tmp_path) -> None:
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"hello": 1}')
+    with pytest.raises(ValueError, match="not a fapc-loadtest report"):
+        main(["--compare", str(bad), str(bad)])
+
+
+def test_embedded_subprocess_server(tmp_path) -> None:
+    out = tmp_path / "embedded.json"
+    rc = main(["--embedded", "--weights", "untrained", *SIZE, "--frames", "3", "--warmup", "0",
+               "--in-flight", "1", "--json", str(out), "--quiet"])
+    assert rc == 0
+    report = read_json(out)
+    _consistent(report, sessions=1, frames=3, warmup=0)
+    assert report["server"]["target"].startswith("127.0.0.1:")
