@@ -1,0 +1,113 @@
+"""fapc demo: the whole job on a tiny scan through a real embedded server, and its parts."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fapc.cli import main as fapc_main
+from fapc.client import read_ply
+from fapc.client._codec import FrameResult, MapData
+from fapc.client.demo import StreamStats, _score, figures, top_view
+from fapc.data.labels import nyu40_to_class
+from fapc.data.synthetic import SyntheticScan
+
+TUM = Path(__file__).resolve().parents[2] / "shared/data/tum_rgbd_fr1_xyz"
+TINY = ["--frames", "5", "--size", "80x60", "--weights", "untrained", "--no-progress"]
+
+
+def reference_top_view(xyz: np.ndarray, rgb: np.ndarray, bounds: np.ndarray, cell: float
+                       ) -> np.ndarray:
+    """Point by point: a cell shows its highest point (first one on ties)."""
+    w, h = np.maximum(np.ceil((bounds[1] - bounds[0]) / cell).astype(int), 1)
+    image = np.full((h, w, 3), 255, np.uint8)
+    best = np.full((h, w), -np.inf)
+    for p, c in zip(xyz, rgb, strict=True):
+        i, j = np.floor((p[:2] - bounds[0]) / cell).astype(int)
+        if 0 <= i < w and 0 <= j < h and p[2] > best[h - 1 - j, i]:
+            best[h - 1 - j, i] = p[2]
+            image[h - 1 - j, i] = c
+    return image
+
+
+@pytest.mark.parametrize("n", [0, 1, 7, 300])
+def test_top_view_matches_a_point_by_point_reference(n: int) -> None:
+    rng = np.random.default_rng(n)
+    xyz = rng.uniform(-1, 2, (n, 3)).astype(np.float32)
+    xyz[: n // 3, :2] = xyz[n // 3: 2 * (n // 3), :2]  # shared cells, different heights
+    rgb = rng.integers(0, 256, (n, 3), dtype=np.uint8)
+    bounds = np.array([[-0.5, -0.8], [1.5, 1.7]])  # some points fall outside
+    for cell in (0.1, 0.37):
+        np.testing.assert_array_equal(top_view(xyz, rgb, bounds, cell),
+                                      reference_top_view(xyz, rgb, bounds, cell))
+
+
+def _result(frame_index: int, label_image: np.ndarray) -> FrameResult:
+    empty = np.zeros(0, np.float32)
+    return FrameResult(frame_index, 0.0, "processed", np.zeros(0, np.int64),
+                       np.zeros((0, 3), np.float32), np.zeros(0, np.uint8), empty,
+                       label_image, {"total": 1.0}, 0, 0, latency_ms=1.0)
+
+
+def test_ground_truth_as_prediction_scores_one() -> None:
+    scan = SyntheticScan(seed=4, num_frames=2, width=64, height=48)
+    stats = StreamStats()
+    for frame in scan:
+        perfect = nyu40_to_class(frame.label).astype(np.uint8)
+        result = _result(frame.index, perfect)
+        stats.results.append(result)
+        _score(stats, result, frame)
+    empty_map = MapData(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8),
+                        np.zeros(0, np.uint8), np.zeros(0, np.float32), np.zeros(0, np.int32))
+    fig = figures(stats, empty_map, None)
+    assert fig["labelled_frames"] == 2
+    assert fig["iou_2d"]["miou"] == pytest.approx(1.0)
+    assert fig["iou_2d"]["pixel_accuracy"] == pytest.approx(1.0)
+    assert all(v == pytest.approx(1.0) for v in fig["iou_2d"]["iou"].values())
+
+
+def test_demo_on_a_tiny_synthetic_scan(tmp_path, capsys) -> None:
+    out = tmp_path / "demo"
+    assert fapc_main(["demo", *TINY, "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    record = json.loads((out / "demo.json").read_text())
+    assert record["processed"] == 5 and record["error"] is None
+    # the map written as PLY is the server's map
+    ply = read_ply(out / "map.ply")
+    assert len(ply) == record["map_points"] > 0
+    assert set(np.unique(ply["label"])) <= set(range(20))
+    assert (out / "topview.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # the printed mIoU is the recorded one, and the mean of the per-class IoUs
+    iou = record["iou_2d"]
+    printed = float(re.search(r"2D mIoU\s+([0-9.]+)", text).group(1))
+    assert printed == pytest.approx(iou["miou"], abs=5e-4)
+    assert 0.0 <= iou["miou"] <= 1.0 and 0.0 < iou["coverage"] <= 1.0
+    assert iou["miou"] == pytest.approx(np.mean(list(iou["iou"].values())))
+    assert record["labelled_frames"] == 5
+    lat = record["latency_ms"]
+    assert 0 < lat["p50"] <= lat["p90"] <= lat["p99"] <= lat["max"]
+    assert "FPS" in text and "UNTRAINED" in text
+
+
+@pytest.mark.skipif(not TUM.is_dir(), reason=f"TUM sample sequence absent at {TUM}")
+def test_demo_on_tum_has_a_map_and_picture_but_no_miou(tmp_path, capsys) -> None:
+    out = tmp_path / "tum"
+    args = ["demo", "--data", str(TUM), "--frames", "3", "--stride", "5", "--size", "80x60",
+            "--weights", "untrained", "--no-progress", "--out", str(out)]
+    assert fapc_main(args) == 0
+    text = capsys.readouterr().out
+    record = json.loads((out / "demo.json").read_text())
+    assert record["iou_2d"] is None and record["labelled_frames"] == 0
+    assert record["processed"] + record["skipped"] == 3
+    assert len(read_ply(out / "map.ply")) == record["map_points"] > 0
+    assert (out / "topview.png").stat().st_size > 0
+    assert "no ground-truth labels" in text
+
+
+def test_demo_rejects_a_bad_size(capsys) -> None:
+    assert fapc_main(["demo", "--size", "big", "--no-progress"]) == 2
+    assert "--size" in capsys.readouterr().out
