@@ -1,0 +1,220 @@
+"""The client library against a real server: sync client (server on its own loop in a
+thread), asyncio client, replay of a ScanNet folder on disk, errors, PLY."""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+from dataclasses import replace
+
+import grpc
+import numpy as np
+import pytest
+
+from fapc.client import (
+    AsyncClient,
+    Client,
+    FapcError,
+    InvalidFrame,
+    PreconditionFailed,
+    ServerBusy,
+    SessionNotFound,
+    read_ply,
+    write_ply,
+)
+from fapc.client._errors import error_for, from_rpc_error
+from fapc.client.replay import Pacer
+from fapc.data.scannet import ScanNetWriter
+from fapc.data.synthetic import SyntheticScan
+from fapc.server import LimitsConfig, MetricsConfig, ServerConfig, WorkersConfig, create_server
+from fapc.server.app import load_model
+from fapc.server.config import ModelSettings
+
+W, H = 80, 60
+
+
+@pytest.fixture(scope="module")
+def model():
+    return load_model(ModelSettings(weights="untrained"))[0]
+
+
+@pytest.fixture(scope="module")
+def scan():
+    return SyntheticScan(5, num_frames=4, width=W, height=H)
+
+
+class ThreadServer:
+    """A server on its own event loop in a daemon thread, for the sync client."""
+
+    def __init__(self, model, config: ServerConfig):
+        self.loop = asyncio.new_event_loop()
+        self._ready = threading.Event()
+        self._thread = threading.Thread(target=self._run, args=(model, config), daemon=True)
+        self._thread.start()
+        assert self._ready.wait(60), "server did not start"
+
+    def _run(self, model, config):
+        asyncio.set_event_loop(self.loop)
+        self.server, self.port = self.loop.run_until_complete(
+            create_server(config, model=model, model_name="untrained"))
+        self._ready.set()
+        self.loop.run_forever()
+
+    def stop(self):
+        asyncio.run_coroutine_threadsafe(self.server.stop(0), self.loop).result(30)
+        self.loop.call_soon_threadsafe(self.loop.stop)
+        self._thread.join(30)
+
+
+@pytest.fixture(scope="module")
+def server(model):
+    config = ServerConfig(host="127.0.0.1", port=0, metrics=MetricsConfig(port=-1),
+                          workers=WorkersConfig(workers=2, torch_threads=1),
+                          limits=LimitsConfig(max_sessions=4))
+    running = ThreadServer(model, config)
+    yield running
+    running.stop()
+
+
+@pytest.fixture
+def client(server):
+    with Client(f"127.0.0.1:{server.port}") as c:
+        yield c
+        for s in c.list_sessions():
+            c.close_session(s.id)
+
+
+def test_replay_yields_typed_results_and_the_map_writes_ply(client, scan, tmp_path):
+    replay = client.replay(scan, points_per_frame=300, name="kitchen", label_image=True)
+    results = list(replay)
+    assert [r.frame_index for r in results] == [0, 1, 2, 3]
+    for r in results:
+        assert r.status == "processed" and r.error is None
+        assert r.point_ids.dtype == np.int64 and r.xyz.shape == (r.num_points, 3)
+        assert r.labels.dtype == np.uint8 and r.labels.max() < 20
+        assert np.all((r.confidence >= 0) & (r.confidence <= 1))
+        assert r.label_image.shape == (H, W) and r.latency_ms > 0
+    info = client.get_session(replay.session_id)
+    assert (info.name, info.frames_processed, info.map_points) == ("kitchen", 4,
+                                                                   results[-1].map_points)
+    whole = client.get_map(replay.session)
+    assert len(whole) == info.map_points
+    assert set(results[-1].point_ids.tolist()) <= set(range(len(whole)))
+    np.testing.assert_array_equal(whole.xyz[results[-1].point_ids], results[-1].xyz)
+    chunked = client.get_map(replay.session_id, max_points_per_chunk=97)
+    np.testing.assert_array_equal(chunked.xyz, whole.xyz)
+    rows = read_ply(whole.write_ply(tmp_path / "map.ply"))
+    assert len(rows) == len(whole)
+    np.testing.assert_array_equal(rows["label"], whole.labels)
+    np.testing.assert_array_equal(np.stack([rows["x"], rows["y"], rows["z"]], 1), whole.xyz)
+    np.testing.assert_array_equal(rows["confidence"], whole.confidence)
+
+
+def test_replay_of_a_scannet_folder_on_disk(client, scan, tmp_path):
+    with ScanNetWriter(tmp_path / "scene0005_00", scan.intrinsics) as writer:
+        for frame in scan:
+            writer.write(frame)
+    results = list(client.replay(str(tmp_path / "scene0005_00"), encoding="png",
+                                 depth_encoding="raw", points_per_frame=200))
+    assert [r.status for r in results] == ["processed"] * len(scan)
+
+
+def test_session_calls_and_errors_are_the_librarys_own(client, scan):
+    session = client.create_session(scan.intrinsics, points_per_frame=200)
+    assert session.intrinsics == scan.intrinsics and session.limits.max_sessions == 4
+    info = client.server_info()
+    assert info.model == "untrained" and info.serving and info.load["sessions"] >= 1
+    assert [s.id for s in client.list_sessions()] == [session.id]
+    frames = list(scan)
+    assert len(list(client.stream(session, frames[:2]))) == 2
+    with pytest.raises(PreconditionFailed, match="index") as e:
+        list(client.stream(session, frames[1:2]))
+    assert e.value.code == grpc.StatusCode.FAILED_PRECONDITION
+    assert e.value.__suppress_context__  # raised from None: no grpc traceback chained
+    wrong = SyntheticScan(5, num_frames=1, width=2 * W, height=2 * H)[0]
+    with pytest.raises(InvalidFrame, match="does not match"):
+        list(client.stream(session, [replace(wrong, index=9)]))
+    final = client.close_session(session)
+    assert final.frames_processed == 2 and final.frames_rejected == 2
+    with pytest.raises(SessionNotFound, match="closed"):
+        client.get_session(session.id)
+    with pytest.raises(SessionNotFound):
+        list(client.stream(session, frames[2:3]))
+    with pytest.raises(ValueError, match="backlog must be one of"):  # checked before sending
+        client.create_session(scan.intrinsics, backlog="sometimes")
+
+
+def test_report_policy_gives_rejected_results_and_the_stream_goes_on(client, scan):
+    frames = list(scan)
+    session = client.create_session(scan.intrinsics, points_per_frame=200,
+                                    frame_errors="report")
+    bad = replace(frames[1], depth=np.zeros_like(frames[1].depth))
+    results = list(client.stream(session, [frames[0], bad, frames[2]]))
+    assert [r.status for r in results] == ["processed", "rejected", "processed"]
+    assert isinstance(results[1].error, InvalidFrame) and "depth" in str(results[1].error)
+
+
+def test_server_limits_become_server_busy(client, scan):
+    for _ in range(4):
+        client.create_session(scan.intrinsics)
+    with pytest.raises(ServerBusy, match="max_sessions"):
+        client.create_session(scan.intrinsics)
+
+
+def test_unreachable_server_is_a_fapc_error():
+    with Client("127.0.0.1:1", timeout=2.0) as c, pytest.raises(FapcError) as e:
+        c.server_info()
+    assert e.value.code in (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED)
+
+
+async def test_async_client_replays_and_reads_the_map(server, scan):
+    async with AsyncClient(f"127.0.0.1:{server.port}") as client:
+        session, results = await client.replay(scan, points_per_frame=250, backlog="latest")
+        got = [r async for r in results]
+        assert [r.frame_index for r in got] == [0, 1, 2, 3]
+        assert all(r.status in ("processed", "dropped") for r in got)
+        assert got[-1].status == "processed"  # the newest frame is never dropped
+        whole = await client.get_map(session)
+        assert len(whole) == got[-1].map_points
+        assert (await client.get_session(session)).frames_dropped == got[-1].frames_dropped
+        await client.close_session(session)
+        with pytest.raises(SessionNotFound):
+            await client.get_map(session)
+
+
+def test_error_mapping_covers_the_service_codes():
+    assert type(error_for(grpc.StatusCode.INVALID_ARGUMENT, "x")) is InvalidFrame
+    assert type(error_for(5, "x")) is SessionNotFound  # integer codes inside FrameResult
+    assert type(error_for(9, "x")) is PreconditionFailed
+    assert type(error_for(grpc.StatusCode.RESOURCE_EXHAUSTED, "x")) is ServerBusy
+    other = error_for(grpc.StatusCode.INTERNAL, "boom")
+    assert type(other) is FapcError and str(other) == "INTERNAL: boom"
+
+    class Fake(grpc.RpcError):
+        def code(self):
+            return grpc.StatusCode.NOT_FOUND
+
+        def details(self):
+            return "session s was closed"
+
+    assert isinstance(from_rpc_error(Fake()), SessionNotFound)
+
+
+def test_pacer_schedules_frames_on_a_fixed_grid(monkeypatch):
+    now = [100.0]
+    monkeypatch.setattr("fapc.client.replay.time.perf_counter", lambda: now[0])
+    pacer = Pacer(fps=10)
+    assert pacer.delay() == 0.0  # the first frame goes at once
+    assert pacer.delay() == pytest.approx(0.1)
+    now[0] += 0.35  # late (frames 2 and 3 were due at +0.2, +0.3): no wait ...
+    assert pacer.delay() == 0.0
+    assert pacer.delay() == 0.0
+    assert pacer.delay() == pytest.approx(0.05)  # ... and the grid is not shifted (+0.4)
+    assert Pacer(fps=None).delay() == 0.0
+
+
+def test_write_ply_checks_shapes(tmp_path):
+    xyz = np.zeros((3, 3), np.float32)
+    with pytest.raises(ValueError, match="labels must have shape"):
+        write_ply(tmp_path / "x.ply", xyz, np.zeros((3, 3), np.uint8), np.zeros(2, np.uint8),
+                  np.zeros(3, np.float32))

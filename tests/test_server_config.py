@@ -1,0 +1,67 @@
+"""The server's one typed config: defaults <- YAML <- FAPC_* environment <- flags."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from fapc.server import ServerConfig, load_config
+from fapc.server.__main__ import main
+from fapc.server.config import env_settings, parse_overrides
+
+
+def test_defaults_are_valid_and_pool_fits_the_cores():
+    config = load_config(env={})
+    assert config == ServerConfig()
+    assert config.pool_sizes(cores=8) == (8, 1)
+    custom = load_config(env={}, overrides={"workers.workers": "2"})
+    assert custom.pool_sizes(cores=8) == (2, 4)  # workers x threads == cores
+    assert load_config(env={}, overrides={"workers.workers": "4"}).pool_sizes(cores=2) == (4, 1)
+
+
+def test_yaml_then_env_then_overrides(tmp_path):
+    path = tmp_path / "server.yaml"
+    path.write_text("port: 6000\nlimits:\n  max_sessions: 3\n  idle_timeout_s: 12\n"
+                    "model:\n  weights: untrained\n")
+    env = {"FAPC_LIMITS_MAX_SESSIONS": "5", "FAPC_LOG_FORMAT": "text", "HOME": "/x",
+           "FAPC_UNRELATED": "ignored"}
+    config = load_config(path, env=env, overrides={"limits.idle_timeout_s": "7.5"})
+    assert config.port == 6000  # YAML
+    assert config.limits.max_sessions == 5  # environment beats YAML
+    assert config.limits.idle_timeout_s == 7.5  # flags beat both
+    assert config.log_format == "text" and config.model.weights == "untrained"
+    assert isinstance(config.limits.idle_timeout_s, float)
+
+
+@pytest.mark.parametrize("source,match", [
+    ({"limits.max_session": "3"}, "unknown setting 'limits.max_session'"),
+    ({"limits.max_sessions": "many"}, "limits.max_sessions: cannot read 'many' as int"),
+    ({"limits.max_sessions": "0"}, "limits.max_sessions must be >= 1"),
+    ({"limits": "3"}, "limits: expected a mapping"),
+    ({"log_format": "xml"}, "log_format must be 'json' or 'text'"),
+    ({"port": "70000"}, "port must be in 0..65535"),
+])
+def test_bad_settings_name_the_key(source, match):
+    with pytest.raises(ValueError, match=match):
+        load_config(env={}, overrides=source)
+
+
+def test_env_names_and_override_syntax():
+    assert env_settings({"FAPC_PORT": "1", "FAPC_METRICS_PORT": "-1"}) == {
+        "port": "1", "metrics.port": "-1"}
+    assert parse_overrides(["a.b=1", "c= x"]) == {"a.b": "1", "c": " x"}
+    with pytest.raises(ValueError, match=r"section\.field=value"):
+        parse_overrides(["novalue"])
+
+
+def test_cli_rejects_a_bad_setting_before_loading_anything(capsys):
+    assert main(["--set", "limits.max_sessions=-3"]) == 2
+    assert "limits.max_sessions must be >= 1" in capsys.readouterr().err
+
+
+def test_cli_help_lists_the_flags():
+    out = subprocess.run([sys.executable, "-m", "fapc.server", "--help"], capture_output=True,
+                         text=True, check=True).stdout
+    assert "--config" in out and "--set KEY=VALUE" in out and "--metrics-port" in out
