@@ -82,10 +82,13 @@ class Trainer:
         t = (step - s.warmup_steps) / max(1, s.steps - s.warmup_steps)
         return s.lr * 0.5 * (1.0 + math.cos(math.pi * min(t, 1.0)))
 
-    def fit(self) -> FitResult:
+    def fit(self, stop_after: int | None = None) -> FitResult:
+        """Train to ``schedule.steps`` (or stop after ``stop_after`` updates of this call,
+        as an interrupted run would, leaving its checkpoint)."""
         s, start = self.config.schedule, time.perf_counter()
         bar = _progress(self.progress, s.steps, self.step)
-        while self.step < s.steps:
+        end = s.steps if stop_after is None else min(s.steps, self.step + stop_after)
+        while self.step < end:
             loss = self.train_step(self.step)
             self.step += 1
             self.last_loss = loss.loss

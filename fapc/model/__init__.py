@@ -5,6 +5,7 @@ from fapc.model.encoder2d import (
     FuseNetEncoder,
     LightEncoder,
     build_encoder,
+    init_weights,
     prepare_inputs,
     sample_pixel_features,
 )
@@ -28,6 +29,7 @@ __all__ = [
     "ModelConfig",
     "PointConvConfig",
     "build_encoder",
+    "init_weights",
     "load_default_model",
     "load_weights",
     "prepare_inputs",

@@ -124,10 +124,23 @@ class LightEncoder(nn.Module):
         return self.head(y)
 
 
+def init_weights(module: nn.Module) -> nn.Module:
+    """He initialisation of the convolutions (as torchvision's VGG), BN at identity."""
+    for m in module.modules():
+        if isinstance(m, nn.Conv2d):
+            nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+            if m.bias is not None:
+                nn.init.zeros_(m.bias)
+        elif isinstance(m, nn.BatchNorm2d):
+            nn.init.ones_(m.weight)
+            nn.init.zeros_(m.bias)
+    return module
+
+
 def build_encoder(config: EncoderConfig) -> nn.Module:
     if config.kind == "fusenet":
-        return FuseNetEncoder(config.out_channels, config.width_mult)
-    return LightEncoder(config.out_channels, tuple(config.widths))
+        return init_weights(FuseNetEncoder(config.out_channels, config.width_mult))
+    return init_weights(LightEncoder(config.out_channels, tuple(config.widths)))
 
 
 def prepare_inputs(

@@ -39,7 +39,9 @@ class FusionAwarePointConv(nn.Module):
         returns (N, D) float32.
 
     The sum over neighbours is divided by the number of valid ones (a mean), so points
-    with few neighbours (map borders) see features of the same scale as the others.
+    with few neighbours (map borders) see features of the same scale as the others; a
+    LayerNorm on the (C * Cmid) result keeps the FC input at unit scale (He-initialised
+    layers), which made training on CPU converge several times faster.
     """
 
     def __init__(
@@ -54,7 +56,12 @@ class FusionAwarePointConv(nn.Module):
         self.in_channels, self.weight_out = in_channels, weight_out
         self.coord_scale_m = coord_scale_m
         self.weight_net = mlp((3, *weight_hidden, weight_out))
+        self.norm = nn.LayerNorm(in_channels * weight_out)
         self.fc = mlp((in_channels * weight_out, *fc))
+        for m in self.modules():
+            if isinstance(m, nn.Linear):
+                nn.init.kaiming_normal_(m.weight, nonlinearity="relu")
+                nn.init.zeros_(m.bias)
 
     def forward(
         self, rel_xyz: torch.Tensor, features: torch.Tensor, valid: torch.Tensor
@@ -67,4 +74,4 @@ class FusionAwarePointConv(nn.Module):
         conv = torch.bmm(features.transpose(1, 2), weights)  # (N, C, Cmid)
         count = valid.sum(dim=1).clamp_min(1).to(conv.dtype).view(n, 1, 1)
         conv = conv / count
-        return self.fc(conv.reshape(n, c * self.weight_out))  # (N, D)
+        return self.fc(self.norm(conv.reshape(n, c * self.weight_out)))  # (N, D)

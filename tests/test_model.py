@@ -1,0 +1,175 @@
+"""The networks: shapes, the point convolution against a loop reference, configs, weights."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from fapc.model import (
+    EncoderConfig,
+    FAPCNet,
+    FuseNetEncoder,
+    FusionAwarePointConv,
+    LightEncoder,
+    ModelConfig,
+    PointConvConfig,
+    init_weights,
+    load_weights,
+    prepare_inputs,
+    sample_pixel_features,
+    save_weights,
+    uncertainty,
+)
+
+
+def test_fusenet_keeps_resolution_and_fuses_depth():
+    torch.manual_seed(0)
+    net = init_weights(FuseNetEncoder(out_channels=16, width_mult=1 / 16))
+    rgb, depth = torch.randn(2, 3, 36, 50), torch.rand(2, 1, 36, 50)
+    for mode in (net.train, net.eval):
+        mode()
+        out = net(rgb, depth)
+        assert out.shape == (2, 16, 36, 50)
+        assert (out - net(rgb, depth * 2)).abs().max() > 1e-3  # depth reaches the features
+
+
+def test_fusenet_paper_size_is_two_vgg16_encoders():
+    net = FuseNetEncoder(out_channels=128)
+    convs = [m for m in net.rgb_stages.modules() if isinstance(m, torch.nn.Conv2d)]
+    assert len(convs) == 13 and convs[-1].out_channels == 512  # VGG16's 13 conv layers
+    assert len([m for m in net.depth_stages.modules() if isinstance(m, torch.nn.Conv2d)]) == 13
+
+
+def test_light_encoder_half_resolution():
+    torch.manual_seed(0)
+    net = LightEncoder(out_channels=32).eval()
+    out = net(torch.randn(1, 3, 120, 160), torch.rand(1, 1, 120, 160))
+    assert out.shape == (1, 32, 60, 80)
+
+
+def test_prepare_inputs_resizes_and_normalises():
+    color = np.full((240, 320, 3), 128, np.uint8)
+    depth = np.full((240, 320), 2.0, np.float32)
+    rgb, d = prepare_inputs(color, depth, EncoderConfig(), torch.device("cpu"))
+    assert rgb.shape == (1, 3, 120, 160) and d.shape == (1, 1, 120, 160)
+    assert torch.allclose(d, torch.tensor(0.5))
+    assert abs(float(rgb[0, 0, 0, 0]) - (128 / 255 - 0.485) / 0.229) < 1e-5
+
+
+@pytest.mark.parametrize("scale", [1, 2])
+def test_sample_pixel_features_matches_bilinear_reference(scale):
+    torch.manual_seed(0)
+    h, w = 6, 8
+    fmap = torch.randn(3, h, w)
+    rows = np.array([0, 2, 5, 3 * scale]) % (h * scale)
+    cols = np.array([0, 7, 3, 5 * scale]) % (w * scale)
+    got = sample_pixel_features(fmap, rows, cols, h * scale, w * scale)
+    for i, (r, c) in enumerate(zip(rows, cols, strict=True)):
+        y = np.clip((r + 0.5) / scale - 0.5, 0, h - 1)  # pixel centre in feature-map pixels
+        x = np.clip((c + 0.5) / scale - 0.5, 0, w - 1)
+        y0, x0 = int(np.floor(y)), int(np.floor(x))
+        y1, x1 = min(y0 + 1, h - 1), min(x0 + 1, w - 1)
+        ty, tx = y - y0, x - x0
+        want = ((1 - ty) * (1 - tx) * fmap[:, y0, x0] + (1 - ty) * tx * fmap[:, y0, x1]
+                + ty * (1 - tx) * fmap[:, y1, x0] + ty * tx * fmap[:, y1, x1])
+        torch.testing.assert_close(got[i], want, atol=1e-5, rtol=1e-5)
+
+
+def pointconv_reference(conv: FusionAwarePointConv, rel, feats, valid) -> torch.Tensor:
+    """One point and one neighbour at a time: sum W(dp) F(p + dp) / #valid, then FC."""
+    rows = []
+    for i in range(rel.shape[0]):
+        acc = torch.zeros(conv.in_channels, conv.weight_out)
+        for j in range(rel.shape[1]):
+            if valid[i, j]:
+                w = conv.weight_net(rel[i, j] / conv.coord_scale_m)  # (Cmid,)
+                acc += torch.outer(feats[i, j], w)
+        rows.append(acc.reshape(-1) / max(int(valid[i].sum()), 1))
+    return conv.fc(conv.norm(torch.stack(rows)))
+
+
+@pytest.mark.parametrize("n,k", [(0, 9), (1, 1), (5, 9), (17, 4)])
+def test_point_conv_matches_loop_reference(n, k):
+    torch.manual_seed(n)
+    conv = FusionAwarePointConv(6, (8, 16, 16), 5, (12, 7), 0.1).eval()
+    rel, feats = torch.randn(n, k, 3) * 0.1, torch.randn(n, k, 6)
+    valid = torch.rand(n, k) > 0.3
+    if n:
+        valid[:, 0] = True
+    with torch.no_grad():
+        got = conv(rel, feats, valid)
+        assert got.shape == (n, 7)
+        if n:
+            torch.testing.assert_close(got, pointconv_reference(conv, rel, feats, valid),
+                                       atol=1e-5, rtol=1e-4)
+
+
+def test_point_conv_ignores_invalid_neighbours():
+    torch.manual_seed(0)
+    conv = FusionAwarePointConv(4, (8,), 3, (5,), 0.1).eval()
+    rel, feats = torch.randn(3, 6, 3), torch.randn(3, 6, 4)
+    valid = torch.ones(3, 6, dtype=torch.bool)
+    valid[:, 3:] = False
+    other = feats.clone()
+    other[:, 3:] = 1e3
+    torch.testing.assert_close(conv(rel, feats, valid), conv(rel, other, valid))
+
+
+def test_paper_config_sizes():
+    c = ModelConfig.paper()
+    assert c.encoder.kind == "fusenet" and c.encoder.out_channels == 128
+    assert c.pointconv.weight_hidden == (8, 16, 16) and c.pointconv.weight_out == 32
+    assert c.pointconv.fc == (1024, 256, 128) and c.pointconv.neighbours == 8
+
+
+def test_uncertainty_kinds():
+    logits = torch.tensor([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0], [2.0, 1.0, 0.0]])
+    ent = uncertainty(logits, "entropy")
+    assert ent[0] == pytest.approx(1.0) and ent[1] < 1e-3 and 0 < ent[2] < 1
+    ratio = uncertainty(logits, "top2_ratio")
+    logp = torch.log_softmax(logits[2], 0)
+    assert ratio[0] == pytest.approx(1.0)
+    assert ratio[2] == pytest.approx(float(logp[0] / logp[1]))
+    assert ratio[1] < ratio[2] < ratio[0]
+    with pytest.raises(ValueError, match="uncertainty"):
+        uncertainty(logits, "margin")
+
+
+def test_config_round_trip_and_errors():
+    c = ModelConfig.preset("light", {"pointconv": {"neighbours": 4}, "uncertainty": "top2_ratio"})
+    assert c.pointconv.neighbours == 4 and c.encoder.kind == "light"
+    assert ModelConfig.from_dict(c.to_dict()) == c
+    with pytest.raises(ValueError, match="bogus"):
+        ModelConfig.preset("light", {"bogus": 1})
+    with pytest.raises(ValueError, match=r"encoder\.kind"):
+        EncoderConfig(kind="resnet").validate()
+    with pytest.raises(ValueError, match="preset"):
+        ModelConfig.preset("huge")
+    with pytest.raises(ValueError, match="neighbours"):
+        ModelConfig(pointconv=PointConvConfig(neighbours=0))
+
+
+def test_weights_round_trip(tmp_path):
+    torch.manual_seed(0)
+    model = FAPCNet(ModelConfig.preset("light", {"encoder": {"widths": (8, 8, 16, 16)}})).eval()
+    save_weights(model, tmp_path / "w.pt", {"note": "test"})
+    loaded = load_weights(tmp_path / "w.pt", "cpu")
+    assert loaded.config == model.config and not loaded.training
+    color = np.random.default_rng(0).integers(0, 255, (60, 80, 3), dtype=np.uint8)
+    depth = np.full((60, 80), 1.5, np.float32)
+    with torch.no_grad():
+        torch.testing.assert_close(model.encode_frame(color, depth),
+                                   loaded.encode_frame(color, depth))
+
+
+def test_shipped_weights_load_when_present():
+    from fapc.model import DEFAULT_WEIGHTS, load_default_model
+
+    if not DEFAULT_WEIGHTS.exists():
+        pytest.skip("no shipped weights in this checkout")
+    model = load_default_model("cpu")
+    assert model.config.encoder.kind == "light" and not model.training
+    assert math.isfinite(float(next(model.parameters()).sum()))

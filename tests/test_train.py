@@ -1,0 +1,100 @@
+"""fapc train on real files (synthetic scans in the ScanNet layout), tiny sizes."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import pytest
+import torch
+import yaml
+
+from fapc._training import Trainer
+from fapc.data.synthetic import write_dataset
+from fapc.model import load_weights
+from fapc.train import add_arguments, config_from_args, config_from_dict
+
+TINY_MODEL = {"encoder": {"widths": [8, 8, 16, 16], "out_channels": 8, "input_width": 0,
+                          "input_height": 0},
+              "pointconv": {"weight_out": 4, "fc": [16, 12]}}
+
+
+@pytest.fixture(scope="module")
+def scans(tmp_path_factory):
+    root = tmp_path_factory.mktemp("synth")
+    write_dataset(root / "train", scenes=2, frames=8, width=64, height=48, seed=11)
+    write_dataset(root / "val", scenes=1, frames=6, width=64, height=48, seed=12)
+    return root
+
+
+def tiny_config(scans, out, **schedule):
+    sched = {"steps": 4, "scenes_per_batch": 2, "frames_per_sequence": 3,
+             "points_per_frame": 300, "warmup_steps": 0, "lr": 3e-3, **schedule}
+    return config_from_dict({
+        "model": TINY_MODEL, "out": str(out), "device": "cpu", "checkpoint_every": 2,
+        "data": {"train": str(scans / "train"), "val": str(scans / "val"), "width": 0,
+                 "height": 0},
+        "schedule": sched,
+        "val": {"every": 2, "frame_step": 2, "max_frames": 3, "points_per_frame": 300},
+    })
+
+
+def test_overfits_a_fixed_batch(scans, tmp_path):
+    trainer = Trainer(tiny_config(scans, tmp_path / "run"), progress=False)
+    first = trainer.train_step(0)
+    for _ in range(25):
+        last = trainer.train_step(0)  # the same step index = the same sequences
+    assert last.point < 0.6 * first.point and last.aux < 0.6 * first.aux
+    assert last.point_acc > first.point_acc
+
+
+def test_run_writes_config_log_weights_and_validates(scans, tmp_path):
+    config = tiny_config(scans, tmp_path / "run")
+    result = Trainer(config, progress=False).fit()
+    assert result.steps == 4 and 0.0 <= result.best_miou <= 1.0
+    saved = config_from_dict(yaml.safe_load((tmp_path / "run" / "config.yaml").read_text()))
+    assert saved == config  # every setting recorded
+    records = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").open()]
+    assert [r["step"] for r in records if "loss" in r] == [1, 2, 3, 4]
+    assert sum("val_miou" in r for r in records) == 2
+    model = load_weights(result.final_path, "cpu")
+    assert model.config.encoder.out_channels == 8
+
+
+def test_resume_continues_exactly(scans, tmp_path):
+    straight = Trainer(tiny_config(scans, tmp_path / "a"), progress=False)
+    straight.fit()
+    Trainer(tiny_config(scans, tmp_path / "b"), progress=False).fit(stop_after=2)
+    resumed = Trainer(tiny_config(scans, tmp_path / "b"), resume=True, progress=False)
+    assert resumed.step == 2
+    resumed.fit()
+    for (name, a), (_, b) in zip(straight.model.state_dict().items(),
+                                 resumed.model.state_dict().items(), strict=True):
+        torch.testing.assert_close(a, b, msg=name)
+
+
+def test_paper_config_trains(scans, tmp_path):
+    config = config_from_dict({
+        "preset": "paper", "out": str(tmp_path / "paper"), "device": "cpu",
+        "model": {"encoder": {"width_mult": 1 / 16, "out_channels": 16},
+                  "pointconv": {"fc": [64, 32, 16]}},
+        "data": {"train": str(scans / "train"), "width": 0, "height": 0},
+        "schedule": {"steps": 2, "scenes_per_batch": 1, "frames_per_sequence": 2,
+                     "points_per_frame": 200},
+    })
+    result = Trainer(config, progress=False).fit()
+    assert result.steps == 2 and torch.isfinite(torch.tensor(result.final_loss))
+    assert load_weights(result.final_path).config.encoder.kind == "fusenet"
+
+
+def test_flags_override_the_yaml_file(tmp_path):
+    path = tmp_path / "c.yaml"
+    path.write_text(yaml.safe_dump({"schedule": {"steps": 7, "lr": 0.01},
+                                    "data": {"train": "x"}}))
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    config = config_from_args(parser.parse_args(["--config", str(path), "--steps", "9"]))
+    assert config.schedule.steps == 9 and config.schedule.lr == 0.01
+    assert config.data.train == "x"
+    with pytest.raises(ValueError, match="bogus"):
+        config_from_dict({"schedule": {"bogus": 1}})
