@@ -11,7 +11,7 @@ import pytest
 
 from fapc.gltree import GLTree, GLTreeConfig
 from fapc.gltree.intervals import cell_order, frame_offsets
-from fapc.gltree.stream import HallStreamConfig, hall_stream
+from fapc.gltree.stream import HallStreamConfig, frame_points, hall_stream
 
 # ---- brute-force references ----------------------------------------------------------
 
@@ -139,6 +139,12 @@ def hall_frames(frames: int, points: int):
     return list(hall_stream(frames, cfg))
 
 
+def synthetic_frames(frames: int, points: int):
+    from fapc.data.synthetic import SyntheticScan
+
+    return list(frame_points(SyntheticScan(1, frames, 80, 60), points, 0))
+
+
 def build(frames, cfg: GLTreeConfig):
     tree = GLTree(cfg)
     results = [tree.update(f, i) for i, f in enumerate(frames)]
@@ -149,6 +155,7 @@ SCENES = {
     "random": lambda: random_frames(0, 4, 300),
     "surfaces": lambda: surface_frames(1, 5, 300),
     "hall": lambda: hall_frames(6, 250),
+    "synthetic_scan": lambda: synthetic_frames(4, 300),
     "offset_1e6": lambda: [f + np.float32(1e6) for f in random_frames(2, 3, 300, 1.0)],
 }
 
@@ -252,7 +259,7 @@ def test_first_ring_is_the_octant_children_in_octant_order():
         assert list(nb.index[p, 1 : 1 + len(first)]) == first
 
 
-@pytest.mark.parametrize("scene", ["random", "hall", "offset_1e6"])
+@pytest.mark.parametrize("scene", ["random", "hall", "offset_1e6", "synthetic_scan"])
 @pytest.mark.parametrize("k", [1, 16, 40])
 def test_knn_matches_brute_force(scene, k):
     tree, _ = build(SCENES[scene](), GLTreeConfig())
@@ -271,3 +278,18 @@ def test_knn_pads_when_the_map_is_smaller_than_k():
     nb = tree.knn(np.array([2]), 5)
     np.testing.assert_array_equal(nb.index, [[2, 1, 0, 2, 2]])
     np.testing.assert_array_equal(nb.valid, [[True, True, True, False, False]])
+
+
+def test_budget_decisions_match_brute_force():
+    frames = surface_frames(6, 4, 300)
+    cfg = GLTreeConfig(max_points=250, initial_capacity=32)
+    tree, results = build(frames, cfg)
+    ref, xyz, obs, _ = reference_fuse(frames, cfg)
+    for got, (ids, new) in zip(results, ref, strict=True):
+        np.testing.assert_array_equal(got.ids, ids)
+        np.testing.assert_array_equal(got.is_new, new)
+    np.testing.assert_array_equal(tree.xyz, xyz)
+    np.testing.assert_array_equal(tree.observations, obs)
+    assert tree.refused_total == sum((r.ids < 0).sum() for r in results) > 0
+    want = reference_children(tree.xyz, cfg.octant_threshold)
+    np.testing.assert_array_equal(tree.children(np.arange(tree.num_points)), want)

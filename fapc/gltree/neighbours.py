@@ -35,13 +35,13 @@ def _listed(row, n: int, c: int) -> bool:
 
 
 @njit(cache=True)
-def _ring_direction(child, p: int, row) -> int:
+def _ring_direction(child, p: int, row, cur) -> int:
     k = row.shape[0]
     row[0] = p
     n = 1
     if n == k:
         return n
-    cur = np.full(8, p, dtype=np.int64)
+    cur[:] = p  # (8,) the end of each octant's chain
     for _ in range(k):
         alive = False
         for o in range(8):
@@ -89,11 +89,12 @@ def ring_kernel(child, ids, k: int, rule: int):
     q_count = ids.shape[0]
     index = np.empty((q_count, k), dtype=np.int64)
     valid = np.zeros((q_count, k), dtype=np.bool_)
+    cur = np.empty(8, dtype=np.int64)
     for i in range(q_count):
         p = ids[i]
         row = index[i]
         if rule == RULE_DIRECTION:
-            n = _ring_direction(child, p, row)
+            n = _ring_direction(child, p, row, cur)
         else:
             n = _ring_breadth(child, p, row)
         valid[i, :n] = True
@@ -139,15 +140,16 @@ def _knn_one(xyz, nxt, p, ks, count, origin, step, keys, heads, radius, best_d, 
                 inside += d2 <= r2
                 n = _insert_sorted(best_d, best_i, n, d2, q)
                 q = nxt[q]
-        covers_all = True
+        far2 = 0.0  # squared distance to the farthest corner of the map's interval box
         for a in range(3):
             c = np.float64(xyz[p, a])
             lo = (ks[a, 0] + origin[a] - 0.5) * step
             hi = (ks[a, count[a] - 1] + origin[a] + 0.5) * step
-            covers_all = covers_all and radius >= max(c - lo, hi - c)
+            far2 += max(c - lo, hi - c) ** 2
+        covers_all = r2 >= far2
         if inside >= k or covers_all:
             return n, buf
-        radius *= 2.0
+        radius *= 1.5
 
 
 @njit(cache=True)

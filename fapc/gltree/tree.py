@@ -203,8 +203,13 @@ class GLTree:
         p = self._points
         index, valid = neighbours.knn_kernel(
             p["xyz"], p["next_id"], q, k, self._ks, self._count, self._origin, self._step,
-            self._keys, self._heads, self.config.octant_threshold)
+            self._keys, self._heads, self._knn_radius(k))
         return Neighbourhood(index, valid)
+
+    def _knn_radius(self, k: int) -> float:
+        """First search radius of kNN: about where k points lie on a surface sampled at the
+        fuse threshold (the search doubles it until the answer is exact)."""
+        return 0.7 * self.config.fuse_threshold * float(np.sqrt(k))
 
     def children(self, ids: np.ndarray) -> np.ndarray:
         """Octant children of ``ids`` (Q,): (Q, 8) int64 map ids, -1 = no point in that octant.
