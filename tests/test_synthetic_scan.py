@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 
 import numpy as np
@@ -223,3 +224,31 @@ def test_cli_writes_readable_scans(tmp_path, capsys):
     assert len(ScanNetReader(out / "scene7001_00")) == 2
     bad = fapc_main(["data", "synth", "--scenes", "0", "--out", str(out), "--no-progress"])
     assert bad == 2 and "scenes" in capsys.readouterr().out
+
+
+def test_clutter_stands_on_free_surfaces_without_overlapping():
+    from fapc.data.labels import nyu40_to_class
+    from fapc.data.synthetic.clutter import dress
+    from fapc.data.synthetic.furniture import desk
+
+    for seed in range(6):
+        rng = np.random.default_rng(seed)
+        item = desk(rng)
+        before = len(item.parts)
+        dress(item, rng, density=1.0)
+        added = item.parts[before:]
+        assert added and all(nyu40_to_class(p.label) == 255 for p in added)  # never a class
+        (x0, x1, _, _, z), = item.tops
+        groups: dict[int, list] = {}
+        for p in added:
+            groups.setdefault(p.group, []).append(p)
+        spans = []
+        for parts in groups.values():
+            lo = min(p.center[2] - p.half[2] for p in parts)
+            assert lo == pytest.approx(z, abs=0.02)  # stands on the top
+            spans.append((min(p.center[0] - p.half[0] for p in parts),
+                          max(p.center[0] + p.half[0] for p in parts)))
+            assert item.height >= max(p.center[2] + p.half[2] for p in parts) - 1e-9
+        spans.sort()
+        assert all(a[1] <= b[0] + 1e-9 for a, b in itertools.pairwise(spans))
+        assert spans[0][0] >= x0 - 1e-9 and spans[-1][1] <= x1 + 1e-9

@@ -79,6 +79,9 @@ def kitchen_counter(rng: np.random.Generator, length: float, uppers: bool) -> It
     _top_with_hole(item, (-hx, hx), (-hy, hy + 0.02), (top - 0.04, top), hole_x, hole_y, top_mat)
     _basin(item, hole_x, hole_y, top, 0.2, sink_mat, group=100)
     _faucet(item, sx, -0.25, top, sink_mat, group=100)
+    for x0, x1 in ((-hx + 0.03, hole_x[0] - 0.05), (hole_x[1] + 0.05, hx - 0.03)):
+        if x1 - x0 > 0.2:
+            item.tops.append((x0, x1, -hy + 0.03, hy - 0.05, top))
     if uppers:
         upper_mat = cab if rng.random() < 0.7 else random_material(rng, "cabinet")
         z0, z1 = rng.uniform(1.4, 1.5), rng.uniform(2.0, 2.2)
@@ -201,6 +204,7 @@ def night_stand(rng: np.random.Generator) -> Item:
     hx, hy, height = rng.uniform(0.2, 0.28), rng.uniform(0.18, 0.24), rng.uniform(0.45, 0.65)
     item = Item("night stand", hx, hy, height)
     item.block((-hx, hx), (-hy, hy), (0.0, height), "night stand", random_material(rng, "wood"))
+    item.tops.append((-hx + 0.03, hx - 0.03, -hy + 0.03, hy - 0.03, height))
     return item
 
 

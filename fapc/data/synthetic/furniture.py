@@ -37,6 +37,7 @@ def table(rng: np.random.Generator, coffee: bool = False) -> Item:
         item.cylinder((0, 0, (height - thick) / 2), rng.uniform(0.03, 0.06),
                       (height - thick) / 2, "table", leg_mat)
         item.cylinder((0, 0, 0.015), r * rng.uniform(0.4, 0.6), 0.015, "table", leg_mat)
+        item.tops.append((-r * 0.7, r * 0.7, -r * 0.4, r * 0.4, height))
         return item
     hx = rng.uniform(0.4, 0.6) if coffee else rng.uniform(0.4, 0.9)
     hy = rng.uniform(0.22, 0.35) if coffee else rng.uniform(0.3, 0.5)
@@ -46,6 +47,7 @@ def table(rng: np.random.Generator, coffee: bool = False) -> Item:
           rng.random() < 0.3)
     if coffee and rng.random() < 0.5:  # lower shelf
         item.box((0, 0, 0.12), (hx * 0.9, hy * 0.9, 0.012), "table", top_mat)
+    item.tops.append((-hx + 0.05, hx - 0.05, -hy + 0.05, hy - 0.05, height))
     return item
 
 
@@ -76,6 +78,7 @@ def desk(rng: np.random.Generator) -> Item:
                        (hy - 0.03, hy - 0.015), (z, z + (top - 0.1) / 3 - 0.02), "desk", mat)
     if rng.random() < 0.5:
         item.block((-hx + 0.05, hx - 0.05), (-hy + 0.02, -hy + 0.04), (0.3, top), "desk", mat)
+    item.tops.append((-hx + 0.05, hx - 0.05, -hy + 0.03, hy - 0.05, height))
     return item
 
 
@@ -180,6 +183,8 @@ def cabinet(rng: np.random.Generator, tall: bool | None = None) -> Item:
         hxp = x1 - 0.05 if k == 0 else x0 + 0.05
         item.block((hxp - 0.01, hxp + 0.01), (hy, hy + 0.025),
                    (height * 0.5 - 0.08, height * 0.5 + 0.08), "cabinet", handle)
+    if height < 1.2:
+        item.tops.append((-hx + 0.03, hx - 0.03, -hy + 0.03, hy - 0.05, height))
     return item
 
 

@@ -36,6 +36,8 @@ class Item:
     half_y: float  # footprint half depth, metres
     height: float  # top of the item above its base, metres
     parts: list[Part] = field(default_factory=list)
+    # free horizontal surfaces small objects may stand on: (x0, x1, y0, y1, z), local, m
+    tops: list[tuple[float, float, float, float, float]] = field(default_factory=list)
 
     def box(
         self, center: tuple[float, float, float], half: tuple[float, float, float], label: str,

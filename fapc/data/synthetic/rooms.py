@@ -13,6 +13,7 @@ from typing import NamedTuple
 import numpy as np
 
 from fapc.data.synthetic import fixtures, furniture, walls
+from fapc.data.synthetic.clutter import dress
 from fapc.data.synthetic.layout import Layout
 from fapc.data.synthetic.parts import Item, Placement
 from fapc.data.synthetic.primitives import Primitive
@@ -102,7 +103,7 @@ def _with_chair(lay: Layout, desk_at: Placement | None, desk_hy: float) -> None:
 
 
 def _dining(lay: Layout, rng: np.random.Generator, chairs: int) -> None:
-    table = furniture.table(rng)
+    table = dress(furniture.table(rng), rng)
     at = lay.free_standing(table, border=0.6)
     if at is None:
         return
@@ -124,14 +125,14 @@ def _bedroom(lay: Layout, rng: np.random.Generator) -> None:
     if at is not None:
         for side in (-1, 1):
             if rng.random() < 0.7:
-                stand = fixtures.night_stand(rng)
+                stand = dress(fixtures.night_stand(rng), rng)
                 offset = side * (bed.half_x + stand.half_x + 0.05)
                 where = lay.in_front(at, stand.half_y - bed.half_y, offset)
                 lay.try_at(stand, where, margin=0.0)
     for _ in range(int(rng.integers(1, 3))):
-        lay.against_wall(furniture.cabinet(rng))
+        lay.against_wall(dress(furniture.cabinet(rng), rng, 0.4))
     if rng.random() < 0.5:
-        d = furniture.desk(rng)
+        d = dress(furniture.desk(rng), rng, 0.7)
         _with_chair(lay, lay.against_wall(d), d.half_y)
     if rng.random() < 0.4:
         lay.against_wall(furniture.bookshelf(rng))
@@ -143,12 +144,12 @@ def _bedroom(lay: Layout, rng: np.random.Generator) -> None:
 
 def _office(lay: Layout, rng: np.random.Generator) -> None:
     for _ in range(int(rng.integers(1, 4))):
-        d = furniture.desk(rng)
+        d = dress(furniture.desk(rng), rng, 0.7)
         _with_chair(lay, lay.against_wall(d), d.half_y)
     for _ in range(int(rng.integers(1, 3))):
         lay.against_wall(furniture.bookshelf(rng))
     for _ in range(int(rng.integers(0, 3))):
-        lay.against_wall(furniture.cabinet(rng))
+        lay.against_wall(dress(furniture.cabinet(rng), rng, 0.4))
     if rng.random() < 0.4:
         _dining(lay, rng, int(rng.integers(2, 5)))
     for _ in range(int(rng.integers(1, 3))):
@@ -165,13 +166,13 @@ def _living_room(lay: Layout, rng: np.random.Generator) -> None:
         sofa = furniture.sofa(rng)
         at = lay.against_wall(sofa)
         if at is not None and k == 0:
-            table = furniture.table(rng, coffee=True)
+            table = dress(furniture.table(rng, coffee=True), rng)
             where = lay.in_front(at, sofa.half_y + rng.uniform(0.35, 0.55) + table.half_y)
             lay.try_at(table, where, margin=0.0)
     for _ in range(int(rng.integers(0, 3))):
         lay.against_wall(furniture.bookshelf(rng))
     if rng.random() < 0.5:
-        lay.against_wall(furniture.cabinet(rng, tall=False))
+        lay.against_wall(dress(furniture.cabinet(rng, tall=False), rng, 0.4))
     if rng.random() < 0.4:
         _dining(lay, rng, int(rng.integers(2, 5)))
     for _ in range(int(rng.integers(0, 3))):
@@ -185,12 +186,13 @@ def _kitchen(lay: Layout, rng: np.random.Generator) -> None:
     for attempt in range(8):  # a run of counters along one wall, shorter if it won't fit
         wall = int(rng.integers(0, 4))
         length = lay.wall_length(wall) * rng.uniform(0.5, 0.85) * 0.9**attempt
-        run = fixtures.kitchen_counter(rng, max(length, 1.0), uppers=rng.random() < 0.7)
+        run = dress(fixtures.kitchen_counter(rng, max(length, 1.0), rng.random() < 0.7), rng, 0.4)
         if lay.against_wall(run, walls=(wall,), tries=10) is not None:
             break
     if wall is not None and rng.random() < 0.4:
         side = (wall + 1) % 4
         run2 = fixtures.kitchen_counter(rng, lay.wall_length(side) * rng.uniform(0.3, 0.5), False)
+        dress(run2, rng, 0.4)
         lay.against_wall(run2, walls=(side, (wall + 3) % 4))
     lay.against_wall(fixtures.refrigerator(rng))
     if rng.random() < 0.7:
@@ -207,7 +209,7 @@ def _bathroom(lay: Layout, rng: np.random.Generator) -> None:
     lay.against_wall(fixtures.toilet(rng))
     lay.against_wall(fixtures.bathroom_sink(rng))
     if rng.random() < 0.4:
-        lay.against_wall(furniture.cabinet(rng))
+        lay.against_wall(dress(furniture.cabinet(rng), rng, 0.4))
     if rng.random() < 0.4:
         lay.against_wall(fixtures.other_furniture(rng, kinds=(0, 1, 2)))
 
