@@ -21,15 +21,14 @@ import torch
 
 import fapc
 from fapc.model import FAPCNet
-from fapc.pipeline import FrameError
 from fapc.server import codec
 from fapc.server.backlog import Backlog, Dropped, End, Fail, Pending, make_backlog
 from fapc.server.config import ServerConfig
+from fapc.server.frames import FrameProcessor
 from fapc.server.metrics import Metrics
 from fapc.server.sessions import ServiceError, Session, SessionManager
 from fapc.v1 import service_pb2 as pb
 from fapc.v1 import service_pb2_grpc as pb_grpc
-from fapc.wire import WireError
 
 log = logging.getLogger(__name__)
 
@@ -51,9 +50,8 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
             lambda: self._sessions.total_points() if self._sessions else 0,
         )
         self.device = ""
+        self.frames = FrameProcessor(self.pool, self.metrics)
         self.draining = False
-        self.busy = 0
-        self.frames_processed = 0
         self.started = time.monotonic()
         self._backlogs: dict[str, Backlog] = {}  # session id -> its attached stream's backlog
 
@@ -144,22 +142,22 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
 
     async def ListSessions(self, request: pb.ListSessionsRequest,
                            context: grpc.aio.ServicerContext) -> pb.ListSessionsResponse:
-        open_sessions = self._sessions.sessions() if self._sessions else []
+        open_sessions = self._sessions.sessions() if self._sessions is not None else []
         return pb.ListSessionsResponse(sessions=[s.info() for s in open_sessions])
 
     async def GetServerInfo(self, request: pb.GetServerInfoRequest,
                             context: grpc.aio.ServicerContext) -> pb.ServerInfo:
-        manager = self._sessions
-        open_sessions = manager.sessions() if manager else []
+        manager = self._sessions  # None while the model loads (an empty one is falsy)
+        open_sessions = manager.sessions() if manager is not None else []
         load = pb.ServerLoad(
             sessions=len(open_sessions),
             streaming_sessions=sum(s.stream is not None for s in open_sessions),
             queued_frames=sum(b.qsize() for b in list(self._backlogs.values())),
-            busy_workers=self.busy, frames_processed=self.frames_processed,
-            map_points=manager.total_points() if manager else 0,
+            busy_workers=self.frames.busy, frames_processed=self.frames.frames_processed,
+            map_points=manager.total_points() if manager is not None else 0,
         )
         return pb.ServerInfo(
-            version=fapc.__version__, model=manager.model_name if manager else "",
+            version=fapc.__version__, model=manager.model_name if manager is not None else "",
             device=self.device,
             limits=self._limits(), load=load, workers=self.workers,
             torch_threads=self.torch_threads, uptime_s=time.monotonic() - self.started,
@@ -279,108 +277,11 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
             if isinstance(item, Fail):
                 raise ServiceError(item.code, item.message)
             if isinstance(item, Dropped):
-                yield self._dropped(session, item)
+                yield self.frames.dropped(session, item)
                 continue
-            result = await self._frame(session, item)
+            result = await self.frames.frame(session, item)
             if result is not None:
                 yield result
-
-    def _dropped(self, session: Session, item: Dropped) -> pb.FrameResult:
-        session.frames_dropped += 1
-        session.last_index = max(session.last_index, item.index)
-        self.metrics.dropped.inc()
-        self.metrics.frames.labels("dropped").inc()
-        return codec.status_result(item.index, item.timestamp, pb.FRAME_STATUS_DROPPED,
-                                   map_points=session.map_points,
-                                   frames_dropped=session.frames_dropped)
-
-    async def _frame(self, session: Session, item: Pending) -> pb.FrameResult | None:
-        """Step one frame under the session's lock; bad frames per ``frame_errors``."""
-        try:
-            async with session.lock:
-                if session.segmenter is None:
-                    raise ServiceError(grpc.StatusCode.NOT_FOUND,
-                                       f"session {session.id} was {session.closed_reason}")
-                if item.request.index <= session.last_index:
-                    raise ServiceError(
-                        grpc.StatusCode.FAILED_PRECONDITION,
-                        f"index: frame {item.request.index} is not after the session's last "
-                        f"frame {session.last_index} (duplicate or out of order)")
-                queue_ms = (time.perf_counter() - item.received) * 1000.0
-                self.busy += 1
-                try:
-                    loop = asyncio.get_running_loop()
-                    result = await loop.run_in_executor(self.pool, self._step, session, item)
-                finally:
-                    self.busy -= 1
-        except ServiceError as e:
-            return self._rejected(session, item.request, e)
-        result.timings_ms["queue"] = queue_ms
-        result.timings_ms["server_total"] = (time.perf_counter() - item.received) * 1000.0
-        self.metrics.observe_timings(dict(result.timings_ms))
-        self.metrics.frames.labels(pb.FrameStatus.Name(result.status)[13:].lower()).inc()
-        return result
-
-    def _rejected(self, session: Session, request: pb.FrameRequest, error: ServiceError
-                  ) -> pb.FrameResult:
-        """A bad frame: REJECTED result (frame_errors REPORT) or re-raise to end the call."""
-        if error.code == grpc.StatusCode.NOT_FOUND:  # the session, not the frame
-            raise error
-        session.frames_rejected += 1
-        self.metrics.frames.labels("rejected").inc()
-        if session.config.frame_errors != pb.FRAME_ERROR_POLICY_REPORT:
-            raise error
-        self._fail("StreamFrames", error.code, error.message)
-        return codec.status_result(
-            request.index, request.timestamp, pb.FRAME_STATUS_REJECTED,
-            map_points=session.map_points, frames_dropped=session.frames_dropped,
-            code=error.code.value[0], message=error.message)
-
-    def _step(self, session: Session, item: Pending) -> pb.FrameResult:
-        """Worker thread: decode, fuse, encode the result.
-
-        Runs under the session's asyncio lock and its thread lock: the latter keeps the
-        step exclusive even when a cancelled stream released the former early.
-        """
-        with session.step_lock:
-            return self._step_locked(session, item)
-
-    def _step_locked(self, session: Session, item: Pending) -> pb.FrameResult:
-        request = item.request
-        if session.segmenter is None:
-            raise ServiceError(grpc.StatusCode.NOT_FOUND,
-                               f"session {session.id} was {session.closed_reason}")
-        t0 = time.perf_counter()
-        try:
-            decoded = codec.decode_frame(request, session.intrinsics, session.config.depth_scale)
-        except WireError as e:
-            raise ServiceError(grpc.StatusCode.INVALID_ARGUMENT,
-                               f"frame {request.index}: {e}") from None
-        decode_ms = (time.perf_counter() - t0) * 1000.0
-        if decoded.pose_invalid:
-            return self._skipped(session, request)
-        want_image = request.want_label_image or session.config.results.label_image
-        try:
-            out = session.segmenter.step(decoded.frame, label_image=want_image)
-        except FrameError as e:
-            raise ServiceError(grpc.StatusCode.INVALID_ARGUMENT, str(e)) from None
-        session.frames_processed += 1
-        session.last_index = int(request.index)
-        self.frames_processed += 1
-        t1 = time.perf_counter()
-        msg = codec.frame_result(request, out, points=session.config.results.points,
-                                 frames_dropped=session.frames_dropped)
-        msg.timings_ms.update(out.timings_ms)
-        msg.timings_ms["wire_decode"] = decode_ms
-        msg.timings_ms["result_encode"] = (time.perf_counter() - t1) * 1000.0
-        return msg
-
-    def _skipped(self, session: Session, request: pb.FrameRequest) -> pb.FrameResult:
-        session.frames_skipped += 1
-        session.last_index = int(request.index)
-        return codec.status_result(request.index, request.timestamp, pb.FRAME_STATUS_SKIPPED,
-                                   map_points=session.map_points,
-                                   frames_dropped=session.frames_dropped)
 
     # ------------------------------------------------------------ life cycle
 

@@ -170,6 +170,9 @@ async def test_all_backlog_is_bounded_and_loses_nothing(model, scan, frames):
 async def test_health_and_reflection_list_the_service(model):
     async with serving(model) as s:
         assert await health_status(s.channel) == health_pb2.HealthCheckResponse.SERVING
+        info = await s.stub.GetServerInfo(pb.GetServerInfoRequest())  # before any session
+        assert (info.model, info.serving, info.load.sessions) == ("untrained", True, 0)
+        assert info.workers == 2 and info.torch_threads == 1 and info.version
         assert await health_status(s.channel, SERVICE) == health_pb2.HealthCheckResponse.SERVING
         stub = reflection_pb2_grpc.ServerReflectionStub(s.channel)
         requests = [reflection_pb2.ServerReflectionRequest(list_services=""),
