@@ -167,28 +167,46 @@ def _fusion_table(report: dict[str, Any]) -> list[str]:
     return lines
 
 
+def _variant_row(name: str, v: dict[str, Any]) -> str:
+    sw, o, p3 = v["switches"], v["online_2d"], v["points_3d"]
+    k = "-" if sw["neighbours"] is None else str(sw["neighbours"])
+    return (
+        f"{name:<26} {'on' if sw['fusion_2d3d'] else 'off':>4} "
+        f"{'on' if sw['fusion_f2f'] else 'off':>4} {sw['neighbourhood']:>9} {k:>3} "
+        f"{_f(o['accuracy'])} {_f(o['mean_iou'])} {_f(v['final_2d']['mean_iou'])} "
+        f"{_f(None if p3 is None else p3['mean_iou'])} {_f(v['ms_per_frame'], 6)}"
+    )
+
+
+def _verdicts(variants: dict[str, Any]) -> list[str]:
+    miou = {n: v["online_2d"]["mean_iou"] for n, v in variants.items()}
+    lines = []
+    if "full" in miou and miou["full"] is not None:
+        others = [n for n, v in variants.items() if n != "full" and v["switches"]["neighbours"]
+                  is None]
+        worse = [n for n in others if miou[n] is not None and miou[n] >= miou["full"]]
+        if others:
+            lines.append("full beats every ablation (2D online mIoU)" if not worse
+                         else f"full does NOT beat: {', '.join(worse)}")
+    for n, v in variants.items():
+        k = v["switches"]["neighbours"]
+        twin = f"euclidean K={k}"
+        if k is None or v["switches"]["neighbourhood"] != "octree" or twin not in miou:
+            continue
+        if miou[n] is not None and miou[twin] is not None:
+            verdict = "beats" if miou[n] > miou[twin] else "does NOT beat"
+            lines.append(f"K={k}: octree {verdict} euclidean ({miou[n]:.3f} vs {miou[twin]:.3f})")
+    return lines
+
+
 def _ablation_table(report: dict[str, Any]) -> list[str]:
     lines = [
-        "ablations (same weights, switch changed at test time)",
-        f"{'variant':<26} {'2D3D':>4} {'f2f':>4} {'nbhd':>9} {'acc':>6} {'mIoU':>6} "
+        "ablations (same weights; each switch changes at test time; K - = the model's own)",
+        f"{'variant':<26} {'2D3D':>4} {'f2f':>4} {'nbhd':>9} {'K':>3} {'acc':>6} {'mIoU':>6} "
         f"{'final':>6} {'3D':>6} {'ms/fr':>6}",
     ]
-    full = report["variants"][next(iter(report["variants"]))]["online_2d"]["mean_iou"]
-    for name, v in report["variants"].items():
-        sw, o, p3 = v["switches"], v["online_2d"], v["points_3d"]
-        lines.append(
-            f"{name:<26} {'on' if sw['fusion_2d3d'] else 'off':>4} "
-            f"{'on' if sw['fusion_f2f'] else 'off':>4} {sw['neighbourhood']:>9} "
-            f"{_f(o['accuracy'])} {_f(o['mean_iou'])} {_f(v['final_2d']['mean_iou'])} "
-            f"{_f(None if p3 is None else p3['mean_iou'])} {_f(v['ms_per_frame'], 6)}"
-        )
-    if full is not None:
-        worse = [n for n, v in list(report["variants"].items())[1:]
-                 if v["online_2d"]["mean_iou"] is not None
-                 and v["online_2d"]["mean_iou"] >= full]
-        lines.append("full beats every ablation (2D online mIoU)" if not worse
-                     else f"full does NOT beat: {', '.join(worse)}")
-    return lines
+    lines += [_variant_row(n, v) for n, v in report["variants"].items()]
+    return lines + _verdicts(report["variants"])
 
 
 def format_report(report: dict[str, Any]) -> str:
@@ -207,36 +225,54 @@ def format_report(report: dict[str, Any]) -> str:
 
 
 def plot_fusion_curves(results, variants, out: Path, min_points: int = 50) -> None:
-    """PNG: per-class accuracy (full model) and mean accuracy per variant by fusion count."""
+    """PNG: per-class accuracy (first variant) and mean accuracy per variant by fusion
+    count; with a neighbourhood sweep, a third panel of 2D mIoU by neighbourhood size."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.ticker import MaxNLocator
 
-    curves = {v.name: _total(results[v.name], "fusion") for v in variants}
-    full = curves[variants[0].name]
-    fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4.2))
+    sweep = [v for v in variants if v.neighbours is not None]
+    curves = {v.name: _total(results[v.name], "fusion") for v in variants
+              if v.neighbours is None}
+    first = variants[0] if variants[0].neighbours is None else sweep[0]
+    full = _total(results[first.name], "fusion")
+    fig, axes = plt.subplots(1, 3 if sweep else 2, figsize=(16 if sweep else 11, 4.2))
+    left, right = axes[0], axes[1]
     x = full.fusions
     for c, name in enumerate(CLASS_NAMES):
         ok = full.total[:, c] >= min_points
         if ok.sum() >= 2:
             left.plot(x[ok], full.class_accuracy[ok, c], marker=".", label=name)
-    left.set(title=f"per class ({variants[0].name})", xlabel="times fused", ylabel="accuracy")
+    left.set(title=f"per class ({first.name})", xlabel="times fused", ylabel="accuracy")
     if left.get_legend_handles_labels()[0]:
         left.legend(fontsize=7, ncol=2)
     for name, curve in curves.items():
         ok = curve.total.sum(axis=1) > 0
         right.plot(curve.fusions[ok], curve.accuracy[ok], marker="o", label=name)
     right.set(title="mean accuracy", xlabel="times fused (last point: or more)")
-    right.legend(fontsize=8)
-    for ax in (left, right):
+    if right.get_legend_handles_labels()[0]:
+        right.legend(fontsize=8)
+    if sweep:
+        _plot_sweep(axes[2], results, sweep)
+    for ax in axes:
         ax.grid(alpha=0.3)
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
     plt.close(fig)
+
+
+def _plot_sweep(ax, results, sweep) -> None:
+    for kind in ("octree", "euclidean"):
+        rows = sorted((v.neighbours, scores(_total(results[v.name], "online")).mean_iou)
+                      for v in sweep if v.neighbourhood == kind)
+        if rows:
+            ax.plot([k for k, _ in rows], [m for _, m in rows], marker="o", label=kind)
+    ax.set(title="neighbourhood size", xlabel="K neighbours", ylabel="2D online mIoU")
+    ax.legend(fontsize=8)
 
 
 # --- held-out check ----------------------------------------------------------------------

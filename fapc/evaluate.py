@@ -23,7 +23,7 @@ import logging
 import sys
 import time
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -47,6 +47,7 @@ class Variant:
     fusion_2d3d: bool = True  # max over all observations of a point's 2D features
     fusion_f2f: bool = True  # max with the stored lowest-uncertainty feature
     neighbourhood: str = "octree"  # "octree" n-ring or "euclidean" kNN
+    neighbours: int | None = None  # K neighbours of the convolution (None: the model's own)
 
 
 FULL = Variant("full", "full")
@@ -57,6 +58,36 @@ ABLATIONS: tuple[Variant, ...] = (
     Variant("no fusion (vanilla)", "vanilla", fusion_2d3d=False, fusion_f2f=False),
     Variant("euclidean kNN", "euclidean", neighbourhood="euclidean"),
 )
+
+
+def neighbourhood_sweep(sizes: Sequence[int]) -> tuple[Variant, ...]:
+    """Octree vs Euclidean neighbourhoods at each size K (the paper's octree-vs-Euclidean
+    figure, receptive field growing with K)."""
+    variants = []
+    for k in sizes:
+        if k < 1:
+            raise ValueError(f"--neighbourhood-sizes must be >= 1, got {k}")
+        variants.append(Variant(f"octree K={k}", f"oct{k}", neighbours=k))
+        variants.append(Variant(f"euclidean K={k}", f"euc{k}", neighbourhood="euclidean",
+                                neighbours=k))
+    return tuple(variants)
+
+
+def with_neighbours(model, k: int | None):
+    """The same weights convolving over ``k`` neighbours (``None``: the model itself).
+
+    The point convolution's parameters do not depend on K (it averages the weighted
+    features of the valid neighbours), so the state dict loads unchanged.
+    """
+    from fapc.model import FAPCNet
+
+    pc = model.config.pointconv
+    if k is None or k == pc.neighbours:
+        return model
+    config = replace(model.config, pointconv=replace(pc, neighbours=int(k)))
+    copy = FAPCNet(config)
+    copy.load_state_dict(model.state_dict())
+    return copy.to(model.device).eval()
 
 
 @dataclass(frozen=True)
@@ -256,14 +287,15 @@ def dataset_scans(paths: Sequence[str], max_frames: int | None) -> Iterable[Scan
             yield Scan(source.name, frames, None)
 
 
-def warm_up(frame: Frame, variants: Sequence[Variant], config: EvalConfig, model) -> None:
+def warm_up(frame: Frame, variants: Sequence[Variant], config: EvalConfig, models) -> None:
     """One throwaway step per variant, so compiled kernels and lazy initialisation do not
     land in the first measured variant's timings."""
     from fapc.pipeline import FrameError, OnlineSegmenter
 
     for variant in variants:
+        seg = OnlineSegmenter(segmenter_config(variant, config), model=models[variant.name])
         try:
-            OnlineSegmenter(segmenter_config(variant, config), model=model).step(frame)
+            seg.step(frame)
         except FrameError:
             return
 
@@ -272,13 +304,15 @@ def evaluate(
     scans: Iterable[Scan], variants: Sequence[Variant], config: EvalConfig, model
 ) -> dict[str, list[ScanResult]]:
     """Every variant on every scan; scans are decoded once and shared by the variants."""
+    models = {v.name: with_neighbours(model, v.neighbours) for v in variants}
     results: dict[str, list[ScanResult]] = {v.name: [] for v in variants}
     for i, scan in enumerate(scans):
         if i == 0 and scan.frames:
-            warm_up(scan.frames[0], variants, config, model)
+            warm_up(scan.frames[0], variants, config, models)
         for variant in variants:
             t0 = time.perf_counter()
-            res = evaluate_scan(scan.name, scan.frames, variant, config, model, scan.scene)
+            res = evaluate_scan(scan.name, scan.frames, variant, config, models[variant.name],
+                                scan.scene)
             results[variant.name].append(res)
             log.info("%s / %s: %d frames in %.1f s", scan.name, variant.name, res.frames,
                      time.perf_counter() - t0)
@@ -307,6 +341,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
     parser.add_argument("--ablations", action="store_true",
                         help="also run the ablations and print full vs each")
+    parser.add_argument("--neighbourhood-sizes", type=int, nargs="+", default=(), metavar="K",
+                        help="also compare octree and Euclidean neighbourhoods of these sizes")
     parser.add_argument("--json", type=Path, default=None, metavar="OUT",
                         help="write every figure as JSON")
     parser.add_argument("--plot", type=Path, default=None, metavar="OUT.png",
@@ -347,11 +383,12 @@ def run(args: argparse.Namespace) -> int:
         config = EvalConfig(points_per_frame=args.points, max_fusions=args.max_fusions,
                             device=args.device)
         scans, described = _scans(args)
+        sweep = neighbourhood_sweep(args.neighbourhood_sizes)
     except ValueError as err:  # bad settings or a seed range used in training
         print(f"fapc evaluate: error: {err}", file=sys.stderr)
         return 2
     model = _load_model(args.weights, args.device)
-    variants = ABLATIONS if args.ablations else (FULL,)
+    variants = (ABLATIONS if args.ablations else (FULL,)) + sweep
     results = evaluate(scans, variants, config, model)
     report = eval_report.build_report(results, variants, config, described, args.weights)
     print(eval_report.format_report(report))
@@ -364,18 +401,3 @@ def run(args: argparse.Namespace) -> int:
         print(f"wrote {args.plot}")
     return 0
 
-
-__all__ = [
-    "ABLATIONS",
-    "FULL",
-    "EvalConfig",
-    "FusionCounter",
-    "Scan",
-    "ScanResult",
-    "Variant",
-    "evaluate",
-    "evaluate_scan",
-    "frame_confusion",
-    "point_ground_truth",
-    "warm_up",
-]

@@ -15,7 +15,9 @@ from fapc.evaluate import (
     ScanResult,
     evaluate_scan,
     frame_confusion,
+    neighbourhood_sweep,
     point_ground_truth,
+    with_neighbours,
 )
 from fapc.geometry.backproject import backproject
 from fapc.metrics import Confusion, FusionCurve, accuracy_by_fusions, confusion_matrix, scores
@@ -223,13 +225,16 @@ def test_fapc_evaluate_end_to_end(tmp_path, random_weights, capsys):
     argv = ["evaluate", "--synthetic", "1", "--seed", "20000", "--frames", "3", "--width", "64",
             "--height", "48", "--points", "256", "--max-fusions", "3", "--weights",
             str(random_weights), "--device", "cpu", "--ablations", "--json", str(out_json),
-            "--plot", str(out_png)]
+            "--plot", str(out_png), "--neighbourhood-sizes", "4"]
     assert cli.main(argv) == 0
     printed = capsys.readouterr().out
     assert "2D online" in printed and "ablations" in printed and "by number of fusions" in printed
     report = json.loads(out_json.read_text())
     assert report["data"]["seeds"] == [20000, 20000]
-    assert list(report["variants"]) == [v.name for v in ABLATIONS]
+    names = [v.name for v in ABLATIONS] + ["octree K=4", "euclidean K=4"]
+    assert list(report["variants"]) == names
+    assert report["variants"]["octree K=4"]["switches"]["neighbours"] == 4
+    assert "K=4: octree" in printed
     for v in report["variants"].values():
         assert v["frames"] == 3
         for key in ("online_2d", "final_2d", "points_3d"):
@@ -241,6 +246,25 @@ def test_fapc_evaluate_end_to_end(tmp_path, random_weights, capsys):
         assert 0.0 < v["online_2d"]["coverage"] <= 1.0
         assert sum(v["fusion"]["points"]) > 0 and v["ms_per_frame"] > 0
     assert out_png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_with_neighbours_shares_the_weights_and_changes_k(random_weights):
+    model = load_weights(random_weights, "cpu")
+    assert with_neighbours(model, None) is model
+    assert with_neighbours(model, model.config.pointconv.neighbours) is model
+    four = with_neighbours(model, 4)
+    assert four.config.pointconv.neighbours == 4 and model.config.pointconv.neighbours != 4
+    for key, value in model.state_dict().items():
+        assert torch.equal(four.state_dict()[key], value)
+    frames = list(SyntheticScan(20_004, num_frames=2, width=48, height=36))
+    config = EvalConfig(points_per_frame=200, max_fusions=2, device="cpu")
+    sweep = neighbourhood_sweep([4])
+    assert [v.neighbourhood for v in sweep] == ["octree", "euclidean"]
+    a = evaluate_scan("s", frames, sweep[0], config, four)
+    b = evaluate_scan("s", frames, ABLATIONS[0], config, model)
+    assert a.map_points == b.map_points  # same geometry, a different convolution
+    with pytest.raises(ValueError, match="neighbourhood-sizes"):
+        neighbourhood_sweep([0])
 
 
 def test_training_scenes_are_refused(tmp_path, random_weights, capsys):
