@@ -2,10 +2,16 @@
 
 from __future__ import annotations
 
+import json
+import signal
+import socket
 import subprocess
 import sys
+import time
 
+import grpc
 import pytest
+from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from fapc.server import ServerConfig, load_config
 from fapc.server.__main__ import main
@@ -65,3 +71,40 @@ def test_cli_help_lists_the_flags():
     out = subprocess.run([sys.executable, "-m", "fapc.server", "--help"], capture_output=True,
                          text=True, check=True).stdout
     assert "--config" in out and "--set KEY=VALUE" in out and "--metrics-port" in out
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_fapc_server_process_serves_then_drains_on_sigterm():
+    port = _free_port()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "fapc.server", "--host", "127.0.0.1", "--port", str(port),
+         "--weights", "untrained", "--metrics-port", "-1", "--grace", "1"],
+        stderr=subprocess.PIPE, text=True)
+    try:
+        with grpc.insecure_channel(f"127.0.0.1:{port}") as channel:
+            stub = health_pb2_grpc.HealthStub(channel)
+            deadline = time.monotonic() + 60
+            status = None
+            while time.monotonic() < deadline and proc.poll() is None:
+                try:
+                    status = stub.Check(health_pb2.HealthCheckRequest(), timeout=1).status
+                    if status == health_pb2.HealthCheckResponse.SERVING:
+                        break
+                except grpc.RpcError:
+                    time.sleep(0.2)
+            assert status == health_pb2.HealthCheckResponse.SERVING
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, err
+    events = [json.loads(line) for line in err.splitlines() if line.startswith("{")]
+    messages = [e["msg"] for e in events]
+    assert "server ready" in messages and "server stopped" in messages
+    ready = events[messages.index("server ready")]
+    assert ready["port"] == port and ready["model"] == "untrained" and ready["level"] == "INFO"
