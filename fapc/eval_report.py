@@ -13,10 +13,10 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
+import yaml
+
 from fapc.data.labels import CLASS_NAMES
 from fapc.metrics import Confusion, FusionCurve, scores
-
-WEIGHTS_DIR = Path(__file__).parent / "weights"
 
 PROTOCOL = {
     "online_2d": "after frame i is fused, the map's labels are z-buffer projected into frame i "
@@ -280,18 +280,32 @@ def _plot_sweep(ax, results, sweep) -> None:
 _SCENE_NAME = re.compile(r"scene(\d{4,})_\d\d")
 
 
-def training_seeds(weights_dir: Path = WEIGHTS_DIR) -> set[int]:
-    """Seeds of the synthetic scenes the weights in ``weights_dir`` were trained on.
+def training_records(weights: Path) -> list[Path]:
+    """The files describing how ``weights`` were trained: ``<stem>.json`` beside it, else
+    every ``*.json`` and ``config.yaml`` of its folder (``fapc train`` run folders)."""
+    paired = weights.with_suffix(".json")
+    if paired.is_file():
+        return [paired]
+    folder = weights.parent
+    return sorted(folder.glob("*.json")) + sorted(folder.glob("config.yaml"))
 
-    Read from the ``*.json`` records training writes beside its weights: every
-    ``sceneNNNN_00`` name in them, and every folder they name that exists here (the
-    ``synthetic.json`` seed, else the ``sceneNNNN`` name, of each scan in it).
+
+def training_seeds(weights: Path) -> set[int]:
+    """Seeds of the synthetic scenes ``weights`` were trained on, from its records.
+
+    Every ``sceneNNNN_00`` name in them, and every folder they name that exists here
+    (the ``synthetic.json`` seed, else the ``sceneNNNN`` name, of each scan in it).
+    Evaluation reports (``fapc evaluate --json``) in the same folder are not records.
     """
     seeds: set[int] = set()
-    for path in sorted(weights_dir.glob("*.json")):
-        for text in _strings(json.loads(path.read_text())):
-            seeds |= {int(m) for m in _SCENE_NAME.findall(text)}
-            seeds |= _folder_seeds(text)
+    for path in training_records(weights):
+        text = path.read_text()
+        record = json.loads(text) if path.suffix == ".json" else yaml.safe_load(text)
+        if isinstance(record, dict) and {"protocol", "variants"} <= set(record):
+            continue
+        for value in _strings(record):
+            seeds |= {int(m) for m in _SCENE_NAME.findall(value)}
+            seeds |= _folder_seeds(value)
     return seeds
 
 
@@ -324,17 +338,17 @@ def _folder_seeds(text: str) -> set[int]:
     return seeds
 
 
-def check_held_out(seed: int, count: int, weights_dir: Path = WEIGHTS_DIR) -> int:
-    """Raise ``ValueError`` if a synthetic evaluation seed was used to train the weights.
+def check_held_out(seed: int, count: int, weights: Path) -> int:
+    """Raise ``ValueError`` if a synthetic evaluation seed was used to train ``weights``.
 
     Returns:
         how many training scene seeds the check knew of (0: it could not verify).
     """
-    known = training_seeds(weights_dir)
+    known = training_seeds(weights)
     overlap = sorted(known & set(range(seed, seed + count)))
     if overlap:
         raise ValueError(
-            f"--seed {seed}: scenes {overlap[:5]} were used in training ({weights_dir}); "
+            f"--seed {seed}: scenes {overlap[:5]} were used in training ({weights}); "
             "pick a held-out range"
         )
     return len(known)

@@ -363,10 +363,12 @@ def _scans(args: argparse.Namespace) -> tuple[Iterable[Scan], dict]:
     if args.data:
         described = {"data": list(args.data), "max_frames": args.max_frames}
         return dataset_scans(args.data, args.max_frames), described
-    weights_dir = args.weights.parent if args.weights else eval_report.WEIGHTS_DIR
-    known = eval_report.check_held_out(args.seed, args.synthetic, weights_dir)
+    from fapc.model import DEFAULT_WEIGHTS
+
+    weights = args.weights or DEFAULT_WEIGHTS
+    known = eval_report.check_held_out(args.seed, args.synthetic, weights)
     if not known:
-        log.warning("no training scenes recorded in %s: held-out status unverified", weights_dir)
+        log.warning("no training scenes recorded beside %s: held-out status unverified", weights)
     described = {
         "synthetic": args.synthetic, "seeds": [args.seed, args.seed + args.synthetic - 1],
         "frames": args.frames, "width": args.width, "height": args.height,

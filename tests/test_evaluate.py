@@ -145,21 +145,28 @@ def test_empty_confusions_report_null_not_nan():
 
 
 def test_held_out_check_reads_training_records(tmp_path):
-    weights = tmp_path / "weights"
-    weights.mkdir()
     data = tmp_path / "train"
     for number in (1000, 1001):  # a folder of ScanNet-layout scans, as fapc data synth writes
         scan = data / f"scene{number:04d}_00"
         for sub in ("color", "depth", "pose"):
             (scan / sub).mkdir(parents=True)
         (scan / "synthetic.json").write_text(json.dumps({"seed": number}))
+    shipped = tmp_path / "weights" / "light.pt"  # a record paired with the weights file
+    shipped.parent.mkdir()
     record = {"data": {"train": str(data), "val": "runs/val/scene2000_00"}, "seed": 0}
-    (weights / "light.json").write_text(json.dumps(record))
-    assert eval_report.training_seeds(weights) == {1000, 1001, 2000}
-    assert eval_report.check_held_out(10_000, 4, weights) == 3
+    shipped.with_suffix(".json").write_text(json.dumps(record))
+    (shipped.parent / "other.json").write_text(json.dumps({"x": "scene0042_00"}))  # not paired
+    assert eval_report.training_seeds(shipped) == {1000, 1001, 2000}
+    assert eval_report.check_held_out(10_000, 4, shipped) == 3
     with pytest.raises(ValueError, match=r"scenes \[1001\] were used in training"):
-        eval_report.check_held_out(1001, 4, weights)
-    assert eval_report.check_held_out(0, 4, tmp_path / "none") == 0
+        eval_report.check_held_out(1001, 4, shipped)
+    run = tmp_path / "run" / "best.pt"  # a fapc train run folder: config.yaml records data
+    run.parent.mkdir()
+    (run.parent / "config.yaml").write_text(f"data:\n  train: {data}\n")
+    (run.parent / "eval.json").write_text(json.dumps(
+        {"protocol": {}, "variants": {}, "data": {"seeds": [10000]}, "n": ["scene10000_00"]}))
+    assert eval_report.training_seeds(run) == {1000, 1001}  # the evaluation report is skipped
+    assert eval_report.check_held_out(0, 4, tmp_path / "none" / "w.pt") == 0
 
 
 CLEAN = SensorConfig(depth_noise_a=0, depth_noise_b=0, grazing_deg=90, grazing_ramp_deg=0,
