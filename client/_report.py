@@ -178,10 +178,16 @@ def _samples_columns(logs: Sequence[SessionLog]) -> dict[str, list[Any]]:
         "session": [s.session for s in rows],
         "index": [s.index for s in rows],
         "t_s": [round(s.t_s, 6) for s in rows],
-        "latency_ms": [None if s.latency_ms is None else round(s.latency_ms, 3) for s in rows],
+        "latency_ms": [_rounded(s.latency_ms) for s in rows],
         "status": [s.status for s in rows],
         "warmup": [s.warmup for s in rows],
+        "pipeline_ms": [_rounded(s.timings_ms.get("total")) for s in rows],
+        "server_total_ms": [_rounded(s.timings_ms.get("server_total")) for s in rows],
     }
+
+
+def _rounded(value: float | None) -> float | None:
+    return None if value is None else round(float(value), 3)
 
 
 def build_report(
