@@ -123,7 +123,7 @@ class AsyncClient:
             raise from_rpc_error(e) from None
         return codec.map_data(chunks)
 
-    async def stream(
+    def stream(
         self,
         session: SessionLike,
         frames: Iterable[Frame] | AsyncIterable[Frame],
@@ -138,10 +138,15 @@ class AsyncClient:
         """As :meth:`Client.stream`: ``async for result in client.stream(session, frames)``."""
         sid = session_id(session)
         enc = Encoding(encoding, depth_encoding, depth_scale, want_label_image=want_label_image)
+        return self._stream(sid, frames, enc, Pacer(fps), timeout)
+
+    async def _stream(self, sid: str, frames: Iterable[Frame] | AsyncIterable[Frame],
+                      enc: Encoding, pacer: Pacer, timeout: float | None
+                      ) -> AsyncIterator[codec.FrameResult]:
         clock = SendClock()
         metadata = (*self._metadata, (SESSION_HEADER, sid))
         call = self._stub.StreamFrames(
-            arequests(frames, sid, enc, Pacer(fps), clock), timeout=timeout, metadata=metadata
+            arequests(frames, sid, enc, pacer, clock), timeout=timeout, metadata=metadata
         )
         try:
             async for msg in call:

@@ -184,13 +184,18 @@ class Client:
         sent at ``fps`` (``None`` = as fast as the server takes them). A bad frame raises
         its :class:`FapcError` here after the results before it (unless the session was
         created with ``frame_errors="report"``). Leaving the loop early cancels the call.
+        Bad arguments raise ``ValueError`` here, before anything is sent.
         """
         sid = session_id(session)
         enc = Encoding(encoding, depth_encoding, depth_scale, want_label_image=want_label_image)
+        return self._stream(sid, frames, enc, Pacer(fps), timeout)
+
+    def _stream(self, sid: str, frames: Iterable[Frame], enc: Encoding, pacer: Pacer,
+                timeout: float | None) -> Iterator[codec.FrameResult]:
         clock = SendClock()
         metadata = (*self._metadata, (SESSION_HEADER, sid))
         call = self._stub.StreamFrames(
-            requests(frames, sid, enc, Pacer(fps), clock), timeout=timeout, metadata=metadata
+            requests(frames, sid, enc, pacer, clock), timeout=timeout, metadata=metadata
         )
         try:
             for msg in call:

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from fapc.client._codec import frame_request
+from fapc.client._codec import COLOR_ENCODINGS, DEPTH_ENCODINGS, frame_request
 from fapc.data.frame import Frame, Intrinsics
 from fapc.v1 import service_pb2 as pb
 
@@ -78,6 +78,19 @@ class Encoding:
     depth_scale: float = 0.001  # metres per depth unit
     jpeg_quality: int = 90
     want_label_image: bool = False  # ask for every frame's label image
+
+    def __post_init__(self) -> None:
+        # checked here, before the call starts: an error inside gRPC's request thread
+        # would only surface as a cancelled call
+        if self.color not in COLOR_ENCODINGS:
+            raise ValueError(f"encoding must be one of {COLOR_ENCODINGS}, got {self.color!r}")
+        if self.depth not in DEPTH_ENCODINGS:
+            raise ValueError(f"depth_encoding must be one of {DEPTH_ENCODINGS}, got "
+                             f"{self.depth!r}")
+        if not self.depth_scale > 0:
+            raise ValueError(f"depth_scale must be > 0 metres, got {self.depth_scale}")
+        if not 0 <= self.jpeg_quality <= 100:
+            raise ValueError(f"jpeg_quality must be in 0..100, got {self.jpeg_quality}")
 
 
 def _encode(frame: Frame, session_id: str, first: bool, enc: Encoding) -> pb.FrameRequest:

@@ -142,6 +142,8 @@ def test_session_calls_and_errors_are_the_librarys_own(client, scan):
         list(client.stream(session, frames[2:3]))
     with pytest.raises(ValueError, match="backlog must be one of"):  # checked before sending
         client.create_session(scan.intrinsics, backlog="sometimes")
+    with pytest.raises(ValueError, match="encoding must be one of"):
+        client.stream(session, frames, encoding="webp")
 
 
 def test_report_policy_gives_rejected_results_and_the_stream_goes_on(client, scan):
