@@ -75,7 +75,7 @@ def _some_views(seed: int, count: int) -> tuple[Scene, np.ndarray]:
     return scan.scene, scan.true_poses
 
 
-@pytest.mark.parametrize("seed", [0, 2, 4])
+@pytest.mark.parametrize("seed", [0, 2, 4, 11])
 def test_renderer_matches_brute_force(seed):
     scene, poses = _some_views(seed, 2)
     k = scannet_intrinsics(20, 15)
@@ -84,7 +84,7 @@ def test_renderer_matches_brute_force(seed):
         depth, prim = reference_cast(scene, k, pose)
         hit = np.isfinite(depth)
         assert np.array_equal(out.depth > 0, hit)
-        np.testing.assert_allclose(out.depth[hit], depth[hit], rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(out.depth[hit], depth[hit], rtol=1e-6)  # float32 depth
         same = out.primitive == prim
         # ties between coincident faces may pick either primitive, at the same depth
         assert same.mean() > 0.97
@@ -143,7 +143,7 @@ def test_backprojected_ideal_depth_lies_on_the_surface_it_labels():
         dist = np.abs(signed_distance(scene.arrays, pts.points.astype(np.float64)))
         prim = out.primitive[pts.rows, pts.cols]
         on_own = dist[np.arange(len(prim)), prim]
-        assert np.percentile(on_own, 99.9) < 2e-5 and on_own.max() < 1e-3  # float32 points
+        assert on_own.max() < 2e-5  # float32 depth and points
         labels = scene.labels_at(pts.points)
         assert np.mean(labels == out.label[pts.rows, pts.cols]) > 0.995
 

@@ -31,9 +31,9 @@ NEAR = 1e-3  # corners closer than this (camera z) disable screen-space culling
 class RayHits(NamedTuple):
     """Nearest hit of every pixel's ray."""
 
-    depth: np.ndarray  # (H, W) float64 metres along the optical axis, inf = no hit
+    depth: np.ndarray  # (H, W) float32 metres along the optical axis, inf = no hit
     primitive: np.ndarray  # (H, W) int32 primitive index, -1 = no hit
-    local: np.ndarray  # (3, H, W) float64 hit point in its primitive's frame, metres
+    local: np.ndarray  # (3, H, W) float32 hit point in its primitive's frame, metres
 
 
 class RenderResult(NamedTuple):
@@ -73,7 +73,7 @@ def box_hit(origin: np.ndarray, dirs: np.ndarray, half: np.ndarray) -> np.ndarra
     return _box_hit(origin, [dirs[..., k] for k in range(3)], half)
 
 
-def _box_hit(origin: np.ndarray, dirs: list[np.ndarray], half: np.ndarray) -> np.ndarray:
+def _box_hit(origin, dirs: list[np.ndarray], half) -> np.ndarray:
     """:func:`box_hit` on the three direction components, each (...)."""
     t_near = t_far = None
     for k in range(3):
@@ -94,10 +94,12 @@ def cylinder_hit(origin: np.ndarray, dirs: np.ndarray, half: np.ndarray) -> np.n
     return _cylinder_hit(origin, [dirs[..., k] for k in range(3)], half)
 
 
-def _cylinder_hit(origin: np.ndarray, dirs: list[np.ndarray], half: np.ndarray) -> np.ndarray:
+def _cylinder_hit(origin, dirs: list[np.ndarray], half) -> np.ndarray:
     """:func:`cylinder_hit` on the three direction components, each (...)."""
     r, hh = half[0], half[2]
-    dx, dy, dz = dirs
+    # float64: the quadratic cancels (b^2 ~ 4ac far from a thin cylinder); cylinders
+    # cover few pixels, so this costs little
+    dx, dy, dz = (np.asarray(v, dtype=np.float64) for v in dirs)
     a = dx * dx + dy * dy
     b = 2.0 * (origin[0] * dx + origin[1] * dy)
     c = origin[0] ** 2 + origin[1] ** 2 - r * r
@@ -145,11 +147,15 @@ def cast_rays(
 
     ``cull=False`` tests every ray against every primitive (the benchmark's baseline)."""
     pose = np.asarray(pose, dtype=np.float64)
-    dirs = np.ascontiguousarray(np.moveaxis(camera_rays(intrinsics) @ pose[:3, :3].T, -1, 0))
-    origin = pose[:3, 3]  # dirs: (3, H, W) world frame, one plane per component
-    depth = np.full((intrinsics.height, intrinsics.width), np.inf)
-    prim = np.full((intrinsics.height, intrinsics.width), -1, dtype=np.int32)
-    local_hit = np.zeros((3, intrinsics.height, intrinsics.width))
+    rays = camera_rays(intrinsics) @ pose[:3, :3].T  # (H, W, 3) world frame
+    # float32 planes, one per component: half the memory traffic of float64, and depth
+    # stays exact to ~1e-6 relative (the rays' scalars are Python floats, so no upcast)
+    dirs = np.ascontiguousarray(np.moveaxis(rays, -1, 0), dtype=np.float32)  # (3, H, W)
+    origin = pose[:3, 3]
+    shape = (intrinsics.height, intrinsics.width)
+    depth = np.full(shape, np.inf, dtype=np.float32)
+    prim = np.full(shape, -1, dtype=np.int32)
+    local_hit = np.zeros((3, *shape), dtype=np.float32)
     for j in range(len(arrays.kind)):
         rot, centre, half = arrays.rotation[j], arrays.center[j], arrays.half[j]
         window = (
@@ -161,9 +167,9 @@ def cast_rays(
         r0, r1, c0, c1 = window
         d = dirs[:, r0:r1, c0:c1]  # (3, h, w)
         local = [_dot3(d, rot[:, k]) for k in range(3)]  # R^T d, three (h, w)
-        local_origin = (origin - centre) @ rot
+        local_origin = [float(v) for v in (origin - centre) @ rot]
         hit = _cylinder_hit if arrays.kind[j] == CYLINDER else _box_hit
-        t = hit(local_origin, local, half)  # (h, w)
+        t = hit(local_origin, local, [float(v) for v in half])  # (h, w)
         zbuf = depth[r0:r1, c0:c1]
         closer = t < zbuf
         if not closer.any():
@@ -182,9 +188,9 @@ def _dot3(d: np.ndarray, axis: np.ndarray) -> np.ndarray:
     out = None
     for k in range(3):
         if axis[k] != 0.0:
-            term = d[k] * axis[k] if axis[k] != 1.0 else d[k]
+            term = d[k] * float(axis[k]) if axis[k] != 1.0 else d[k]
             out = term if out is None else out + term
-    return np.zeros(d.shape[1:]) if out is None else out
+    return np.zeros(d.shape[1:], dtype=d.dtype) if out is None else out
 
 
 def surface_normals(arrays: PrimitiveArrays, prim: np.ndarray, local: np.ndarray) -> np.ndarray:
@@ -219,21 +225,21 @@ def surface_normals(arrays: PrimitiveArrays, prim: np.ndarray, local: np.ndarray
 def albedo(arrays: PrimitiveArrays, prim: np.ndarray, local: np.ndarray) -> np.ndarray:
     """Procedural surface colour: (M,) primitives, (M, 3) local points -> (M, 3) 0..1."""
     kind = arrays.texture[prim]
-    scale = arrays.scale[prim][:, None]  # (M, 1)
-    cells = np.floor(local / scale)  # (M, 3)
     mix = np.zeros(len(prim))
-    stripes = kind == STRIPES
-    if np.any(stripes):
-        coord = local[stripes, arrays.axis[prim[stripes]]] / scale[stripes, 0]
-        mix[stripes] = (np.floor(coord) % 2 == 0) * 0.8
-    checker = kind == CHECKER
-    mix[checker] = (cells[checker].sum(axis=1) % 2 == 0) * 0.9
-    noise = kind == NOISE
-    if np.any(noise):
-        fine = np.floor(local[noise] / (scale[noise] * 0.25))
-        mix[noise] = 0.7 * _hash(cells[noise]) + 0.3 * _hash(fine)
-    base, alt = arrays.base[prim], arrays.alt[prim]
-    return base * (1.0 - mix[:, None]) + alt * mix[:, None]
+    for texture in (STRIPES, CHECKER, NOISE):
+        sel = np.flatnonzero(kind == texture)
+        if not len(sel):
+            continue
+        p = local[sel] / arrays.scale[prim[sel]][:, None]  # (S, 3) in texture cells
+        if texture == STRIPES:
+            coord = p[np.arange(len(sel)), arrays.axis[prim[sel]]]
+            mix[sel] = ((np.floor(coord).astype(np.int64) & 1) == 0) * 0.8
+        elif texture == CHECKER:
+            mix[sel] = ((np.floor(p).astype(np.int64).sum(axis=1) & 1) == 0) * 0.9
+        else:
+            mix[sel] = 0.7 * _hash(np.floor(p)) + 0.3 * _hash(np.floor(p * 4.0))
+    base = arrays.base[prim]
+    return base + (arrays.alt[prim] - base) * mix[:, None]
 
 
 def _hash(cells: np.ndarray) -> np.ndarray:
@@ -295,6 +301,8 @@ def render(
 
 def _scatter(flat: np.ndarray, values: np.ndarray, shape: tuple[int, ...], dtype) -> np.ndarray:
     """Values of the hit pixels (flat indices) into a zero image of ``shape``."""
+    if len(flat) == shape[0] * shape[1]:  # every pixel hit (a closed room): no scatter
+        return np.ascontiguousarray(values, dtype=dtype).reshape(shape)
     out = np.zeros((shape[0] * shape[1], *shape[2:]), dtype=dtype)
     out[flat] = values
     return out.reshape(shape)
