@@ -75,10 +75,18 @@ def _some_views(seed: int, count: int) -> tuple[Scene, np.ndarray]:
     return scan.scene, scan.true_poses
 
 
+CAMERAS = {
+    "scannet 20x15": scannet_intrinsics(20, 15),
+    "single pixel": Intrinsics(1.0, 1.0, 0.0, 0.0, 1, 1),
+    "wide, off-centre 13x7": Intrinsics(6.0, 9.0, 2.3, 4.1, 13, 7),
+}
+
+
+@pytest.mark.parametrize("camera", list(CAMERAS))
 @pytest.mark.parametrize("seed", [0, 2, 4, 11])
-def test_renderer_matches_brute_force(seed):
+def test_renderer_matches_brute_force(seed, camera):
     scene, poses = _some_views(seed, 2)
-    k = scannet_intrinsics(20, 15)
+    k = CAMERAS[camera]
     for pose in poses:
         out = scene.render(k, pose)
         depth, prim = reference_cast(scene, k, pose)

@@ -208,40 +208,57 @@ def night_stand(rng: np.random.Generator) -> Item:
     return item
 
 
+def _ottoman(rng: np.random.Generator, mat) -> Item:
+    h, w = rng.uniform(0.35, 0.45), rng.uniform(0.2, 0.35)
+    item = Item("otherfurniture", w, w, h)
+    item.block((-w, w), (-w, w), (0.0, h), "otherfurniture", mat)
+    return item
+
+
+def _bench(rng: np.random.Generator, mat) -> Item:
+    hx, hy, h = rng.uniform(0.45, 0.75), rng.uniform(0.15, 0.22), rng.uniform(0.4, 0.48)
+    item = Item("otherfurniture", hx, hy, h)
+    item.block((-hx, hx), (-hy, hy), (h - 0.05, h), "otherfurniture", mat)
+    for sx in (-1, 1):
+        x = sx * (hx - 0.05)
+        item.block((x - 0.03, x + 0.03), (-hy, hy), (0.0, h - 0.05), "otherfurniture", mat)
+    return item
+
+
+def _trash_bin(rng: np.random.Generator, mat) -> Item:
+    r, h = rng.uniform(0.12, 0.2), rng.uniform(0.3, 0.6)
+    item = Item("otherfurniture", r, r, h)
+    item.cylinder((0, 0, h / 2), r, h / 2, "otherfurniture", mat)
+    return item
+
+
+def _tv_stand(rng: np.random.Generator, mat) -> Item:
+    """A low stand with a television (NYU40 television) on it."""
+    hx, hy, h = rng.uniform(0.5, 0.8), rng.uniform(0.18, 0.25), rng.uniform(0.4, 0.6)
+    tv_w = min(hx, rng.uniform(0.4, 0.7))
+    item = Item("otherfurniture", hx, hy, h + 0.05 + tv_w * 1.1)
+    item.block((-hx, hx), (-hy, hy), (0.0, h), "otherfurniture", mat)
+    screen = random_material(rng, "dark")
+    item.block((-tv_w, tv_w), (-0.03, 0.0), (h + 0.05, h + 0.05 + tv_w * 1.1), "television",
+               screen, group=1)
+    item.block((-0.1, 0.1), (-0.1, 0.05), (h, h + 0.05), "television", screen, group=1)
+    return item
+
+
+def _coat_rack(rng: np.random.Generator, mat) -> Item:
+    h = rng.uniform(1.6, 1.8)
+    item = Item("otherfurniture", 0.22, 0.22, h)
+    item.cylinder((0, 0, h / 2), 0.02, h / 2, "otherfurniture", mat)
+    item.cylinder((0, 0, 0.015), 0.22, 0.015, "otherfurniture", mat)
+    item.block((-0.15, 0.15), (-0.01, 0.01), (h - 0.15, h - 0.13), "otherfurniture", mat)
+    return item
+
+
+_OTHER = (_ottoman, _bench, _trash_bin, _tv_stand, _coat_rack)
+
+
 def other_furniture(rng: np.random.Generator, kinds: tuple[int, ...] = (0, 1, 2, 3, 4)) -> Item:
     """One of ``kinds``: 0 ottoman, 1 bench, 2 trash bin, 3 TV stand (with a television),
     4 coat rack (NYU40 otherfurniture)."""
     mat = random_material(rng, "otherfurniture")
-    kind = int(rng.choice(kinds))
-    if kind == 0:  # ottoman
-        h, w = rng.uniform(0.35, 0.45), rng.uniform(0.2, 0.35)
-        item = Item("otherfurniture", w, w, h)
-        item.block((-w, w), (-w, w), (0.0, h), "otherfurniture", mat)
-    elif kind == 1:  # bench
-        hx, hy, h = rng.uniform(0.45, 0.75), rng.uniform(0.15, 0.22), rng.uniform(0.4, 0.48)
-        item = Item("otherfurniture", hx, hy, h)
-        item.block((-hx, hx), (-hy, hy), (h - 0.05, h), "otherfurniture", mat)
-        for sx in (-1, 1):
-            x = sx * (hx - 0.05)
-            item.block((x - 0.03, x + 0.03), (-hy, hy), (0.0, h - 0.05), "otherfurniture", mat)
-    elif kind == 2:  # trash bin
-        r, h = rng.uniform(0.12, 0.2), rng.uniform(0.3, 0.6)
-        item = Item("otherfurniture", r, r, h)
-        item.cylinder((0, 0, h / 2), r, h / 2, "otherfurniture", mat)
-    elif kind == 3:  # TV stand with a television on it
-        hx, hy, h = rng.uniform(0.5, 0.8), rng.uniform(0.18, 0.25), rng.uniform(0.4, 0.6)
-        item = Item("otherfurniture", hx, hy, h + 0.6)
-        item.block((-hx, hx), (-hy, hy), (0.0, h), "otherfurniture", mat)
-        tv_w = min(hx, rng.uniform(0.4, 0.7))
-        item.block((-tv_w, tv_w), (-0.03, 0.0), (h + 0.05, h + 0.05 + tv_w * 1.1), "television",
-                   random_material(rng, "dark"), group=1)
-        item.block((-0.1, 0.1), (-0.1, 0.05), (h, h + 0.05), "television",
-                   random_material(rng, "dark"), group=1)
-        item.height = h + 0.05 + tv_w * 1.1
-    else:  # coat rack
-        h = rng.uniform(1.6, 1.8)
-        item = Item("otherfurniture", 0.22, 0.22, h)
-        item.cylinder((0, 0, h / 2), 0.02, h / 2, "otherfurniture", mat)
-        item.cylinder((0, 0, 0.015), 0.22, 0.015, "otherfurniture", mat)
-        item.block((-0.15, 0.15), (-0.01, 0.01), (h - 0.15, h - 0.13), "otherfurniture", mat)
-    return item
+    return _OTHER[int(rng.choice(kinds))](rng, mat)

@@ -22,6 +22,8 @@ logger = logging.getLogger(__name__)
 
 FPS = 30.0  # frame rate the timestamps assume
 SCENES_PER_SEED = 1000  # write_dataset: scene numbers seed * 1000 + i
+# Bumped whenever the same seed would render different arrays; written to synthetic.json.
+GENERATOR_VERSION = 1
 
 
 def scannet_intrinsics(width: int, height: int) -> Intrinsics:
@@ -172,6 +174,7 @@ def write_dataset(
 def _write_meta(root: Path, scan: SyntheticScan) -> None:
     meta = {
         "generator": "fapc.data.synthetic",
+        "generator_version": GENERATOR_VERSION,
         "seed": scan.seed,
         "room_type": scan.room_type,
         "frames": len(scan),
