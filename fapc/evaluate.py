@@ -191,6 +191,37 @@ class FusionCounter:
         return self._counts[ids]
 
 
+class SceneTruth:
+    """A synthetic scene's classes for map points, cached by point id for one scan.
+
+    The variants of a scan build maps of the same geometry (features never move
+    points), so one cache serves them all; an entry is recomputed whenever its point
+    lies more than ``tolerance`` metres (any axis) from where it was labelled.
+    """
+
+    def __init__(self, scene: object, tolerance: float = 0.02) -> None:
+        self.scene, self.tolerance = scene, tolerance
+        self._xyz = np.full((0, 3), np.nan, np.float32)
+        self._classes = np.zeros(0, np.uint8)
+
+    def labels(self, point_ids: np.ndarray, xyz: np.ndarray) -> np.ndarray:
+        """(N,) int64 ids and their (N, 3) float32 world xyz -> (N,) uint8 classes."""
+        ids = np.asarray(point_ids, np.int64)
+        if ids.size and ids.max() >= len(self._classes):
+            size = max(2 * len(self._classes), int(ids.max()) + 1)
+            self._xyz = np.concatenate([self._xyz, np.full((size - len(self._xyz), 3), np.nan,
+                                                           np.float32)])
+            self._classes = np.concatenate([self._classes, np.zeros(size - len(self._classes),
+                                                                    np.uint8)])
+        moved = np.abs(self._xyz[ids] - xyz).max(axis=1) > self.tolerance
+        stale = moved | np.isnan(self._xyz[ids, 0])
+        if stale.any():
+            fresh = nyu40_to_class(self.scene.labels_at(np.asarray(xyz[stale], np.float64)))
+            self._classes[ids[stale]] = fresh
+            self._xyz[ids[stale]] = xyz[stale]
+        return self._classes[ids]
+
+
 # --- running the segmenter ---------------------------------------------------------------
 
 
@@ -209,14 +240,17 @@ def segmenter_config(variant: Variant, config: EvalConfig):
 
 
 def _online_step(seg, frame: Frame, result: ScanResult, counter: FusionCounter,
-                 scene: object | None, config: EvalConfig) -> None:
+                 truth: SceneTruth | None, config: EvalConfig) -> None:
     out = seg.step(frame)
     result.frames += 1
     result.total_ms += float(out.timings_ms.get("total", 0.0))
     predicted = seg.render_labels(frame.intrinsics, frame.pose, frame.depth)
     result.online += frame_confusion(frame, predicted)
     fusions = counter.observe(out.point_ids)
-    gt = point_ground_truth(frame, out.xyz, scene, config.depth_tolerance)
+    if truth is not None:
+        gt = truth.labels(out.point_ids, out.xyz)
+    else:
+        gt = point_ground_truth(frame, out.xyz, None, config.depth_tolerance)
     result.fusion += accuracy_by_fusions(fusions, gt, out.labels, config.max_fusions)
 
 
@@ -226,9 +260,12 @@ def evaluate_scan(
     variant: Variant,
     config: EvalConfig,
     model,
-    scene: object | None = None,
+    truth: SceneTruth | None = None,
 ) -> ScanResult:
-    """Run one variant over one scan's frames and score it."""
+    """Run one variant over one scan's frames and score it.
+
+    ``truth``: the scan's synthetic scene (3D ground truth), or None for dataset scans.
+    """
     from fapc.pipeline import FrameError, OnlineSegmenter
 
     seg = OnlineSegmenter(segmenter_config(variant, config), model=model)
@@ -238,18 +275,24 @@ def evaluate_scan(
     counter = FusionCounter()
     for frame in frames:
         try:
-            _online_step(seg, frame, result, counter, scene, config)
+            _online_step(seg, frame, result, counter, truth, config)
         except FrameError as err:
             result.skipped.append(f"{frame.index}: {err}")
+    _score_finished_map(seg, frames, result, truth)
+    return result
+
+
+def _score_finished_map(seg, frames: Sequence[Frame], result: ScanResult,
+                        truth: SceneTruth | None) -> None:
     for frame in frames:
         if frame.has_valid_pose and frame.label is not None:
             predicted = seg.render_labels(frame.intrinsics, frame.pose, frame.depth)
             result.final += frame_confusion(frame, predicted)
     mp = seg.map_points()
     result.map_points = len(mp.xyz)
-    if scene is not None:
-        result.points = confusion_matrix(point_ground_truth(frames[0], mp.xyz, scene), mp.labels)
-    return result
+    if truth is not None:
+        ids = np.arange(len(mp.xyz))  # map arrays are indexed by point id
+        result.points = confusion_matrix(truth.labels(ids, mp.xyz), mp.labels)
 
 
 @dataclass(frozen=True)
@@ -307,12 +350,13 @@ def evaluate(
     models = {v.name: with_neighbours(model, v.neighbours) for v in variants}
     results: dict[str, list[ScanResult]] = {v.name: [] for v in variants}
     for i, scan in enumerate(scans):
+        truth = None if scan.scene is None else SceneTruth(scan.scene)
         if i == 0 and scan.frames:
             warm_up(scan.frames[0], variants, config, models)
         for variant in variants:
             t0 = time.perf_counter()
             res = evaluate_scan(scan.name, scan.frames, variant, config, models[variant.name],
-                                scan.scene)
+                                truth)
             results[variant.name].append(res)
             log.info("%s / %s: %d frames in %.1f s", scan.name, variant.name, res.frames,
                      time.perf_counter() - t0)

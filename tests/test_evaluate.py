@@ -13,6 +13,7 @@ from fapc.evaluate import (
     EvalConfig,
     FusionCounter,
     ScanResult,
+    SceneTruth,
     evaluate_scan,
     frame_confusion,
     neighbourhood_sweep,
@@ -94,6 +95,19 @@ def test_fusion_counter_counts_frames_not_duplicates_and_grows():
     assert counter.observe(np.array([0, 1, 5000])).tolist() == [2, 3, 2]
     with pytest.raises(ValueError, match="point_ids"):
         counter.observe(np.array([-1]))
+
+
+def test_scene_truth_caches_by_id_and_relabels_moved_points():
+    truth = SceneTruth(PlaneScene(), tolerance=0.02)
+    ids = np.array([3, 0])
+    xyz = np.array([[0, 0, 0.1], [0, 0, 2.0]], np.float32)
+    assert truth.labels(ids, xyz).tolist() == [1, 0]
+    nudged = xyz + np.float32(0.01)  # within tolerance: the cached label
+    nudged[0, 2] = 0.51  # ... unless the point moved past it: relabelled (floor -> wall)
+    assert truth.labels(ids, nudged).tolist() == [0, 0]
+    assert truth.labels(np.array([5000]), xyz[:1]).tolist() == [1]  # grows
+    brute = nyu40_to_class(PlaneScene().labels_at(nudged))
+    assert np.array_equal(truth.labels(ids, nudged), brute)
 
 
 def test_eval_config_rejects_bad_fields():
@@ -207,7 +221,7 @@ def test_evaluate_scan_accounts_for_every_labelled_pixel_and_point(random_weight
     scan = SyntheticScan(20_002, num_frames=3, width=64, height=48)
     frames = list(scan)
     config = EvalConfig(points_per_frame=300, max_fusions=3, device="cpu")
-    res = evaluate_scan(scan.name, frames, ABLATIONS[0], config, model, scan.scene)
+    res = evaluate_scan(scan.name, frames, ABLATIONS[0], config, model, SceneTruth(scan.scene))
     labelled = sum(int((nyu40_to_class(f.label) != IGNORE).sum()) for f in frames)
     for conf in (res.online, res.final):
         assert conf.counts.sum() + conf.missing.sum() == labelled
@@ -223,7 +237,7 @@ def test_bad_frames_are_skipped_and_reported(random_weights):
     frames = list(scan)
     frames[1] = frames[1].with_pose(None)
     config = EvalConfig(points_per_frame=200, max_fusions=2, device="cpu")
-    res = evaluate_scan(scan.name, frames, ABLATIONS[0], config, model, scan.scene)
+    res = evaluate_scan(scan.name, frames, ABLATIONS[0], config, model, SceneTruth(scan.scene))
     assert res.frames == 2 and len(res.skipped) == 1 and res.skipped[0].startswith("1: ")
 
 
