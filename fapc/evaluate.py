@@ -426,6 +426,8 @@ def run(args: argparse.Namespace) -> int:
     from fapc import eval_report
 
     try:
+        if args.weights is not None and not args.weights.is_file():
+            raise ValueError(f"--weights {args.weights}: no such file")
         config = EvalConfig(points_per_frame=args.points, max_fusions=args.max_fusions,
                             device=args.device)
         scans, described = _scans(args)
