@@ -190,3 +190,20 @@ def test_render_of_empty_view_has_no_hits():
     pose[:3, 3] = [-50.0, -50.0, 1.0]  # far outside, looking at nothing
     out = scene.render(scannet_intrinsics(16, 12), pose)
     assert not out.depth.any() and not out.label.any() and np.all(out.primitive == -1)
+
+
+@pytest.mark.parametrize("seed", [3, 7])
+def test_nearest_surface_matches_brute_force(seed):
+    scan = SyntheticScan(seed, num_frames=2, width=40, height=30)
+    rng = np.random.default_rng(seed)
+    on_surfaces = [backproject(f.depth, f.intrinsics, f.pose).points for f in scan]
+    inside = rng.uniform(0, scan.scene.size, (500, 3))
+    outside = rng.uniform(-5, 10, (100, 3))  # far from everything: the fallback path
+    pts = np.concatenate([*on_surfaces, inside, outside]).astype(np.float64)
+    q = scan.scene.nearest_surface(pts)
+    d = np.abs(signed_distance(scan.scene.arrays, pts))  # (P, N) brute force
+    np.testing.assert_allclose(q.distance, d.min(axis=1), atol=1e-12)
+    clear = np.sort(d, axis=1)[:, 1] - d.min(axis=1) > 1e-9  # no tie for nearest
+    np.testing.assert_array_equal(q.primitive[clear], d.argmin(axis=1)[clear])
+    np.testing.assert_array_equal(q.label, scan.scene.arrays.label[q.primitive])
+    assert scan.scene.nearest_surface(np.zeros((0, 3))).label.shape == (0,)

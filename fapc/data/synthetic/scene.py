@@ -46,21 +46,30 @@ class Scene:
     light: np.ndarray
     ambient: float
     arrays: PrimitiveArrays = field(init=False, repr=False)
+    _boxes: list = field(init=False, repr=False)  # per primitive (min, max) world corners
+    _one: list = field(init=False, repr=False)  # per primitive, packed alone
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "arrays", pack(list(self.primitives)))
+        corners = [box_corners(p.center, p.rotation, p.half) for p in self.primitives]
+        boxes = [(c.min(axis=0), c.max(axis=0)) for c in corners]  # world AABBs
+        object.__setattr__(self, "_boxes", boxes)
+        object.__setattr__(self, "_one", [pack([p]) for p in self.primitives])
 
     @property
     def bounds(self) -> np.ndarray:
         """(2, 3) float64 min and max corner of all primitives, world frame, metres."""
-        a = self.arrays
-        corners = np.concatenate(
-            [box_corners(c, r, h) for c, r, h in zip(a.center, a.rotation, a.half, strict=True)]
-        )
-        return np.stack([corners.min(axis=0), corners.max(axis=0)])
+        return np.stack([np.min([lo for lo, _ in self._boxes], axis=0),
+                         np.max([hi for _, hi in self._boxes], axis=0)])
 
-    def nearest_surface(self, points: np.ndarray, chunk: int = 4096) -> SurfaceQuery:
-        """Nearest primitive surface to each point (brute force over all primitives).
+    def nearest_surface(self, points: np.ndarray, margin: float = 0.1) -> SurfaceQuery:
+        """Nearest primitive surface to each point, exactly.
+
+        Each primitive is only measured against the points inside its bounding box grown
+        by ``margin`` metres; points left farther than ``margin`` from every surface (rare:
+        map points lie on surfaces) are measured against all primitives. A primitive whose
+        surface is nearer than the best found so far (<= margin) always has the point
+        inside its grown box, so the answer equals brute force over all primitives.
 
         Args:
             points: (P, 3) float, world frame, metres.
@@ -68,13 +77,20 @@ class Scene:
         points = np.asarray(points, dtype=np.float64)
         if points.ndim != 2 or points.shape[1] != 3:
             raise ValueError(f"points must be (P, 3), got {points.shape}")
+        best = np.full(len(points), np.inf)
         prim = np.zeros(len(points), dtype=np.int64)
-        dist = np.zeros(len(points))
-        for start in range(0, len(points), chunk):
-            d = np.abs(signed_distance(self.arrays, points[start:start + chunk]))  # (p, N)
-            prim[start:start + chunk] = d.argmin(axis=1)
-            dist[start:start + chunk] = d.min(axis=1)
-        return SurfaceQuery(self.arrays.label[prim], self.arrays.instance[prim], prim, dist)
+        for j, (lo, hi) in enumerate(self._boxes):
+            near = np.flatnonzero(np.all((points >= lo - margin) & (points <= hi + margin), 1))
+            if len(near):
+                d = np.abs(signed_distance(self._one[j], points[near]))[:, 0]
+                closer = d < best[near]
+                best[near[closer]], prim[near[closer]] = d[closer], j
+        far = np.flatnonzero(best > margin)
+        for start in range(0, len(far), 4096):
+            idx = far[start:start + 4096]
+            d = np.abs(signed_distance(self.arrays, points[idx]))  # (p, N)
+            prim[idx], best[idx] = d.argmin(axis=1), d.min(axis=1)
+        return SurfaceQuery(self.arrays.label[prim], self.arrays.instance[prim], prim, best)
 
     def labels_at(self, points: np.ndarray) -> np.ndarray:
         """(P, 3) world points -> (P,) uint16 NYU40 label of the nearest surface."""
