@@ -284,7 +284,8 @@ def write_picture(path: Path, map_data: MapData, truth: tuple[np.ndarray, np.nda
     if handles:
         fig.legend(handles=handles, loc="lower center", ncol=min(len(handles), 7), fontsize=8)
     fig.suptitle(title)
-    fig.tight_layout(rect=(0, 0.08 if handles else 0, 1, 1))
+    legend_rows = math.ceil(len(handles) / 7)
+    fig.tight_layout(rect=(0, 0.015 + 0.04 * legend_rows if handles else 0, 1, 1))
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=100)
     plt.close(fig)
