@@ -61,6 +61,7 @@ class FrameProcessor:
                     result = await loop.run_in_executor(self.pool, self._step, session, item)
                 finally:
                     self.busy -= 1
+                    session.touch()  # a long step is activity, not idleness
         except ServiceError as e:
             return self._rejected(session, item.request, e)
         result.timings_ms["queue"] = queue_ms

@@ -202,7 +202,9 @@ class SessionManager:
                                           "frames": session.frames_processed})
 
     def idle(self, now: float | None = None) -> list[Session]:
-        """Open sessions without frames or calls for longer than the idle timeout."""
+        """Open sessions without activity for longer than the idle timeout (a session whose
+        lock is held — a frame or GetMap in progress — is busy, not idle)."""
         now = time.monotonic() if now is None else now
         timeout = self.config.limits.idle_timeout_s
-        return [s for s in list(self._open.values()) if now - s.last_active > timeout]
+        return [s for s in list(self._open.values())
+                if now - s.last_active > timeout and not s.lock.locked()]

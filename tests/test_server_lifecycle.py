@@ -108,11 +108,11 @@ async def test_vanished_client_leaves_server_healthy_and_session_until_idle_time
 
 
 async def test_idle_timeout_releases_the_memory(model, scan, frames):
-    async with serving(model, make_config(idle_timeout_s=0.4)) as s:
+    async with serving(model, make_config(idle_timeout_s=1.0)) as s:
         sid = await new_session(s.stub, scan)
+        ref = weakref.ref(s.server.servicer.sessions.get(sid).segmenter)
         results, _ = await stream(s.stub, sid, [request(frames[0], sid)])
         assert results[0].map_points > 0
-        ref = weakref.ref(s.server.servicer.sessions.get(sid).segmenter)
 
         async def gone():
             return not (await s.stub.ListSessions(pb.ListSessionsRequest())).sessions
@@ -123,6 +123,20 @@ async def test_idle_timeout_releases_the_memory(model, scan, frames):
         assert info.load.sessions == 0 and info.load.map_points == 0
         results, error = await stream(s.stub, sid, [request(frames[1], sid)])
         assert error.code() == grpc.StatusCode.NOT_FOUND and "idle timeout" in error.details()
+
+
+async def test_a_session_busy_with_a_frame_is_not_idle(model, scan):
+    async with serving(model, make_config(idle_timeout_s=0.2)) as s:
+        sid = await new_session(s.stub, scan)
+        session = s.server.servicer.sessions.get(sid)
+        async with session.lock:  # what a long frame step holds
+            await asyncio.sleep(0.5)
+            assert await s.server.servicer.expire_idle() == 0
+            assert session.segmenter is not None
+
+        async def gone():
+            return session.segmenter is None
+        await wait_for(gone, what="the idle timeout once the step is over")
 
 
 async def test_latest_backlog_replaces_frames_not_started(model, scan, frames):
