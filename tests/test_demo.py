@@ -12,7 +12,8 @@ import pytest
 from fapc.cli import main as fapc_main
 from fapc.client import read_ply
 from fapc.client._codec import FrameResult, MapData
-from fapc.client.demo import StreamStats, _score, figures, top_view
+from fapc.client._topview import top_view
+from fapc.client.demo import StreamStats, _score, figures
 from fapc.data.labels import nyu40_to_class
 from fapc.data.synthetic import SyntheticScan
 
