@@ -72,7 +72,9 @@ class TrainConfig:
     out: str = "runs/light"  # run folder
     seed: int = 0  # batches, augmentation and initialisation are functions of it
     device: str = "auto"  # "auto", "cpu" or "cuda"
-    threads: int = 0  # torch CPU threads (0 = torch's default)
+    # torch CPU threads (0 = torch's default); 1 because 2 threads ran 10x slower on the
+    # shared, oversubscribed 2-core dev machine
+    threads: int = 1
     checkpoint_every: int = 25  # updates between checkpoints
 
     def validate(self) -> None:

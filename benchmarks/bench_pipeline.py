@@ -1,0 +1,122 @@
+"""Per-frame cost of the online segmenter: stage timings, FPS, flatness, bytes per point.
+
+    python benchmarks/bench_pipeline.py [--frames 60] [--width 320 --height 240]
+        [--points 4096] [--paper-frames 3] [--weights PATH] [--threads N]
+
+Streams one synthetic scan (``fapc.data.synthetic.SyntheticScan``) through
+``OnlineSegmenter`` with the light model (shipped weights when present, else random
+init: the cost does not depend on the weights), then with Euclidean kNN instead of the
+octree neighbourhood and with the paper's FuseNet config (a few frames only: it is
+~100x slower on CPU), all in this run, and prints medians per stage and the ratios.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+
+import numpy as np
+import torch
+
+from fapc.data.synthetic import SyntheticScan
+from fapc.model import DEFAULT_WEIGHTS, FAPCNet, ModelConfig, load_weights
+from fapc.pipeline import TIMING_KEYS, OnlineSegmenter, SegmenterConfig
+
+
+def light_model(weights: str | None) -> tuple[FAPCNet, str]:
+    path = weights or (str(DEFAULT_WEIGHTS) if DEFAULT_WEIGHTS.exists() else None)
+    if path:
+        return load_weights(path, "cpu"), path
+    torch.manual_seed(0)
+    return FAPCNet(ModelConfig.light()).eval(), "random init"
+
+
+def stream(model: FAPCNet, frames: list, config: SegmenterConfig) -> tuple[list, OnlineSegmenter]:
+    seg = OnlineSegmenter(config, model=model)
+    seg.step(frames[0])  # warm-up: numba compilation, allocator
+    seg = OnlineSegmenter(config, model=model)
+    outs = []
+    for frame in frames:
+        outs.append(seg.step(frame))
+    return outs, seg
+
+
+def medians(outs: list) -> dict[str, float]:
+    return {k: statistics.median(o.timings_ms[k] for o in outs) for k in TIMING_KEYS}
+
+
+def print_table(rows: dict[str, dict[str, float]]) -> None:
+    names = list(rows)
+    print(f"{'stage (median ms)':<20}" + "".join(f"{n:>16}" for n in names))
+    for key in TIMING_KEYS:
+        print(f"{key:<20}" + "".join(f"{rows[n][key]:>16.2f}" for n in names))
+    print(f"{'FPS (1000/total)':<20}" + "".join(f"{1000 / rows[n]['total']:>16.1f}" for n in names))
+
+
+def flatness(outs: list, parts: int = 4) -> list[tuple[int, float]]:
+    """(map points at the end of each quarter, median total ms in it)."""
+    chunk = max(1, len(outs) // parts)
+    return [(outs[min(i + chunk, len(outs)) - 1].map_points,
+             statistics.median(o.timings_ms["total"] for o in outs[i:i + chunk]))
+            for i in range(0, chunk * parts, chunk)]
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--frames", type=int, default=60)
+    p.add_argument("--width", type=int, default=320)
+    p.add_argument("--height", type=int, default=240)
+    p.add_argument("--points", type=int, default=4096)
+    p.add_argument("--paper-frames", type=int, default=3, help="0 = skip the paper config")
+    p.add_argument("--weights", default=None, help="light weights (default: shipped)")
+    p.add_argument("--seed", type=int, default=9001, help="synthetic scene number")
+    p.add_argument("--threads", type=int, default=0, help="torch threads (0 = default)")
+    args = p.parse_args(argv)
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
+    t = time.perf_counter()
+    scan = SyntheticScan(args.seed, args.frames, args.width, args.height)
+    frames = list(scan)
+    print(f"scene {scan.name} ({scan.room_type}), {len(frames)} frames {args.width}x"
+          f"{args.height}, rendered in {time.perf_counter() - t:.1f} s; torch threads "
+          f"{torch.get_num_threads()}")
+    model, source = light_model(args.weights)
+    print(f"light model: {source}; {args.points} points per frame")
+    config = SegmenterConfig(points_per_frame=args.points, device="cpu")
+    runs: dict[str, dict[str, float]] = {}
+    outs, seg = stream(model, frames, config)
+    runs["light octree"] = medians(outs)
+    knn_outs, _ = stream(model, frames, SegmenterConfig(points_per_frame=args.points,
+                                                        device="cpu", neighbourhood="euclidean"))
+    runs["light euclidean"] = medians(knn_outs)
+    if args.paper_frames > 0:
+        torch.manual_seed(0)
+        paper = FAPCNet(ModelConfig.paper()).eval()
+        paper_outs, _ = stream(paper, frames[: args.paper_frames], config)
+        runs["paper (FuseNet)"] = medians(paper_outs)
+    print()
+    print_table(runs)
+    base = runs["light octree"]["total"]
+    print()
+    for name, row in runs.items():
+        print(f"ratio total {name} / light octree: {row['total'] / base:.2f}")
+    print()
+    print("flatness (light octree): map points at end of quarter -> median total ms")
+    for points, ms in flatness(outs):
+        print(f"  {points:>8d} points  {ms:8.2f} ms")
+    q = flatness(outs)
+    print(f"  last/first quarter time ratio: {q[-1][1] / q[0][1]:.2f} for a map "
+          f"{q[-1][0] / max(q[0][0], 1):.1f}x larger")
+    print()
+    print(f"bytes per map point (tree + feature memory, allocated): "
+          f"{seg.bytes_per_point():.1f} at {seg.num_points} points")
+    sizes = np.array([seg.tree.slot(s)[0].nbytes for s in seg.tree.slot_names])
+    print(f"  of which feature-memory slots: {int(sizes.sum())} bytes per point "
+          f"({', '.join(seg.tree.slot_names)})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
