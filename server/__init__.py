@@ -6,30 +6,33 @@
     await server.stop()
 
 ``fapc-server`` (:mod:`fapc.server.__main__`) runs one from YAML, ``FAPC_*`` environment
-variables and flags (:func:`load_config`).
+variables and flags (:func:`load_config`). Names are imported on first use, so reading
+the config (and ``fapc-server --help``) does not load torch.
 """
 
-from fapc.server.app import FapcServer, create_server, load_model, serve
-from fapc.server.config import (
-    LimitsConfig,
-    MetricsConfig,
-    ModelSettings,
-    SegmenterDefaults,
-    ServerConfig,
-    WorkersConfig,
-    load_config,
-)
+from __future__ import annotations
 
-__all__ = [
-    "FapcServer",
-    "LimitsConfig",
-    "MetricsConfig",
-    "ModelSettings",
-    "SegmenterDefaults",
-    "ServerConfig",
-    "WorkersConfig",
-    "create_server",
-    "load_config",
-    "load_model",
-    "serve",
-]
+import importlib
+from typing import Any
+
+_EXPORTS = {
+    "FapcServer": "fapc.server.app",
+    "create_server": "fapc.server.app",
+    "load_model": "fapc.server.app",
+    "serve": "fapc.server.app",
+    "LimitsConfig": "fapc.server.config",
+    "MetricsConfig": "fapc.server.config",
+    "ModelSettings": "fapc.server.config",
+    "SegmenterDefaults": "fapc.server.config",
+    "ServerConfig": "fapc.server.config",
+    "WorkersConfig": "fapc.server.config",
+    "load_config": "fapc.server.config",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'fapc.server' has no attribute {name!r}")
+    return getattr(importlib.import_module(_EXPORTS[name]), name)

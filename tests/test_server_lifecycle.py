@@ -227,6 +227,7 @@ async def test_drain_reports_not_serving_and_ends_streams_after_their_frame(mode
         assert session.last_index == results[-1].index
         assert [r.index for r in results] == list(range(len(results)))
         gate.set()
+        watch.cancel()  # an open Watch would hold the stop for its whole grace period
         await stopping
 
 
