@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import platform
 import subprocess
 import sys
 import tempfile
@@ -77,41 +78,58 @@ class Baseline:
         self.kd.query(pts, k=min(K_GATHER, len(self.xyz)))
 
 
-def run_stream(frames, baseline: bool = True, first_skip: int = 0) -> dict:
-    """Time ours (update, then K=16 rings of the frame's points) and the baseline per frame."""
+def _ms(t0: float) -> float:
+    return (time.perf_counter() - t0) * 1e3
+
+
+def _replay(frames, baseline: bool) -> tuple[np.ndarray, GLTree]:
+    """One pass over ``frames`` from an empty map: (F, 3) ms of [our update, our K=16
+    gather over the frame's points, baseline step], and our final tree."""
     tree = GLTree(GLTreeConfig())
     base = Baseline(tree.config.fuse_threshold) if baseline else None
-    upd, gat, ref = [], [], []
+    times = np.full((len(frames), 3), np.nan)
     for i, pts in enumerate(frames):
         t0 = time.perf_counter()
         res = tree.update(pts, i)
-        t1 = time.perf_counter()
+        times[i, 0] = _ms(t0)
+        t0 = time.perf_counter()
         tree.ring_neighbours(res.ids[res.ids >= 0], K_GATHER)
-        t2 = time.perf_counter()
-        upd.append(t1 - t0)
-        gat.append(t2 - t1)
+        times[i, 1] = _ms(t0)
         if base is not None:
-            t3 = time.perf_counter()
+            t0 = time.perf_counter()
             base.step(pts)
-            ref.append(time.perf_counter() - t3)
-    upd, gat = np.array(upd[first_skip:]) * 1e3, np.array(gat[first_skip:]) * 1e3
-    tot = upd + gat
-    out = {
-        "frames": len(upd), "points_per_frame": int(max(len(f) for f in frames)),
-        "update_median_ms": float(np.median(upd)), "update_p95_ms": float(np.percentile(upd, 95)),
-        "gather_median_ms": float(np.median(gat)), "total_median_ms": float(np.median(tot)),
-        "total_p95_ms": float(np.percentile(tot, 95)),
-        "map_points": tree.num_points, "bytes_per_point": tree.nbytes_per_point(),
-    }
-    if ref:
-        ref_ms = np.array(ref[first_skip:]) * 1e3
-        out["baseline_median_ms"] = float(np.median(ref_ms))
+            times[i, 2] = _ms(t0)
+    return times, tree
+
+
+def run_stream(frames, replays: int, baseline: bool = True, first_skip: int = 0) -> dict:
+    """Time ours and the baseline on ``frames``; every frame's time is the best of
+    ``replays`` replays of the whole stream (the work is deterministic; the minimum filters
+    out the other jobs sharing this machine), then median and p95 over frames."""
+    runs = []
+    for _ in range(replays):
+        times, tree = _replay(frames, baseline)
+        runs.append(times[first_skip:])
+    best = np.min(runs, axis=0)  # (F, 3)
+    ours = best[:, 0] + best[:, 1]
+    out = {"frames": len(best), "replays": replays,
+           "points_per_frame": int(max(len(f) for f in frames)),
+           "update_median_ms": float(np.median(best[:, 0])),
+           "update_p95_ms": float(np.percentile(best[:, 0], 95)),
+           "gather_median_ms": float(np.median(best[:, 1])),
+           "total_median_ms": float(np.median(ours)),
+           "total_p95_ms": float(np.percentile(ours, 95)),
+           "single_pass_total_median_ms": float(np.median(runs[0][:, 0] + runs[0][:, 1]))}
+    if baseline:
+        out["baseline_median_ms"] = float(np.median(best[:, 2]))
         out["speedup_vs_baseline"] = out["baseline_median_ms"] / out["total_median_ms"]
+    out["map_points"] = tree.num_points
+    out["bytes_per_point"] = tree.nbytes_per_point()
     out["tree"] = tree
     return out
 
 
-def sweep(num_frames: int, seed: int) -> list[dict]:
+def sweep(num_frames: int, seed: int, replays: int) -> list[dict]:
     """The P sweep on one rendered synthetic scan (frames rendered once, resampled per P)."""
     from fapc.data.synthetic import SyntheticScan
 
@@ -119,7 +137,7 @@ def sweep(num_frames: int, seed: int) -> list[dict]:
     rows = []
     for p in SWEEP_P:
         frames = list(frame_points(scan, p, seed))
-        row = run_stream(frames, first_skip=min(5, num_frames // 4))
+        row = run_stream(frames, replays, first_skip=min(5, num_frames // 4))
         rows.append(row)
     return rows
 
@@ -142,51 +160,56 @@ def gather_table(tree: GLTree, ids: np.ndarray, repeats: int) -> list[dict]:
     return rows
 
 
-def growth(target: int, start: int = 10_000) -> dict:
-    """Per-frame update + gather time while the map grows from ``start`` to ``target``."""
+def growth(target: int, replays: int, start: int = 10_000) -> dict:
+    """Per-frame update + gather time while the map grows from ``start`` to ``target``
+    points (best of ``replays`` replays per frame), by decile of the frames."""
     cfg = HallStreamConfig(points_per_frame=8192, width=160, height=120, step=0.12)
-    tree = GLTree(GLTreeConfig())
-    sizes, times = [], []
-    kd_samples = []
-    next_kd = start
-    for i, pts in enumerate(hall_stream(10**7, cfg)):
-        n_before = tree.num_points
-        t0 = time.perf_counter()
-        res = tree.update(pts, i)
-        tree.ring_neighbours(res.ids[res.ids >= 0], K_GATHER)
-        dt = time.perf_counter() - t0
-        if n_before >= start:
-            sizes.append(n_before)
-            times.append(dt * 1e3)
-        if n_before >= next_kd:  # the baseline's per-frame cost at a few map sizes
-            t0 = time.perf_counter()
-            kd = cKDTree(tree.xyz)
-            kd.query(pts, k=K_GATHER)
-            kd_samples.append({"map_points": n_before,
-                               "baseline_ms": (time.perf_counter() - t0) * 1e3})
-            next_kd = max(next_kd * 2, n_before + 1)
-        if tree.num_points >= target:
+    frames, sizes, n = [], [], 0
+    probe = GLTree(GLTreeConfig())
+    for i, pts in enumerate(hall_stream(10**7, cfg)):  # the stream, and the map size it makes
+        frames.append(pts)
+        sizes.append(probe.num_points)
+        probe.update(pts, i)
+        n = probe.num_points
+        if n >= target:
             break
-    sizes, times = np.array(sizes), np.array(times)
+    kd_samples, next_kd = [], start
+    for i, size in enumerate(sizes):  # the baseline's per-frame cost at a few map sizes
+        if size >= next_kd:
+            xyz = probe.xyz[:size]
+            t0 = time.perf_counter()
+            cKDTree(xyz).query(frames[i], k=K_GATHER)
+            kd_samples.append({"map_points": size, "baseline_ms": _ms(t0)})
+            next_kd = max(2 * next_kd, size + 1)
+    del probe
+    runs = []
+    for _ in range(replays):
+        times, tree = _replay(frames, baseline=False)
+        runs.append(times)
+    best = np.min(runs, axis=0)
+    keep = np.asarray(sizes) >= start
+    per_frame, sizes = (best[:, 0] + best[:, 1])[keep], np.asarray(sizes)[keep]
     deciles = []
-    for part_sizes, part_times in zip(np.array_split(sizes, 10), np.array_split(times, 10),
-                                      strict=True):
+    for part_sizes, part in zip(np.array_split(sizes, 10), np.array_split(per_frame, 10),
+                                strict=True):
         deciles.append({"map_from": int(part_sizes[0]), "map_to": int(part_sizes[-1]),
-                        "median_ms": float(np.median(part_times))})
-    return {"frames": len(times), "map_points": tree.num_points,
+                        "median_ms": float(np.median(part))})
+    return {"frames": int(keep.sum()), "replays": replays, "map_points": n,
             "bytes_per_point": tree.nbytes_per_point(), "deciles": deciles,
             "last_over_first": deciles[-1]["median_ms"] / deciles[0]["median_ms"],
             "baseline_samples": kd_samples}
 
 
 def print_stream_rows(rows: list[dict]) -> None:
-    print(f"{'P':>6} {'frames':>6} {'update med':>10} {'update p95':>10} {'gather16':>9} "
-          f"{'total med':>9} {'cKDTree':>9} {'speedup':>7} {'map pts':>8} {'B/pt':>6}")
+    print(f"{'P':>6} {'frames':>6} {'upd med':>8} {'upd p95':>8} {'gath16':>7} {'total':>7} "
+          f"{'1-pass':>7} {'cKDTree':>8} {'speedup':>7} {'map pts':>8} {'B/pt':>6}")
+    nan = float("nan")
     for r in rows:
-        print(f"{r['points_per_frame']:>6} {r['frames']:>6} {r['update_median_ms']:>8.2f}ms "
-              f"{r['update_p95_ms']:>8.2f}ms {r['gather_median_ms']:>7.2f}ms "
-              f"{r['total_median_ms']:>7.2f}ms {r.get('baseline_median_ms', float('nan')):>7.1f}ms "
-              f"{r.get('speedup_vs_baseline', float('nan')):>6.1f}x {r['map_points']:>8} "
+        print(f"{r['points_per_frame']:>6} {r['frames']:>6} {r['update_median_ms']:>8.2f} "
+              f"{r['update_p95_ms']:>8.2f} {r['gather_median_ms']:>7.2f} "
+              f"{r['total_median_ms']:>7.2f} {r['single_pass_total_median_ms']:>7.2f} "
+              f"{r.get('baseline_median_ms', nan):>8.1f} "
+              f"{r.get('speedup_vs_baseline', nan):>6.1f}x {r['map_points']:>8} "
               f"{r['bytes_per_point']:>6.1f}")
 
 
@@ -196,15 +219,23 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--points", type=Path, help=".npz with points (F, P, 3) float32")
     parser.add_argument("--json", type=Path, help="write the results here as JSON")
     parser.add_argument("--seed", type=int, default=0, help="synthetic scan seed")
+    parser.add_argument("--replays", type=int, default=None,
+                        help="replays per stream, best per frame (default 3, --quick 2)")
     args = parser.parse_args(argv)
-    result: dict = {"machine": f"{os.cpu_count()} CPUs visible", "python": sys.version.split()[0]}
+    replays = args.replays or (2 if args.quick else 3)
+    result: dict = {"machine": f"{os.cpu_count()} CPUs visible, {platform.processor() or ''}"
+                               f" {platform.machine()}",
+                    "load_average_at_start": os.getloadavg()[0],
+                    "python": sys.version.split()[0]}
+    print(f"machine: {result['machine']}; load average {result['load_average_at_start']:.1f}; "
+          f"each frame's time is the best of {replays} replays of its stream")
 
     if args.points is not None:
         with np.load(args.points) as z:
             frames = [np.asarray(f, np.float32) for f in z["points"]]
-        row = run_stream(frames)
+        row = run_stream(frames, replays)
         row.pop("tree")
-        print(f"stream {args.points}: {len(frames)} frames")
+        print(f"stream {args.points}: {len(frames)} frames (ms)")
         print_stream_rows([row])
         result.update(row)
         return _finish(result, args.json)
@@ -215,8 +246,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"first call (import + every kernel): cold compile {result['compile_cold_s']:.1f} s, "
           f"from the numba disk cache {result['compile_cached_s']:.2f} s")
 
-    rows = sweep(20 if args.quick else 80, args.seed)
-    print(f"\nP sweep: SyntheticScan(seed={args.seed}), 320x240, cKDTree rebuilt per frame")
+    rows = sweep(20 if args.quick else 80, args.seed, replays)
+    print(f"\nP sweep (ms): SyntheticScan(seed={args.seed}) 320x240; total = update + K=16 "
+          "ring gather; 1-pass = total without replays; cKDTree rebuilt per frame")
     print_stream_rows(rows)
     tree = next(r for r in rows if r["points_per_frame"] == 8192)["tree"]
     ids = np.arange(0, tree.num_points, max(1, tree.num_points // 8192))[:8192]
@@ -230,14 +262,14 @@ def main(argv: list[str] | None = None) -> int:
               f"{g['knn_ms']:>8.2f}")
 
     target = 200_000 if args.quick else 2_000_000
-    result["growth"] = grow = growth(target)
+    result["growth"] = grow = growth(target, replays)
     print(f"\ngrowth: hall stream, P=8192, update + K=16 gather per frame, {grow['frames']} "
           f"frames to {grow['map_points']} points, {grow['bytes_per_point']:.1f} B/pt")
     for d in grow["deciles"]:
         print(f"  map {d['map_from']:>8} .. {d['map_to']:>8}: {d['median_ms']:6.2f} ms")
     print(f"  last decile / first decile: {grow['last_over_first']:.2f}")
     for s in grow["baseline_samples"]:
-        print(f"  cKDTree rebuild + K=16 query at {s['map_points']:>8} points: "
+        print(f"  cKDTree build + K=16 query at {s['map_points']:>8} points: "
               f"{s['baseline_ms']:7.1f} ms")
     return _finish(result, args.json)
 
