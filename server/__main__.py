@@ -65,8 +65,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     setup_logging(config.log_level, config.log_format)
     from fapc.server.app import serve  # torch and the model only after the flags parse
 
-    with contextlib.suppress(KeyboardInterrupt):  # a second Ctrl-C during the drain
-        asyncio.run(serve(config))
+    try:
+        with contextlib.suppress(KeyboardInterrupt):  # a second Ctrl-C during the drain
+            asyncio.run(serve(config))
+    except (FileNotFoundError, ValueError) as e:  # weights missing or unreadable, bad device
+        log.error("cannot start: %s", e)
+        print(f"fapc-server: {e} (see --weights; 'untrained' runs a random network)",
+              file=sys.stderr)
+        return 1
     return 0
 
 

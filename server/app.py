@@ -103,8 +103,13 @@ class FapcServer:
         """Listen (health NOT_SERVING), load the model off the loop, then SERVING."""
         await self._set_health(health_pb2.HealthCheckResponse.NOT_SERVING)
         await self.grpc.start()
-        if model is None:
-            model, model_name = await asyncio.to_thread(load_model, self.config.model)
+        try:
+            if model is None:
+                model, model_name = await asyncio.to_thread(load_model, self.config.model)
+        except BaseException:
+            await self.grpc.stop(0)  # do not leave a port open that can never serve
+            self.servicer.shutdown()
+            raise
         self.servicer.load(model, model_name or "custom")
         self.servicer.metrics.serve_http(self.config.metrics.host, self.config.metrics.port)
         self._reaper = asyncio.create_task(self.servicer.reap_forever())

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from typing import NamedTuple
 
 import numpy as np
@@ -103,14 +104,14 @@ def map_chunk_points(max_message_bytes: int, requested: int) -> int:
     return min(fit, requested) if requested > 0 else fit
 
 
-def map_chunks(points: MapPoints, per_chunk: int) -> list[pb.MapChunk]:
-    """The map as chunks of at most ``per_chunk`` points (one empty chunk for an empty map)."""
+def map_chunks(points: MapPoints, per_chunk: int) -> Iterator[pb.MapChunk]:
+    """The map as chunks of at most ``per_chunk`` points (one empty chunk for an empty map),
+    built one at a time so a big map is not held twice as messages."""
     total = len(points.xyz)
-    chunks = []
     for start in range(0, max(total, 1), per_chunk):
         end = min(total, start + per_chunk)
         part = slice(start, end)
-        chunks.append(pb.MapChunk(
+        yield pb.MapChunk(
             offset=start,
             num_points=end - start,
             total_points=total,
@@ -119,5 +120,4 @@ def map_chunks(points: MapPoints, per_chunk: int) -> list[pb.MapChunk]:
             labels=array_to_pb(points.labels[part].astype(np.uint8, copy=False)),
             confidence=array_to_pb(points.confidence[part].astype(np.float32, copy=False)),
             observations=array_to_pb(points.observations[part].astype(np.int32, copy=False)),
-        ))
-    return chunks
+        )

@@ -108,3 +108,13 @@ def test_fapc_server_process_serves_then_drains_on_sigterm():
     assert "server ready" in messages and "server stopped" in messages
     ready = events[messages.index("server ready")]
     assert ready["port"] == port and ready["model"] == "untrained" and ready["level"] == "INFO"
+
+
+def test_fapc_server_without_weights_exits_with_a_clear_message(tmp_path):
+    missing = tmp_path / "nope.pt"
+    proc = subprocess.run(
+        [sys.executable, "-m", "fapc.server", "--port", "0", "--metrics-port", "-1",
+         "--weights", str(missing), "--log-format", "text"],
+        capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1
+    assert "nope.pt" in proc.stderr and "--weights" in proc.stderr
