@@ -59,6 +59,15 @@ def camera_rays(intrinsics: Intrinsics) -> np.ndarray:
     return rays
 
 
+def rotate_columns(rot: np.ndarray, vecs: np.ndarray, k: int) -> np.ndarray:
+    """Component ``k`` of ``rot @ v`` for every vector: (3, 3), (..., 3) -> (...).
+
+    Three multiply-adds per element; numpy's matmul over a long (..., 3) array is many
+    times slower than this (it does not vectorise tiny inner dimensions well)."""
+    r = rot[k]
+    return vecs[..., 0] * float(r[0]) + vecs[..., 1] * float(r[1]) + vecs[..., 2] * float(r[2])
+
+
 def box_hit(origin: np.ndarray, dirs: np.ndarray, half: np.ndarray) -> np.ndarray:
     """Entry parameter of rays into an axis-aligned box ``[-half, half]`` (slab test).
 
@@ -147,10 +156,10 @@ def cast_rays(
 
     ``cull=False`` tests every ray against every primitive (the benchmark's baseline)."""
     pose = np.asarray(pose, dtype=np.float64)
-    rays = camera_rays(intrinsics) @ pose[:3, :3].T  # (H, W, 3) world frame
-    # float32 planes, one per component: half the memory traffic of float64, and depth
-    # stays exact to ~1e-6 relative (the rays' scalars are Python floats, so no upcast)
-    dirs = np.ascontiguousarray(np.moveaxis(rays, -1, 0), dtype=np.float32)  # (3, H, W)
+    rays = camera_rays(intrinsics)  # (H, W, 3) camera frame
+    # world directions as float32 planes, one per component: half the memory traffic of
+    # float64, and depth stays exact to ~1e-6 relative (scalars are Python floats)
+    dirs = np.stack([rotate_columns(pose[:3, :3], rays, k) for k in range(3)]).astype(np.float32)
     origin = pose[:3, 3]
     shape = (intrinsics.height, intrinsics.width)
     depth = np.full(shape, np.inf, dtype=np.float32)
@@ -243,9 +252,17 @@ def albedo(arrays: PrimitiveArrays, prim: np.ndarray, local: np.ndarray) -> np.n
 
 
 def _hash(cells: np.ndarray) -> np.ndarray:
-    """(M, 3) integer-valued cells -> (M,) pseudo-random values in [0, 1)."""
-    x = np.sin(cells @ np.array([12.9898, 78.233, 37.719])) * 43758.5453
-    return x - np.floor(x)
+    """(M, 3) integer-valued cells -> (M,) pseudo-random values in [0, 1).
+
+    Integer arithmetic only (wrapping uint64), so textures are bit-identical on every
+    machine, unlike hashes built on ``sin``."""
+    c = cells.astype(np.int64).astype(np.uint64)
+    h = (c[:, 0] * np.uint64(73856093)) ^ (c[:, 1] * np.uint64(19349663)) \
+        ^ (c[:, 2] * np.uint64(83492791))
+    h ^= h >> np.uint64(13)
+    h *= np.uint64(0x5BD1E995)
+    h ^= h >> np.uint64(15)
+    return (h & np.uint64(0xFFFF)).astype(np.float64) / 65536.0
 
 
 def shade(
@@ -254,7 +271,9 @@ def shade(
 ) -> np.ndarray:
     """Lambertian + ambient + a weak head light: (M, 3) albedo, (M, 3) normals facing the
     camera, (M,) |cos| of incidence, (3,) unit light direction -> (M, 3) RGB 0..255."""
-    diffuse = np.maximum(normal @ light, 0.0)
+    diffuse = np.maximum(
+        normal[:, 0] * light[0] + normal[:, 1] * light[1] + normal[:, 2] * light[2], 0.0
+    )
     intensity = ambient + (1.0 - ambient) * (0.65 * diffuse + 0.35 * cos_inc)
     return np.clip(albedo_rgb * intensity[:, None] * 255.0, 0.0, 255.0)
 
@@ -284,7 +303,9 @@ def render(
     local = hits.local.reshape(3, -1)[:, flat].T  # (M, 3) primitive frames
     normal = surface_normals(arrays, prim, local)  # (M, 3) world
     rays = camera_rays(intrinsics).reshape(-1, 3)[flat]  # (M, 3) camera frame, z = 1
-    facing = np.sum((normal @ pose[:3, :3]) * rays, axis=1) / np.linalg.norm(rays, axis=1)
+    # normal . (R ray) / |ray|, with rays at camera z = 1
+    facing = sum(rotate_columns(pose[:3, :3].T, normal, k) * rays[:, k] for k in range(3))
+    facing /= np.sqrt(rays[:, 0] ** 2 + rays[:, 1] ** 2 + 1.0)
     normal[facing > 0] *= -1.0
     cos_inc = np.abs(facing)
     rgb = shade(albedo(arrays, prim, local), normal, cos_inc, light, ambient)

@@ -23,7 +23,7 @@ logger = logging.getLogger(__name__)
 FPS = 30.0  # frame rate the timestamps assume
 SCENES_PER_SEED = 1000  # write_dataset: scene numbers seed * 1000 + i
 # Bumped whenever the same seed would render different arrays; written to synthetic.json.
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2
 
 
 def scannet_intrinsics(width: int, height: int) -> Intrinsics:
