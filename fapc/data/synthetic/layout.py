@@ -79,11 +79,6 @@ class Layout:
             self.next_instance = max(p.instance for p in prims) + 1
         return prims
 
-    def add(self, item: Item, where: Placement) -> None:
-        """Place ``item`` unconditionally and take its space."""
-        self.primitives.extend(self._instances(item, where))
-        self.boxes.append(self.box_of(item, where))
-
     def reserve(self, box: np.ndarray) -> None:
         """Keep a (6,) box free (e.g. the swing of a door)."""
         self.boxes.append(np.asarray(box, dtype=np.float64))
