@@ -125,10 +125,15 @@ async def arequests(
     pacer: Pacer,
     clock: SendClock,
 ) -> AsyncIterator[pb.FrameRequest]:
-    """:func:`requests` for asyncio; ``frames`` may be a sync or an async iterable."""
+    """:func:`requests` for asyncio; ``frames`` may be a sync or an async iterable.
+
+    Frames are encoded in a worker thread (cv2 releases the GIL), so the event loop —
+    which may also run other sessions, or an embedded server — is not blocked for the
+    milliseconds a JPEG/PNG encode takes.
+    """
     i = 0
     async for frame in _aiter(frames):
-        request = _encode(frame, session_id, i == 0, enc)
+        request = await asyncio.to_thread(_encode, frame, session_id, i == 0, enc)
         i += 1
         wait = pacer.delay()
         if wait:
@@ -137,10 +142,16 @@ async def arequests(
         yield request
 
 
+_END = object()
+
+
 async def _aiter(frames: Iterable[Frame] | AsyncIterable[Frame]) -> AsyncIterator[Frame]:
+    """An async view of the frames; a sync source (a reader decoding files, a synthetic
+    scan rendering) is advanced in a worker thread, one frame at a time."""
     if isinstance(frames, AsyncIterable):
         async for frame in frames:
             yield frame
-    else:
-        for frame in frames:
-            yield frame
+        return
+    it = iter(frames)
+    while (frame := await asyncio.to_thread(next, it, _END)) is not _END:
+        yield frame
