@@ -8,12 +8,12 @@
    (a) in this process (``OnlineSegmenter.step`` on decoded arrays; the baseline), and
    (b) through the server (a subprocess on a free port) over gRPC, colour JPEG, depth
    16-bit PNG (the target's setting; then raw depth for comparison), one frame in
-   flight at a time so nothing queues. Transport = encoding,
-   the two network hops, decoding and result (de)serialisation: the frame's end-to-end
-   latency minus its pipeline time. Shown against the in-process baseline and against
-   the server's own pipeline time for the same frames (same moment: immune to other
-   jobs on a shared machine). Target: <= 10 % of the frame time. The two are run in
-   alternating rounds.
+   flight at a time so nothing queues. The two are paired frame by frame: frame i is
+   stepped in process, then sent through gRPC and awaited, then frame i+1, so the load
+   of other jobs on a shared machine hits both alike. Transport = encoding, the two
+   network hops, decoding and result (de)serialisation: the frame's end-to-end latency
+   minus its in-process step (medians of the per-frame differences), and also minus
+   the server's own pipeline time for that frame. Target: <= 10 % of the frame time.
 2. Scaling. 1, 2, 4, 8 concurrent sessions as fast as they go (backlog ``all``, two
    frames in flight per session): aggregate FPS and p99 latency.
 3. Dropping. Backlog ``latest``, every session paced at half the single-session
@@ -28,12 +28,14 @@ import asyncio
 import os
 import platform
 import time
+from collections.abc import AsyncIterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
+from fapc.client._aio import AsyncClient
 from fapc.client._embedded import EmbeddedServer, embedded_config, shipped_weights_present
 from fapc.client._report import write_json
 from fapc.client.loadtest import LoadConfig, load_frames, run_load
@@ -46,72 +48,81 @@ WIDTH, HEIGHT = 320, 240
 SESSIONS = (1, 2, 4, 8)
 
 
-def in_process(frames: list[Frame], settings: Any, threads: int) -> list[float]:
-    """Milliseconds of ``OnlineSegmenter.step`` per frame, one fresh scan, this process."""
-    torch.set_num_threads(threads)
-    model, _ = load_model(settings)
-    seg = OnlineSegmenter(SegmenterConfig(
-        points_per_frame=ServerConfig().segmenter.points_per_frame, device="auto"), model=model)
-    times = []
-    for frame in frames:
-        t0 = time.perf_counter()
-        seg.step(frame)
-        times.append((time.perf_counter() - t0) * 1000.0)
-    return times
-
-
 ENCODINGS = (("jpeg", "png"), ("jpeg", "raw"))  # (colour, depth): the target's, then raw depth
 OVERHEAD_STAGES = ("queue", "wire_decode", "result_encode")  # the server's non-pipeline stages
 
 
-def through_grpc(target: str, frames: list[Frame], encoding: tuple[str, str]
-                 ) -> tuple[list[float], list[float], dict[str, float]]:
-    """(end-to-end latency ms, server pipeline ms) per frame, one frame in flight; and the
-    server's mean ms of its own transport stages."""
-    config = LoadConfig(sessions=1, frames=len(frames), warmup=0, in_flight=1,
-                        encoding=encoding[0], depth_encoding=encoding[1], progress=False)
-    report = asyncio.run(run_load(target, config, frames))
-    if report["aggregate"]["errors"]:
-        raise RuntimeError(f"transport run failed: {report['aggregate']['errors']}")
-    cols = report["samples"]
-    rows = [(lat, pipe) for lat, pipe, status in
-            zip(cols["latency_ms"], cols["pipeline_ms"], cols["status"], strict=True)
-            if status == "processed"]
-    stages = report["server_timings_ms"]
-    server_side = {k: stages[k]["mean"] for k in OVERHEAD_STAGES if k in stages}
-    return [r[0] for r in rows], [r[1] for r in rows], server_side
+def local_segmenter(settings: Any, threads: int) -> OnlineSegmenter:
+    """The server's pipeline in this process: same weights, points per frame, threads."""
+    torch.set_num_threads(threads)
+    model, _ = load_model(settings)
+    config = SegmenterConfig(points_per_frame=ServerConfig().segmenter.points_per_frame,
+                             device="auto")
+    return OnlineSegmenter(config, model=model)
 
 
-def _shares(local: list[float], e2e: list[float], pipe: list[float],
-            server_side: list[dict[str, float]]) -> dict[str, Any]:
-    local_ms, e2e_ms = float(np.median(local)), float(np.median(e2e))
-    e2e_arr, pipe_arr = np.asarray(e2e), np.asarray(pipe)
-    diff = e2e_arr - pipe_arr
+async def paired(target: str, frames: list[Frame], seg: OnlineSegmenter,
+                 encoding: tuple[str, str]) -> dict[str, list[float]]:
+    """Frame by frame: the step in process, then the same frame through gRPC, lock-step.
+
+    Pairing each frame's two measurements, moments apart, keeps the changing load of a
+    shared machine out of their difference. Returns per-frame ms lists: ``local``,
+    ``e2e`` (client latency), ``pipeline`` (the server's step) and each server stage of
+    :data:`OVERHEAD_STAGES`.
+    """
+    out: dict[str, list[float]] = {k: [] for k in ("local", "e2e", "pipeline",
+                                                   *OVERHEAD_STAGES)}
+    queue: asyncio.Queue[Frame | None] = asyncio.Queue()
+
+    async def feed() -> AsyncIterator[Frame]:
+        while (frame := await queue.get()) is not None:
+            yield frame
+
+    async with AsyncClient(target) as client:
+        session = await client.create_session(frames[0].intrinsics)
+        results = client.stream(session, feed(), encoding=encoding[0],
+                                depth_encoding=encoding[1]).__aiter__()
+        for frame in frames:
+            t0 = time.perf_counter()
+            seg.step(frame)
+            out["local"].append((time.perf_counter() - t0) * 1000.0)
+            await queue.put(frame)
+            result = await results.__anext__()
+            if result.status != "processed":
+                raise RuntimeError(f"frame {frame.index}: {result.status} {result.error}")
+            out["e2e"].append(result.latency_ms)
+            out["pipeline"].append(result.timings_ms["total"])
+            for k in OVERHEAD_STAGES:
+                out[k].append(result.timings_ms.get(k, float("nan")))
+        await queue.put(None)
+        await results.aclose()
+        await client.close_session(session)
+    return out
+
+
+def _shares(m: dict[str, list[float]]) -> dict[str, Any]:
+    local, e2e, pipe = (np.asarray(m[k]) for k in ("local", "e2e", "pipeline"))
     return {
-        "frames": len(e2e), "in_process_ms": local_ms, "grpc_ms": e2e_ms,
-        "transport_ms": e2e_ms - local_ms, "share": (e2e_ms - local_ms) / e2e_ms,
-        "server_pipeline_ms": float(np.median(pipe_arr)),
-        "transport_same_frames_ms": float(np.median(diff)),
-        "share_same_frames": float(np.median(diff / e2e_arr)),
-        "server_side_ms": {k: float(np.mean([s[k] for s in server_side if k in s]))
-                           for k in OVERHEAD_STAGES if any(k in s for s in server_side)},
+        "frames": len(e2e),
+        "in_process_ms": float(np.median(local)),
+        "grpc_ms": float(np.median(e2e)),
+        "transport_ms": float(np.median(e2e - local)),
+        "share": float(np.median((e2e - local) / e2e)),
+        "server_pipeline_ms": float(np.median(pipe)),
+        "transport_same_frames_ms": float(np.median(e2e - pipe)),
+        "share_same_frames": float(np.median((e2e - pipe) / e2e)),
+        "server_side_ms": {k: float(np.nanmean(m[k])) for k in OVERHEAD_STAGES},
     }
 
 
-def transport(target: str, frames: list[Frame], settings: Any, threads: int, rounds: int,
-              warmup: int) -> dict[str, Any]:
-    """Alternating rounds: in process, then through gRPC with each encoding pair."""
-    local: list[float] = []
-    runs: dict[tuple[str, str], tuple[list[float], list[float], list[dict[str, float]]]] = {
-        enc: ([], [], []) for enc in ENCODINGS}
-    for _ in range(rounds):
-        local += in_process(frames, settings, threads)[warmup:]
-        for enc in ENCODINGS:
-            lat, pipe, side = through_grpc(target, frames, enc)
-            runs[enc][0].extend(lat[warmup:])
-            runs[enc][1].extend(pipe[warmup:])
-            runs[enc][2].append(side)
-    return {f"{c}+{d}": _shares(local, *runs[(c, d)]) for c, d in ENCODINGS}
+def transport(target: str, frames: list[Frame], settings: Any, threads: int, warmup: int
+              ) -> dict[str, Any]:
+    """Per encoding pair: a fresh local scan and a fresh session, frames paired."""
+    out = {}
+    for enc in ENCODINGS:
+        m = asyncio.run(paired(target, frames, local_segmenter(settings, threads), enc))
+        out["+".join(enc)] = _shares({k: v[warmup:] for k, v in m.items()})
+    return out
 
 
 def scaling(target: str, frames: list[Frame], warmup: int) -> list[dict[str, Any]]:
@@ -145,7 +156,7 @@ def _transport_lines(name: str, t: dict[str, Any]) -> list[str]:
         f"     in-process step (baseline)    {t['in_process_ms']:8.1f} ms",
         f"     through gRPC, end to end      {t['grpc_ms']:8.1f} ms   "
         f"({t['grpc_ms'] / t['in_process_ms']:.2f}x baseline)",
-        f"     transport vs baseline         {t['transport_ms']:8.1f} ms   "
+        f"     transport vs in-process step  {t['transport_ms']:8.1f} ms   "
         f"share {100 * t['share']:5.1f} %",
         f"     server pipeline, same frames  {t['server_pipeline_ms']:8.1f} ms",
         f"     transport, same frames        {t['transport_same_frames_ms']:8.1f} ms   "
@@ -160,7 +171,8 @@ def _fmt_table(result: dict[str, Any]) -> str:
         f"server {result['server']['workers']} workers x {result['server']['torch_threads']} "
         f"torch threads; {WIDTH}x{HEIGHT} synthetic frames",
         "",
-        "1. transport share (one session, one frame in flight; target <= 10 % with JPEG+PNG)",
+        "1. transport share (one session, one frame in flight, paired with the in-process "
+        "step frame by frame; target <= 10 % with JPEG+PNG)",
     ]
     for name, t in result["transport"].items():
         lines += _transport_lines(name, t)
@@ -197,7 +209,7 @@ def _machine(note: str | None) -> dict[str, Any]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--quick", action="store_true", help="fewer frames and rounds")
+    parser.add_argument("--quick", action="store_true", help="fewer frames (a smoke run)")
     parser.add_argument("--frames", type=int, default=None, help="frames per session")
     parser.add_argument("--json", metavar="OUT", help="also write every figure as JSON")
     parser.add_argument("--weights", default=None,
@@ -206,7 +218,6 @@ def main() -> None:
     args = parser.parse_args()
     frames_n = args.frames or (12 if args.quick else 30)
     warmup = 2 if args.quick else 5
-    rounds = 1 if args.quick else 2
     weights = args.weights or ("" if shipped_weights_present() else "untrained")
     frames = load_frames(LoadConfig(frames=frames_n + warmup, warmup=warmup, width=WIDTH,
                                     height=HEIGHT, seed=7))
@@ -219,7 +230,7 @@ def main() -> None:
         result["server"] = {"workers": workers, "torch_threads": threads,
                             "start_s": server.start_s}
         result["transport"] = transport(server.target, frames, server_config.model, threads,
-                                        rounds, warmup)
+                                        warmup)
         result["scaling"] = scaling(server.target, frames, warmup)
         per_session = max(1.0, round(result["scaling"][0]["fps"] / 2, 1))
         result["drop_fps_per_session"] = per_session
