@@ -1,7 +1,7 @@
 """What the gRPC service costs over the pipeline, and how it scales with sessions.
 
-    python benchmarks/bench_service.py            # ~2-3 minutes on a 2-core machine
-    python benchmarks/bench_service.py --quick    # fewer frames, ~1 minute
+    python benchmarks/bench_service.py            # ~1 minute on a 2-core machine
+    python benchmarks/bench_service.py --quick    # fewer frames, ~40 s
     python benchmarks/bench_service.py --json bench.json
 
 1. Transport share. The same synthetic frames (320x240) through the same pipeline,
