@@ -43,7 +43,9 @@ class SensorConfig:
     @classmethod
     def ideal(cls) -> SensorConfig:
         """A perfect sensor: exact depth everywhere, exact colour and pose."""
-        return cls(0.0, 0.0, 90.0, 0.0, 0.0, 0.0, 0, 0.0, 0.0, math.inf, 0.0, 0.0, 0.0)
+        return cls(depth_noise_a=0.0, depth_noise_b=0.0, grazing_deg=90.0, grazing_ramp_deg=0.0,
+                   edge_jump=0.0, edge_dropout=0.0, edge_width=0, speckle=0.0, min_depth=0.0,
+                   max_depth=math.inf, color_noise=0.0, pose_noise_m=0.0, pose_noise_deg=0.0)
 
 
 def depth_sigma(z: np.ndarray, cfg: SensorConfig) -> np.ndarray:
