@@ -382,3 +382,35 @@ async def test_second_stream_on_a_session_is_refused(model, scan, frames):
         assert "already has a stream" in error.details()
         gate.set()
         assert await first.read() == grpc.aio.EOF
+
+
+async def test_point_budget_caps_the_map(model, scan, frames):
+    async with serving(model, make_config(max_points_per_session=5000)) as s:
+        capped = await s.stub.CreateSession(session_config(scan.intrinsics, max_points=10**9))
+        assert capped.config.max_points == 5000  # the server's limit caps a request
+        sid = await new_session(s.stub, scan, max_points=300)
+        results, error = await stream(s.stub, sid, [request(f, sid) for f in frames[:3]])
+        assert error is None and results[0].map_points > 0
+        assert max(r.map_points for r in results) <= 300
+        assert len((await get_map(s.stub, sid))["labels"]) <= 300
+
+
+async def test_session_id_from_metadata_and_conflicts(model, scan, frames):
+    async with serving(model) as s:
+        sid = await new_session(s.stub, scan)
+        other = await new_session(s.stub, scan)
+        # the id only in the metadata: accepted
+        results, error = await stream(s.stub, sid, [request(frames[0])])
+        assert error is None and results[0].status == pb.FRAME_STATUS_PROCESSED
+        # metadata and first message disagree
+        _, error = await stream(s.stub, sid, [request(frames[1], other)])
+        assert error.code() == grpc.StatusCode.FAILED_PRECONDITION
+        assert "x-fapc-session" in error.details()
+        # the id changes mid-stream: the frames before are answered, then the call ends
+        results, error = await stream(s.stub, sid, [request(frames[1], sid),
+                                                    request(frames[2], other)])
+        assert [r.index for r in results] == [1]
+        assert error.code() == grpc.StatusCode.FAILED_PRECONDITION
+        assert "changed mid-stream" in error.details()
+        info = await s.stub.GetSession(pb.SessionRef(session_id=other))
+        assert info.frames_processed == 0
