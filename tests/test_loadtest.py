@@ -231,3 +231,21 @@ def test_embedded_subprocess_server(tmp_path) -> None:
     report = read_json(out)
     _consistent(report, sessions=1, frames=3, warmup=0)
     assert report["server"]["target"].startswith("127.0.0.1:")
+
+
+async def test_latest_policy_drops_are_counted_as_the_server_counts_them(server) -> None:
+    # every frame sent at once: the server drops the ones not yet started (how many
+    # depends on timing; the counts must agree whatever it is)
+    config = LoadConfig(sessions=2, frames=8, warmup=2, policy="latest", seed=2, width=80,
+                        height=60, progress=False)
+    report = await run_load(server.target, config)
+    _consistent(report, sessions=2, frames=8, warmup=2)  # the last frame is always processed
+    cols = report["samples"]
+    for s in report["sessions"]:
+        statuses = [st for n, st in zip(cols["session"], cols["status"], strict=True)
+                    if n == s["number"]]
+        assert statuses.count("dropped") == s["frames_dropped_server"]
+        assert statuses.count("processed") + statuses.count("dropped") == 8
+        assert statuses[-1] == "processed"  # the newest frame is never dropped
+    agg = report["aggregate"]
+    assert agg["drop_fraction"] == pytest.approx(agg["dropped"] / agg["measured"])
