@@ -19,6 +19,7 @@ from fapc.client._client import (
     SESSION_HEADER,
     SessionLike,
     channel_options,
+    map_chunk_points,
     session_id,
 )
 from fapc.client._errors import ServerUnavailable, from_rpc_error
@@ -53,6 +54,7 @@ class AsyncClient:
         self._stub = pb_grpc.SegmentationServiceStub(self._channel)
         self.target = target
         self.timeout = timeout
+        self.max_message_bytes = max_message_bytes
         self._metadata = tuple(metadata)
 
     async def __aenter__(self) -> AsyncClient:
@@ -114,7 +116,8 @@ class AsyncClient:
                       ) -> codec.MapData:
         """The session's whole labelled map (``.write_ply(path)`` writes it)."""
         sid = session_id(session)
-        request = pb.GetMapRequest(session_id=sid, max_points_per_chunk=max_points_per_chunk)
+        per_chunk = map_chunk_points(self.max_message_bytes, max_points_per_chunk)
+        request = pb.GetMapRequest(session_id=sid, max_points_per_chunk=per_chunk)
         metadata = (*self._metadata, (SESSION_HEADER, sid))
         try:
             call = self._stub.GetMap(request, timeout=MAP_TIMEOUT_S, metadata=metadata)

@@ -24,6 +24,13 @@ DEFAULT_TIMEOUT_S = 30.0  # deadline of unary calls
 MAP_TIMEOUT_S = 600.0  # deadline of GetMap (a big map is many chunks)
 RETRY_ATTEMPTS = 3  # tries of an idempotent call that met UNAVAILABLE
 RETRY_BACKOFF_S = 0.2  # first wait between tries, doubled each time
+MAP_POINT_BYTES = 32  # upper bound of one map point in a MapChunk (24 bytes of arrays)
+
+
+def map_chunk_points(max_message_bytes: int, requested: int) -> int:
+    """Points per GetMap chunk that this channel can receive (``requested`` 0 = as many)."""
+    fit = max(1, (max_message_bytes - 64 * 1024) // MAP_POINT_BYTES)
+    return min(fit, requested) if requested > 0 else fit
 
 SessionLike = str | codec.Session  # a session id or the Session create_session returned
 
@@ -95,6 +102,7 @@ class Client:
         self._stub = pb_grpc.SegmentationServiceStub(self._channel)
         self.target = target
         self.timeout = timeout
+        self.max_message_bytes = max_message_bytes
         self._metadata = tuple(metadata)
 
     def __enter__(self) -> Client:
@@ -154,9 +162,11 @@ class Client:
         return codec.server_info(msg)
 
     def get_map(self, session: SessionLike, *, max_points_per_chunk: int = 0) -> codec.MapData:
-        """The session's whole labelled map (``.write_ply(path)`` writes it)."""
+        """The session's whole labelled map (``.write_ply(path)`` writes it); chunks are
+        asked no larger than this client's receive limit."""
         sid = session_id(session)
-        request = pb.GetMapRequest(session_id=sid, max_points_per_chunk=max_points_per_chunk)
+        per_chunk = map_chunk_points(self.max_message_bytes, max_points_per_chunk)
+        request = pb.GetMapRequest(session_id=sid, max_points_per_chunk=per_chunk)
         metadata = (*self._metadata, (SESSION_HEADER, sid))
         try:
             chunks = list(self._stub.GetMap(request, timeout=MAP_TIMEOUT_S, metadata=metadata))

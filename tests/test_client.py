@@ -163,6 +163,16 @@ def test_server_limits_become_server_busy(client, scan):
         client.create_session(scan.intrinsics)
 
 
+def test_get_map_chunks_fit_a_small_client_limit(server, scan):
+    with Client(f"127.0.0.1:{server.port}", max_message_bytes=80 * 1024) as small:
+        session = small.create_session(scan.intrinsics, points_per_frame=2000)
+        list(small.stream(session, scan, encoding="png"))
+        whole = small.get_map(session)  # > 80 KiB of points: several chunks, each under it
+        assert len(whole) * 24 > 80 * 1024
+        assert len(whole) == small.get_session(session).map_points
+        small.close_session(session)
+
+
 def test_unreachable_server_is_a_fapc_error():
     with Client("127.0.0.1:1", timeout=2.0) as c, pytest.raises(FapcError) as e:
         c.server_info()
