@@ -38,6 +38,10 @@ class ServerBusy(FapcError):
     """RESOURCE_EXHAUSTED: a server limit was hit (sessions, message size)."""
 
 
+class MessageTooLarge(ServerBusy):
+    """RESOURCE_EXHAUSTED for a message over the size limit (a frame or a map chunk)."""
+
+
 class ServerUnavailable(FapcError):
     """UNAVAILABLE: the server is down or draining; retry later or elsewhere."""
 
@@ -65,6 +69,8 @@ def error_for(code: grpc.StatusCode | int, details: str) -> FapcError:
     """The exception for a status code (enum or its integer value) and message."""
     if isinstance(code, int):
         code = _BY_VALUE.get(code, grpc.StatusCode.UNKNOWN)
+    if code == grpc.StatusCode.RESOURCE_EXHAUSTED and "larger than max" in details:
+        return MessageTooLarge(details, code)  # gRPC's own wording for the size limit
     return _TYPES.get(code, FapcError)(details, code)
 
 

@@ -16,6 +16,7 @@ from fapc.client import (
     Client,
     FapcError,
     InvalidFrame,
+    MessageTooLarge,
     PreconditionFailed,
     ServerBusy,
     SessionNotFound,
@@ -199,6 +200,9 @@ def test_error_mapping_covers_the_service_codes():
     assert type(error_for(5, "x")) is SessionNotFound  # integer codes inside FrameResult
     assert type(error_for(9, "x")) is PreconditionFailed
     assert type(error_for(grpc.StatusCode.RESOURCE_EXHAUSTED, "x")) is ServerBusy
+    too_big = error_for(grpc.StatusCode.RESOURCE_EXHAUSTED,
+                        "Received message larger than max (200000 vs. 65536)")
+    assert isinstance(too_big, MessageTooLarge) and isinstance(too_big, ServerBusy)
     other = error_for(grpc.StatusCode.INTERNAL, "boom")
     assert type(other) is FapcError and str(other) == "INTERNAL: boom"
 
