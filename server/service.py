@@ -42,6 +42,7 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
     def __init__(self, config: ServerConfig):
         self.config = config
         self.workers, self.torch_threads = config.pool_sizes()
+        self._threads_before = torch.get_num_threads()  # restored by shutdown (embedded use)
         torch.set_num_threads(self.torch_threads)  # process-wide: workers x threads <= cores
         self.pool = ThreadPoolExecutor(self.workers, thread_name_prefix="fapc-step")
         self._sessions: SessionManager | None = None  # set by load(): the model is ready
@@ -311,3 +312,4 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
     def shutdown(self) -> None:
         self.pool.shutdown(wait=False, cancel_futures=True)
         self.metrics.stop_http()
+        torch.set_num_threads(self._threads_before)
