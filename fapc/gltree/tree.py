@@ -1,10 +1,11 @@
 """GLTree: the dynamic point map of one scan (paper section 3.1), in flat arrays.
 
 Global part: one coordinate interval tree per axis (``intervals.py``) and an exact hash of
-the interval-id triple of a cell to its bucket of point ids (``hashgrid.py``), which is the
-intersection of the three interval nodes' point sets. A query gathers the buckets of every
-cell whose intervals overlap its search cube (the paper's "adjacent intervals", as many as
-the radius needs), so fusion, octant links and kNN are exact.
+the interval triple of a cell to its bucket of point ids (``hashgrid.py``), which is the
+intersection of the three interval nodes' point sets. A query gathers the buckets of the
+cells within its search radius, taken from the existing intervals of each axis (the
+paper's "adjacent intervals", as many as the radius needs), so fusion, octant links and
+kNN are exact. Design notes and measurements: docs/gltree.md.
 
 Local part: per point, the nearest point in each of its 8 octants within
 ``octant_threshold`` (``children``), kept exact under insertion by the reverse update.
@@ -120,10 +121,12 @@ class GLTree:
 
         points: (P, 3) float, world frame, metres (stored as float32).
         frame_index: int, recorded as ``last_seen`` of every point the frame touches.
-        Frame points are taken in order; a point within L1 < fuse_threshold of a map point
+        Frame points are taken one at a time in Z-order of their lattice cell (ties: frame
+        order; ``intervals.cell_order``); a point within L1 < fuse_threshold of a map point
         (inserted earlier in the same frame included) becomes the L1-nearest one (ties:
         smaller id), otherwise it is inserted under the next id, or refused with id -1
-        when the map already holds ``max_points``.
+        when the map already holds ``max_points``. Then the new points get their octant
+        children and are offered to the older points around them (reverse update).
         """
         pts = _validate_points(points)
         frame = _validate_frame_index(frame_index)
