@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -47,16 +47,26 @@ def cut_mask(xyz: np.ndarray, cut_height: float) -> np.ndarray:
     return xyz[:, 2] <= floor + cut_height
 
 
+class GroundTruth(NamedTuple):
+    """Ground-truth classes of points, for the top view and the 3D score."""
+
+    xyz: np.ndarray  # (M, 3) float32 world points, metres
+    classes: np.ndarray  # (M,) uint8 class index 0..19 or IGNORE
+    of_map_points: bool  # True: row i labels the map's point i (a synthetic scene)
+
+
 def ground_truth_points(source: Any, frames: Sequence[Frame], map_xyz: np.ndarray
-                        ) -> tuple[np.ndarray, np.ndarray] | None:
-    """Ground-truth classes for the top view: (xyz (M, 3), classes (M,) uint8) or None.
+                        ) -> GroundTruth | None:
+    """The scan's ground truth as labelled points, or None for a scan without labels.
 
     A synthetic scene labels the map's own points (nearest surface); other labelled
-    sources contribute their frames' label images back-projected with depth and pose.
+    sources contribute their frames' label images back-projected with depth and pose
+    (up to 4000 pixels a frame).
     """
     scene = getattr(source, "scene", None)
     if scene is not None and hasattr(scene, "labels_at"):
-        return map_xyz, nyu40_to_class(scene.labels_at(map_xyz)).astype(np.uint8)
+        classes = nyu40_to_class(scene.labels_at(map_xyz)).astype(np.uint8)
+        return GroundTruth(map_xyz, classes, True)
     from fapc.geometry import backproject, valid_pixels
 
     points, classes = [], []
@@ -71,32 +81,48 @@ def ground_truth_points(source: Any, frames: Sequence[Frame], map_xyz: np.ndarra
         classes.append(nyu40_to_class(f.label[pix.rows, pix.cols]).astype(np.uint8))
     if not points:
         return None
-    return np.concatenate(points), np.concatenate(classes)
+    return GroundTruth(np.concatenate(points), np.concatenate(classes), False)
 
 
-def write_picture(path: Path, map_data: MapData, truth: tuple[np.ndarray, np.ndarray] | None,
+def _panels(map_data: MapData, truth: GroundTruth | None, cut_height: float
+            ) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """(title, xyz (n, 3), rgb (n, 3) uint8) of the two pictures."""
+    from fapc.data.labels import colorize
+
+    keep = cut_mask(map_data.xyz, cut_height)
+    xyz = map_data.xyz[keep]
+    panels = [("prediction (map labels)", xyz, colorize(map_data.labels[keep]))]
+    if truth is None:
+        panels.append(("colour (the scan has no labels)", xyz, map_data.color[keep]))
+        return panels
+    t_keep = cut_mask(truth.xyz, cut_height) & (truth.classes != IGNORE)
+    panels.append(("ground truth", truth.xyz[t_keep], colorize(truth.classes[t_keep])))
+    return panels
+
+
+def _legend(fig: Any, classes: set[int]) -> int:
+    """Class colour patches under the pictures; returns the number of legend rows."""
+    from matplotlib.patches import Patch
+
+    from fapc.data.labels import colorize
+
+    shown = sorted(c for c in classes if c < NUM_CLASSES)
+    handles = [Patch(color=colorize(np.array([c]))[0] / 255.0, label=CLASS_NAMES[c])
+               for c in shown]
+    if handles:
+        fig.legend(handles=handles, loc="lower center", ncol=min(len(handles), 7), fontsize=8)
+    return math.ceil(len(handles) / 7)
+
+
+def write_picture(path: Path, map_data: MapData, truth: GroundTruth | None,
                   cut_height: float, title: str) -> Path:
     """PNG: the map from above coloured by label, beside the ground truth (or the colour)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.patches import Patch
 
-    from fapc.data.labels import colorize
-
-    keep = cut_mask(map_data.xyz, cut_height)
-    xyz, labels = map_data.xyz[keep], map_data.labels[keep]
-    panels = [("prediction (map labels)", xyz, colorize(labels))]
-    shown = set(np.unique(labels).tolist())
-    if truth is not None:
-        t_keep = cut_mask(truth[0], cut_height)
-        t_xyz, t_cls = truth[0][t_keep], truth[1][t_keep]
-        valid = t_cls != IGNORE
-        panels.append(("ground truth", t_xyz[valid], colorize(t_cls[valid])))
-        shown |= set(np.unique(t_cls[valid]).tolist())
-    else:
-        panels.append(("colour (the scan has no labels)", xyz, map_data.color[keep]))
+    panels = _panels(map_data, truth, cut_height)
     every = np.concatenate([p[1][:, :2] for p in panels if len(p[1])] or [np.zeros((1, 2))])
     bounds = np.stack([every.min(axis=0) - 0.05, every.max(axis=0) + 0.05])
     cell = max(float((bounds[1] - bounds[0]).max()) / 220.0, 0.02)
@@ -107,14 +133,12 @@ def write_picture(path: Path, map_data: MapData, truth: tuple[np.ndarray, np.nda
         ax.set_title(name)
         ax.set_xlabel("x (m)")
         ax.set_ylabel("y (m)")
-    classes = sorted(c for c in shown if c < NUM_CLASSES)
-    handles = [Patch(color=colorize(np.array([c]))[0] / 255.0, label=CLASS_NAMES[c])
-               for c in classes]
-    if handles:
-        fig.legend(handles=handles, loc="lower center", ncol=min(len(handles), 7), fontsize=8)
+    classes = set(np.unique(map_data.labels).tolist())
+    if truth is not None:
+        classes |= set(np.unique(truth.classes).tolist())
+    rows = _legend(fig, classes)
     fig.suptitle(title)
-    legend_rows = math.ceil(len(handles) / 7)
-    fig.tight_layout(rect=(0, 0.015 + 0.04 * legend_rows if handles else 0, 1, 1))
+    fig.tight_layout(rect=(0, 0.015 + 0.04 * rows if rows else 0, 1, 1))
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=100)
     plt.close(fig)

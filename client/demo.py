@@ -308,16 +308,19 @@ def _describe(source: Any, frames: Sequence[Frame], config: DemoConfig) -> str:
     return f"{getattr(source, 'name', 'scan')} ({kind}), {len(frames)} frames {k.width}x{k.height}"
 
 
-def run_demo(config: DemoConfig) -> dict[str, Any]:
-    """The whole demo; prints as it goes and returns what it wrote into ``demo.json``."""
+@dataclass
+class Served:
+    """What the embedded server answered for the scan."""
+
+    stats: StreamStats
+    map_data: MapData
+    server: dict[str, Any]  # model, device, workers, torch threads, start time
+
+
+def serve_and_stream(frames: Sequence[Frame], config: DemoConfig) -> Served:
+    """Start the embedded server, stream the scan, fetch the map, stop the server."""
     from fapc.client._embedded import EmbeddedServer, embedded_config
 
-    t_start = time.perf_counter()
-    out = Path(config.out)
-    source = open_demo_source(config)
-    frames = load_frames(source, config)
-    scan = _describe(source, frames, config)
-    print(f"scan     {scan}")
     server_config = embedded_config(weights=config.weights, max_sessions=4)
     with EmbeddedServer(server_config, mode="thread") as server, Client(server.target) as client:
         session = client.create_session(frames[0].intrinsics, frame_errors="report",
@@ -325,26 +328,39 @@ def run_demo(config: DemoConfig) -> dict[str, Any]:
                                         name="fapc-demo")
         info = client.server_info()
         model = session.config.model  # the effective config names the server's model
-        untrained = model == "untrained"
+        warning = " (UNTRAINED: labels are meaningless)" if model == "untrained" else ""
         print(f"server   {server.target} ready in {server.start_s:.1f} s: model {model}"
-              f"{' (UNTRAINED: labels are meaningless)' if untrained else ''} on {info.device}, "
-              f"{info.workers} workers x {info.torch_threads} torch threads")
+              f"{warning} on {info.device}, {info.workers} workers x {info.torch_threads} "
+              "torch threads")
         stats = stream_scan(client, session, frames, config)
         map_data = client.get_map(session)
         client.close_session(session)
-    truth = ground_truth_points(source, frames, map_data.xyz)
-    truth_3d = truth[1] if truth is not None and truth[0] is map_data.xyz else None
-    fig = figures(stats, map_data, truth_3d)
+    return Served(stats, map_data, {"model": model, "device": info.device,
+                                    "workers": info.workers,
+                                    "torch_threads": info.torch_threads,
+                                    "start_s": server.start_s})
+
+
+def run_demo(config: DemoConfig) -> dict[str, Any]:
+    """The whole demo; prints as it goes and returns what it wrote into ``demo.json``."""
+    t_start = time.perf_counter()
+    out = Path(config.out)
+    source = open_demo_source(config)
+    frames = load_frames(source, config)
+    scan = _describe(source, frames, config)
+    print(f"scan     {scan}")
+    served = serve_and_stream(frames, config)
+    truth = ground_truth_points(source, frames, served.map_data.xyz)
+    truth_3d = truth.classes if truth is not None and truth.of_map_points else None
+    fig = figures(served.stats, served.map_data, truth_3d)
     for line in summary_lines(fig):
         print(line)
-    ply = map_data.write_ply(out / "map.ply")
-    png = write_picture(out / "topview.png", map_data, truth, config.cut_height,
-                        f"{scan}: 2D mIoU "
-                        f"{_fmt(fig['iou_2d']['miou'] if fig['iou_2d'] else None, '.3f')}")
-    record = {"scan": scan, "config": asdict(config), "server": {
-        "model": model, "device": info.device, "workers": info.workers,
-        "torch_threads": info.torch_threads, "start_s": server.start_s}, **fig,
-        "total_s": time.perf_counter() - t_start}
+    ply = served.map_data.write_ply(out / "map.ply")
+    miou = fig["iou_2d"]["miou"] if fig["iou_2d"] else None
+    png = write_picture(out / "topview.png", served.map_data, truth, config.cut_height,
+                        f"{scan}: 2D mIoU {_fmt(miou, '.3f')}")
+    record = {"scan": scan, "config": asdict(config), "server": served.server, **fig,
+              "total_s": time.perf_counter() - t_start}
     (out / "demo.json").write_text(json.dumps(record, indent=1) + "\n")
     print(f"wrote    {ply}, {png}, {out / 'demo.json'} ({record['total_s']:.0f} s in all)")
     return record
