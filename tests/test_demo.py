@@ -112,3 +112,32 @@ def test_demo_on_tum_has_a_map_and_picture_but_no_miou(tmp_path, capsys) -> None
 def test_demo_rejects_a_bad_size(capsys) -> None:
     assert fapc_main(["demo", "--size", "big", "--no-progress"]) == 2
     assert "--size" in capsys.readouterr().out
+
+
+def test_demo_on_a_scannet_export_scores_against_its_label_images(tmp_path, capsys) -> None:
+    from fapc.data.synthetic import write_dataset
+
+    scene = write_dataset(tmp_path / "set", scenes=1, frames=4, width=80, height=60, seed=5)[0]
+    out = tmp_path / "out"
+    assert fapc_main(["demo", "--data", str(scene), "--weights", "untrained", "--no-progress",
+                      "--out", str(out)]) == 0
+    record = json.loads((out / "demo.json").read_text())
+    assert record["processed"] == 4 and record["labelled_frames"] == 4
+    assert 0.0 <= record["iou_2d"]["miou"] <= 1.0
+    assert record["iou_3d"] is None  # no scene geometry: only the 2D score
+    assert len(read_ply(out / "map.ply")) == record["map_points"] > 0
+    assert "2D mIoU  0." in capsys.readouterr().out
+
+
+def test_demo_on_a_sens_file_has_no_score(tmp_path, capsys) -> None:
+    from fapc.data.sens import write_sens
+
+    path = tmp_path / "scan.sens"
+    write_sens(path, SyntheticScan(seed=6, num_frames=3, width=80, height=60))
+    out = tmp_path / "out"
+    assert fapc_main(["demo", "--data", str(path), "--weights", "untrained", "--no-progress",
+                      "--out", str(out)]) == 0
+    record = json.loads((out / "demo.json").read_text())
+    assert record["processed"] == 3 and record["iou_2d"] is None
+    assert len(read_ply(out / "map.ply")) == record["map_points"] > 0
+    assert (out / "topview.png").stat().st_size > 0
