@@ -325,7 +325,11 @@ def config_from_args(args: argparse.Namespace) -> LoadConfig:
 
 
 def _compare(paths: Sequence[str]) -> int:
-    a, b = (report_mod.read_json(p) for p in paths)
+    try:
+        a, b = (report_mod.read_json(p) for p in paths)
+    except (OSError, ValueError) as e:  # missing file, bad JSON, not a report
+        print(f"fapc-loadtest: {e}", file=sys.stderr)
+        return 2
     print(f"A = {paths[0]}\nB = {paths[1]}\n")
     print(report_mod.compare_text(a, b))
     return 0

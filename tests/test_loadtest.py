@@ -216,11 +216,13 @@ def test_compare_prints_both_reports(server, tmp_path, capsys) -> None:
     assert fps_row.split()[2:4] == [f"{v:.2f}" for v in values]
 
 
-def test_compare_refuses_a_file_that_is_not_a_report(tmp_path) -> None:
+def test_compare_refuses_a_file_that_is_not_a_report(tmp_path, capsys) -> None:
     bad = tmp_path / "bad.json"
     bad.write_text('{"hello": 1}')
-    with pytest.raises(ValueError, match="not a fapc-loadtest report"):
-        main(["--compare", str(bad), str(bad)])
+    assert main(["--compare", str(bad), str(bad)]) == 2
+    assert "not a fapc-loadtest report" in capsys.readouterr().err
+    assert main(["--compare", str(tmp_path / "missing.json"), str(bad)]) == 2
+    assert "missing.json" in capsys.readouterr().err
 
 
 def test_embedded_subprocess_server(tmp_path) -> None:
