@@ -359,7 +359,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         config = config_from_args(args)
     except ValueError as e:
         parser.error(str(e))
-    report = _run(args, config)
+    try:
+        report = _run(args, config)
+    except FapcError as e:  # e.g. nothing listening at --target
+        print(f"fapc-loadtest: {args.target or 'embedded server'}: {e}", file=sys.stderr)
+        return 1
+    except (OSError, ValueError) as e:  # the dataset could not be read
+        print(f"fapc-loadtest: {e}", file=sys.stderr)
+        return 2
     print(report_mod.summary_text(report))
     if args.json:
         print(f"report: {report_mod.write_json(report, args.json)}")

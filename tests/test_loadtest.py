@@ -251,3 +251,17 @@ async def test_latest_policy_drops_are_counted_as_the_server_counts_them(server)
         assert statuses[-1] == "processed"  # the newest frame is never dropped
     agg = report["aggregate"]
     assert agg["drop_fraction"] == pytest.approx(agg["dropped"] / agg["measured"])
+
+
+def test_unreachable_target_and_missing_data_are_one_line_errors(tmp_path, capsys) -> None:
+    import socket
+
+    with socket.socket() as sock:  # a port nothing listens on
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    assert main(["--target", f"127.0.0.1:{port}", *SIZE, "--frames", "2", "--warmup", "0",
+                 "--quiet"]) == 1
+    assert "UNAVAILABLE" in capsys.readouterr().err
+    assert main(["--target", f"127.0.0.1:{port}", "--data", str(tmp_path / "nothing"),
+                 "--frames", "2", "--warmup", "0", "--quiet"]) == 2
+    assert "nothing" in capsys.readouterr().err
