@@ -23,7 +23,15 @@ from fapc.client._client import (
     session_id,
 )
 from fapc.client._errors import ServerUnavailable, from_rpc_error
-from fapc.client.replay import Encoding, Pacer, SendClock, arequests, open_frames, source_intrinsics
+from fapc.client.replay import (
+    Encoding,
+    Pacer,
+    SendClock,
+    SourceFailure,
+    arequests,
+    open_frames,
+    source_intrinsics,
+)
 from fapc.data.frame import Frame, Intrinsics
 from fapc.v1 import service_pb2 as pb
 from fapc.v1 import service_pb2_grpc as pb_grpc
@@ -146,10 +154,10 @@ class AsyncClient:
     async def _stream(self, sid: str, frames: Iterable[Frame] | AsyncIterable[Frame],
                       enc: Encoding, pacer: Pacer, timeout: float | None
                       ) -> AsyncIterator[codec.FrameResult]:
-        clock = SendClock()
+        clock, failure = SendClock(), SourceFailure()
         metadata = (*self._metadata, (SESSION_HEADER, sid))
         call = self._stub.StreamFrames(
-            arequests(frames, sid, enc, pacer, clock), timeout=timeout, metadata=metadata
+            arequests(frames, sid, enc, pacer, clock, failure), timeout=timeout, metadata=metadata
         )
         try:
             async for msg in call:
@@ -158,6 +166,7 @@ class AsyncClient:
             raise from_rpc_error(e) from None
         finally:
             call.cancel()
+        failure.reraise()  # the frame source failed: after the results of the frames before
 
     async def replay(
         self,

@@ -11,7 +11,15 @@ import grpc
 
 from fapc.client import _codec as codec
 from fapc.client._errors import ServerUnavailable, from_rpc_error
-from fapc.client.replay import Encoding, Pacer, SendClock, open_frames, requests, source_intrinsics
+from fapc.client.replay import (
+    Encoding,
+    Pacer,
+    SendClock,
+    SourceFailure,
+    open_frames,
+    requests,
+    source_intrinsics,
+)
 from fapc.data.frame import Frame, Intrinsics
 from fapc.v1 import service_pb2 as pb
 from fapc.v1 import service_pb2_grpc as pb_grpc
@@ -202,10 +210,10 @@ class Client:
 
     def _stream(self, sid: str, frames: Iterable[Frame], enc: Encoding, pacer: Pacer,
                 timeout: float | None) -> Iterator[codec.FrameResult]:
-        clock = SendClock()
+        clock, failure = SendClock(), SourceFailure()
         metadata = (*self._metadata, (SESSION_HEADER, sid))
         call = self._stub.StreamFrames(
-            requests(frames, sid, enc, pacer, clock), timeout=timeout, metadata=metadata
+            requests(frames, sid, enc, pacer, clock, failure), timeout=timeout, metadata=metadata
         )
         try:
             for msg in call:
@@ -214,6 +222,7 @@ class Client:
             raise from_rpc_error(e) from None
         finally:
             call.cancel()
+        failure.reraise()  # the frame source failed: after the results of the frames before
 
     def replay(
         self,

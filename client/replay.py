@@ -105,17 +105,34 @@ def _encode(frame: Frame, session_id: str, first: bool, enc: Encoding) -> pb.Fra
     )
 
 
+@dataclass
+class SourceFailure:
+    """Holds an exception the frame source (or encoding) raised inside gRPC's request
+    iterator, where gRPC would only report a cancelled call; the stream half-closes
+    instead, and the caller re-raises it after the results of the frames sent before."""
+
+    error: Exception | None = None
+
+    def reraise(self) -> None:
+        if self.error is not None:
+            raise self.error
+
+
 def requests(
-    frames: Iterable[Frame], session_id: str, enc: Encoding, pacer: Pacer, clock: SendClock
+    frames: Iterable[Frame], session_id: str, enc: Encoding, pacer: Pacer, clock: SendClock,
+    failure: SourceFailure,
 ) -> Iterator[pb.FrameRequest]:
     """Encoded, paced requests; the session id rides in the first one."""
-    for i, frame in enumerate(frames):
-        request = _encode(frame, session_id, i == 0, enc)
-        wait = pacer.delay()
-        if wait:
-            time.sleep(wait)
-        clock.mark(request.index)
-        yield request
+    try:
+        for i, frame in enumerate(frames):
+            request = _encode(frame, session_id, i == 0, enc)
+            wait = pacer.delay()
+            if wait:
+                time.sleep(wait)
+            clock.mark(request.index)
+            yield request
+    except Exception as e:
+        failure.error = e
 
 
 async def arequests(
@@ -124,6 +141,7 @@ async def arequests(
     enc: Encoding,
     pacer: Pacer,
     clock: SendClock,
+    failure: SourceFailure,
 ) -> AsyncIterator[pb.FrameRequest]:
     """:func:`requests` for asyncio; ``frames`` may be a sync or an async iterable.
 
@@ -132,14 +150,17 @@ async def arequests(
     milliseconds a JPEG/PNG encode takes.
     """
     i = 0
-    async for frame in _aiter(frames):
-        request = await asyncio.to_thread(_encode, frame, session_id, i == 0, enc)
-        i += 1
-        wait = pacer.delay()
-        if wait:
-            await asyncio.sleep(wait)
-        clock.mark(request.index)
-        yield request
+    try:
+        async for frame in _aiter(frames):
+            request = await asyncio.to_thread(_encode, frame, session_id, i == 0, enc)
+            i += 1
+            wait = pacer.delay()
+            if wait:
+                await asyncio.sleep(wait)
+            clock.mark(request.index)
+            yield request
+    except Exception as e:
+        failure.error = e
 
 
 _END = object()

@@ -25,6 +25,7 @@ from fapc.client import (
 )
 from fapc.client._errors import error_for, from_rpc_error
 from fapc.client.replay import Pacer
+from fapc.data import DatasetError
 from fapc.data.scannet import ScanNetWriter
 from fapc.data.synthetic import SyntheticScan
 from fapc.server import LimitsConfig, MetricsConfig, ServerConfig, WorkersConfig, create_server
@@ -145,6 +146,36 @@ def test_session_calls_and_errors_are_the_librarys_own(client, scan):
         client.create_session(scan.intrinsics, backlog="sometimes")
     with pytest.raises(ValueError, match="encoding must be one of"):
         client.stream(session, frames, encoding="webp")
+
+
+def test_a_failing_frame_source_raises_its_own_error_after_the_frames_before(client, scan):
+    def broken():
+        yield scan[0]
+        yield scan[1]
+        raise DatasetError("depth file is missing", path="depth/2.png", frame=2)
+
+    session = client.create_session(scan.intrinsics, points_per_frame=200)
+    got = []
+    with pytest.raises(DatasetError, match=r"depth/2\.png: frame 2: depth file is missing"):
+        for r in client.stream(session, broken()):
+            got.append(r.frame_index)
+    assert got == [0, 1]
+    assert client.get_session(session).frames_processed == 2
+
+
+async def test_async_stream_reraises_the_sources_error(server, scan):
+    async def broken():
+        yield scan[0]
+        raise DatasetError("colour image is corrupt", frame=1)
+
+    async with AsyncClient(f"127.0.0.1:{server.port}") as client:
+        session = await client.create_session(scan.intrinsics, points_per_frame=200)
+        got = []
+        with pytest.raises(DatasetError, match="corrupt"):
+            async for r in client.stream(session, broken()):
+                got.append(r.frame_index)
+        assert got == [0]
+        await client.close_session(session)
 
 
 def test_report_policy_gives_rejected_results_and_the_stream_goes_on(client, scan):
