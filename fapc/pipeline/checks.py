@@ -23,6 +23,8 @@ def check_frame(frame: Frame, session: Intrinsics | None, config: SegmenterConfi
         frame.validate()
     except ValueError as exc:
         raise FrameError(f"frame {frame.index}: {exc}") from None
+    if not -(2**31) <= int(frame.index) < 2**31:
+        raise FrameError(f"frame index {frame.index} does not fit int32")
     if not frame.has_valid_pose:
         raise FrameError(f"frame {frame.index}: pose is missing or invalid (no camera pose)")
     if session is not None:
