@@ -341,12 +341,18 @@ def serve_and_stream(frames: Sequence[Frame], config: DemoConfig) -> Served:
                                     "start_s": server.start_s})
 
 
-def run_demo(config: DemoConfig) -> dict[str, Any]:
-    """The whole demo; prints as it goes and returns what it wrote into ``demo.json``."""
-    t_start = time.perf_counter()
+def run_demo(config: DemoConfig, source: Any = None, frames: Sequence[Frame] | None = None,
+             t_start: float | None = None) -> dict[str, Any]:
+    """The whole demo; prints as it goes and returns what it wrote into ``demo.json``.
+
+    ``source`` and ``frames`` are opened from ``config`` unless given.
+    """
+    t_start = time.perf_counter() if t_start is None else t_start
     out = Path(config.out)
-    source = open_demo_source(config)
-    frames = load_frames(source, config)
+    if source is None:
+        source = open_demo_source(config)
+    if frames is None:
+        frames = load_frames(source, config)
     scan = _describe(source, frames, config)
     print(f"scan     {scan}")
     served = serve_and_stream(frames, config)
@@ -372,6 +378,13 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as e:
         print(f"fapc demo: {e}")
         return 2
-    record = run_demo(config)
+    t_start = time.perf_counter()
+    try:
+        source = open_demo_source(config)
+        frames = load_frames(source, config)
+    except (OSError, ValueError) as e:  # --data is not a readable scan (DatasetError too)
+        print(f"fapc demo: {e}")
+        return 2
+    record = run_demo(config, source, frames, t_start)
     return 0 if record["processed"] > 0 and record["error"] is None else 1
 

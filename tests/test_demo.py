@@ -109,9 +109,11 @@ def test_demo_on_tum_has_a_map_and_picture_but_no_miou(tmp_path, capsys) -> None
     assert "no ground-truth labels" in text
 
 
-def test_demo_rejects_a_bad_size(capsys) -> None:
+def test_demo_rejects_a_bad_size_and_a_missing_scan(tmp_path, capsys) -> None:
     assert fapc_main(["demo", "--size", "big", "--no-progress"]) == 2
     assert "--size" in capsys.readouterr().out
+    assert fapc_main(["demo", "--data", str(tmp_path / "nowhere"), "--no-progress"]) == 2
+    assert "nowhere" in capsys.readouterr().out
 
 
 def test_demo_on_a_scannet_export_scores_against_its_label_images(tmp_path, capsys) -> None:
