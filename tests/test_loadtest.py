@@ -265,3 +265,12 @@ def test_unreachable_target_and_missing_data_are_one_line_errors(tmp_path, capsy
     assert main(["--target", f"127.0.0.1:{port}", "--data", str(tmp_path / "nothing"),
                  "--frames", "2", "--warmup", "0", "--quiet"]) == 2
     assert "nothing" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("mode", ["thread", "process"])
+def test_an_embedded_server_that_cannot_start_says_why(tmp_path, mode: str) -> None:
+    missing = tmp_path / "no-such-weights.pt"
+    server = EmbeddedServer(embedded_config(weights=str(missing)), mode=mode)
+    with pytest.raises(RuntimeError, match=r"no-such-weights\.pt"):
+        server.start()
+    server.stop()  # nothing left running; stopping again is harmless
