@@ -168,21 +168,27 @@ BAD_FRAMES = {
     "depth dtype": lambda f: dataclasses.replace(f, depth=f.depth.astype(np.float64)),
     "nan depth": lambda f: dataclasses.replace(f, depth=np.full_like(f.depth, np.nan)),
     "color shape": lambda f: dataclasses.replace(f, color=f.color[:, :-1]),
+    "index beyond int32": lambda f: dataclasses.replace(f, index=2**40),
 }
 
 
+@pytest.fixture(scope="module")
+def three_frames_state() -> bytes:
+    seg = make_seg()
+    run(seg, range(3))
+    return seg.state_bytes()
+
+
 @pytest.mark.parametrize("name", sorted(BAD_FRAMES))
-def test_bad_frames_raise_and_leave_the_map_unchanged(name):
+def test_bad_frames_raise_and_leave_the_map_unchanged(name, three_frames_state):
     seg = make_seg()
     run(seg, range(2))
     state = seg.state_bytes()
     with pytest.raises(FrameError):
         seg.step(BAD_FRAMES[name](room_frame(2)))
     assert seg.state_bytes() == state and seg.frames_seen == 2
-    fresh = make_seg()
-    run(fresh, range(3))
     seg.step(room_frame(2))  # still usable, and as if the bad frame never came
-    assert seg.state_bytes() == fresh.state_bytes()
+    assert seg.state_bytes() == three_frames_state
 
 
 def test_snapshot_round_trip_gives_identical_next_steps():
