@@ -90,14 +90,18 @@ class ServerLimits(_message.Message):
     def __init__(self, max_sessions: _Optional[int] = ..., max_message_bytes: _Optional[int] = ..., idle_timeout_s: _Optional[float] = ..., max_points_per_session: _Optional[int] = ..., max_points_per_frame: _Optional[int] = ..., max_queued_frames: _Optional[int] = ...) -> None: ...
 
 class Session(_message.Message):
-    __slots__ = ("session_id", "config", "limits")
+    __slots__ = ("session_id", "config", "limits", "last_frame_index", "resumed")
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     CONFIG_FIELD_NUMBER: _ClassVar[int]
     LIMITS_FIELD_NUMBER: _ClassVar[int]
+    LAST_FRAME_INDEX_FIELD_NUMBER: _ClassVar[int]
+    RESUMED_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     config: SessionConfig
     limits: ServerLimits
-    def __init__(self, session_id: _Optional[str] = ..., config: _Optional[_Union[SessionConfig, _Mapping]] = ..., limits: _Optional[_Union[ServerLimits, _Mapping]] = ...) -> None: ...
+    last_frame_index: int
+    resumed: bool
+    def __init__(self, session_id: _Optional[str] = ..., config: _Optional[_Union[SessionConfig, _Mapping]] = ..., limits: _Optional[_Union[ServerLimits, _Mapping]] = ..., last_frame_index: _Optional[int] = ..., resumed: _Optional[bool] = ...) -> None: ...
 
 class SessionRef(_message.Message):
     __slots__ = ("session_id",)
@@ -144,7 +148,7 @@ class LabelImage(_message.Message):
     def __init__(self, png: _Optional[bytes] = ..., width: _Optional[int] = ..., height: _Optional[int] = ...) -> None: ...
 
 class FrameResult(_message.Message):
-    __slots__ = ("index", "timestamp", "status", "num_points", "point_ids", "xyz", "labels", "confidence", "label_image", "timings_ms", "map_points", "frames_dropped", "error")
+    __slots__ = ("index", "timestamp", "status", "num_points", "point_ids", "xyz", "labels", "confidence", "label_image", "timings_ms", "map_points", "frames_dropped", "error", "snapshot_index")
     class TimingsMsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -165,6 +169,7 @@ class FrameResult(_message.Message):
     MAP_POINTS_FIELD_NUMBER: _ClassVar[int]
     FRAMES_DROPPED_FIELD_NUMBER: _ClassVar[int]
     ERROR_FIELD_NUMBER: _ClassVar[int]
+    SNAPSHOT_INDEX_FIELD_NUMBER: _ClassVar[int]
     index: int
     timestamp: float
     status: FrameStatus
@@ -178,7 +183,8 @@ class FrameResult(_message.Message):
     map_points: int
     frames_dropped: int
     error: ErrorStatus
-    def __init__(self, index: _Optional[int] = ..., timestamp: _Optional[float] = ..., status: _Optional[_Union[FrameStatus, str]] = ..., num_points: _Optional[int] = ..., point_ids: _Optional[_Union[_types_pb2.Array, _Mapping]] = ..., xyz: _Optional[_Union[_types_pb2.Array, _Mapping]] = ..., labels: _Optional[_Union[_types_pb2.Array, _Mapping]] = ..., confidence: _Optional[_Union[_types_pb2.Array, _Mapping]] = ..., label_image: _Optional[_Union[LabelImage, _Mapping]] = ..., timings_ms: _Optional[_Mapping[str, float]] = ..., map_points: _Optional[int] = ..., frames_dropped: _Optional[int] = ..., error: _Optional[_Union[ErrorStatus, _Mapping]] = ...) -> None: ...
+    snapshot_index: int
+    def __init__(self, index: _Optional[int] = ..., timestamp: _Optional[float] = ..., status: _Optional[_Union[FrameStatus, str]] = ..., num_points: _Optional[int] = ..., point_ids: _Optional[_Union[_types_pb2.Array, _Mapping]] = ..., xyz: _Optional[_Union[_types_pb2.Array, _Mapping]] = ..., labels: _Optional[_Union[_types_pb2.Array, _Mapping]] = ..., confidence: _Optional[_Union[_types_pb2.Array, _Mapping]] = ..., label_image: _Optional[_Union[LabelImage, _Mapping]] = ..., timings_ms: _Optional[_Mapping[str, float]] = ..., map_points: _Optional[int] = ..., frames_dropped: _Optional[int] = ..., error: _Optional[_Union[ErrorStatus, _Mapping]] = ..., snapshot_index: _Optional[int] = ...) -> None: ...
 
 class GetMapRequest(_message.Message):
     __slots__ = ("session_id", "max_points_per_chunk")
@@ -209,7 +215,7 @@ class MapChunk(_message.Message):
     def __init__(self, offset: _Optional[int] = ..., num_points: _Optional[int] = ..., total_points: _Optional[int] = ..., xyz: _Optional[_Union[_types_pb2.Array, _Mapping]] = ..., color: _Optional[_Union[_types_pb2.Array, _Mapping]] = ..., labels: _Optional[_Union[_types_pb2.Array, _Mapping]] = ..., confidence: _Optional[_Union[_types_pb2.Array, _Mapping]] = ..., observations: _Optional[_Union[_types_pb2.Array, _Mapping]] = ...) -> None: ...
 
 class SessionInfo(_message.Message):
-    __slots__ = ("session_id", "name", "config", "created_unix", "last_active_unix", "frames_processed", "frames_dropped", "frames_rejected", "frames_skipped", "map_points", "last_frame_index", "streaming", "memory_bytes")
+    __slots__ = ("session_id", "name", "config", "created_unix", "last_active_unix", "frames_processed", "frames_dropped", "frames_rejected", "frames_skipped", "map_points", "last_frame_index", "streaming", "memory_bytes", "snapshot_index")
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     NAME_FIELD_NUMBER: _ClassVar[int]
     CONFIG_FIELD_NUMBER: _ClassVar[int]
@@ -223,6 +229,7 @@ class SessionInfo(_message.Message):
     LAST_FRAME_INDEX_FIELD_NUMBER: _ClassVar[int]
     STREAMING_FIELD_NUMBER: _ClassVar[int]
     MEMORY_BYTES_FIELD_NUMBER: _ClassVar[int]
+    SNAPSHOT_INDEX_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     name: str
     config: SessionConfig
@@ -236,7 +243,8 @@ class SessionInfo(_message.Message):
     last_frame_index: int
     streaming: bool
     memory_bytes: int
-    def __init__(self, session_id: _Optional[str] = ..., name: _Optional[str] = ..., config: _Optional[_Union[SessionConfig, _Mapping]] = ..., created_unix: _Optional[float] = ..., last_active_unix: _Optional[float] = ..., frames_processed: _Optional[int] = ..., frames_dropped: _Optional[int] = ..., frames_rejected: _Optional[int] = ..., frames_skipped: _Optional[int] = ..., map_points: _Optional[int] = ..., last_frame_index: _Optional[int] = ..., streaming: _Optional[bool] = ..., memory_bytes: _Optional[int] = ...) -> None: ...
+    snapshot_index: int
+    def __init__(self, session_id: _Optional[str] = ..., name: _Optional[str] = ..., config: _Optional[_Union[SessionConfig, _Mapping]] = ..., created_unix: _Optional[float] = ..., last_active_unix: _Optional[float] = ..., frames_processed: _Optional[int] = ..., frames_dropped: _Optional[int] = ..., frames_rejected: _Optional[int] = ..., frames_skipped: _Optional[int] = ..., map_points: _Optional[int] = ..., last_frame_index: _Optional[int] = ..., streaming: _Optional[bool] = ..., memory_bytes: _Optional[int] = ..., snapshot_index: _Optional[int] = ...) -> None: ...
 
 class ListSessionsRequest(_message.Message):
     __slots__ = ()

@@ -70,6 +70,11 @@ class SegmentationServiceStub:
                 request_serializer=fapc_dot_v1_dot_service__pb2.GetServerInfoRequest.SerializeToString,
                 response_deserializer=fapc_dot_v1_dot_service__pb2.ServerInfo.FromString,
                 _registered_method=True)
+        self.ResumeSession = channel.unary_unary(
+                '/fapc.v1.SegmentationService/ResumeSession',
+                request_serializer=fapc_dot_v1_dot_service__pb2.SessionRef.SerializeToString,
+                response_deserializer=fapc_dot_v1_dot_service__pb2.Session.FromString,
+                _registered_method=True)
 
 
 class SegmentationServiceServicer:
@@ -128,6 +133,18 @@ class SegmentationServiceServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def ResumeSession(self, request, context):
+        """Continue a session on this server: a session open here is taken over (its stream
+        is ended after its frame in progress); otherwise its latest snapshot is restored
+        from the snapshot store that the replicas share. The returned Session carries
+        last_frame_index: re-send the frames after it. NOT_FOUND when the session is
+        neither open here nor in the store; DATA_LOSS when its snapshot is corrupt;
+        UNAVAILABLE while this server drains.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_SegmentationServiceServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -165,6 +182,11 @@ def add_SegmentationServiceServicer_to_server(servicer, server):
                     servicer.GetServerInfo,
                     request_deserializer=fapc_dot_v1_dot_service__pb2.GetServerInfoRequest.FromString,
                     response_serializer=fapc_dot_v1_dot_service__pb2.ServerInfo.SerializeToString,
+            ),
+            'ResumeSession': grpc.unary_unary_rpc_method_handler(
+                    servicer.ResumeSession,
+                    request_deserializer=fapc_dot_v1_dot_service__pb2.SessionRef.FromString,
+                    response_serializer=fapc_dot_v1_dot_service__pb2.Session.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -357,6 +379,33 @@ class SegmentationService:
             '/fapc.v1.SegmentationService/GetServerInfo',
             fapc_dot_v1_dot_service__pb2.GetServerInfoRequest.SerializeToString,
             fapc_dot_v1_dot_service__pb2.ServerInfo.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def ResumeSession(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/fapc.v1.SegmentationService/ResumeSession',
+            fapc_dot_v1_dot_service__pb2.SessionRef.SerializeToString,
+            fapc_dot_v1_dot_service__pb2.Session.FromString,
             options,
             channel_credentials,
             insecure,
