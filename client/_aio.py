@@ -10,6 +10,12 @@ from typing import Any
 import grpc
 
 from fapc.client import _codec as codec
+from fapc.client._auth import (
+    PemLike,
+    call_metadata,
+    channel_credentials,
+    proposed_session_id,
+)
 from fapc.client._client import (
     DEFAULT_MAX_MESSAGE_BYTES,
     DEFAULT_TIMEOUT_S,
@@ -53,8 +59,14 @@ class AsyncClient:
         max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
         credentials: grpc.ChannelCredentials | None = None,
         metadata: Sequence[tuple[str, str]] = (),
+        token: str | None = None,
+        root_certificates: PemLike | None = None,
+        certificate_chain: PemLike | None = None,
+        private_key: PemLike | None = None,
     ):
         options = channel_options(max_message_bytes)
+        credentials = channel_credentials(credentials, root_certificates, certificate_chain,
+                                          private_key)
         if credentials is None:
             self._channel = grpc.aio.insecure_channel(target, options=options)
         else:
@@ -63,7 +75,7 @@ class AsyncClient:
         self.target = target
         self.timeout = timeout
         self.max_message_bytes = max_message_bytes
-        self._metadata = tuple(metadata)
+        self._metadata = call_metadata(metadata, token, credentials is not None, target)
 
     async def __aenter__(self) -> AsyncClient:
         return self
@@ -96,7 +108,12 @@ class AsyncClient:
     async def create_session(self, intrinsics: Intrinsics, **config: Any) -> codec.Session:
         """Open a session; ``config`` are :func:`fapc.client.session_config`'s keywords."""
         request = codec.session_config(intrinsics, **config)
-        msg = await self._call(self._stub.CreateSession, request, idempotent=False)
+        proposed = proposed_session_id()  # routes the creating call as the later ones
+        msg = await self._call(self._stub.CreateSession, request, idempotent=False,
+                               sid=proposed)
+        if msg.session_id != proposed:
+            logger.warning("server did not adopt the proposed session id; behind a proxy "
+                           "hashing %s later calls may land on another replica", SESSION_HEADER)
         return codec.session(msg)
 
     async def get_session(self, session: SessionLike) -> codec.SessionInfo:

@@ -10,6 +10,12 @@ from typing import Any
 import grpc
 
 from fapc.client import _codec as codec
+from fapc.client._auth import (
+    PemLike,
+    call_metadata,
+    channel_credentials,
+    proposed_session_id,
+)
 from fapc.client._errors import ServerUnavailable, from_rpc_error
 from fapc.client.replay import (
     Encoding,
@@ -89,8 +95,12 @@ class Client:
         target: ``host:port``.
         timeout: deadline of unary calls, seconds.
         max_message_bytes: send/receive limit of the channel.
-        credentials: TLS channel credentials; ``None`` = plaintext.
-        metadata: extra metadata on every call (e.g. an auth token).
+        credentials: TLS channel credentials; ``None`` = plaintext (or the PEM arguments).
+        metadata: extra metadata on every call.
+        token: bearer token, sent as ``authorization: Bearer <token>`` on every call.
+        root_certificates: PEM (bytes or a path) of the CA that signed the server's
+            certificate; ``None`` with a client certificate = the system's roots.
+        certificate_chain, private_key: PEM of a client certificate (mTLS).
     """
 
     def __init__(
@@ -101,8 +111,14 @@ class Client:
         max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
         credentials: grpc.ChannelCredentials | None = None,
         metadata: Sequence[tuple[str, str]] = (),
+        token: str | None = None,
+        root_certificates: PemLike | None = None,
+        certificate_chain: PemLike | None = None,
+        private_key: PemLike | None = None,
     ):
         options = channel_options(max_message_bytes)
+        credentials = channel_credentials(credentials, root_certificates, certificate_chain,
+                                          private_key)
         if credentials is None:
             self._channel = grpc.insecure_channel(target, options=options)
         else:
@@ -111,7 +127,7 @@ class Client:
         self.target = target
         self.timeout = timeout
         self.max_message_bytes = max_message_bytes
-        self._metadata = tuple(metadata)
+        self._metadata = call_metadata(metadata, token, credentials is not None, target)
 
     def __enter__(self) -> Client:
         return self
@@ -146,7 +162,12 @@ class Client:
     def create_session(self, intrinsics: Intrinsics, **config: Any) -> codec.Session:
         """Open a session; ``config`` are :func:`fapc.client.session_config`'s keywords."""
         request = codec.session_config(intrinsics, **config)
-        return codec.session(self._call(self._stub.CreateSession, request, idempotent=False))
+        proposed = proposed_session_id()  # routes the creating call as the later ones
+        msg = self._call(self._stub.CreateSession, request, idempotent=False, sid=proposed)
+        if msg.session_id != proposed:
+            logger.warning("server did not adopt the proposed session id; behind a proxy "
+                           "hashing %s later calls may land on another replica", SESSION_HEADER)
+        return codec.session(msg)
 
     def get_session(self, session: SessionLike) -> codec.SessionInfo:
         sid = session_id(session)

@@ -33,6 +33,7 @@ from fapc.model import (
     load_weights,
     resolve_device,
 )
+from fapc.server import auth, tls
 from fapc.server.config import ModelSettings, ServerConfig
 from fapc.server.service import SERVICE_NAME, SegmentationServicer
 from fapc.v1 import service_pb2_grpc as pb_grpc
@@ -82,7 +83,8 @@ class FapcServer:
 
     def __init__(self, config: ServerConfig):
         self.config = config
-        self.grpc = grpc.aio.server(options=server_options(config))
+        self.grpc = grpc.aio.server(options=server_options(config),
+                                    interceptors=auth.server_interceptors(config.auth))
         self.servicer = SegmentationServicer(config)
         self.health = health.aio.HealthServicer()
         pb_grpc.add_SegmentationServiceServicer_to_server(self.servicer, self.grpc)
@@ -90,7 +92,7 @@ class FapcServer:
         names = (SERVICE_NAME, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name,
                  reflection.SERVICE_NAME)
         reflection.enable_server_reflection(names, self.grpc)
-        self.port = self.grpc.add_insecure_port(f"{config.host}:{config.port}")
+        self.port = tls.add_port(self.grpc, f"{config.host}:{config.port}", config.tls)
         if self.port == 0:
             raise RuntimeError(f"cannot listen on {config.host}:{config.port}")
         self._reaper: asyncio.Task | None = None

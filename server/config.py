@@ -70,6 +70,55 @@ class MetricsConfig:
 
 
 @dataclass(frozen=True)
+class TlsConfig:
+    """TLS of the gRPC port (docs/security.md); no certificate = plaintext."""
+
+    cert_file: str = ""  # PEM server certificate chain; "" = plaintext
+    key_file: str = ""  # PEM private key of cert_file
+    client_ca_file: str = ""  # PEM CA bundle; set = client certificates are verified (mTLS)
+    require_client_cert: bool = False  # with client_ca_file: refuse clients without one
+
+    def __post_init__(self) -> None:
+        if bool(self.cert_file) != bool(self.key_file):
+            raise ValueError("tls.cert_file and tls.key_file: set both or neither")
+        if self.client_ca_file and not self.cert_file:
+            raise ValueError("tls.client_ca_file: needs tls.cert_file (mTLS is on top of TLS)")
+        if self.require_client_cert and not self.client_ca_file:
+            raise ValueError("tls.require_client_cert: needs tls.client_ca_file")
+
+    @property
+    def enabled(self) -> bool:
+        return bool(self.cert_file)
+
+
+@dataclass(frozen=True)
+class AuthConfig:
+    """Who may call (bearer tokens or client certificates) and per-principal limits.
+
+    Defaults of the per-principal limits; a principal in ``principals_file`` may set its
+    own. 0 = no per-principal limit (the server-wide ``limits`` still apply).
+    """
+
+    principals_file: str = ""  # YAML of principals (token sha256, cert names, limits)
+    cert_principals: bool = False  # mTLS: a verified client cert's CN is its principal
+    max_sessions: int = 0  # open sessions per principal
+    max_fps: float = 0.0  # frames/s over all of a principal's streams (token bucket)
+    burst_s: float = 2.0  # seconds of max_fps a principal may send at once
+    max_message_bytes: int = 0  # one request of a principal at most
+
+    def __post_init__(self) -> None:
+        for name in ("max_sessions", "max_fps", "max_message_bytes"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"auth.{name} must be >= 0, got {getattr(self, name)}")
+        if self.burst_s <= 0:
+            raise ValueError(f"auth.burst_s must be > 0, got {self.burst_s}")
+
+    @property
+    def enabled(self) -> bool:
+        return bool(self.principals_file) or self.cert_principals
+
+
+@dataclass(frozen=True)
 class ServerConfig:
     """Everything ``fapc-server`` reads."""
 
@@ -83,6 +132,8 @@ class ServerConfig:
     model: ModelSettings = field(default_factory=ModelSettings)
     segmenter: SegmenterDefaults = field(default_factory=SegmenterDefaults)
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
+    tls: TlsConfig = field(default_factory=TlsConfig)
+    auth: AuthConfig = field(default_factory=AuthConfig)
 
     def __post_init__(self) -> None:
         lim = self.limits

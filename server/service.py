@@ -22,6 +22,7 @@ import torch
 import fapc
 from fapc.model import FAPCNet
 from fapc.server import codec
+from fapc.server.auth import current_principal
 from fapc.server.backlog import Backlog, Dropped, End, Fail, Pending, make_backlog
 from fapc.server.config import ServerConfig
 from fapc.server.frames import FrameProcessor
@@ -34,6 +35,10 @@ log = logging.getLogger(__name__)
 
 SESSION_HEADER = "x-fapc-session"
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["SegmentationService"].full_name
+
+
+def _header(context: grpc.aio.ServicerContext, key: str) -> str:
+    return str(dict(context.invocation_metadata() or ()).get(key, ""))
 
 
 class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
@@ -94,7 +99,8 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
     def _lookup(self, session_id: str, *, touch: bool = True) -> Session:
         """The open session; ``touch`` counts the call as activity for the idle timeout
         (frames, streams and GetMap do; GetSession/CloseSession, mere monitoring, do not)."""
-        session = self.sessions.get(session_id)
+        principal = current_principal()  # None: auth off, every session reachable
+        session = self.sessions.get(session_id, principal.name if principal else None)
         if touch:
             session.touch()
         return session
@@ -107,7 +113,11 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
             if self.draining:
                 raise ServiceError(grpc.StatusCode.UNAVAILABLE,
                                    "server is draining: create the session on another replica")
-            session = self.sessions.create(request)
+            principal = current_principal()
+            session = self.sessions.create(
+                request, proposed_id=_header(context, SESSION_HEADER),
+                principal=principal.name if principal else "",
+                principal_max_sessions=principal.max_sessions if principal else 0)
         except ServiceError as e:
             await self._abort(context, "CreateSession", e)
         self.metrics.sessions_created.inc()
@@ -144,6 +154,9 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
     async def ListSessions(self, request: pb.ListSessionsRequest,
                            context: grpc.aio.ServicerContext) -> pb.ListSessionsResponse:
         open_sessions = self._sessions.sessions() if self._sessions is not None else []
+        principal = current_principal()  # auth on: only the caller's own sessions
+        if principal is not None:
+            open_sessions = [s for s in open_sessions if s.principal == principal.name]
         return pb.ListSessionsResponse(sessions=[s.info() for s in open_sessions])
 
     async def GetServerInfo(self, request: pb.GetServerInfoRequest,

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import re
 import secrets
 import threading
 import time
@@ -28,6 +29,7 @@ log = logging.getLogger(__name__)
 
 GONE_REMEMBERED = 1024  # closed session ids kept to tell "closed" from "unknown"
 MAX_NAME_BYTES = 200
+PROPOSED_ID = re.compile(r"[0-9a-f]{32}")  # a client-proposed id: 128 random bits, hex
 
 
 class ServiceError(Exception):
@@ -56,6 +58,7 @@ class Session:
     frames_skipped: int = 0
     last_index: int = -1  # highest index fused, skipped or dropped; next must exceed it
     stream: object | None = None  # the attached stream's token (at most one)
+    principal: str = ""  # who created it (auth on); only they can reach it
     closed_reason: str = ""
     lock: asyncio.Lock = field(default_factory=asyncio.Lock)  # orders frames, GetMap, close
     step_lock: threading.Lock = field(default_factory=threading.Lock)  # worker-thread side
@@ -150,6 +153,7 @@ class SessionManager:
         self.model_name = model_name
         self._open: dict[str, Session] = {}
         self._gone: OrderedDict[str, str] = OrderedDict()  # id -> why it is gone
+        self._gone_owner: dict[str, str] = {}  # id -> its principal, for ids in _gone
 
     def __len__(self) -> int:
         return len(self._open)
@@ -160,31 +164,53 @@ class SessionManager:
     def total_points(self) -> int:
         return sum(s.map_points for s in list(self._open.values()))
 
-    def create(self, request: pb.SessionConfig) -> Session:
+    def create(self, request: pb.SessionConfig, *, proposed_id: str = "", principal: str = "",
+               principal_max_sessions: int = 0) -> Session:
+        """A new session; ``proposed_id`` (the client's, see docs/service.md) is adopted when
+        well-formed and unused; ``principal`` owns it (at most ``principal_max_sessions``)."""
         cfg, k = effective_config(request, self.config, self.model_name)  # bad config first
         limit = self.config.limits.max_sessions
         if len(self._open) >= limit:
             raise ServiceError(grpc.StatusCode.RESOURCE_EXHAUSTED,
                                f"max_sessions: {limit} sessions are open; close one or retry later")
+        owned = sum(s.principal == principal for s in self._open.values())
+        if principal_max_sessions and owned >= principal_max_sessions:
+            raise ServiceError(grpc.StatusCode.RESOURCE_EXHAUSTED,
+                               f"max_sessions (principal): {principal!r} has {owned} sessions "
+                               f"open, its limit; close one or retry later")
         try:
             seg = OnlineSegmenter(segmenter_config(cfg, k, self.config), model=self.model)
         except ValueError as e:
             raise ServiceError(grpc.StatusCode.INVALID_ARGUMENT, str(e)) from None
-        session = Session(id=secrets.token_urlsafe(18), config=cfg, intrinsics=k, segmenter=seg)
+        session = Session(id=self._new_id(proposed_id), config=cfg, intrinsics=k,
+                          segmenter=seg, principal=principal)
         self._open[session.id] = session
         log.info("session created", extra={"session": session.id, "name": cfg.name,
                                            "resolution": f"{k.width}x{k.height}",
                                            "points_per_frame": cfg.points_per_frame})
         return session
 
-    def get(self, session_id: str) -> Session:
-        """The open session; ``ServiceError(NOT_FOUND)`` saying whether it was closed."""
+    def _new_id(self, proposed: str) -> str:
+        if PROPOSED_ID.fullmatch(proposed) and proposed not in self._open \
+                and proposed not in self._gone:
+            return proposed
+        return secrets.token_hex(16)
+
+    def get(self, session_id: str, principal: str | None = None) -> Session:
+        """The open session; ``ServiceError(NOT_FOUND)`` saying whether it was closed.
+
+        With ``principal``, another principal's session is answered exactly as an unknown
+        id (so ids cannot be probed)."""
         session = self._open.get(session_id)
+        if session is not None and principal is not None and session.principal != principal:
+            raise ServiceError(grpc.StatusCode.NOT_FOUND, f"session {session_id!r} is unknown")
         if session is not None:
             return session
         if not session_id:
             raise ServiceError(grpc.StatusCode.NOT_FOUND, "session_id: missing")
         why = self._gone.get(session_id)
+        if why and principal is not None and self._gone_owner.get(session_id) != principal:
+            why = ""  # another principal's closed session: as unknown
         if why:
             raise ServiceError(grpc.StatusCode.NOT_FOUND, f"session {session_id} was {why}")
         raise ServiceError(grpc.StatusCode.NOT_FOUND, f"session {session_id!r} is unknown")
@@ -196,8 +222,9 @@ class SessionManager:
         session.closed_reason = reason
         session.segmenter = None  # a step still running in a worker keeps its own reference
         self._gone[session.id] = reason
+        self._gone_owner[session.id] = session.principal
         while len(self._gone) > GONE_REMEMBERED:
-            self._gone.popitem(last=False)
+            self._gone_owner.pop(self._gone.popitem(last=False)[0], None)
         log.info("session closed", extra={"session": session.id, "reason": reason,
                                           "frames": session.frames_processed})
 

@@ -1,0 +1,384 @@
+"""Security: TLS and mTLS with a CA made here, bearer tokens -> principals, session
+ownership (another principal's session is NOT_FOUND exactly like an unknown id),
+per-principal limits (sessions, frame rate, message size), client-proposed session ids.
+
+Real servers on port 0 with the untrained light network, the real client library.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import datetime
+import ipaddress
+import secrets
+from dataclasses import dataclass
+from pathlib import Path
+
+import grpc
+import pytest
+import yaml
+from cryptography import x509
+from cryptography.hazmat.primitives import hashes, serialization
+from cryptography.hazmat.primitives.asymmetric import ec
+from cryptography.x509.oid import NameOID
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+from fapc.client import (
+    AsyncClient,
+    Client,
+    FapcError,
+    ServerBusy,
+    ServerUnavailable,
+    SessionNotFound,
+    session_config,
+)
+from fapc.data.synthetic import SyntheticScan
+from fapc.server import MetricsConfig, ServerConfig, WorkersConfig, create_server
+from fapc.server.app import load_model
+from fapc.server.auth import RateBuckets, hash_token, parse_principals
+from fapc.server.config import AuthConfig, ModelSettings, TlsConfig
+from fapc.v1 import service_pb2_grpc as pb_grpc
+
+W, H = 80, 60
+ALICE, BOB = "alice-token-" + "a" * 20, "bob-token-" + "b" * 20
+
+
+# ------------------------------------------------------------------ a CA made here
+
+@dataclass(frozen=True)
+class Pem:
+    cert: bytes
+    key: bytes
+
+
+def _key() -> ec.EllipticCurvePrivateKey:
+    return ec.generate_private_key(ec.SECP256R1())
+
+
+def _pem_key(key: ec.EllipticCurvePrivateKey) -> bytes:
+    return key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                             serialization.NoEncryption())
+
+
+def _cert(cn: str, key, issuer_name, issuer_key, *, ca: bool, sans=()) -> x509.Certificate:
+    now = datetime.datetime.now(datetime.UTC)
+    builder = (x509.CertificateBuilder()
+               .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, cn)]))
+               .issuer_name(issuer_name or x509.Name([x509.NameAttribute(NameOID.COMMON_NAME,
+                                                                          cn)]))
+               .public_key(key.public_key()).serial_number(x509.random_serial_number())
+               .not_valid_before(now - datetime.timedelta(minutes=5))
+               .not_valid_after(now + datetime.timedelta(days=1))
+               .add_extension(x509.BasicConstraints(ca=ca, path_length=None), critical=True))
+    if sans:
+        builder = builder.add_extension(x509.SubjectAlternativeName(list(sans)), critical=False)
+    return builder.sign(issuer_key, hashes.SHA256())
+
+
+class CA:
+    """A certificate authority minting server and client certificates."""
+
+    def __init__(self, name: str):
+        self.key = _key()
+        self.cert = _cert(name, self.key, None, self.key, ca=True)
+        self.pem = self.cert.public_bytes(serialization.Encoding.PEM)
+
+    def issue(self, cn: str, *, server: bool = False) -> Pem:
+        key = _key()
+        sans = ([x509.DNSName("localhost"), x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]
+                if server else [])
+        cert = _cert(cn, key, self.cert.subject, self.key, ca=False, sans=sans)
+        return Pem(cert.public_bytes(serialization.Encoding.PEM), _pem_key(key))
+
+
+@pytest.fixture(scope="module")
+def ca():
+    return CA("fapc test CA")
+
+
+@pytest.fixture(scope="module")
+def pki(ca, tmp_path_factory):
+    """Files of the server's certificate and the CA (client certificates stay in memory)."""
+    folder = tmp_path_factory.mktemp("pki")
+    server = ca.issue("localhost", server=True)
+    paths = {"cert": folder / "server.pem", "key": folder / "server.key",
+             "ca": folder / "ca.pem"}
+    paths["cert"].write_bytes(server.cert)
+    paths["key"].write_bytes(server.key)
+    paths["ca"].write_bytes(ca.pem)
+    return paths
+
+
+# ------------------------------------------------------------------ servers
+
+@pytest.fixture(scope="module")
+def model():
+    return load_model(ModelSettings(weights="untrained"))[0]
+
+
+@pytest.fixture(scope="module")
+def frames():
+    return list(SyntheticScan(5, num_frames=4, width=W, height=H))
+
+
+def principals_file(tmp_path: Path, **extra) -> str:
+    data = {"principals": {
+        "alice": {"token_sha256": [hash_token(ALICE)], **extra.get("alice", {})},
+        "bob": {"token_sha256": [hash_token(BOB)], "cert_names": ["bob-laptop"]},
+    }}
+    path = tmp_path / "principals.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return str(path)
+
+
+def config(tls: TlsConfig | None = None, auth: AuthConfig | None = None) -> ServerConfig:
+    return ServerConfig(host="127.0.0.1", port=0, grace_s=0.5, metrics=MetricsConfig(port=-1),
+                        workers=WorkersConfig(workers=2, torch_threads=1),
+                        tls=tls or TlsConfig(), auth=auth or AuthConfig())
+
+
+@contextlib.asynccontextmanager
+async def serving(model, cfg: ServerConfig):
+    server, port = await create_server(cfg, model=model, model_name="untrained")
+    try:
+        yield f"localhost:{port}"
+    finally:
+        await server.stop(0)
+
+
+async def points_of(client: AsyncClient, session) -> int:
+    return (await client.get_session(session)).map_points
+
+
+async def stream_all(client: AsyncClient, session, frames, **kw) -> list:
+    return [r async for r in client.stream(session, frames, **kw)]
+
+
+async def sync_stream(target: str, token: str, session, frames, got=None, **kw) -> list:
+    """Stream with the sync client in a thread. A stream the server ends early is read
+    with it: grpc.aio's client may report such a status as INTERNAL when a write was
+    still in flight (grpc/grpc#36066), the sync client reports the server's status."""
+    got = [] if got is None else got
+
+    def run() -> list:
+        with Client(target, token=token) as client:
+            for result in client.stream(session, frames, **kw):
+                got.append(result.frame_index)
+        return got
+
+    return await asyncio.to_thread(run)
+
+
+# ------------------------------------------------------------------ TLS and mTLS
+
+async def test_tls_serves_clients_that_trust_the_ca_only(model, frames, pki, ca):
+    tls = TlsConfig(cert_file=str(pki["cert"]), key_file=str(pki["key"]))
+    async with serving(model, config(tls)) as target:
+        async with AsyncClient(target, root_certificates=pki["ca"]) as client:
+            session = await client.create_session(frames[0].intrinsics, points_per_frame=128)
+            results = await stream_all(client, session, frames[:2])
+            assert [r.frame_index for r in results] == [0, 1] and results[-1].map_points > 0
+        other_ca = CA("someone else")
+        async with AsyncClient(target, root_certificates=other_ca.pem, timeout=5) as client:
+            with pytest.raises(ServerUnavailable):
+                await client.list_sessions()
+        async with AsyncClient(target, timeout=5) as plaintext:
+            with pytest.raises(ServerUnavailable):
+                await plaintext.list_sessions()
+
+
+async def test_mtls_requires_a_client_certificate_of_the_ca(model, frames, pki, ca, tmp_path):
+    tls = TlsConfig(cert_file=str(pki["cert"]), key_file=str(pki["key"]),
+                    client_ca_file=str(pki["ca"]), require_client_cert=True)
+    auth = AuthConfig(principals_file=principals_file(tmp_path), cert_principals=True)
+    async with serving(model, config(tls, auth)) as target:
+        bob_cert, carol_cert = ca.issue("bob-laptop"), ca.issue("carol")
+        async with AsyncClient(target, root_certificates=pki["ca"],
+                               certificate_chain=bob_cert.cert, private_key=bob_cert.key
+                               ) as bob:
+            session = await bob.create_session(frames[0].intrinsics, points_per_frame=128)
+            await stream_all(bob, session, frames[:1])
+        # bob's token reaches the session his certificate created: the same principal
+        async with AsyncClient(target, root_certificates=pki["ca"], token=BOB,
+                               certificate_chain=carol_cert.cert, private_key=carol_cert.key
+                               ) as bob_by_token:
+            assert (await bob_by_token.get_session(session)).frames_processed == 1
+        # carol is not in the file; with cert_principals her certificate's CN is a principal
+        async with AsyncClient(target, root_certificates=pki["ca"],
+                               certificate_chain=carol_cert.cert, private_key=carol_cert.key
+                               ) as carol:
+            assert await carol.list_sessions() == []
+            with pytest.raises(SessionNotFound):
+                await carol.get_session(session)
+        stranger = CA("stranger").issue("bob-laptop")  # right name, wrong CA
+        async with AsyncClient(target, root_certificates=pki["ca"], timeout=5,
+                               certificate_chain=stranger.cert, private_key=stranger.key) as c:
+            with pytest.raises(ServerUnavailable):
+                await c.list_sessions()
+        async with AsyncClient(target, root_certificates=pki["ca"], timeout=5) as no_cert:
+            with pytest.raises(ServerUnavailable):
+                await no_cert.list_sessions()
+
+
+# ------------------------------------------------------------------ tokens and ownership
+
+async def test_tokens_authenticate_and_health_needs_none(model, tmp_path):
+    auth = AuthConfig(principals_file=principals_file(tmp_path))
+    async with serving(model, config(auth=auth)) as target:
+        for token in (None, "wrong-token"):
+            async with AsyncClient(target, token=token) as client:
+                with pytest.raises(FapcError) as err:
+                    await client.server_info()
+                assert err.value.code == grpc.StatusCode.UNAUTHENTICATED
+                assert "authorization" in err.value.details
+        async with AsyncClient(target, token=ALICE) as alice:
+            assert (await alice.server_info()).serving
+        async with grpc.aio.insecure_channel(target) as channel:
+            health = health_pb2_grpc.HealthStub(channel)
+            reply = await health.Check(health_pb2.HealthCheckRequest(service=""))
+            assert reply.status == health_pb2.HealthCheckResponse.SERVING
+
+
+async def test_another_principals_session_is_not_found_like_an_unknown_id(model, frames,
+                                                                          tmp_path):
+    auth = AuthConfig(principals_file=principals_file(tmp_path))
+    async with serving(model, config(auth=auth)) as target, \
+            AsyncClient(target, token=ALICE) as alice, AsyncClient(target, token=BOB) as bob:
+        session = await alice.create_session(frames[0].intrinsics, points_per_frame=128)
+        await stream_all(alice, session, frames[:2])
+        before = await points_of(alice, session)
+        unknown = secrets.token_hex(16)
+        calls = {
+            "get": lambda c, s: c.get_session(s),
+            "map": lambda c, s: c.get_map(s),
+            "stream": lambda c, s: sync_stream(target, BOB, s, frames[2:]),
+            "close": lambda c, s: c.close_session(s),
+        }
+        for name, call in calls.items():
+            messages = []
+            for sid in (session.id, unknown):
+                with pytest.raises(SessionNotFound) as err:
+                    await call(bob, sid)
+                messages.append(err.value.details.replace(sid, "<id>"))
+            assert messages[0] == messages[1], name  # nothing tells the two apart
+        assert [s.id for s in await alice.list_sessions()] == [session.id]
+        assert await bob.list_sessions() == []
+        assert await points_of(alice, session) == before  # bob changed nothing
+        await alice.close_session(session)
+        with pytest.raises(SessionNotFound) as err:
+            await bob.get_session(session)
+        assert "closed" not in err.value.details
+        with pytest.raises(SessionNotFound) as err:
+            await alice.get_session(session)
+        assert "closed by the client" in err.value.details
+
+
+# ------------------------------------------------------------------ per-principal limits
+
+async def test_session_limit_per_principal(model, frames, tmp_path):
+    auth = AuthConfig(principals_file=principals_file(tmp_path, alice={"max_sessions": 1}))
+    async with serving(model, config(auth=auth)) as target, \
+            AsyncClient(target, token=ALICE) as alice, AsyncClient(target, token=BOB) as bob:
+        first = await alice.create_session(frames[0].intrinsics)
+        with pytest.raises(ServerBusy) as err:
+            await alice.create_session(frames[0].intrinsics)
+        assert err.value.code == grpc.StatusCode.RESOURCE_EXHAUSTED
+        assert "max_sessions (principal)" in err.value.details and "alice" in err.value.details
+        await bob.create_session(frames[0].intrinsics)  # bob is not held back by alice
+        await bob.create_session(frames[0].intrinsics)
+        await alice.close_session(first)
+        await alice.create_session(frames[0].intrinsics)  # a slot again
+
+
+async def test_frame_rate_per_principal_ends_the_stream_after_the_budget(model, frames,
+                                                                         tmp_path):
+    # 2 frames of burst, then one frame per 100 s: the third frame is over the budget
+    auth = AuthConfig(principals_file=principals_file(tmp_path, alice={"max_fps": 0.01}),
+                      burst_s=200.0)
+    async with serving(model, config(auth=auth)) as target, \
+            AsyncClient(target, token=ALICE) as alice, AsyncClient(target, token=BOB) as bob:
+        session = await alice.create_session(frames[0].intrinsics, points_per_frame=128)
+        got: list[int] = []
+        with pytest.raises(ServerBusy) as err:
+            await sync_stream(target, ALICE, session, frames, got)
+        assert got == [0, 1]
+        assert "max_fps" in err.value.details and "alice" in err.value.details
+        info = await alice.get_session(session)
+        assert info.frames_processed == 2 and not info.streaming
+        other = await bob.create_session(frames[0].intrinsics, points_per_frame=128)
+        assert len(await stream_all(bob, other, frames)) == len(frames)
+
+
+async def test_message_size_per_principal(model, frames, tmp_path):
+    auth = AuthConfig(principals_file=principals_file(
+        tmp_path, alice={"max_message_bytes": 4000}))
+    async with serving(model, config(auth=auth)) as target, \
+            AsyncClient(target, token=ALICE) as alice, AsyncClient(target, token=BOB) as bob:
+        session = await alice.create_session(frames[0].intrinsics, points_per_frame=128)
+        with pytest.raises(ServerBusy) as err:
+            await sync_stream(target, ALICE, session, frames[:1], encoding="raw",
+                              depth_encoding="raw")
+        assert "max_message_bytes" in err.value.details and "4000" in err.value.details
+        assert (await alice.get_session(session)).frames_processed == 0
+        other = await bob.create_session(frames[0].intrinsics, points_per_frame=128)
+        await stream_all(bob, other, frames[:1], encoding="raw", depth_encoding="raw")
+
+
+def test_rate_buckets_match_a_frame_by_frame_reference():
+    now = [0.0]
+    buckets = RateBuckets(burst_s=1.5, clock=lambda: now[0])
+    rate, capacity = 4.0, 6.0
+    tokens, last, times = capacity, 0.0, [i * 0.09 for i in range(60)]
+    for t in times:
+        now[0] = t
+        # reference: refill since the last attempt, capped, spend one if there is one
+        tokens = min(capacity, tokens + (t - last) * rate)
+        last = t
+        expect = tokens >= 1.0
+        tokens -= 1.0 if expect else 0.0
+        assert buckets.take("a", rate) == expect, t
+    assert buckets.take("b", rate)  # principals do not share a bucket
+    assert all(buckets.take("c", 0.0) for _ in range(1000))  # 0 = no limit
+
+
+# ------------------------------------------------------------------ ids and config
+
+async def test_proposed_session_id_adopted_only_when_well_formed_and_unused(model, frames):
+    async with serving(model, config()) as target, \
+            grpc.aio.insecure_channel(target) as channel:
+        stub = pb_grpc.SegmentationServiceStub(channel)
+        cfg = session_config(frames[0].intrinsics)
+        mine = secrets.token_hex(16)
+        created = await stub.CreateSession(cfg, metadata=(("x-fapc-session", mine),))
+        assert created.session_id == mine
+        again = await stub.CreateSession(cfg, metadata=(("x-fapc-session", mine),))
+        for bad in ("short", mine.upper(), mine + "0", "../" + mine[3:]):
+            other = await stub.CreateSession(cfg, metadata=(("x-fapc-session", bad),))
+            assert other.session_id not in (bad, mine)
+        assert again.session_id != mine and len(again.session_id) == 32
+        async with AsyncClient(target) as client:  # the library proposes and gets its id
+            session = await client.create_session(frames[0].intrinsics)
+            assert len(session.id) == 32 and int(session.id, 16) >= 0
+
+
+def test_security_config_errors_name_the_setting(tmp_path):
+    with pytest.raises(ValueError, match=r"tls\.cert_file and tls\.key_file"):
+        TlsConfig(cert_file="a.pem")
+    with pytest.raises(ValueError, match=r"tls\.require_client_cert"):
+        TlsConfig(cert_file="a", key_file="b", require_client_cert=True)
+    with pytest.raises(ValueError, match=r"auth\.max_fps"):
+        AuthConfig(max_fps=-1)
+    with pytest.raises(ValueError, match="token_sha256"):
+        parse_principals({"principals": {"a": {"token_sha256": ["abc"]}}}, AuthConfig())
+    with pytest.raises(ValueError, match="unknown keys"):
+        parse_principals({"principals": {"a": {"tokens": ["x"]}}}, AuthConfig())
+    with pytest.raises(ValueError, match="also 'a'"):
+        digest = hash_token("t")
+        parse_principals({"principals": {"a": {"token_sha256": [digest]},
+                                         "b": {"token_sha256": [digest]}}}, AuthConfig())
+    with pytest.raises(ValueError, match=r"tls\.key_file"):
+        from fapc.server.tls import server_credentials
+        server_credentials(TlsConfig(cert_file=str(tmp_path / "x"), key_file=str(tmp_path / "y")))
+    with pytest.raises(ValueError, match="root_certificates"):
+        AsyncClient("localhost:1", root_certificates=b"not pem")
