@@ -75,16 +75,15 @@ class TlsConfig:
 
     cert_file: str = ""  # PEM server certificate chain; "" = plaintext
     key_file: str = ""  # PEM private key of cert_file
-    client_ca_file: str = ""  # PEM CA bundle; set = client certificates are verified (mTLS)
-    require_client_cert: bool = False  # with client_ca_file: refuse clients without one
+    # PEM CA bundle; set = every client must present a certificate it signed (mTLS).
+    # (gRPC Python cannot ask for an optional client certificate: it is all or nothing.)
+    client_ca_file: str = ""
 
     def __post_init__(self) -> None:
         if bool(self.cert_file) != bool(self.key_file):
             raise ValueError("tls.cert_file and tls.key_file: set both or neither")
         if self.client_ca_file and not self.cert_file:
             raise ValueError("tls.client_ca_file: needs tls.cert_file (mTLS is on top of TLS)")
-        if self.require_client_cert and not self.client_ca_file:
-            raise ValueError("tls.require_client_cert: needs tls.client_ca_file")
 
     @property
     def enabled(self) -> bool:

@@ -22,8 +22,8 @@ def _read(path: str, field: str) -> bytes:
 def server_credentials(config: TlsConfig) -> grpc.ServerCredentials | None:
     """The port's credentials; ``None`` = plaintext (no certificate configured).
 
-    With ``client_ca_file`` the server asks for a client certificate and verifies it
-    against that CA (``require_client_cert``: a client without one cannot connect).
+    With ``client_ca_file`` every client must present a certificate signed by that CA
+    (a client without one cannot connect).
     """
     if not config.enabled:
         return None
@@ -31,7 +31,7 @@ def server_credentials(config: TlsConfig) -> grpc.ServerCredentials | None:
     chain = _read(config.cert_file, "cert_file")
     ca = _read(config.client_ca_file, "client_ca_file") if config.client_ca_file else None
     return grpc.ssl_server_credentials(
-        [(key, chain)], root_certificates=ca, require_client_auth=config.require_client_cert)
+        [(key, chain)], root_certificates=ca, require_client_auth=ca is not None)
 
 
 def add_port(server: grpc.aio.Server, address: str, config: TlsConfig) -> int:

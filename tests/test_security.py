@@ -190,7 +190,7 @@ async def test_tls_serves_clients_that_trust_the_ca_only(model, frames, pki, ca)
 
 async def test_mtls_requires_a_client_certificate_of_the_ca(model, frames, pki, ca, tmp_path):
     tls = TlsConfig(cert_file=str(pki["cert"]), key_file=str(pki["key"]),
-                    client_ca_file=str(pki["ca"]), require_client_cert=True)
+                    client_ca_file=str(pki["ca"]))
     auth = AuthConfig(principals_file=principals_file(tmp_path), cert_principals=True)
     async with serving(model, config(tls, auth)) as target:
         bob_cert, carol_cert = ca.issue("bob-laptop"), ca.issue("carol")
@@ -365,8 +365,8 @@ async def test_proposed_session_id_adopted_only_when_well_formed_and_unused(mode
 def test_security_config_errors_name_the_setting(tmp_path):
     with pytest.raises(ValueError, match=r"tls\.cert_file and tls\.key_file"):
         TlsConfig(cert_file="a.pem")
-    with pytest.raises(ValueError, match=r"tls\.require_client_cert"):
-        TlsConfig(cert_file="a", key_file="b", require_client_cert=True)
+    with pytest.raises(ValueError, match=r"tls\.client_ca_file"):
+        TlsConfig(client_ca_file="ca.pem")
     with pytest.raises(ValueError, match=r"auth\.max_fps"):
         AuthConfig(max_fps=-1)
     with pytest.raises(ValueError, match="token_sha256"):
