@@ -217,6 +217,7 @@ def test_snapshot_round_trip_is_exact_and_continues_identically():
     tree = GLTree(GLTreeConfig(max_points=700, ring_rule="breadth", initial_capacity=64))
     tree.add_slot("feat2d", (8,), np.float16, fill=0)
     tree.add_slot("best", (4,), np.float32, fill=np.float32(-2.5))
+    tree.add_slot("uncertainty", (), "float16", fill=float("inf"))  # as the pipeline does
     for i, f in enumerate(frames[:4]):
         res = tree.update(f, i)
         tree.slot("feat2d")[res.ids[res.ids >= 0]] += np.float16(1)
@@ -236,6 +237,7 @@ def test_snapshot_round_trip_is_exact_and_continues_identically():
                                   copy.ring_neighbours(ids, 16).index)
     np.testing.assert_array_equal(tree.knn(ids, 8).index, copy.knn(ids, 8).index)
     assert copy.slot("best")[-1, 0] == np.float32(-2.5)
+    assert np.isposinf(copy.slot("uncertainty")[-1]) and copy.slot("uncertainty").dtype == "f2"
 
 
 def test_snapshot_of_an_empty_tree_and_bad_bytes():
