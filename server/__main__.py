@@ -73,6 +73,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"fapc-server: {e} (see --weights; 'untrained' runs a random network)",
               file=sys.stderr)
         return 1
+    except OSError as e:  # the snapshot store (snapshots.*) cannot be reached
+        log.error("cannot start: %s", e)
+        print(f"fapc-server: {e} (see snapshots.store)", file=sys.stderr)
+        return 1
     return 0
 
 

@@ -108,6 +108,8 @@ class FapcServer:
         try:
             if model is None:
                 model, model_name = await asyncio.to_thread(load_model, self.config.model)
+            if self.servicer.snapshots is not None:  # an unreachable store fails the start
+                await asyncio.to_thread(self.servicer.snapshots.check)
         except BaseException:
             await self.grpc.stop(0)  # do not leave a port open that can never serve
             self.servicer.shutdown()
@@ -130,7 +132,7 @@ class FapcServer:
         in progress (UNAVAILABLE); then stop, cancelling what remains after ``grace``."""
         grace = self.config.grace_s if grace is None else grace
         await self._set_health(health_pb2.HealthCheckResponse.NOT_SERVING)
-        self.servicer.drain()
+        await self.servicer.drain()  # streams end, open sessions are snapshotted
         if self._reaper is not None:
             self._reaper.cancel()
         await self.grpc.stop(grace)

@@ -50,6 +50,7 @@ class Fail:
 
     code: grpc.StatusCode
     message: str
+    resume: bool = False  # drain: snapshot the session first, tell the client to resume
 
 
 Item = Pending | Dropped | End | Fail

@@ -118,6 +118,30 @@ class AuthConfig:
 
 
 @dataclass(frozen=True)
+class SnapshotConfig:
+    """Session snapshots (docs/sessions.md): the store the replicas share, and when."""
+
+    store: str = ""  # "" = none (sessions die with the server), "dir" or "redis"
+    path: str = "fapc-snapshots"  # store "dir": the folder (one host, or a shared volume)
+    redis_url: str = "redis://localhost:6379/0"  # store "redis": the server
+    redis_prefix: str = "fapc:snapshot:"  # store "redis": key prefix (one key per session)
+    ttl_s: float = 0.0  # store "redis": a snapshot expires this long after written; 0 = never
+    every_frames: int = 30  # snapshot a session after this many frames; 0 = not by count
+    every_s: float = 0.0  # ... or once this many seconds passed since its last; 0 = not by time
+    keep_on_close: bool = False  # CloseSession writes a final snapshot (resumable) instead
+    # of deleting the session's; idle expiry and drain always write one
+
+    def __post_init__(self) -> None:
+        if self.store not in ("", "dir", "redis"):
+            raise ValueError(f"snapshots.store must be '', 'dir' or 'redis', got {self.store!r}")
+        for name in ("every_frames", "every_s", "ttl_s"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"snapshots.{name} must be >= 0, got {getattr(self, name)}")
+        if self.store == "dir" and not self.path:
+            raise ValueError("snapshots.path: required with store 'dir'")
+
+
+@dataclass(frozen=True)
 class ServerConfig:
     """Everything ``fapc-server`` reads."""
 
@@ -131,6 +155,7 @@ class ServerConfig:
     model: ModelSettings = field(default_factory=ModelSettings)
     segmenter: SegmenterDefaults = field(default_factory=SegmenterDefaults)
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
+    snapshots: SnapshotConfig = field(default_factory=SnapshotConfig)
     tls: TlsConfig = field(default_factory=TlsConfig)
     auth: AuthConfig = field(default_factory=AuthConfig)
 

@@ -27,6 +27,7 @@ from fapc.server.backlog import Backlog, Dropped, End, Fail, Pending, make_backl
 from fapc.server.config import ServerConfig
 from fapc.server.frames import FrameProcessor
 from fapc.server.metrics import Metrics
+from fapc.server.resume import Snapshotter, resume_from_store
 from fapc.server.sessions import ServiceError, Session, SessionManager
 from fapc.v1 import service_pb2 as pb
 from fapc.v1 import service_pb2_grpc as pb_grpc
@@ -35,6 +36,8 @@ log = logging.getLogger(__name__)
 
 SESSION_HEADER = "x-fapc-session"
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["SegmentationService"].full_name
+RESUME_TRAILER = (("x-fapc-resume", "1"),)  # a drained stream: resume the session elsewhere
+CLIENT_CLOSE = "closed by the client"
 
 
 def _header(context: grpc.aio.ServicerContext, key: str) -> str:
@@ -60,6 +63,7 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
         self.draining = False
         self.started = time.monotonic()
         self._backlogs: dict[str, Backlog] = {}  # session id -> its attached stream's backlog
+        self.snapshots = Snapshotter.from_config(config.snapshots, self.pool)  # None: off
 
     def load(self, model: FAPCNet, model_name: str) -> None:
         """Serve sessions with ``model`` (shared by all of them)."""
@@ -85,7 +89,7 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
     async def _abort(self, context: grpc.aio.ServicerContext, method: str,
                      error: ServiceError) -> None:
         self._fail(method, error.code, error.message)
-        await context.abort(error.code, error.message)
+        await context.abort(error.code, error.message, trailing_metadata=error.trailers)
 
     def _limits(self) -> pb.ServerLimits:
         lim = self.config.limits
@@ -121,7 +125,8 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
         except ServiceError as e:
             await self._abort(context, "CreateSession", e)
         self.metrics.sessions_created.inc()
-        return pb.Session(session_id=session.id, config=session.config, limits=self._limits())
+        return pb.Session(session_id=session.id, config=session.config, limits=self._limits(),
+                          last_frame_index=-1)
 
     async def GetSession(self, request: pb.SessionRef,
                          context: grpc.aio.ServicerContext) -> pb.SessionInfo:
@@ -136,7 +141,7 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
             session = self._lookup(request.session_id, touch=False)
         except ServiceError as e:
             await self._abort(context, "CloseSession", e)
-        await self.close_session(session, "closed by the client")
+        await self.close_session(session, CLIENT_CLOSE)
         return session.info()
 
     async def close_session(self, session: Session, reason: str) -> None:
@@ -146,10 +151,54 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
             backlog.interrupt(Fail(grpc.StatusCode.NOT_FOUND, f"session {session.id} was {reason}"))
         async with session.lock:
             info = session.info()
+            await self._final_snapshot(session, reason)
             self.sessions.close(session, reason)
         self.metrics.sessions_closed.labels(reason.split()[0]).inc()
         log.debug("session final counters", extra={"session": session.id,
                                                    "map_points": info.map_points})
+
+    async def _final_snapshot(self, session: Session, reason: str) -> None:
+        """Closing: the client's close deletes the snapshot (unless ``keep_on_close``);
+        idle expiry keeps a final one, so the session can still be resumed."""
+        if self.snapshots is None:
+            return
+        if reason == CLIENT_CLOSE and not self.snapshots.config.keep_on_close:
+            await self.snapshots.forget(session.id)
+        else:
+            await self.snapshots.take(session, reason)
+
+    async def ResumeSession(self, request: pb.SessionRef,
+                            context: grpc.aio.ServicerContext) -> pb.Session:
+        try:
+            if self.draining:
+                raise ServiceError(grpc.StatusCode.UNAVAILABLE,
+                                   "server is draining: resume the session on another replica")
+            session, resumed = await self._resume(request.session_id)
+        except ServiceError as e:
+            await self._abort(context, "ResumeSession", e)
+        return pb.Session(session_id=session.id, config=session.config, limits=self._limits(),
+                          last_frame_index=session.last_index, resumed=resumed)
+
+    async def _resume(self, session_id: str) -> tuple[Session, bool]:
+        """The session open here (its stream taken over) or restored from the store."""
+        try:
+            session = self._lookup(session_id)
+        except ServiceError:
+            principal = current_principal()
+            session = await resume_from_store(self.snapshots, self.sessions, session_id,
+                                              principal.name if principal else None)
+            return session, True
+        self._take_over(session)
+        async with session.lock:  # the old stream's frame in progress is answered first
+            return session, False
+
+    def _take_over(self, session: Session) -> None:
+        """End the attached stream after its frame in progress: a new stream (or a
+        ResumeSession) of the same principal replaces it, e.g. after a silent disconnect."""
+        backlog = self._backlogs.get(session.id)
+        if session.stream is not None and backlog is not None:
+            backlog.interrupt(Fail(grpc.StatusCode.ABORTED,
+                                   f"session {session.id} was taken over by a newer stream"))
 
     async def ListSessions(self, request: pb.ListSessionsRequest,
                            context: grpc.aio.ServicerContext) -> pb.ListSessionsResponse:
@@ -206,7 +255,7 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
             await self._abort(context, "StreamFrames", e)
             return
         if first is None:  # the client sent no frame
-            self._detach(session)
+            self._detach(session, context)
             return
         backlog = make_backlog(session.config.backlog, self.config.limits.max_queued_frames)
         self._backlogs[session.id] = backlog
@@ -219,7 +268,7 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
             await self._abort(context, "StreamFrames", e)
         finally:
             reader.cancel()
-            self._detach(session)
+            self._detach(session, context)
             log.info("stream detached", extra={"session": session.id})
 
     async def _first(self, requests: AsyncIterator[pb.FrameRequest],
@@ -241,15 +290,14 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
             raise ServiceError(grpc.StatusCode.UNAVAILABLE,
                                "server is draining: reconnect and resume the session elsewhere")
         session = self._lookup(sid)
-        if session.stream is not None:
-            raise ServiceError(grpc.StatusCode.FAILED_PRECONDITION,
-                               f"session {sid} already has a stream attached; one at a time")
+        self._take_over(session)  # a second stream replaces the first (reconnect)
         session.stream = context
         return session
 
-    def _detach(self, session: Session) -> None:
-        session.stream = None
-        self._backlogs.pop(session.id, None)
+    def _detach(self, session: Session, context: grpc.aio.ServicerContext) -> None:
+        if session.stream is context:  # not a stream that was taken over
+            session.stream = None
+            self._backlogs.pop(session.id, None)
         session.touch()
 
     async def _read(self, first: pb.FrameRequest, requests: AsyncIterator[pb.FrameRequest],
@@ -289,13 +337,28 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
             if isinstance(item, End):
                 return
             if isinstance(item, Fail):
-                raise ServiceError(item.code, item.message)
+                if item.resume:  # drain: durable before the client resumes elsewhere
+                    await self._snapshot(session, "drain")
+                raise ServiceError(item.code, item.message, RESUME_TRAILER if item.resume else ())
             if isinstance(item, Dropped):
-                yield self.frames.dropped(session, item)
+                yield self._stamp(session, self.frames.dropped(session, item))
                 continue
             result = await self.frames.frame(session, item)
             if result is not None:
-                yield result
+                if self.snapshots is not None and self.snapshots.due(session):
+                    await self._snapshot(session, "periodic")
+                yield self._stamp(session, result)
+
+    async def _snapshot(self, session: Session, why: str) -> None:
+        if self.snapshots is not None:
+            async with session.lock:
+                await self.snapshots.take(session, why)
+
+    @staticmethod
+    def _stamp(session: Session, result: pb.FrameResult) -> pb.FrameResult:
+        if session.snapshot_index is not None:
+            result.snapshot_index = session.snapshot_index
+        return result
 
     # ------------------------------------------------------------ life cycle
 
@@ -315,12 +378,16 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
             except Exception:
                 log.exception("idle reaper failed")
 
-    def drain(self) -> None:
-        """No new sessions; every stream ends after its frame in progress (UNAVAILABLE)."""
+    async def drain(self) -> None:
+        """No new sessions; every stream ends after its frame in progress (UNAVAILABLE with
+        ``x-fapc-resume: 1``); with a store, every open session is snapshotted first."""
         self.draining = True
         for backlog in list(self._backlogs.values()):
             backlog.interrupt(Fail(grpc.StatusCode.UNAVAILABLE,
-                                   "server is draining: reconnect and resume the session"))
+                                   "server is draining: reconnect and resume the session",
+                                   resume=True))
+        for session in self._sessions.sessions() if self._sessions is not None else []:
+            await self._snapshot(session, "drain")
 
     def shutdown(self) -> None:
         self.pool.shutdown(wait=False, cancel_futures=True)

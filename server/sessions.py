@@ -35,9 +35,11 @@ PROPOSED_ID = re.compile(r"[0-9a-f]{32}")  # a client-proposed id: 128 random bi
 class ServiceError(Exception):
     """A call or frame answered with a gRPC status (``code``) and a message."""
 
-    def __init__(self, code: grpc.StatusCode, message: str):
+    def __init__(self, code: grpc.StatusCode, message: str,
+                 trailers: tuple[tuple[str, str], ...] = ()):
         self.code = code
         self.message = message
+        self.trailers = trailers  # trailing metadata of the ended call (x-fapc-resume)
         super().__init__(f"{code.name}: {message}")
 
 
@@ -60,6 +62,9 @@ class Session:
     stream: object | None = None  # the attached stream's token (at most one)
     principal: str = ""  # who created it (auth on); only they can reach it
     closed_reason: str = ""
+    snapshot_index: int | None = None  # last index the latest snapshot covers (None: none)
+    snapshot_mark: tuple[int, ...] = (0, 0, 0, -1)  # resume.progress() at that snapshot
+    snapshot_at: float = field(default_factory=time.monotonic)  # when (every_s policy)
     lock: asyncio.Lock = field(default_factory=asyncio.Lock)  # orders frames, GetMap, close
     step_lock: threading.Lock = field(default_factory=threading.Lock)  # worker-thread side
 
@@ -84,7 +89,7 @@ class Session:
         return int(seg.bytes_per_point() * seg.num_points) if seg is not None else 0
 
     def info(self) -> pb.SessionInfo:
-        return pb.SessionInfo(
+        info = pb.SessionInfo(
             session_id=self.id, name=self.config.name, config=self.config,
             created_unix=self.created_unix, last_active_unix=self.last_active_unix,
             frames_processed=self.frames_processed, frames_dropped=self.frames_dropped,
@@ -92,6 +97,9 @@ class Session:
             map_points=self.map_points, last_frame_index=self.last_index,
             streaming=self.stream is not None, memory_bytes=self.memory_bytes(),
         )
+        if self.snapshot_index is not None:
+            info.snapshot_index = self.snapshot_index
+        return info
 
 
 def effective_config(request: pb.SessionConfig, config: ServerConfig, model_name: str
@@ -227,6 +235,24 @@ class SessionManager:
             self._gone_owner.pop(self._gone.popitem(last=False)[0], None)
         log.info("session closed", extra={"session": session.id, "reason": reason,
                                           "frames": session.frames_processed})
+
+    def adopt(self, session: Session) -> Session:
+        """Open a session restored from a snapshot (same id); the one already open here
+        when a concurrent resume won. ``RESOURCE_EXHAUSTED`` at ``max_sessions``."""
+        current = self._open.get(session.id)
+        if current is not None:
+            return current
+        limit = self.config.limits.max_sessions
+        if len(self._open) >= limit:
+            raise ServiceError(grpc.StatusCode.RESOURCE_EXHAUSTED,
+                               f"max_sessions: {limit} sessions are open; cannot resume "
+                               f"{session.id} here now")
+        self._open[session.id] = session
+        self._gone.pop(session.id, None)
+        log.info("session resumed", extra={"session": session.id,
+                                           "last_index": session.last_index,
+                                           "map_points": session.map_points})
+        return session
 
     def idle(self, now: float | None = None) -> list[Session]:
         """Open sessions without activity for longer than the idle timeout (a session whose

@@ -366,7 +366,10 @@ async def test_max_sessions_and_bad_session_config(model, scan):
             assert text in e.value.details()
 
 
-async def test_second_stream_on_a_session_is_refused(model, scan, frames):
+async def test_a_second_stream_takes_the_session_over(model, scan, frames):
+    """A reconnecting client's new stream replaces the old one (which a silently dead
+    connection would otherwise hold until keepalive notices): the old call ends ABORTED,
+    the new one continues the scan."""
     async with serving(model) as s:
         sid = await new_session(s.stub, scan)
         gate = asyncio.Event()
@@ -377,11 +380,14 @@ async def test_second_stream_on_a_session_is_refused(model, scan, frames):
 
         first = s.stub.StreamFrames(slow(), metadata=((HEADER, sid),))
         assert (await first.read()).index == 0
-        _, error = await stream(s.stub, sid, [request(frames[1], sid)])
-        assert error.code() == grpc.StatusCode.FAILED_PRECONDITION
-        assert "already has a stream" in error.details()
+        results, error = await stream(s.stub, sid, [request(frames[1], sid)])
+        assert error is None and [r.index for r in results] == [1]
+        with pytest.raises(grpc.aio.AioRpcError) as e:
+            await first.read()
+        assert e.value.code() == grpc.StatusCode.ABORTED and "taken over" in e.value.details()
         gate.set()
-        assert await first.read() == grpc.aio.EOF
+        info = await s.stub.GetSession(pb.SessionRef(session_id=sid))
+        assert info.frames_processed == 2 and not info.streaming
 
 
 async def test_point_budget_caps_the_map(model, scan, frames):

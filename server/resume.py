@@ -1,0 +1,213 @@
+"""Taking and restoring session snapshots: when, how, and into which store.
+
+:class:`Snapshotter` is the server's side of :mod:`fapc.server.snapshots`: it decides when
+a session is due (every ``every_frames`` frames or ``every_s`` seconds), encodes the
+session between two frames (under its locks, in a worker thread) and writes the blob to
+the store; :func:`restored_session` turns a snapshot back into a :class:`Session` with
+the same id, counters and map. Callers hold the session's asyncio ``lock`` while taking
+a snapshot, so the state is the one after a whole frame, never in the middle of one.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import grpc
+
+from fapc.model import FAPCNet
+from fapc.pipeline import OnlineSegmenter
+from fapc.server.config import SnapshotConfig
+from fapc.server.sessions import ServiceError, Session, SessionManager
+from fapc.server.snapshots import (
+    LocalDirStore,
+    RedisStore,
+    SessionSnapshot,
+    SnapshotCorrupt,
+    SnapshotStore,
+    SnapshotStoreError,
+    check_id,
+    decode_snapshot,
+    encode_snapshot,
+)
+from fapc.v1 import service_pb2 as pb
+from fapc.wire import WireError, intrinsics_from_pb
+
+log = logging.getLogger(__name__)
+
+
+def open_store(config: SnapshotConfig) -> SnapshotStore | None:
+    """The configured store; ``None`` when snapshots are off."""
+    if config.store == "dir":
+        return LocalDirStore(config.path)
+    if config.store == "redis":
+        return RedisStore(config.redis_url, prefix=config.redis_prefix, ttl_s=config.ttl_s)
+    return None
+
+
+def progress(session: Session) -> tuple[int, int, int, int]:
+    """What a snapshot must cover anew: frames fused, dropped, skipped, last index."""
+    return (session.frames_processed, session.frames_dropped, session.frames_skipped,
+            session.last_index)
+
+
+def snapshot_of(session: Session) -> SessionSnapshot:
+    """Worker thread: the session's whole state, taken between two frames."""
+    with session.step_lock:
+        seg = session.segmenter
+        if seg is None:
+            raise ServiceError(grpc.StatusCode.NOT_FOUND,
+                               f"session {session.id} was {session.closed_reason}")
+        return SessionSnapshot(
+            session_id=session.id, principal=session.principal,
+            config=session.config.SerializeToString(deterministic=True),
+            created_unix=session.created_unix, frames_processed=session.frames_processed,
+            frames_dropped=session.frames_dropped, frames_rejected=session.frames_rejected,
+            frames_skipped=session.frames_skipped, last_index=session.last_index,
+            taken_unix=time.time(), state=seg.state_bytes())
+
+
+def restored_session(snap: SessionSnapshot, model: FAPCNet, model_name: str) -> Session:
+    """Worker thread: the :class:`Session` a snapshot describes, its segmenter restored.
+
+    ``ServiceError(FAILED_PRECONDITION)`` when this server cannot continue it (another
+    model, a state its pipeline rejects).
+    """
+    cfg = pb.SessionConfig.FromString(snap.config)
+    refuse = grpc.StatusCode.FAILED_PRECONDITION
+    if cfg.model != model_name:
+        raise ServiceError(refuse, f"session {snap.session_id}: its snapshot was made with "
+                                   f"model {cfg.model!r}; this server runs {model_name!r}")
+    try:
+        k = intrinsics_from_pb(cfg.intrinsics, "intrinsics")
+        seg = OnlineSegmenter.from_state_bytes(snap.state, model=model)
+    except (WireError, ValueError) as e:
+        raise ServiceError(refuse, f"session {snap.session_id}: its snapshot cannot be "
+                                   f"restored here: {e}") from None
+    session = Session(
+        id=snap.session_id, config=cfg, intrinsics=k, segmenter=seg,
+        created_unix=snap.created_unix, frames_processed=snap.frames_processed,
+        frames_dropped=snap.frames_dropped, frames_rejected=snap.frames_rejected,
+        frames_skipped=snap.frames_skipped, last_index=snap.last_index,
+        principal=snap.principal)
+    session.snapshot_index = snap.last_index
+    session.snapshot_mark = progress(session)
+    return session
+
+
+class Snapshotter:
+    """Writes and reads one server's session snapshots (``config``: when; ``store``: where).
+
+    Every I/O runs on ``pool`` (the server's worker threads), off the event loop.
+    """
+
+    def __init__(self, config: SnapshotConfig, store: SnapshotStore, pool: ThreadPoolExecutor):
+        self.config = config
+        self.store = store
+        self.pool = pool
+        self.written = 0  # snapshots written since the server started
+        self.failed = 0  # snapshot writes that failed (logged; the session goes on)
+
+    @classmethod
+    def from_config(cls, config: SnapshotConfig, pool: ThreadPoolExecutor
+                    ) -> Snapshotter | None:
+        store = open_store(config)
+        return cls(config, store, pool) if store is not None else None
+
+    def check(self) -> None:
+        """Raise :class:`SnapshotStoreError` unless the store is reachable (at start)."""
+        if isinstance(self.store, RedisStore):
+            self.store.ping()
+
+    def due(self, session: Session, now: float | None = None) -> bool:
+        """Whether the periodic policy asks for a snapshot of ``session`` now."""
+        if session.snapshot_mark == progress(session):
+            return False
+        cfg, now = self.config, time.monotonic() if now is None else now
+        done = session.snapshot_mark[0] + session.snapshot_mark[1] + session.snapshot_mark[2]
+        since = sum(progress(session)[:3]) - done
+        by_count = cfg.every_frames > 0 and since >= cfg.every_frames
+        by_time = cfg.every_s > 0 and now - session.snapshot_at >= cfg.every_s
+        return by_count or by_time
+
+    async def take(self, session: Session, why: str) -> bool:
+        """Snapshot ``session`` (the caller holds its lock) unless nothing changed since the
+        last one; a failed write is logged and returns False (the session goes on)."""
+        if session.segmenter is None or session.snapshot_mark == progress(session):
+            return False
+        loop = asyncio.get_running_loop()
+        t0 = time.perf_counter()
+        snap = await loop.run_in_executor(self.pool, snapshot_of, session)
+        data = encode_snapshot(snap)
+        try:
+            await loop.run_in_executor(self.pool, self.store.put, session.id, data)
+        except (SnapshotStoreError, ValueError) as e:
+            self.failed += 1
+            log.error("snapshot failed", extra={"session": session.id, "why": why,
+                                                "error": str(e)})
+            return False
+        self.written += 1
+        session.snapshot_index = snap.last_index
+        session.snapshot_mark = (snap.frames_processed, snap.frames_dropped,
+                                 snap.frames_skipped, snap.last_index)
+        session.snapshot_at = time.monotonic()
+        log.info("snapshot written", extra={
+            "session": session.id, "why": why, "last_index": snap.last_index,
+            "bytes": len(data), "ms": round((time.perf_counter() - t0) * 1000.0, 2),
+            "store": self.store.describe()})
+        return True
+
+    async def load(self, session_id: str) -> SessionSnapshot | None:
+        """The session's latest snapshot; ``None`` when the store has none.
+
+        Raises :class:`SnapshotCorrupt` (checksum, format) or :class:`SnapshotStoreError`.
+        """
+        loop = asyncio.get_running_loop()
+        data = await loop.run_in_executor(self.pool, self.store.get, session_id)
+        if data is None:
+            return None
+        return decode_snapshot(data, f"snapshot of session {session_id} in "
+                                     f"{self.store.describe()}")
+
+    async def forget(self, session_id: str) -> None:
+        """Delete the session's snapshot (a closed session that is not to be kept)."""
+        loop = asyncio.get_running_loop()
+        try:
+            await loop.run_in_executor(self.pool, self.store.delete, session_id)
+        except (SnapshotStoreError, ValueError) as e:
+            log.error("snapshot delete failed", extra={"session": session_id, "error": str(e)})
+
+
+async def resume_from_store(snapshots: Snapshotter | None, manager: SessionManager,
+                            session_id: str, principal: str | None) -> Session:
+    """ResumeSession for a session not open here: its latest snapshot, restored and opened.
+
+    ``principal`` (None: authentication off) must own it; another principal's snapshot is
+    answered exactly as a missing one. Errors are :class:`ServiceError`: NOT_FOUND (no
+    store, no snapshot), DATA_LOSS (corrupt), UNAVAILABLE (store unreachable),
+    FAILED_PRECONDITION (another model), RESOURCE_EXHAUSTED (max_sessions).
+    """
+    if snapshots is None:
+        raise ServiceError(grpc.StatusCode.NOT_FOUND,
+                           f"session {session_id!r} is not open on this server, which keeps no "
+                           f"snapshots (snapshots.store is off)")
+    missing = ServiceError(grpc.StatusCode.NOT_FOUND,
+                           f"session {session_id!r}: no snapshot to resume (unknown id, closed, "
+                           f"or not snapshotted yet)")
+    try:
+        check_id(session_id)
+        snap = await snapshots.load(session_id)
+    except SnapshotCorrupt as e:
+        raise ServiceError(grpc.StatusCode.DATA_LOSS, str(e)) from None
+    except SnapshotStoreError as e:
+        raise ServiceError(grpc.StatusCode.UNAVAILABLE, str(e)) from None
+    except ValueError:
+        raise missing from None
+    if snap is None or (principal is not None and snap.principal != principal):
+        raise missing
+    loop = asyncio.get_running_loop()
+    session = await loop.run_in_executor(snapshots.pool, restored_session, snap,
+                                         manager.model, manager.model_name)
+    return manager.adopt(session)
