@@ -193,7 +193,7 @@ class SessionManager:
         session = Session(id=self._new_id(proposed_id), config=cfg, intrinsics=k,
                           segmenter=seg, principal=principal)
         self._open[session.id] = session
-        log.info("session created", extra={"session": session.id, "name": cfg.name,
+        log.info("session created", extra={"session": session.id, "session_name": cfg.name,
                                            "resolution": f"{k.width}x{k.height}",
                                            "points_per_frame": cfg.points_per_frame})
         return session
