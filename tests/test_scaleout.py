@@ -1,0 +1,191 @@
+"""Scale-out on real infrastructure: nginx on loopback in front of three ``fapc-server``
+replicas (subprocesses), configured from docker/nginx.conf with this test's ports.
+
+Every call of one session — CreateSession (the client proposes the id it will route
+on), each StreamFrames stream, GetMap — lands on one replica; sessions spread over the
+replicas. nginx is Debian's package (``.ci/run`` installs it); without it the test is
+skipped here and fails under CI.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import grpc
+import pytest
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+from fapc.client import Client
+from fapc.data.synthetic import SyntheticScan
+
+ROOT = Path(__file__).resolve().parents[1]
+NGINX_CONF = ROOT / "docker" / "nginx.conf"
+W, H = 80, 60
+REPLICAS = 3
+SESSIONS = 12
+
+
+def nginx_binary() -> str | None:
+    return shutil.which("nginx") or next(
+        (p for p in ("/usr/sbin/nginx", "/usr/local/sbin/nginx") if os.access(p, os.X_OK)), None)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class Replica:
+    process: subprocess.Popen
+    port: int
+    log: Path
+
+    @property
+    def target(self) -> str:
+        return f"127.0.0.1:{self.port}"
+
+
+def start_replica(folder: Path, name: str, extra: tuple[str, ...] = ()) -> Replica:
+    """A ``fapc-server`` subprocess on a free port (read from its "server ready" log line)."""
+    log = folder / f"{name}.log"
+    cmd = [sys.executable, "-m", "fapc.server", "--host", "127.0.0.1", "--port", "0",
+           "--weights", "untrained", "--metrics-port", "-1", "--workers", "1",
+           "--torch-threads", "1", "--grace", "5", *extra]
+    with log.open("wb") as out:
+        process = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=out, cwd=folder)
+    return Replica(process, 0, log)
+
+
+def wait_ready(replica: Replica, timeout: float = 120.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if replica.process.poll() is not None:
+            raise RuntimeError(f"replica exited: {replica.log.read_text()[-2000:]}")
+        for line in replica.log.read_text().splitlines():
+            with_port = line.startswith("{") and json.loads(line)
+            if with_port and with_port.get("msg", with_port.get("message")) == "server ready":
+                replica.port = int(with_port["port"])
+                return
+        time.sleep(0.2)
+    raise TimeoutError(f"replica not ready: {replica.log.read_text()[-2000:]}")
+
+
+def nginx_conf(template: str, listen: int, upstreams: list[int], folder: Path) -> str:
+    """docker/nginx.conf with this test's ports, one worker and files under ``folder``."""
+    servers = "\n".join(f"        server 127.0.0.1:{p} max_fails=1 fail_timeout=5s;"
+                        for p in upstreams)
+    conf = re.sub(r"^\s*server fapc-\d+:\d+[^\n]*\n", "", template, flags=re.M)
+    conf = conf.replace("hash $http_x_fapc_session consistent;",
+                        f"hash $http_x_fapc_session consistent;\n{servers}")
+    conf = re.sub(r"listen \d+ http2;", f"listen 127.0.0.1:{listen} http2;", conf)
+    conf = conf.replace("worker_processes auto;",
+                        f"worker_processes 1;\npid {folder}/nginx.pid;\n"
+                        f"error_log {folder}/error.log warn;")
+    temps = "".join(f"    {kind}_temp_path {folder}/{kind};\n"
+                    for kind in ("client_body", "proxy", "fastcgi", "uwsgi", "scgi"))
+    conf = conf.replace("http {\n", f"http {{\n    access_log off;\n{temps}", 1)
+    assert "hash $http_x_fapc_session consistent" in conf and "grpc_pass" in conf
+    return conf
+
+
+def wait_port(port: int, process: subprocess.Popen, timeout: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if process.poll() is not None:
+            raise RuntimeError("nginx exited")
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.1)
+    raise TimeoutError(f"nothing listens on {port}")
+
+
+def serving(target: str) -> bool:
+    with grpc.insecure_channel(target) as channel:
+        reply = health_pb2_grpc.HealthStub(channel).Check(
+            health_pb2.HealthCheckRequest(service=""), timeout=5)
+        return reply.status == health_pb2.HealthCheckResponse.SERVING
+
+
+def stop(process: subprocess.Popen) -> None:
+    if process.poll() is None:
+        process.send_signal(signal.SIGTERM)
+        try:
+            process.wait(15)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+
+
+@pytest.fixture(scope="module")
+def cluster(tmp_path_factory):
+    """Three replicas behind nginx: ``(proxy target, replicas)``."""
+    binary = nginx_binary()
+    if binary is None:
+        if os.environ.get("CI") == "true":
+            pytest.fail("nginx is not installed (.ci/run installs Debian's package)")
+        pytest.skip("nginx is not installed (apt-get install nginx; .ci/run does it)")
+    folder = tmp_path_factory.mktemp("scaleout")
+    replicas = [start_replica(folder, f"replica-{i}") for i in range(REPLICAS)]
+    nginx = None
+    try:
+        for replica in replicas:
+            wait_ready(replica)
+        listen = free_port()
+        conf = folder / "nginx.conf"
+        conf.write_text(nginx_conf(NGINX_CONF.read_text(), listen, [r.port for r in replicas],
+                                   folder))
+        nginx = subprocess.Popen([binary, "-p", str(folder), "-c", str(conf),
+                                  "-g", "daemon off;"], stderr=subprocess.PIPE)
+        wait_port(listen, nginx)
+        yield f"127.0.0.1:{listen}", replicas
+    finally:
+        if nginx is not None:
+            stop(nginx)
+        for replica in replicas:
+            stop(replica.process)
+
+
+def where(replicas: list[Replica]) -> dict[str, tuple[int, int]]:
+    """session id -> (replica number, frames processed there), from each replica itself."""
+    found: dict[str, tuple[int, int]] = {}
+    for i, replica in enumerate(replicas):
+        with Client(replica.target) as direct:
+            for info in direct.list_sessions():
+                assert info.id not in found, f"session {info.id} on two replicas"
+                found[info.id] = (i, info.frames_processed)
+    return found
+
+
+def test_every_call_of_a_session_lands_on_one_replica_and_sessions_spread(cluster):
+    target, replicas = cluster
+    assert serving(target)  # health through the proxy
+    frames = list(SyntheticScan(11, num_frames=4, width=W, height=H))
+    with Client(target) as client:
+        sessions = [client.create_session(frames[0].intrinsics, points_per_frame=128)
+                    for _ in range(SESSIONS)]
+        for half in (frames[:2], frames[2:]):  # two streams per session, each routed anew
+            for session in sessions:
+                results = list(client.stream(session, half))
+                assert [r.frame_index for r in results] == [f.index for f in half]
+        maps = {s.id: len(client.get_map(s).xyz) for s in sessions}
+        infos = {s.id: client.get_session(s) for s in sessions}
+    placed = where(replicas)
+    for session in sessions:
+        # created, streamed twice, mapped: all on the replica that holds it
+        assert placed[session.id][1] == len(frames)
+        assert maps[session.id] == infos[session.id].map_points > 0
+    used = {replica for replica, _ in placed.values()}
+    assert len(used) >= 2, f"all {SESSIONS} sessions on one replica: {placed}"
