@@ -36,7 +36,9 @@ from fapc.client._errors import (
     ServerBusy,
     ServerUnavailable,
     SessionNotFound,
+    SnapshotCorrupt,
 )
+from fapc.client._resume import ReconnectPolicy, Recovery, ResilientStream
 from fapc.client.ply import read_ply, write_ply
 
 __all__ = [
@@ -52,13 +54,17 @@ __all__ = [
     "MapData",
     "MessageTooLarge",
     "PreconditionFailed",
+    "ReconnectPolicy",
+    "Recovery",
     "Replay",
+    "ResilientStream",
     "ServerBusy",
     "ServerInfo",
     "ServerUnavailable",
     "Session",
     "SessionInfo",
     "SessionNotFound",
+    "SnapshotCorrupt",
     "channel_options",
     "frame_request",
     "read_ply",

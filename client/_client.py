@@ -17,6 +17,7 @@ from fapc.client._auth import (
     proposed_session_id,
 )
 from fapc.client._errors import ServerUnavailable, from_rpc_error
+from fapc.client._resume import ReconnectPolicy, Recovery, ResilientStream
 from fapc.client.replay import (
     Encoding,
     Pacer,
@@ -83,6 +84,11 @@ class Replay(Iterator[codec.FrameResult]):
 
     def __next__(self) -> codec.FrameResult:
         return next(self._results)
+
+    @property
+    def recovery(self) -> Recovery | None:
+        """Reconnects, frames re-sent and frames lost so far (None: reconnect was off)."""
+        return getattr(self._results, "recovery", None)
 
 
 class Client:
@@ -182,6 +188,15 @@ class Client:
                          idempotent=False, sid=sid)
         return codec.session_info(msg)
 
+    def resume_session(self, session: SessionLike) -> codec.Session:
+        """Continue a session on whichever server answers (see docs/sessions.md): its
+        ``last_frame_index`` says which frames to re-send. ``SessionNotFound`` when no
+        server has it open and the store has no snapshot of it."""
+        sid = session_id(session)
+        msg = self._call(self._stub.ResumeSession, pb.SessionRef(session_id=sid),
+                         idempotent=False, sid=sid)
+        return codec.session(msg)
+
     def list_sessions(self) -> list[codec.SessionInfo]:
         msg = self._call(self._stub.ListSessions, pb.ListSessionsRequest(), idempotent=True)
         return [codec.session_info(s) for s in msg.sessions]
@@ -216,17 +231,26 @@ class Client:
         depth_scale: float = 0.001,
         want_label_image: bool = False,
         timeout: float | None = None,
+        reconnect: ReconnectPolicy | None = ReconnectPolicy(),  # noqa: B008 (frozen)
     ) -> Iterator[codec.FrameResult]:
-        """Stream frames on one StreamFrames call; yields one result per frame, in order.
+        """Stream frames; yields one result per frame, in order.
 
         Frames are encoded (colour ``jpeg``/``png``/``raw``, depth ``png``/``raw``) and
         sent at ``fps`` (``None`` = as fast as the server takes them). A bad frame raises
         its :class:`FapcError` here after the results before it (unless the session was
         created with ``frame_errors="report"``). Leaving the loop early cancels the call.
         Bad arguments raise ``ValueError`` here, before anything is sent.
+
+        With ``reconnect`` (the default) a stream ended by a draining or lost server
+        resumes the session through this client's target and re-sends what the resumed
+        state lacks (:class:`~fapc.client._resume.ResilientStream`; its ``.recovery``
+        counts reconnects and frames lost); ``reconnect=None`` is one call, and
+        ``ServerUnavailable`` is raised.
         """
         sid = session_id(session)
         enc = Encoding(encoding, depth_encoding, depth_scale, want_label_image=want_label_image)
+        if reconnect is not None:
+            return ResilientStream(self, sid, frames, enc, Pacer(fps), timeout, reconnect)
         return self._stream(sid, frames, enc, Pacer(fps), timeout)
 
     def _stream(self, sid: str, frames: Iterable[Frame], enc: Encoding, pacer: Pacer,
@@ -253,6 +277,7 @@ class Client:
         fps: float | None = None,
         encoding: str = "jpeg",
         depth_encoding: str = "png",
+        reconnect: ReconnectPolicy | None = ReconnectPolicy(),  # noqa: B008 (frozen)
         **config: Any,
     ) -> Replay:
         """Replay a frame source (a dataset path, a reader, a SyntheticScan, frames).
@@ -270,5 +295,5 @@ class Client:
                 intrinsics = frames[0].intrinsics
             session = self.create_session(intrinsics, **config)
         results = self.stream(session, frames, fps=fps, encoding=encoding,
-                              depth_encoding=depth_encoding)
+                              depth_encoding=depth_encoding, reconnect=reconnect)
         return Replay(session, results)

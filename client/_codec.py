@@ -53,6 +53,7 @@ class FrameResult:
     frames_dropped: int  # frames of the session dropped so far
     error: FapcError | None = None  # why the frame was rejected (frame_errors="report")
     latency_ms: float | None = None  # client-measured: frame handed to gRPC -> result read
+    snapshot_index: int | None = None  # last index the session's latest snapshot covers
 
     @property
     def num_points(self) -> int:
@@ -96,6 +97,8 @@ class Session:
     id: str  # the session id
     config: pb.SessionConfig  # the effective config, defaults filled in
     limits: Limits
+    last_frame_index: int = -1  # ResumeSession: the state includes frames up to this one
+    resumed: bool = False  # ResumeSession restored it from a snapshot
 
     @property
     def intrinsics(self) -> Intrinsics:
@@ -119,6 +122,7 @@ class SessionInfo:
     last_frame_index: int  # -1 before the first fused frame
     streaming: bool
     memory_bytes: int
+    snapshot_index: int | None = None  # last index the latest snapshot covers; None: none
 
 
 @dataclass(frozen=True)
@@ -232,6 +236,7 @@ def frame_result(msg: pb.FrameResult, latency_ms: float | None = None) -> FrameR
         frames_dropped=int(msg.frames_dropped),
         error=error,
         latency_ms=latency_ms,
+        snapshot_index=int(msg.snapshot_index) if msg.HasField("snapshot_index") else None,
     )
 
 
@@ -273,7 +278,8 @@ def limits(msg: pb.ServerLimits) -> Limits:
 
 
 def session(msg: pb.Session) -> Session:
-    return Session(id=msg.session_id, config=msg.config, limits=limits(msg.limits))
+    return Session(id=msg.session_id, config=msg.config, limits=limits(msg.limits),
+                   last_frame_index=int(msg.last_frame_index), resumed=msg.resumed)
 
 
 def session_info(msg: pb.SessionInfo) -> SessionInfo:
@@ -290,6 +296,7 @@ def session_info(msg: pb.SessionInfo) -> SessionInfo:
         last_frame_index=msg.last_frame_index,
         streaming=msg.streaming,
         memory_bytes=msg.memory_bytes,
+        snapshot_index=int(msg.snapshot_index) if msg.HasField("snapshot_index") else None,
     )
 
 

@@ -46,6 +46,10 @@ class ServerUnavailable(FapcError):
     """UNAVAILABLE: the server is down or draining; retry later or elsewhere."""
 
 
+class SnapshotCorrupt(FapcError):
+    """DATA_LOSS: the session's snapshot failed its checksum; it cannot be resumed."""
+
+
 class DeadlineExceeded(FapcError):
     """DEADLINE_EXCEEDED: the call ran past its deadline."""
 
@@ -62,6 +66,7 @@ _TYPES: dict[grpc.StatusCode, type[FapcError]] = {
     grpc.StatusCode.UNAVAILABLE: ServerUnavailable,
     grpc.StatusCode.DEADLINE_EXCEEDED: DeadlineExceeded,
     grpc.StatusCode.CANCELLED: Cancelled,
+    grpc.StatusCode.DATA_LOSS: SnapshotCorrupt,
 }
 
 

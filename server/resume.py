@@ -126,7 +126,7 @@ class Snapshotter:
         if session.snapshot_mark == progress(session):
             return False
         cfg, now = self.config, time.monotonic() if now is None else now
-        done = session.snapshot_mark[0] + session.snapshot_mark[1] + session.snapshot_mark[2]
+        done = sum(session.snapshot_mark[:3]) if session.snapshot_mark is not None else 0
         since = sum(progress(session)[:3]) - done
         by_count = cfg.every_frames > 0 and since >= cfg.every_frames
         by_time = cfg.every_s > 0 and now - session.snapshot_at >= cfg.every_s

@@ -63,7 +63,7 @@ class Session:
     principal: str = ""  # who created it (auth on); only they can reach it
     closed_reason: str = ""
     snapshot_index: int | None = None  # last index the latest snapshot covers (None: none)
-    snapshot_mark: tuple[int, ...] = (0, 0, 0, -1)  # resume.progress() at that snapshot
+    snapshot_mark: tuple[int, ...] | None = None  # resume.progress() at it; None: never
     snapshot_at: float = field(default_factory=time.monotonic)  # when (every_s policy)
     lock: asyncio.Lock = field(default_factory=asyncio.Lock)  # orders frames, GetMap, close
     step_lock: threading.Lock = field(default_factory=threading.Lock)  # worker-thread side

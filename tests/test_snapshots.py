@@ -1,0 +1,315 @@
+"""Session snapshots in process: the blob, the stores (a folder and a real Redis), exact
+restore, and the server's snapshot policy, ResumeSession, drain and close behaviour
+through a real grpc.aio server on port 0."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import os
+import shutil
+import socket
+import subprocess
+import time
+from dataclasses import replace
+
+import grpc
+import numpy as np
+import pytest
+from test_server import HEADER, get_map, make_config, new_session, request, serving, stream
+
+from fapc.data.synthetic import SyntheticScan
+from fapc.pipeline import OnlineSegmenter, SegmenterConfig
+from fapc.server.app import load_model
+from fapc.server.config import ModelSettings, SnapshotConfig
+from fapc.server.resume import progress, restored_session, snapshot_of
+from fapc.server.sessions import Session
+from fapc.server.snapshots import (
+    LocalDirStore,
+    RedisStore,
+    SessionSnapshot,
+    SnapshotCorrupt,
+    decode_snapshot,
+    encode_snapshot,
+)
+from fapc.v1 import service_pb2 as pb
+from fapc.wire import decode_color, decode_depth
+
+W, H = 80, 60
+
+
+@pytest.fixture(scope="module")
+def model():
+    return load_model(ModelSettings(weights="untrained"))[0]
+
+
+@pytest.fixture(scope="module")
+def scan():
+    return SyntheticScan(4, num_frames=8, width=W, height=H)
+
+
+@pytest.fixture(scope="module")
+def frames(scan):
+    return list(scan)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="session")
+def redis_url(tmp_path_factory):
+    """A real Redis: ``FAPC_TEST_REDIS_URL`` (what .ci/run starts), else a private
+    redis-server on a free port when the binary is installed; skipped only outside CI."""
+    url = os.environ.get("FAPC_TEST_REDIS_URL")
+    if url:
+        yield url
+        return
+    binary = shutil.which("redis-server")
+    if binary is None:
+        if os.environ.get("CI") == "true":
+            pytest.fail("CI=true but no Redis: set FAPC_TEST_REDIS_URL or install redis-server")
+        pytest.skip("no Redis here: set FAPC_TEST_REDIS_URL or install redis-server "
+                    "(apt-get install redis-server); CI runs these")
+    port, folder = _free_port(), tmp_path_factory.mktemp("redis")
+    proc = subprocess.Popen([binary, "--port", str(port), "--bind", "127.0.0.1", "--save", "",
+                             "--appendonly", "no", "--dir", str(folder)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    url = f"redis://127.0.0.1:{port}/0"
+    store = RedisStore(url, timeout_s=1.0)
+    deadline = time.monotonic() + 20
+    while True:
+        try:
+            store.ping()
+            break
+        except OSError:
+            if time.monotonic() > deadline or proc.poll() is not None:
+                proc.kill()
+                pytest.fail(f"redis-server on port {port} did not start")
+            time.sleep(0.1)
+    yield url
+    proc.terminate()
+    proc.wait(10)
+
+
+def decoded(frame):
+    """The frame as the server sees it after JPEG/PNG (what the reference must step)."""
+    msg = request(frame)
+    return replace(frame, color=decode_color(msg.color), depth=decode_depth(msg.depth, 0.001))
+
+
+def segmenter(model, scan) -> OnlineSegmenter:
+    return OnlineSegmenter(SegmenterConfig(points_per_frame=256, intrinsics=scan.intrinsics),
+                           model=model)
+
+
+def session_with(seg: OnlineSegmenter, scan, last_index: int) -> Session:
+    k = scan.intrinsics
+    config = pb.SessionConfig(model="untrained", points_per_frame=256, name="scan 4")
+    config.intrinsics.fx, config.intrinsics.fy = k.fx, k.fy
+    config.intrinsics.cx, config.intrinsics.cy = k.cx, k.cy
+    config.intrinsics.width, config.intrinsics.height = k.width, k.height
+    return Session(id="s" * 24, config=config, intrinsics=k, segmenter=seg, principal="alice",
+                   frames_processed=last_index + 1, frames_rejected=2, last_index=last_index)
+
+
+def assert_same_map(a: OnlineSegmenter, b: OnlineSegmenter) -> None:
+    for x, y in zip(a.map_points(), b.map_points(), strict=True):
+        np.testing.assert_array_equal(x, y)
+
+
+# ------------------------------------------------------------------ blob and stores
+
+
+def test_snapshot_restores_the_session_exactly_and_the_scan_continues_identically(
+        model, scan, frames, tmp_path):
+    """Round trip through the folder store: counters, config, owner equal; continuing the
+    restored session gives the same map as never stopping (the pipeline's state is exact)."""
+    seg = segmenter(model, scan)
+    frames = [decoded(f) for f in frames]
+    for f in frames[:4]:
+        seg.step(f)
+    session = session_with(seg, scan, last_index=3)
+    store = LocalDirStore(tmp_path / "snaps")
+    store.put(session.id, encode_snapshot(snapshot_of(session)))
+    snap = decode_snapshot(store.get(session.id), "test")
+    back = restored_session(snap, model, "untrained")
+    assert (back.id, back.principal, back.last_index, back.frames_processed,
+            back.frames_rejected) == (session.id, "alice", 3, 4, 2)
+    assert back.config == session.config and back.intrinsics == scan.intrinsics
+    assert back.snapshot_index == 3 and back.snapshot_mark == progress(back)
+    assert_same_map(seg, back.segmenter)
+    for f in frames[4:]:
+        a, b = seg.step(f), back.segmenter.step(f)
+        np.testing.assert_array_equal(a.point_ids, b.point_ids)
+        np.testing.assert_array_equal(a.labels, b.labels)
+        np.testing.assert_array_equal(a.confidence, b.confidence)
+    assert_same_map(seg, back.segmenter)
+
+
+def _snapshot(state=b"state bytes") -> SessionSnapshot:
+    return SessionSnapshot(session_id="abc", principal="", config=b"\x08\x01",
+                           created_unix=1.5, frames_processed=3, frames_dropped=1,
+                           frames_rejected=0, frames_skipped=1, last_index=4,
+                           taken_unix=2.5, state=state)
+
+
+def test_local_store_replaces_atomically_and_leaves_no_temporary_file(tmp_path):
+    store = LocalDirStore(tmp_path)
+    store.put("abc", encode_snapshot(_snapshot(b"one")))
+    store.put("abc", encode_snapshot(_snapshot(b"two")))
+    assert decode_snapshot(store.get("abc"), "t").state == b"two"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["abc.snap"]
+    store.delete("abc")
+    assert store.get("abc") is None and list(tmp_path.iterdir()) == []
+    with pytest.raises(ValueError, match="session_id"):
+        store.put("../escape", b"x")
+
+
+@pytest.mark.parametrize("damage, match", [
+    (lambda b: b[:-1] + bytes([b[-1] ^ 1]), "checksum mismatch"),
+    (lambda b: b[:60], "checksum mismatch"),
+    (lambda b: b[:20], "truncated"),
+    (lambda b: b"GARBAGE!" + b[8:], "bad magic"),
+])
+def test_a_damaged_snapshot_is_a_clear_error(damage, match):
+    blob = encode_snapshot(_snapshot())
+    assert decode_snapshot(blob, "x") == _snapshot()
+    with pytest.raises(SnapshotCorrupt, match=match) as e:
+        decode_snapshot(damage(blob), "snapshot of session abc")
+    assert "snapshot of session abc" in str(e.value)
+
+
+def test_redis_store_round_trip_is_exact(redis_url, model, scan, frames):
+    seg = segmenter(model, scan)
+    for f in frames[:3]:
+        seg.step(decoded(f))
+    blob = encode_snapshot(snapshot_of(session_with(seg, scan, last_index=2)))
+    store = RedisStore(redis_url, prefix=f"fapc:test:{os.getpid()}:")
+    store.put("s" * 24, blob)
+    assert store.get("s" * 24) == blob
+    back = restored_session(decode_snapshot(store.get("s" * 24), "redis"), model, "untrained")
+    assert_same_map(seg, back.segmenter)
+    store.delete("s" * 24)
+    assert store.get("s" * 24) is None
+    with pytest.raises(OSError, match="redis"):
+        RedisStore(f"redis://127.0.0.1:{_free_port()}/0", timeout_s=0.5).ping()
+
+
+# ------------------------------------------------------------------ the server's policy
+
+
+def snap_config(tmp_path, **kw):
+    snaps = SnapshotConfig(store="dir", path=str(tmp_path / "snaps"), **kw)
+    return replace(make_config(), snapshots=snaps)
+
+
+async def test_results_carry_the_snapshot_index_every_n_frames(model, scan, frames, tmp_path):
+    async with serving(model, snap_config(tmp_path, every_frames=3)) as s:
+        sid = await new_session(s.stub, scan)
+        results, error = await stream(s.stub, sid, [request(f, sid) for f in frames[:7]])
+        assert error is None
+        marks = [r.snapshot_index if r.HasField("snapshot_index") else None for r in results]
+        assert marks == [None, None, 2, 2, 2, 5, 5]
+        info = await s.stub.GetSession(pb.SessionRef(session_id=sid))
+        assert info.snapshot_index == 5
+        snap = decode_snapshot((tmp_path / "snaps" / f"{sid}.snap").read_bytes(), "t")
+        assert snap.last_index == 5 and snap.frames_processed == 6
+
+
+async def test_resume_takes_over_an_open_session_or_says_not_found(model, scan, frames,
+                                                                     tmp_path):
+    async with serving(model, snap_config(tmp_path, every_frames=0)) as s:
+        sid = await new_session(s.stub, scan)
+        await stream(s.stub, sid, [request(f, sid) for f in frames[:2]])
+        again = await s.stub.ResumeSession(pb.SessionRef(session_id=sid))
+        assert (again.session_id, again.last_frame_index, again.resumed) == (sid, 1, False)
+        for unknown in ("f" * 32, "../x"):
+            with pytest.raises(grpc.aio.AioRpcError) as e:
+                await s.stub.ResumeSession(pb.SessionRef(session_id=unknown))
+            assert e.value.code() == grpc.StatusCode.NOT_FOUND
+            assert "no snapshot" in e.value.details()
+    async with serving(model) as s:  # no store at all
+        with pytest.raises(grpc.aio.AioRpcError) as e:
+            await s.stub.ResumeSession(pb.SessionRef(session_id=sid))
+        assert e.value.code() == grpc.StatusCode.NOT_FOUND and "snapshots" in e.value.details()
+
+
+async def test_drain_snapshots_then_ends_the_stream_telling_the_client_to_resume(
+        model, scan, frames, tmp_path):
+    """The drained stream's status comes after its snapshot is in the store; another
+    server on the same store resumes the session with the same map."""
+    config = snap_config(tmp_path, every_frames=0)
+    async with serving(model, config) as a:
+        sid = await new_session(a.stub, scan)
+        gate = asyncio.Event()
+
+        async def open_stream():
+            for f in frames[:3]:
+                yield request(f, sid)
+            await gate.wait()  # the client keeps the stream open
+
+        call = a.stub.StreamFrames(open_stream(), metadata=((HEADER, sid),))
+        assert [(await call.read()).index for _ in range(3)] == [0, 1, 2]
+        before = await get_map(a.stub, sid)
+        idle = await new_session(a.stub, scan)  # open, never streamed: snapshotted too
+        await a.server.servicer.drain()
+        with contextlib.suppress(grpc.aio.AioRpcError):
+            await call.read()
+        assert await call.code() == grpc.StatusCode.UNAVAILABLE
+        assert ("x-fapc-resume", "1") in tuple(await call.trailing_metadata())
+        gate.set()
+        assert decode_snapshot((tmp_path / "snaps" / f"{sid}.snap").read_bytes(),
+                               "t").last_index == 2
+        assert (tmp_path / "snaps" / f"{idle}.snap").exists()
+        with pytest.raises(grpc.aio.AioRpcError) as e:
+            await a.stub.ResumeSession(pb.SessionRef(session_id=sid))
+        assert e.value.code() == grpc.StatusCode.UNAVAILABLE
+    async with serving(model, config) as b:
+        resumed = await b.stub.ResumeSession(pb.SessionRef(session_id=sid))
+        assert (resumed.last_frame_index, resumed.resumed) == (2, True)
+        after = await get_map(b.stub, sid)
+        for name in ("xyz", "color", "labels", "confidence", "observations"):
+            np.testing.assert_array_equal(before[name], after[name])
+        results, error = await stream(b.stub, sid, [request(f, sid) for f in frames[3:5]])
+        assert error is None and [r.index for r in results] == [3, 4]
+
+
+async def test_close_deletes_the_snapshot_unless_kept_and_idle_expiry_keeps_one(
+        model, scan, frames, tmp_path):
+    folder = tmp_path / "snaps"
+    for keep in (False, True):
+        async with serving(model, snap_config(tmp_path, every_frames=1,
+                                              keep_on_close=keep)) as s:
+            sid = await new_session(s.stub, scan)
+            await stream(s.stub, sid, [request(frames[0], sid)])
+            assert (folder / f"{sid}.snap").exists()
+            await s.stub.CloseSession(pb.SessionRef(session_id=sid))
+            assert (folder / f"{sid}.snap").exists() == keep
+    async with serving(model, snap_config(tmp_path, every_frames=0)) as s:
+        sid = await new_session(s.stub, scan)
+        await stream(s.stub, sid, [request(f, sid) for f in frames[:2]])
+        s.server.servicer.sessions.get(sid).last_active -= 10**6
+        assert await s.server.servicer.expire_idle() == 1
+        assert decode_snapshot((folder / f"{sid}.snap").read_bytes(), "t").last_index == 1
+        resumed = await s.stub.ResumeSession(pb.SessionRef(session_id=sid))
+        assert (resumed.last_frame_index, resumed.resumed) == (1, True)
+
+
+async def test_a_corrupt_snapshot_is_data_loss_naming_the_checksum(model, scan, frames,
+                                                                   tmp_path):
+    config = snap_config(tmp_path, every_frames=1)
+    async with serving(model, config) as s:
+        sid = await new_session(s.stub, scan)
+        await stream(s.stub, sid, [request(frames[0], sid)])
+    path = tmp_path / "snaps" / f"{sid}.snap"
+    blob = bytearray(path.read_bytes())
+    blob[len(blob) // 2] ^= 0xFF
+    path.write_bytes(bytes(blob))
+    async with serving(model, config) as s:
+        with pytest.raises(grpc.aio.AioRpcError) as e:
+            await s.stub.ResumeSession(pb.SessionRef(session_id=sid))
+        assert e.value.code() == grpc.StatusCode.DATA_LOSS
+        assert "checksum mismatch" in e.value.details() and sid in e.value.details()
