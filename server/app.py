@@ -33,7 +33,7 @@ from fapc.model import (
     load_weights,
     resolve_device,
 )
-from fapc.server import auth, tls
+from fapc.server import auth, guards, tls
 from fapc.server.config import ModelSettings, ServerConfig
 from fapc.server.service import SERVICE_NAME, SegmentationServicer
 from fapc.v1 import service_pb2_grpc as pb_grpc
@@ -84,7 +84,8 @@ class FapcServer:
     def __init__(self, config: ServerConfig):
         self.config = config
         self.grpc = grpc.aio.server(options=server_options(config),
-                                    interceptors=auth.server_interceptors(config.auth))
+                                    interceptors=[*auth.server_interceptors(config.auth),
+                                                  guards.WireGuard()])
         self.servicer = SegmentationServicer(config)
         self.health = health.aio.HealthServicer()
         pb_grpc.add_SegmentationServiceServicer_to_server(self.servicer, self.grpc)
