@@ -72,6 +72,7 @@ class Recovery:
     frames_resent: int  # frames sent again after a resume
     frames_lost: int  # acknowledged frames the resumed session lacks and no longer held
     lost_indices: tuple[int, ...]  # their indices
+    resumed_at: tuple[int, ...]  # each resume's last_frame_index (what the state included)
 
 
 class FrameWindow:
@@ -137,6 +138,7 @@ class ResilientStream(Iterator[codec.FrameResult]):
         self._yielded = -1  # highest index yielded to the caller
         self._reconnects = self._resent = 0
         self._lost: list[int] = []
+        self._resumed_at: list[int] = []
         self._results = self._run()
 
     def __next__(self) -> codec.FrameResult:
@@ -144,7 +146,8 @@ class ResilientStream(Iterator[codec.FrameResult]):
 
     @property
     def recovery(self) -> Recovery:
-        return Recovery(self._reconnects, self._resent, len(self._lost), tuple(self._lost))
+        return Recovery(self._reconnects, self._resent, len(self._lost), tuple(self._lost),
+                        tuple(self._resumed_at))
 
     def _run(self) -> Iterator[codec.FrameResult]:
         resume_after = -1
@@ -231,6 +234,7 @@ class ResilientStream(Iterator[codec.FrameResult]):
     def _account(self, server_last: int) -> None:
         """After a resume at ``server_last``: count the acknowledged frames after it that
         the window no longer holds (lost), forget what the resumed state includes."""
+        self._resumed_at.append(server_last)
         held = self._window.indices()
         lost = [i for i in self._acked if i > server_last and i not in held]
         if lost:
