@@ -13,10 +13,11 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import yaml
 
 from fapc.data.labels import CLASS_NAMES
-from fapc.metrics import Confusion, FusionCurve, scores
+from fapc.metrics import Confusion, FusionCohort, FusionCurve, scores
 
 PROTOCOL = {
     "online_2d": "after frame i is fused, the map's labels are z-buffer projected into frame i "
@@ -24,7 +25,9 @@ PROTOCOL = {
     "final_2d": "the finished map's labels projected into every frame of the scan",
     "points_3d": "labels of the finished map's points vs the synthetic scene's surface label",
     "fusion": "each point a frame touches, scored with the number of frames that have "
-    "observed it so far (last bin: that many or more)",
+    "observed it so far (last bin: that many or more); different points in each bin",
+    "cohort": "the same points (observed by at least m frames, with a ground truth each "
+    "time) scored at their 1st .. m-th observation",
     "mean_iou": "mean over classes present in the ground truth or the prediction; classes "
     "absent from both are excluded",
     "missing": "pixels with a ground-truth class but no projected map point are left out of "
@@ -67,7 +70,14 @@ def curve_dict(curve: FusionCurve) -> dict[str, Any]:
     }
 
 
-def _total(results, attr: str) -> Confusion | None:
+def cohort_dict(cohort: FusionCohort | None) -> dict[str, Any] | None:
+    if cohort is None:
+        return None
+    return {"observations": int(cohort.correct.size), "points": cohort.points,
+            "accuracy": [_num(v) for v in cohort.accuracy]}
+
+
+def _total(results, attr: str):
     parts = [getattr(r, attr) for r in results if getattr(r, attr) is not None]
     if not parts:
         return None
@@ -88,6 +98,7 @@ def variant_dict(variant, results: Sequence) -> dict[str, Any]:
         "final_2d": scores_dict(_total(results, "final")),
         "points_3d": None if points is None else scores_dict(points),
         "fusion": curve_dict(curve),
+        "cohort": cohort_dict(_total(results, "cohort")),
         "frames": frames,
         "skipped": [f"{r.name} {s}" for r in results for s in r.skipped],
         "ms_per_frame": _num(total_ms / frames) if frames else None,
@@ -164,6 +175,12 @@ def _fusion_table(report: dict[str, Any]) -> list[str]:
         label = f"{fus}" if b + 1 < len(first["fusions"]) else f">={fus}"
         accs = " ".join(_f(report["variants"][n]["fusion"]["accuracy"][b], 9) for n in names)
         lines.append(f"{label:>7} {first['points'][b]:>9} {accs}")
+    for name, v in report["variants"].items():
+        c = v["cohort"]
+        if c is not None and c["points"]:
+            accs = " ".join(_f(a, 0) for a in c["accuracy"])
+            lines.append(f"same {c['points']} points at observations 1..{c['observations']} "
+                         f"({name}): {accs}")
     return lines
 
 
@@ -250,8 +267,13 @@ def plot_fusion_curves(results, variants, out: Path, min_points: int = 50) -> No
         left.legend(fontsize=7, ncol=2)
     for name, curve in curves.items():
         ok = curve.total.sum(axis=1) > 0
-        right.plot(curve.fusions[ok], curve.accuracy[ok], marker="o", label=name)
-    right.set(title="mean accuracy", xlabel="times fused (last point: or more)")
+        line, = right.plot(curve.fusions[ok], curve.accuracy[ok], marker="o", label=name)
+        cohort = _total(results[name], "cohort")
+        if cohort is not None and cohort.points:
+            right.plot(np.arange(1, cohort.correct.size + 1), cohort.accuracy, ls="--",
+                       color=line.get_color(), label=f"{name}: same {cohort.points} points")
+    right.set(title="accuracy (dashed: a fixed set of points)",
+              xlabel="times fused (last point: or more)")
     if right.get_legend_handles_labels()[0]:
         right.legend(fontsize=8)
     if sweep:

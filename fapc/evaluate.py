@@ -29,9 +29,14 @@ from pathlib import Path
 import numpy as np
 
 from fapc.data.frame import Frame
-from fapc.data.labels import IGNORE, nyu40_to_class
-from fapc.geometry.backproject import project
-from fapc.metrics import Confusion, FusionCurve, accuracy_by_fusions, confusion_matrix
+from fapc.eval_scoring import FusionCounter, SceneTruth, frame_confusion, point_ground_truth
+from fapc.metrics import (
+    Confusion,
+    FusionCohort,
+    FusionCurve,
+    accuracy_by_fusions,
+    confusion_matrix,
+)
 
 log = logging.getLogger(__name__)
 
@@ -96,6 +101,7 @@ class EvalConfig:
 
     points_per_frame: int = 4096  # pixels sampled per frame (the issue's target setting)
     max_fusions: int = 10  # bins of the fusion curve; the last bin holds ">= max_fusions"
+    cohort_fusions: int = 4  # the cohort: points observed at least this many times
     depth_tolerance: float = 0.05  # metres: a point projected onto a pixel of another depth
     # has no ground truth in that frame (used when the source has no 3D scene)
     device: str = "auto"  # "auto" | "cpu" | "cuda"
@@ -106,6 +112,8 @@ class EvalConfig:
             raise ValueError(f"points_per_frame must be >= 1, got {self.points_per_frame}")
         if self.max_fusions < 1:
             raise ValueError(f"max_fusions must be >= 1, got {self.max_fusions}")
+        if self.cohort_fusions < 1:
+            raise ValueError(f"cohort_fusions must be >= 1, got {self.cohort_fusions}")
         if self.depth_tolerance <= 0:
             raise ValueError(f"depth_tolerance must be > 0, got {self.depth_tolerance}")
 
@@ -123,103 +131,7 @@ class ScanResult:
     skipped: list[str] = field(default_factory=list)  # "index: reason" of rejected frames
     total_ms: float = 0.0  # sum of the segmenter's per-frame "total" timings
     map_points: int = 0  # map size at the end
-
-
-# --- scoring helpers (pure, shared with the tests) ---------------------------------------
-
-
-def frame_confusion(frame: Frame, predicted: np.ndarray) -> Confusion:
-    """Score a predicted class image against a frame's ground-truth label image.
-
-    Args:
-        frame: with ``label`` (H, W) uint16 NYU40 ids.
-        predicted: (H, W) uint8 class indices, IGNORE (255) where nothing was predicted.
-    """
-    if frame.label is None:
-        raise ValueError(f"frame {frame.index} has no label image to score against")
-    if predicted.shape != frame.label.shape:
-        raise ValueError(
-            f"predicted label image is {predicted.shape}, frame {frame.index} is "
-            f"{frame.label.shape}"
-        )
-    return confusion_matrix(nyu40_to_class(frame.label), predicted)
-
-
-def point_ground_truth(
-    frame: Frame, xyz: np.ndarray, scene: object | None, depth_tolerance: float = 0.05
-) -> np.ndarray:
-    """Ground-truth classes of world points seen in ``frame``.
-
-    With a synthetic ``scene`` (``labels_at``) the exact surface label; otherwise the
-    label pixel the point projects onto, when the frame's depth there agrees with the
-    point's depth within ``depth_tolerance`` metres.
-
-    Args:
-        xyz: (N, 3) float32, world frame, metres.
-    Returns:
-        (N,) uint8 class indices or IGNORE.
-    """
-    if scene is not None:
-        return nyu40_to_class(scene.labels_at(np.asarray(xyz, np.float64)))
-    out = np.full(len(xyz), IGNORE, np.uint8)
-    if frame.label is None or frame.pose is None or len(xyz) == 0:
-        return out
-    proj = project(xyz, frame.intrinsics, frame.pose)
-    rows, cols = proj.rows[proj.visible], proj.cols[proj.visible]
-    seen = np.abs(frame.depth[rows, cols] - proj.depth[proj.visible]) < depth_tolerance
-    labels = nyu40_to_class(frame.label[rows, cols])
-    out[np.flatnonzero(proj.visible)[seen]] = labels[seen]
-    return out
-
-
-class FusionCounter:
-    """How many frames have touched each map point id so far."""
-
-    def __init__(self) -> None:
-        self._counts = np.zeros(1024, np.int32)
-
-    def observe(self, point_ids: np.ndarray) -> np.ndarray:
-        """Count one observation of each id; (N,) int64 ids -> (N,) int32 counts after it."""
-        ids = np.asarray(point_ids, np.int64)
-        if ids.size and ids.min() < 0:
-            raise ValueError("point_ids must be >= 0")
-        if ids.size and ids.max() >= self._counts.size:
-            grown = np.zeros(max(2 * self._counts.size, int(ids.max()) + 1), np.int32)
-            grown[: self._counts.size] = self._counts
-            self._counts = grown
-        self._counts[np.unique(ids)] += 1
-        return self._counts[ids]
-
-
-class SceneTruth:
-    """A synthetic scene's classes for map points, cached by point id for one scan.
-
-    The variants of a scan build maps of the same geometry (features never move
-    points), so one cache serves them all; an entry is recomputed whenever its point
-    lies more than ``tolerance`` metres (any axis) from where it was labelled.
-    """
-
-    def __init__(self, scene: object, tolerance: float = 0.02) -> None:
-        self.scene, self.tolerance = scene, tolerance
-        self._xyz = np.full((0, 3), np.nan, np.float32)
-        self._classes = np.zeros(0, np.uint8)
-
-    def labels(self, point_ids: np.ndarray, xyz: np.ndarray) -> np.ndarray:
-        """(N,) int64 ids and their (N, 3) float32 world xyz -> (N,) uint8 classes."""
-        ids = np.asarray(point_ids, np.int64)
-        if ids.size and ids.max() >= len(self._classes):
-            size = max(2 * len(self._classes), int(ids.max()) + 1)
-            self._xyz = np.concatenate([self._xyz, np.full((size - len(self._xyz), 3), np.nan,
-                                                           np.float32)])
-            self._classes = np.concatenate([self._classes, np.zeros(size - len(self._classes),
-                                                                    np.uint8)])
-        moved = np.abs(self._xyz[ids] - xyz).max(axis=1) > self.tolerance
-        stale = moved | np.isnan(self._xyz[ids, 0])
-        if stale.any():
-            fresh = nyu40_to_class(self.scene.labels_at(np.asarray(xyz[stale], np.float64)))
-            self._classes[ids[stale]] = fresh
-            self._xyz[ids[stale]] = xyz[stale]
-        return self._classes[ids]
+    cohort: FusionCohort | None = None  # the same points through their first observations
 
 
 # --- running the segmenter ---------------------------------------------------------------
@@ -252,6 +164,7 @@ def _online_step(seg, frame: Frame, result: ScanResult, counter: FusionCounter,
     else:
         gt = point_ground_truth(frame, out.xyz, None, config.depth_tolerance)
     result.fusion += accuracy_by_fusions(fusions, gt, out.labels, config.max_fusions)
+    counter.record(out.point_ids, fusions, gt, out.labels)
 
 
 def evaluate_scan(
@@ -272,13 +185,14 @@ def evaluate_scan(
     result = ScanResult(
         name, Confusion.empty(), Confusion.empty(), None, FusionCurve.empty(config.max_fusions)
     )
-    counter = FusionCounter()
+    counter = FusionCounter(config.cohort_fusions)
     for frame in frames:
         try:
             _online_step(seg, frame, result, counter, truth, config)
         except FrameError as err:
             result.skipped.append(f"{frame.index}: {err}")
     _score_finished_map(seg, frames, result, truth)
+    result.cohort = counter.cohort()
     return result
 
 
@@ -381,7 +295,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="weights file (default: the shipped light weights)")
     parser.add_argument("--points", type=int, default=EvalConfig.points_per_frame,
                         help="points sampled per frame")
-    parser.add_argument("--max-fusions", type=int, default=EvalConfig.max_fusions)
+    parser.add_argument("--max-fusions", type=int, default=EvalConfig.max_fusions,
+                        help="bins of the accuracy-by-fusions table")
+    parser.add_argument("--cohort", type=int, default=EvalConfig.cohort_fusions,
+                        help="follow the points observed at least this many times")
     parser.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
     parser.add_argument("--ablations", action="store_true",
                         help="also run the ablations and print full vs each")
@@ -429,7 +346,7 @@ def run(args: argparse.Namespace) -> int:
         if args.weights is not None and not args.weights.is_file():
             raise ValueError(f"--weights {args.weights}: no such file")
         config = EvalConfig(points_per_frame=args.points, max_fusions=args.max_fusions,
-                            device=args.device)
+                            cohort_fusions=args.cohort, device=args.device)
         scans, described = _scans(args)
         sweep = neighbourhood_sweep(args.neighbourhood_sizes)
     except ValueError as err:  # bad settings or a seed range used in training

@@ -236,3 +236,48 @@ def accuracy_by_fusions(
     correct = np.bincount(cell[p[keep] == g[keep]], minlength=size)
     return FusionCurve(correct.reshape(max_fusions, num_classes).astype(np.int64),
                        total.astype(np.int64))
+
+
+@dataclass(frozen=True, eq=False)
+class FusionCohort:
+    """Accuracy of the *same* points at their 1st, 2nd, ..., m-th observation.
+
+    :class:`FusionCurve` pools different points in each bin, so its shape also reflects
+    which classes get observed often; a cohort follows one fixed set of points (those
+    observed at least m times with a ground truth every time) through time.
+
+    Attributes:
+        correct: (m,) int64, cohort points labelled correctly at their k-th observation.
+        points: cohort size.
+    """
+
+    correct: np.ndarray
+    points: int
+
+    @property
+    def accuracy(self) -> np.ndarray:
+        """(m,) float64 accuracy at each observation (NaN for an empty cohort)."""
+        return _ratio(self.correct, np.full(self.correct.shape, self.points))
+
+    def __add__(self, other: FusionCohort) -> FusionCohort:
+        if other.correct.shape != self.correct.shape:
+            raise ValueError(f"cannot add cohorts of {self.correct.size} and "
+                             f"{other.correct.size} observations")
+        return FusionCohort(self.correct + other.correct, self.points + other.points)
+
+
+def fusion_cohort(history: np.ndarray) -> FusionCohort:
+    """Cohort figures from per-point observation records.
+
+    Args:
+        history: (N, m) int8, entry [i, k] = 1 if point i was labelled correctly at its
+            (k+1)-th observation, 0 if wrongly, -1 if not observed that often or without
+            a ground truth then. Rows with any -1 are not in the cohort.
+    Returns:
+        :class:`FusionCohort` over m observations.
+    """
+    history = np.asarray(history)
+    if history.ndim != 2 or history.shape[1] < 1:
+        raise ValueError(f"history must be (N, m) with m >= 1, got shape {history.shape}")
+    full = history[(history >= 0).all(axis=1)]
+    return FusionCohort(full.sum(axis=0).astype(np.int64), int(full.shape[0]))

@@ -8,20 +8,24 @@ from fapc import cli, eval_report
 from fapc.data.frame import Frame, Intrinsics
 from fapc.data.labels import IGNORE, NUM_CLASSES, NYU40, nyu40_to_class
 from fapc.data.synthetic import SensorConfig, SyntheticScan
+from fapc.eval_scoring import FusionCounter, SceneTruth, frame_confusion, point_ground_truth
 from fapc.evaluate import (
     ABLATIONS,
     EvalConfig,
-    FusionCounter,
     ScanResult,
-    SceneTruth,
     evaluate_scan,
-    frame_confusion,
     neighbourhood_sweep,
-    point_ground_truth,
     with_neighbours,
 )
 from fapc.geometry.backproject import backproject
-from fapc.metrics import Confusion, FusionCurve, accuracy_by_fusions, confusion_matrix, scores
+from fapc.metrics import (
+    Confusion,
+    FusionCurve,
+    accuracy_by_fusions,
+    confusion_matrix,
+    fusion_cohort,
+    scores,
+)
 from fapc.model import FAPCNet, ModelConfig, load_weights, save_weights
 
 
@@ -97,6 +101,21 @@ def test_fusion_counter_counts_frames_not_duplicates_and_grows():
         counter.observe(np.array([-1]))
 
 
+def test_fusion_counter_cohort_follows_the_same_points():
+    counter = FusionCounter(cohort_size=2)
+    gt = np.array([1, 1, 1], np.uint8)
+    for ids, pred in (([0, 1, 2], [0, 1, 1]), ([0, 1], [1, 1]), ([0, 2], [1, 1])):
+        ids = np.array(ids)
+        counts = counter.observe(ids)
+        counter.record(ids, counts, gt[: len(ids)], np.array(pred, np.uint8))
+    cohort = counter.cohort()  # every point was seen twice: 0 (wrong, right), 1 (right,
+    assert cohort.points == 3  # right), 2 (right, right); 0's third view is past the cohort
+    assert cohort.correct.tolist() == [2, 3]
+    counter.record(np.array([5]), np.array([1]), np.array([IGNORE], np.uint8),
+                   np.array([0], np.uint8))  # no GT: stays out of the cohort
+    assert counter.cohort().points == 3
+
+
 def test_scene_truth_caches_by_id_and_relabels_moved_points():
     truth = SceneTruth(PlaneScene(), tolerance=0.02)
     ids = np.array([3, 0])
@@ -126,7 +145,9 @@ def made_up_result(rng, name, quality) -> ScanResult:
     fusions = rng.integers(1, 8, 4000)
     conf = confusion_matrix(gt, pred)
     curve = accuracy_by_fusions(fusions, gt, pred, max_fusions=5)
-    return ScanResult(name, conf, conf, conf, curve, frames=10, total_ms=500.0, map_points=99)
+    history = (rng.random((300, 3)) < quality).astype(np.int8)
+    return ScanResult(name, conf, conf, conf, curve, frames=10, total_ms=500.0, map_points=99,
+                      cohort=fusion_cohort(history))
 
 
 def test_report_json_table_and_plot(tmp_path):
@@ -141,6 +162,7 @@ def test_report_json_table_and_plot(tmp_path):
     assert full["mean_iou"] == pytest.approx(np.mean(ious), abs=1e-5)
     assert 0.0 <= full["mean_iou"] <= 1.0 and full["classes_in_mean"] == len(ious) > 6
     assert back["variants"]["full"]["frames"] == 20
+    assert back["variants"]["full"]["cohort"]["points"] == 600
     assert back["variants"]["full"]["ms_per_frame"] == pytest.approx(50.0)
     table = eval_report.format_report(report)
     assert "ablations" in table and "euclidean kNN" in table and "coverage" in table
@@ -220,7 +242,7 @@ def test_evaluate_scan_accounts_for_every_labelled_pixel_and_point(random_weight
     model = load_weights(random_weights, "cpu")
     scan = SyntheticScan(20_002, num_frames=3, width=64, height=48)
     frames = list(scan)
-    config = EvalConfig(points_per_frame=300, max_fusions=3, device="cpu")
+    config = EvalConfig(points_per_frame=300, max_fusions=3, cohort_fusions=2, device="cpu")
     res = evaluate_scan(scan.name, frames, ABLATIONS[0], config, model, SceneTruth(scan.scene))
     labelled = sum(int((nyu40_to_class(f.label) != IGNORE).sum()) for f in frames)
     for conf in (res.online, res.final):
@@ -229,6 +251,7 @@ def test_evaluate_scan_accounts_for_every_labelled_pixel_and_point(random_weight
     assert res.frames == 3 and not res.skipped and res.map_points > 300
     assert res.points.counts.sum() + res.points.missing.sum() <= res.map_points
     assert res.fusion.total[0].sum() > 0 and res.fusion.total.sum() <= 3 * 300
+    assert 0 < res.cohort.points <= res.fusion.total[1:].sum()  # seen >= 2 times
 
 
 def test_bad_frames_are_skipped_and_reported(random_weights):

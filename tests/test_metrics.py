@@ -9,6 +9,7 @@ from fapc.metrics import (
     FusionCurve,
     accuracy_by_fusions,
     confusion_matrix,
+    fusion_cohort,
     scores,
 )
 
@@ -190,3 +191,30 @@ def test_accuracy_by_fusions_hand_example_and_errors():
         accuracy_by_fusions(np.array([0]), np.array([0]), np.array([0]), 3)
     with pytest.raises(ValueError, match="max_fusions"):
         FusionCurve.empty(0)
+
+
+def test_fusion_cohort_follows_complete_rows_only():
+    history = np.array(
+        [[0, 1, 1], [1, 1, 1], [0, 0, 1], [1, -1, -1], [-1, 1, 1]], np.int8
+    )
+    cohort = fusion_cohort(history)
+    assert cohort.points == 3 and cohort.correct.tolist() == [1, 2, 3]
+    assert np.allclose(cohort.accuracy, [1 / 3, 2 / 3, 1.0])
+    assert (cohort + cohort).points == 6
+    empty = fusion_cohort(np.full((4, 2), -1, np.int8))
+    assert empty.points == 0 and np.isnan(empty.accuracy).all()
+    with pytest.raises(ValueError, match="history"):
+        fusion_cohort(np.zeros(3, np.int8))
+    with pytest.raises(ValueError, match="cohorts"):
+        _ = cohort + empty
+
+
+@pytest.mark.parametrize("n", [0, 5, 300])
+def test_fusion_cohort_matches_brute_force(n):
+    rng = np.random.default_rng(n)
+    history = rng.integers(-1, 2, size=(n, 4)).astype(np.int8)
+    history[rng.random(n) < 0.5] = rng.integers(0, 2, size=4)  # many complete rows
+    cohort = fusion_cohort(history)
+    rows = [r for r in history.tolist() if min(r) >= 0]
+    assert cohort.points == len(rows)
+    assert cohort.correct.tolist() == [sum(r[k] for r in rows) for k in range(4)]

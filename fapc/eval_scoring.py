@@ -1,0 +1,125 @@
+"""Scoring pieces of ``fapc evaluate``: frames against label images, map points against
+ground truth, and per-point observation counts.
+
+Pure numpy on the data records (:class:`~fapc.data.Frame`, map ids and xyz); the
+measuring loop lives in :mod:`fapc.evaluate`, the metric definitions in :mod:`fapc.metrics`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from fapc.data.frame import Frame
+from fapc.data.labels import IGNORE, nyu40_to_class
+from fapc.geometry.backproject import project
+from fapc.metrics import Confusion, FusionCohort, confusion_matrix, fusion_cohort
+
+
+def frame_confusion(frame: Frame, predicted: np.ndarray) -> Confusion:
+    """Score a predicted class image against a frame's ground-truth label image.
+
+    Args:
+        frame: with ``label`` (H, W) uint16 NYU40 ids.
+        predicted: (H, W) uint8 class indices, IGNORE (255) where nothing was predicted.
+    """
+    if frame.label is None:
+        raise ValueError(f"frame {frame.index} has no label image to score against")
+    if predicted.shape != frame.label.shape:
+        raise ValueError(
+            f"predicted label image is {predicted.shape}, frame {frame.index} is "
+            f"{frame.label.shape}"
+        )
+    return confusion_matrix(nyu40_to_class(frame.label), predicted)
+
+
+def point_ground_truth(
+    frame: Frame, xyz: np.ndarray, scene: object | None, depth_tolerance: float = 0.05
+) -> np.ndarray:
+    """Ground-truth classes of world points seen in ``frame``.
+
+    With a synthetic ``scene`` (``labels_at``) the exact surface label; otherwise the
+    label pixel the point projects onto, when the frame's depth there agrees with the
+    point's depth within ``depth_tolerance`` metres.
+
+    Args:
+        xyz: (N, 3) float32, world frame, metres.
+    Returns:
+        (N,) uint8 class indices or IGNORE.
+    """
+    if scene is not None:
+        return nyu40_to_class(scene.labels_at(np.asarray(xyz, np.float64)))
+    out = np.full(len(xyz), IGNORE, np.uint8)
+    if frame.label is None or frame.pose is None or len(xyz) == 0:
+        return out
+    proj = project(xyz, frame.intrinsics, frame.pose)
+    rows, cols = proj.rows[proj.visible], proj.cols[proj.visible]
+    seen = np.abs(frame.depth[rows, cols] - proj.depth[proj.visible]) < depth_tolerance
+    labels = nyu40_to_class(frame.label[rows, cols])
+    out[np.flatnonzero(proj.visible)[seen]] = labels[seen]
+    return out
+
+
+class FusionCounter:
+    """How many frames have touched each map point id so far, and whether each point was
+    labelled correctly at each of its first ``cohort_size`` observations."""
+
+    def __init__(self, cohort_size: int = 4) -> None:
+        self._counts = np.zeros(1024, np.int32)
+        self._history = np.full((1024, cohort_size), -1, np.int8)  # -1 = unknown
+
+    def observe(self, point_ids: np.ndarray) -> np.ndarray:
+        """Count one observation of each id; (N,) int64 ids -> (N,) int32 counts after it."""
+        ids = np.asarray(point_ids, np.int64)
+        if ids.size and ids.min() < 0:
+            raise ValueError("point_ids must be >= 0")
+        if ids.size and ids.max() >= self._counts.size:
+            size = max(2 * self._counts.size, int(ids.max()) + 1)
+            self._counts = np.concatenate([self._counts, np.zeros(size - self._counts.size,
+                                                                  np.int32)])
+            grown = np.full((size - len(self._history), self._history.shape[1]), -1, np.int8)
+            self._history = np.concatenate([self._history, grown])
+        self._counts[np.unique(ids)] += 1
+        return self._counts[ids]
+
+    def record(self, point_ids: np.ndarray, counts: np.ndarray, gt: np.ndarray,
+               pred: np.ndarray) -> None:
+        """Note whether each point was right at this observation (``counts`` from
+        :meth:`observe`; ``gt`` IGNORE leaves the entry unknown)."""
+        early = (counts <= self._history.shape[1]) & (gt != IGNORE)
+        ids, k = np.asarray(point_ids)[early], counts[early] - 1
+        self._history[ids, k] = (gt[early] == pred[early]).astype(np.int8)
+
+    def cohort(self) -> FusionCohort:
+        """The points observed at least ``cohort_size`` times, at each observation."""
+        return fusion_cohort(self._history)
+
+
+class SceneTruth:
+    """A synthetic scene's classes for map points, cached by point id for one scan.
+
+    The variants of a scan build maps of the same geometry (features never move
+    points), so one cache serves them all; an entry is recomputed whenever its point
+    lies more than ``tolerance`` metres (any axis) from where it was labelled.
+    """
+
+    def __init__(self, scene: object, tolerance: float = 0.02) -> None:
+        self.scene, self.tolerance = scene, tolerance
+        self._xyz = np.full((0, 3), np.nan, np.float32)
+        self._classes = np.zeros(0, np.uint8)
+
+    def labels(self, point_ids: np.ndarray, xyz: np.ndarray) -> np.ndarray:
+        """(N,) int64 ids and their (N, 3) float32 world xyz -> (N,) uint8 classes."""
+        ids = np.asarray(point_ids, np.int64)
+        if ids.size and ids.max() >= len(self._classes):
+            size = max(2 * len(self._classes), int(ids.max()) + 1)
+            self._xyz = np.concatenate([self._xyz, np.full((size - len(self._xyz), 3), np.nan,
+                                                           np.float32)])
+            self._classes = np.concatenate([self._classes, np.zeros(size - len(self._classes),
+                                                                    np.uint8)])
+        moved = np.abs(self._xyz[ids] - xyz).max(axis=1) > self.tolerance
+        stale = moved | np.isnan(self._xyz[ids, 0])
+        if stale.any():
+            fresh = nyu40_to_class(self.scene.labels_at(np.asarray(xyz[stale], np.float64)))
+            self._classes[ids[stale]] = fresh
+            self._xyz[ids[stale]] = xyz[stale]
+        return self._classes[ids]
