@@ -66,6 +66,7 @@ class Trainer:
         d = config.data
         self.train_bank = ScanBank(d.train, d.frame_step, d.label_map)
         self.val_bank = ScanBank(d.val, config.val.frame_step, d.label_map) if d.val else None
+        self.class_weights = self._class_weights()
         self.step, self.best_miou, self.last_loss = 0, float("nan"), float("nan")
         if resume:
             self._load_checkpoint()
@@ -73,6 +74,27 @@ class Trainer:
             (self.out / "config.yaml").write_text(yaml.safe_dump(_plain(config.to_dict()),
                                                                  sort_keys=False))
             (self.out / "log.jsonl").write_text("")
+
+    def _class_weights(self) -> torch.Tensor | None:
+        """(classes,) float32 loss weights from the label frequencies of sampled frames."""
+        s = self.config.schedule
+        if s.class_balance <= 0:
+            return None
+        rng = np.random.default_rng([self.config.seed, 2**31 - 1])
+        counts = np.zeros(NUM_CLASSES, np.int64)
+        for _ in range(s.label_sample):
+            scan = int(rng.integers(len(self.train_bank)))
+            frame = self.train_bank.frame(scan, int(rng.integers(self.train_bank.length(scan))))
+            if frame.label is not None:
+                counts += np.bincount(nyu40_to_class(frame.label).reshape(-1),
+                                      minlength=256)[:NUM_CLASSES]
+        present = counts > 0
+        weights = np.ones(NUM_CLASSES)
+        if present.any():
+            freq = counts[present] / counts.sum()
+            weights[present] = np.clip((freq / np.median(freq)) ** -s.class_balance, 0.1, 10)
+        log.info("class weights: %s", np.round(weights, 2).tolist())
+        return torch.tensor(weights, dtype=torch.float32, device=self.device)
 
     # ---- schedule ----------------------------------------------------------------------
     def lr_at(self, step: int) -> float:
@@ -142,7 +164,8 @@ class Trainer:
     def _frame_losses(self, segs: list[OnlineSegmenter], frames: list) -> np.ndarray:
         """Backward of one time step of every sequence; (loss, point, aux, acc) floats."""
         enc = self.model_config.encoder
-        inputs = [prepare_inputs(f.color, f.depth, enc, self.device) for f in frames]
+        inputs = [prepare_inputs(f.color, f.depth, enc, self.device, f.intrinsics, f.pose)
+                  for f in frames]
         fmap = self.model.encode(torch.cat([i[0] for i in inputs]),
                                  torch.cat([i[1] for i in inputs]))  # (S, C, h, w)
         point_loss, aux_loss, correct, counted = 0.0, 0.0, 0, 0
@@ -157,15 +180,16 @@ class Trainer:
                 continue
             target = gt[torch.from_numpy(out.rows), torch.from_numpy(out.cols)]
             if (target != IGNORE).any():
-                point_loss = point_loss + F.cross_entropy(out.logits, target,
-                                                          ignore_index=IGNORE)
+                point_loss = point_loss + F.cross_entropy(
+                    out.logits, target, weight=self.class_weights, ignore_index=IGNORE)
                 keep = target != IGNORE
                 correct += int((out.logits.argmax(-1)[keep] == target[keep]).sum())
                 counted += int(keep.sum())
             if self.config.schedule.aux_weight > 0 and (gt != IGNORE).any():
                 aux = self.model.aux_logits(fmap[b: b + 1])
                 aux = F.interpolate(aux, size=gt.shape, mode="bilinear", align_corners=False)
-                aux_loss = aux_loss + F.cross_entropy(aux, gt[None], ignore_index=IGNORE)
+                aux_loss = aux_loss + F.cross_entropy(aux, gt[None], weight=self.class_weights,
+                                                      ignore_index=IGNORE)
         n = len(frames)
         loss = (point_loss + self.config.schedule.aux_weight * aux_loss) / n
         scale = 1.0 / self.config.schedule.frames_per_sequence

@@ -41,6 +41,10 @@ class ScheduleConfig:
     weight_decay: float = 1e-4
     aux_weight: float = 0.5  # weight of the per-pixel 2D loss on the encoder (0 = off)
     grad_clip: float = 5.0  # max gradient norm
+    # class weights of both losses: (pixel frequency / median)^-class_balance, measured on
+    # label_sample training frames, clipped to [0.1, 10]; 0 = unweighted
+    class_balance: float = 0.5
+    label_sample: int = 64
 
 
 @dataclass

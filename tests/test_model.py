@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from fapc.data.frame import Intrinsics
 from fapc.model import (
     EncoderConfig,
     FAPCNet,
@@ -23,6 +24,7 @@ from fapc.model import (
     save_weights,
     uncertainty,
 )
+from fapc.model.hha import hha
 
 
 def test_fusenet_keeps_resolution_and_fuses_depth():
@@ -53,7 +55,8 @@ def test_light_encoder_half_resolution():
 def test_prepare_inputs_resizes_and_normalises():
     color = np.full((240, 320, 3), 128, np.uint8)
     depth = np.full((240, 320), 2.0, np.float32)
-    rgb, d = prepare_inputs(color, depth, EncoderConfig(), torch.device("cpu"))
+    config = EncoderConfig(depth_input="depth")
+    rgb, d = prepare_inputs(color, depth, config, torch.device("cpu"))
     assert rgb.shape == (1, 3, 120, 160) and d.shape == (1, 1, 120, 160)
     assert torch.allclose(d, torch.tensor(0.5))
     assert abs(float(rgb[0, 0, 0, 0]) - (128 / 255 - 0.485) / 0.229) < 1e-5
@@ -76,6 +79,28 @@ def test_sample_pixel_features_matches_bilinear_reference(scale):
         want = ((1 - ty) * (1 - tx) * fmap[:, y0, x0] + (1 - ty) * tx * fmap[:, y0, x1]
                 + ty * (1 - tx) * fmap[:, y1, x0] + ty * tx * fmap[:, y1, x1])
         torch.testing.assert_close(got[i], want, atol=1e-5, rtol=1e-5)
+
+
+def test_hha_of_a_floor_seen_from_above():
+    intr = Intrinsics(50.0, 50.0, 19.5, 14.5, 40, 30)
+    pose = np.eye(4)
+    pose[:3, :3] = [[1, 0, 0], [0, -1, 0], [0, 0, -1]]  # looking straight down (world -z)
+    pose[2, 3] = 1.5  # camera 1.5 m above the floor z = 0
+    depth = np.full((30, 40), 1.5, np.float32)
+    depth[:, :3] = 0.0  # no reading
+    geo = hha(depth, intr, pose)
+    inner = (slice(5, 25), slice(8, 35))
+    np.testing.assert_allclose(geo[0][inner], 1 / 1.5, rtol=1e-5)  # disparity
+    np.testing.assert_allclose(geo[1][inner], 0.0, atol=1e-5)  # floor height
+    np.testing.assert_allclose(geo[2][inner], 1.0, atol=1e-4)  # normal points up
+    assert np.all(geo[:, :, :3] == 0)
+    _, d = prepare_inputs(np.zeros((30, 40, 3), np.uint8), depth,
+                          EncoderConfig(input_width=0, input_height=0), torch.device("cpu"),
+                          intr, pose)
+    assert d.shape == (1, 3, 30, 40)
+    with pytest.raises(ValueError, match="intrinsics"):
+        prepare_inputs(np.zeros((30, 40, 3), np.uint8), depth, EncoderConfig(),
+                       torch.device("cpu"))
 
 
 def pointconv_reference(conv: FusionAwarePointConv, rel, feats, valid) -> torch.Tensor:
@@ -161,8 +186,9 @@ def test_weights_round_trip(tmp_path):
     color = np.random.default_rng(0).integers(0, 255, (60, 80, 3), dtype=np.uint8)
     depth = np.full((60, 80), 1.5, np.float32)
     with torch.no_grad():
-        torch.testing.assert_close(model.encode_frame(color, depth),
-                                   loaded.encode_frame(color, depth))
+        intr, pose = Intrinsics(70.0, 70.0, 39.5, 29.5, 80, 60), np.eye(4)
+        torch.testing.assert_close(model.encode_frame(color, depth, intr, pose),
+                                   loaded.encode_frame(color, depth, intr, pose))
 
 
 def test_shipped_weights_load_when_present():

@@ -107,7 +107,7 @@ def test_2d3d_fusion_is_the_max_over_every_observation():
         frame = room_frame(i)
         pix = seg._sample(frame)  # the pixels step() is about to sample
         with torch.inference_mode():
-            fmap = model.encode_frame(frame.color, frame.depth)
+            fmap = model.encode_frame(frame.color, frame.depth, frame.intrinsics, frame.pose)
             feats = sample_feats(fmap, pix.rows, pix.cols, H, W).numpy()
         ids = shadow.update(pix.points, i).ids
         for pid, f in zip(ids, feats, strict=True):  # brute force, one observation at a time

@@ -14,6 +14,7 @@ from typing import Any
 from fapc.data.labels import NUM_CLASSES
 
 ENCODER_KINDS = ("fusenet", "light")
+DEPTH_INPUTS = ("depth", "hha")
 UNCERTAINTIES = ("entropy", "top2_ratio")
 
 
@@ -28,6 +29,9 @@ class EncoderConfig:
     width_mult: float = 1.0  # fusenet only: scales every VGG channel count (1.0 = paper)
     widths: tuple[int, ...] = (24, 48, 96, 128)  # light only: channels of the 4 stages
     depth_scale_m: float = 4.0  # depth is divided by this before entering the network
+    # depth branch input: "depth" (FuseNet's, metres / depth_scale_m) or "hha" (disparity,
+    # world height, normal-up cosine: needs the pose; world +z must be up)
+    depth_input: str = "hha"
 
     def validate(self) -> None:
         if self.kind not in ENCODER_KINDS:
@@ -40,6 +44,9 @@ class EncoderConfig:
             raise ValueError("encoder.input_width and input_height must both be 0 or both > 0")
         if self.width_mult <= 0:
             raise ValueError(f"encoder.width_mult must be > 0, got {self.width_mult}")
+        if self.depth_input not in DEPTH_INPUTS:
+            raise ValueError(f"encoder.depth_input must be one of {DEPTH_INPUTS}, "
+                             f"got {self.depth_input!r}")
         if len(self.widths) != 4 or min(self.widths) <= 0:
             raise ValueError(f"encoder.widths must be 4 positive ints, got {self.widths}")
 
@@ -91,7 +98,8 @@ class ModelConfig:
 
     @classmethod
     def light(cls) -> ModelConfig:
-        """Real time on a 2-core CPU: small encoder at 160x120, 32-d pixels, 64-d points."""
+        """Real time on a 2-core CPU: small encoder at 160x120 with HHA depth input, 32-d
+        pixels, 64-d points."""
         return cls()
 
     @classmethod
@@ -99,7 +107,7 @@ class ModelConfig:
         """The paper's sizes: FuseNet (VGG16 x2) at native resolution, 128-d, 3-8-16-16-32."""
         return cls(
             encoder=EncoderConfig(kind="fusenet", out_channels=128, input_width=0,
-                                  input_height=0),
+                                  input_height=0, depth_input="depth"),
             pointconv=PointConvConfig(weight_out=32, fc=(1024, 256, 128)),
         )
 

@@ -16,7 +16,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from fapc.data.frame import Intrinsics
 from fapc.model.config import EncoderConfig
+from fapc.model.hha import hha
 
 RGB_MEAN = (0.485, 0.456, 0.406)
 RGB_STD = (0.229, 0.224, 0.225)
@@ -41,15 +43,17 @@ class FuseNetEncoder(nn.Module):
         width_mult: scales all VGG16 channel counts (1.0 = the paper's network).
 
     Shapes:
-        rgb: (B, 3, H, W) float32 normalised; depth: (B, 1, H, W) float32 scaled depth.
+        rgb: (B, 3, H, W) float32 normalised; depth: (B, D, H, W) float32 (D = 1: scaled
+        depth, D = 3: HHA).
         returns (B, out_channels, H, W) float32 (H, W divisible by 32 not required).
     """
 
-    def __init__(self, out_channels: int = 128, width_mult: float = 1.0) -> None:
+    def __init__(self, out_channels: int = 128, width_mult: float = 1.0,
+                 depth_channels: int = 1) -> None:
         super().__init__()
         stages = [(max(4, round(c * width_mult)), n) for c, n in VGG16_STAGES]
         self.rgb_stages, self.depth_stages = nn.ModuleList(), nn.ModuleList()
-        rgb_in, depth_in = 3, 1
+        rgb_in, depth_in = 3, depth_channels
         for channels, n in stages:
             self.rgb_stages.append(self._stage(rgb_in, channels, n))
             self.depth_stages.append(self._stage(depth_in, channels, n))
@@ -90,14 +94,15 @@ class LightEncoder(nn.Module):
     decoder with additive skips, features at half the input resolution.
 
     Shapes:
-        rgb: (B, 3, H, W); depth: (B, 1, H, W).
+        rgb: (B, 3, H, W); depth: (B, D, H, W).
         returns (B, out_channels, ceil(H/2), ceil(W/2)) float32.
     """
 
-    def __init__(self, out_channels: int = 32, widths: tuple[int, ...] = (24, 48, 96, 128)):
+    def __init__(self, out_channels: int = 32, widths: tuple[int, ...] = (24, 48, 96, 128),
+                 depth_channels: int = 1):
         super().__init__()
         self.rgb_stages, self.depth_stages = nn.ModuleList(), nn.ModuleList()
-        rgb_in, depth_in = 3, 1
+        rgb_in, depth_in = 3, depth_channels
         for i, c in enumerate(widths):
             rgb = [conv_bn_relu(rgb_in, c, 2)] + ([conv_bn_relu(c, c)] if i > 0 else [])
             self.rgb_stages.append(nn.Sequential(*rgb))
@@ -138,22 +143,35 @@ def init_weights(module: nn.Module) -> nn.Module:
 
 
 def build_encoder(config: EncoderConfig) -> nn.Module:
+    depth_channels = 3 if config.depth_input == "hha" else 1
     if config.kind == "fusenet":
-        return init_weights(FuseNetEncoder(config.out_channels, config.width_mult))
-    return init_weights(LightEncoder(config.out_channels, tuple(config.widths)))
+        return init_weights(FuseNetEncoder(config.out_channels, config.width_mult,
+                                           depth_channels))
+    return init_weights(LightEncoder(config.out_channels, tuple(config.widths),
+                                     depth_channels))
+
+
+HHA_SHIFT = np.array([0.0, 1.0, 0.0], np.float32).reshape(3, 1, 1)  # height - 1 m
 
 
 def prepare_inputs(
-    color: np.ndarray, depth: np.ndarray, config: EncoderConfig, device: torch.device
+    color: np.ndarray,
+    depth: np.ndarray,
+    config: EncoderConfig,
+    device: torch.device,
+    intrinsics: Intrinsics | None = None,
+    pose: np.ndarray | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Resize and normalise one frame for the encoder.
 
     Args:
         color: (H, W, 3) uint8 RGB.
         depth: (H, W) float32 metres, 0 = none.
+        intrinsics, pose: the frame's camera and (4, 4) camera-to-world pose; required
+            when ``config.depth_input == "hha"``.
     Returns:
-        rgb (1, 3, h, w) float32 normalised and depth (1, 1, h, w) float32 scaled, on
-        ``device``; (h, w) = the encoder's input size (or (H, W) when that is 0).
+        rgb (1, 3, h, w) float32 normalised and depth (1, D, h, w) float32, on ``device``;
+        (h, w) = the encoder's input size (or (H, W) when that is 0).
     """
     if config.input_width and (color.shape[1], color.shape[0]) != (
         config.input_width, config.input_height
@@ -161,11 +179,18 @@ def prepare_inputs(
         size = (config.input_width, config.input_height)
         color = cv2.resize(color, size, interpolation=cv2.INTER_AREA)
         depth = cv2.resize(depth, size, interpolation=cv2.INTER_NEAREST)
+        if intrinsics is not None:
+            intrinsics = intrinsics.scaled(*size)
     rgb = torch.from_numpy(np.ascontiguousarray(color)).to(device)
     rgb = rgb.permute(2, 0, 1).unsqueeze(0).float().div_(255.0)  # (1, 3, h, w)
     mean = torch.tensor(RGB_MEAN, device=device).view(1, 3, 1, 1)
     std = torch.tensor(RGB_STD, device=device).view(1, 3, 1, 1)
     rgb = (rgb - mean) / std
+    if config.depth_input == "hha":
+        if intrinsics is None:
+            raise ValueError("depth_input 'hha' needs the frame's intrinsics (and pose)")
+        geo = hha(np.asarray(depth, np.float32), intrinsics, pose) - HHA_SHIFT  # (3, h, w)
+        return rgb, torch.from_numpy(geo).to(device).unsqueeze(0)
     d = torch.from_numpy(np.ascontiguousarray(depth, dtype=np.float32)).to(device)
     d = d.view(1, 1, *d.shape) / config.depth_scale_m  # (1, 1, h, w)
     return rgb, d

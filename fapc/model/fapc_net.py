@@ -15,6 +15,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from fapc.data.frame import Intrinsics
 from fapc.model.config import ModelConfig
 from fapc.model.encoder2d import build_encoder, prepare_inputs
 from fapc.model.pointconv import FusionAwarePointConv
@@ -58,13 +59,19 @@ class FAPCNet(nn.Module):
     def encode(self, rgb: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
         return self.encoder(rgb, depth)
 
-    def encode_frame(self, color: np.ndarray, depth: np.ndarray) -> torch.Tensor:
+    def encode_frame(
+        self, color: np.ndarray, depth: np.ndarray, intrinsics: Intrinsics | None = None,
+        pose: np.ndarray | None = None,
+    ) -> torch.Tensor:
         """One frame -> (C2d, h', w') feature map on the model's device.
 
         Args:
             color: (H, W, 3) uint8 RGB; depth: (H, W) float32 metres.
+            intrinsics, pose: the frame's camera and (4, 4) camera-to-world pose (needed
+                by the HHA depth input).
         """
-        rgb, d = prepare_inputs(color, depth, self.config.encoder, self.device)
+        rgb, d = prepare_inputs(color, depth, self.config.encoder, self.device, intrinsics,
+                                pose)
         return self.encode(rgb, d)[0]
 
     def aux_logits(self, features: torch.Tensor) -> torch.Tensor:

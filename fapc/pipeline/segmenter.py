@@ -87,7 +87,8 @@ class OnlineSegmenter:
         timings["sampling"] = _ms(t)
         with torch.inference_mode():
             t = time.perf_counter()
-            fmap = self.model.encode_frame(frame.color, frame.depth)
+            fmap = self.model.encode_frame(frame.color, frame.depth, frame.intrinsics,
+                                           frame.pose)
             timings["encoder2d"] = _ms(t)
             out = self._point_stage(frame, pix, fmap, timings)
         self._finish(frame)
