@@ -243,7 +243,8 @@ def format_report(report: dict[str, Any]) -> str:
 
 def plot_fusion_curves(results, variants, out: Path, min_points: int = 50) -> None:
     """PNG: per-class accuracy (first variant) and mean accuracy per variant by fusion
-    count; with a neighbourhood sweep, a third panel of 2D mIoU by neighbourhood size."""
+    count (bins of at least ``min_points`` points); with a neighbourhood sweep, a third
+    panel of 2D mIoU by neighbourhood size."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -266,7 +267,7 @@ def plot_fusion_curves(results, variants, out: Path, min_points: int = 50) -> No
     if left.get_legend_handles_labels()[0]:
         left.legend(fontsize=7, ncol=2)
     for name, curve in curves.items():
-        ok = curve.total.sum(axis=1) > 0
+        ok = curve.total.sum(axis=1) >= min_points
         line, = right.plot(curve.fusions[ok], curve.accuracy[ok], marker="o", label=name)
         cohort = _total(results[name], "cohort")
         if cohort is not None and cohort.points:
