@@ -15,6 +15,7 @@ Errors are :class:`FapcError` subclasses (never ``grpc.RpcError``).
 """
 
 from fapc.client._aio import AsyncClient
+from fapc.client._aresume import AsyncResilientStream
 from fapc.client._client import SESSION_HEADER, Client, Replay, channel_options
 from fapc.client._codec import (
     FrameResult,
@@ -44,6 +45,7 @@ from fapc.client.ply import read_ply, write_ply
 __all__ = [
     "SESSION_HEADER",
     "AsyncClient",
+    "AsyncResilientStream",
     "Cancelled",
     "Client",
     "DeadlineExceeded",

@@ -10,6 +10,7 @@ from typing import Any
 import grpc
 
 from fapc.client import _codec as codec
+from fapc.client._aresume import AsyncResilientStream
 from fapc.client._auth import (
     PemLike,
     call_metadata,
@@ -29,6 +30,7 @@ from fapc.client._client import (
     session_id,
 )
 from fapc.client._errors import ServerUnavailable, from_rpc_error
+from fapc.client._resume import ReconnectPolicy
 from fapc.client.replay import (
     Encoding,
     Pacer,
@@ -128,6 +130,13 @@ class AsyncClient:
                                idempotent=False, sid=sid)
         return codec.session_info(msg)
 
+    async def resume_session(self, session: SessionLike) -> codec.Session:
+        """As :meth:`Client.resume_session`."""
+        sid = session_id(session)
+        msg = await self._call(self._stub.ResumeSession, pb.SessionRef(session_id=sid),
+                               idempotent=False, sid=sid)
+        return codec.session(msg)
+
     async def list_sessions(self) -> list[codec.SessionInfo]:
         msg = await self._call(self._stub.ListSessions, pb.ListSessionsRequest(), idempotent=True)
         return [codec.session_info(s) for s in msg.sessions]
@@ -162,10 +171,14 @@ class AsyncClient:
         depth_scale: float = 0.001,
         want_label_image: bool = False,
         timeout: float | None = None,
+        reconnect: ReconnectPolicy | None = ReconnectPolicy(),  # noqa: B008 (frozen)
     ) -> AsyncIterator[codec.FrameResult]:
-        """As :meth:`Client.stream`: ``async for result in client.stream(session, frames)``."""
+        """As :meth:`Client.stream`: ``async for result in client.stream(session, frames)``
+        (with ``reconnect``, an :class:`AsyncResilientStream` with ``.recovery``)."""
         sid = session_id(session)
         enc = Encoding(encoding, depth_encoding, depth_scale, want_label_image=want_label_image)
+        if reconnect is not None:
+            return AsyncResilientStream(self, sid, frames, enc, Pacer(fps), timeout, reconnect)
         return self._stream(sid, frames, enc, Pacer(fps), timeout)
 
     async def _stream(self, sid: str, frames: Iterable[Frame] | AsyncIterable[Frame],
@@ -193,6 +206,7 @@ class AsyncClient:
         fps: float | None = None,
         encoding: str = "jpeg",
         depth_encoding: str = "png",
+        reconnect: ReconnectPolicy | None = ReconnectPolicy(),  # noqa: B008 (frozen)
         **config: Any,
     ) -> tuple[SessionLike, AsyncIterator[codec.FrameResult]]:
         """As :meth:`Client.replay`; returns ``(session, results)``:
@@ -209,5 +223,5 @@ class AsyncClient:
                 intrinsics = frames[0].intrinsics
             session = await self.create_session(intrinsics, **config)
         results = self.stream(session, frames, fps=fps, encoding=encoding,
-                              depth_encoding=depth_encoding)
+                              depth_encoding=depth_encoding, reconnect=reconnect)
         return session, results

@@ -99,6 +99,17 @@ class FrameWindow:
                     self._cond.wait(0.1)
             self._items[int(request.index)] = request
 
+    def put(self, request: pb.FrameRequest) -> None:
+        """Hold ``request`` now, whatever the capacity (the async stream waits for
+        :meth:`has_room` before taking the next frame instead)."""
+        with self._cond:
+            self._items[int(request.index)] = request
+
+    def has_room(self) -> bool:
+        """Whether :meth:`add` would not wait (room, or an acknowledged frame to let go)."""
+        with self._cond:
+            return len(self._items) < self.capacity or next(iter(self._items)) <= self._acked
+
     def ack(self, index: int) -> None:
         with self._cond:
             self._acked = max(self._acked, index)
@@ -121,16 +132,14 @@ class FrameWindow:
             return set(self._items)
 
 
-class ResilientStream(Iterator[codec.FrameResult]):
-    """One session's results, in order, across reconnects; :attr:`recovery` says what
-    they cost. Raises the library's errors (never ``grpc.RpcError``)."""
+class StreamBook:
+    """What a reconnecting stream remembers, whichever client runs it: the window, the
+    acknowledged frames not yet in a snapshot, what resumes cost."""
 
-    def __init__(self, client: Client, sid: str, frames: Iterable[Frame], enc: Encoding,
-                 pacer: Pacer, timeout: float | None, policy: ReconnectPolicy):
-        self._client, self.session_id = client, sid
-        self._source = iter(frames)
+    def __init__(self, sid: str, enc: Encoding, pacer: Pacer, timeout: float | None,
+                 policy: ReconnectPolicy):
+        self.session_id = sid
         self._enc, self._pacer, self._timeout, self.policy = enc, pacer, timeout, policy
-        self._lock = threading.Lock()  # pulling from the source and adding to the window
         self._generation = 0  # one per StreamFrames call; an old call's sender stops
         self._exhausted = False
         self._window = FrameWindow(policy.window_frames)
@@ -139,15 +148,68 @@ class ResilientStream(Iterator[codec.FrameResult]):
         self._reconnects = self._resent = 0
         self._lost: list[int] = []
         self._resumed_at: list[int] = []
-        self._results = self._run()
-
-    def __next__(self) -> codec.FrameResult:
-        return next(self._results)
 
     @property
     def recovery(self) -> Recovery:
         return Recovery(self._reconnects, self._resent, len(self._lost), tuple(self._lost),
                         tuple(self._resumed_at))
+
+    def _first_of_call(self, request: pb.FrameRequest) -> pb.FrameRequest:
+        """A copy carrying the session id (the first message of each call must)."""
+        request = pb.FrameRequest.FromString(request.SerializeToString())
+        request.session_id = self.session_id
+        return request
+
+    def _fresh(self, result: codec.FrameResult) -> bool:
+        """Acknowledge ``result``; whether the caller has not seen its index yet."""
+        self._acknowledge(result)
+        if result.frame_index <= self._yielded:
+            return False
+        self._yielded = result.frame_index
+        return True
+
+    def _failed_resume(self, last: ServerUnavailable) -> ServerUnavailable:
+        return ServerUnavailable(f"session {self.session_id}: not resumed after "
+                                 f"{self.policy.attempts} tries: {last.details}", last.code)
+
+    def _acknowledge(self, result: codec.FrameResult) -> None:
+        self._window.ack(result.frame_index)
+        self._acked.append(result.frame_index)
+        if result.snapshot_index is not None:
+            self._window.durable(result.snapshot_index)
+            while self._acked and self._acked[0] <= result.snapshot_index:
+                self._acked.popleft()
+
+    def _account(self, server_last: int) -> None:
+        """After a resume at ``server_last``: count the acknowledged frames after it that
+        the window no longer holds (lost), forget what the resumed state includes."""
+        self._resumed_at.append(server_last)
+        held = self._window.indices()
+        lost = [i for i in self._acked if i > server_last and i not in held]
+        if lost:
+            self._lost.extend(lost)
+            logger.warning("session %s: %d acknowledged frame(s) lost in the resume at frame "
+                           "%d (after its last snapshot, no longer held): %s", self.session_id,
+                           len(lost), server_last, lost)
+        self._acked = collections.deque((i for i in self._acked if i <= server_last),
+                                        maxlen=ACKED_REMEMBERED)
+        self._window.durable(server_last)
+
+
+class ResilientStream(StreamBook, Iterator[codec.FrameResult]):
+    """One session's results, in order, across reconnects (the sync client); ``recovery``
+    says what they cost. Raises the library's errors (never ``grpc.RpcError``)."""
+
+    def __init__(self, client: Client, sid: str, frames: Iterable[Frame], enc: Encoding,
+                 pacer: Pacer, timeout: float | None, policy: ReconnectPolicy):
+        super().__init__(sid, enc, pacer, timeout, policy)
+        self._client = client
+        self._source = iter(frames)
+        self._lock = threading.Lock()  # pulling from the source and adding to the window
+        self._results = self._run()
+
+    def __next__(self) -> codec.FrameResult:
+        return next(self._results)
 
     def _run(self) -> Iterator[codec.FrameResult]:
         resume_after = -1
@@ -161,9 +223,7 @@ class ResilientStream(Iterator[codec.FrameResult]):
             try:
                 for msg in call:
                     result = codec.frame_result(msg, clock.latency_ms(msg.index))
-                    self._acknowledge(result)
-                    if result.frame_index > self._yielded:
-                        self._yielded = result.frame_index
+                    if self._fresh(result):
                         yield result
                 failure.reraise()
                 return
@@ -199,21 +259,12 @@ class ResilientStream(Iterator[codec.FrameResult]):
                     self._resent += 1
                 elif (wait := self._pacer.delay()) > 0:
                     time.sleep(wait)
-                if first:  # the session id rides in the first message of each call
-                    request = pb.FrameRequest.FromString(request.SerializeToString())
-                    request.session_id, first = self.session_id, False
+                if first:
+                    request, first = self._first_of_call(request), False
                 clock.mark(request.index)
                 yield request
         except Exception as e:
             failure.error = e
-
-    def _acknowledge(self, result: codec.FrameResult) -> None:
-        self._window.ack(result.frame_index)
-        self._acked.append(result.frame_index)
-        if result.snapshot_index is not None:
-            self._window.durable(result.snapshot_index)
-            while self._acked and self._acked[0] <= result.snapshot_index:
-                self._acked.popleft()
 
     def _resume(self, error: ServerUnavailable) -> codec.Session:
         """ResumeSession with backoff; the last error when every try failed."""
@@ -228,20 +279,4 @@ class ResilientStream(Iterator[codec.FrameResult]):
                 continue
             self._reconnects += 1
             return session
-        raise ServerUnavailable(f"session {self.session_id}: not resumed after "
-                                f"{self.policy.attempts} tries: {last.details}", last.code)
-
-    def _account(self, server_last: int) -> None:
-        """After a resume at ``server_last``: count the acknowledged frames after it that
-        the window no longer holds (lost), forget what the resumed state includes."""
-        self._resumed_at.append(server_last)
-        held = self._window.indices()
-        lost = [i for i in self._acked if i > server_last and i not in held]
-        if lost:
-            self._lost.extend(lost)
-            logger.warning("session %s: %d acknowledged frame(s) lost in the resume at frame "
-                           "%d (after its last snapshot, no longer held): %s", self.session_id,
-                           len(lost), server_last, lost)
-        self._acked = collections.deque((i for i in self._acked if i <= server_last),
-                                        maxlen=ACKED_REMEMBERED)
-        self._window.durable(server_last)
+        raise self._failed_resume(last)

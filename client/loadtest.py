@@ -201,9 +201,11 @@ async def _run_session(target: str, config: LoadConfig, frames: Sequence[Frame],
         log.started_s = time.perf_counter() - t0
         slots = asyncio.Semaphore(config.in_flight) if config.in_flight else None
         try:
+            # reconnect=None: a load test reports a failing server, it does not hide it
             async for result in client.stream(session, _window(frames, log, slots),
                                               fps=config.fps, encoding=config.encoding,
-                                              depth_encoding=config.depth_encoding):
+                                              depth_encoding=config.depth_encoding,
+                                              reconnect=None):
                 if slots is not None:
                     slots.release()
                 log.samples.append(_sample(log, result, t0, config.warmup))

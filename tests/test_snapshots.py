@@ -18,8 +18,10 @@ import numpy as np
 import pytest
 from test_server import HEADER, get_map, make_config, new_session, request, serving, stream
 
+from fapc.client import AsyncClient, ReconnectPolicy
 from fapc.data.synthetic import SyntheticScan
 from fapc.pipeline import OnlineSegmenter, SegmenterConfig
+from fapc.server import create_server
 from fapc.server.app import load_model
 from fapc.server.config import ModelSettings, SnapshotConfig
 from fapc.server.resume import progress, restored_session, snapshot_of
@@ -313,3 +315,40 @@ async def test_a_corrupt_snapshot_is_data_loss_naming_the_checksum(model, scan, 
             await s.stub.ResumeSession(pb.SessionRef(session_id=sid))
         assert e.value.code() == grpc.StatusCode.DATA_LOSS
         assert "checksum mismatch" in e.value.details() and sid in e.value.details()
+
+
+async def test_async_client_resumes_on_the_other_server_after_a_drain(model, scan, frames,
+                                                                      tmp_path):
+    """Two servers on one store behind one two-address target: draining the first mid-scan
+    moves the session to the second without the caller doing anything; same map as an
+    uninterrupted run."""
+    config = snap_config(tmp_path, every_frames=0)
+    a, port_a = await create_server(config, model=model, model_name="untrained")
+    b, port_b = await create_server(config, model=model, model_name="untrained")
+    stopping = None
+    try:
+        async with AsyncClient(f"ipv4:127.0.0.1:{port_a},127.0.0.1:{port_b}") as c:
+            session, results = await c.replay(frames, fps=20, points_per_frame=256,
+                                              reconnect=ReconnectPolicy(backoff_s=0.05))
+            assert a.servicer.sessions.get(session.id)  # created on the first address
+            seen = []
+            async for r in results:
+                seen.append(r.frame_index)
+                if r.frame_index == 2:
+                    stopping = asyncio.create_task(a.stop(5.0))
+            await stopping
+            info, got = await c.get_session(session), await c.get_map(session)
+        assert seen == list(range(len(frames)))
+        assert results.recovery.reconnects == 1 and results.recovery.frames_lost == 0
+        assert results.recovery.resumed_at[0] >= 2
+        assert info.frames_processed == len(frames)
+        async with AsyncClient(f"127.0.0.1:{port_b}") as ref:
+            other, plain = await ref.replay(frames, points_per_frame=256, reconnect=None)
+            assert len([r async for r in plain]) == len(frames)
+            want = await ref.get_map(other)
+        for name in ("xyz", "color", "labels", "confidence", "observations"):
+            np.testing.assert_array_equal(getattr(got, name), getattr(want, name))
+    finally:
+        await b.stop(0)
+        if stopping is None:
+            await a.stop(0)

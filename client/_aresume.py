@@ -1,0 +1,163 @@
+"""The asyncio client's reconnecting stream (see :mod:`fapc.client._resume`).
+
+The same window, acknowledgements and loss accounting as :class:`ResilientStream`. One
+difference: grpc.aio cancels the task that reads a call's request iterator when the call
+ends, so frames are taken from the source by a task of this stream (a producer that
+encodes them into a one-slot queue) and never inside a cancellable request iterator: a
+cancellation can then not swallow a frame the source already gave.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+from collections.abc import AsyncIterable, AsyncIterator, Iterable
+from typing import TYPE_CHECKING
+
+import grpc
+
+from fapc.client import _codec as codec
+from fapc.client._errors import ServerUnavailable, from_rpc_error
+from fapc.client._resume import ReconnectPolicy, StreamBook, logger
+from fapc.client.replay import Encoding, Pacer, SendClock, SourceFailure, _aiter, _encode
+from fapc.data.frame import Frame
+from fapc.v1 import service_pb2 as pb
+
+if TYPE_CHECKING:
+    from fapc.client._aio import AsyncClient
+
+
+class _End:
+    """The source is exhausted (``error``: it failed)."""
+
+    def __init__(self, error: Exception | None = None):
+        self.error = error
+
+
+class AsyncResilientStream(StreamBook, AsyncIterator[codec.FrameResult]):
+    """``async for result in stream``: one session's results across reconnects."""
+
+    def __init__(self, client: AsyncClient, sid: str,
+                 frames: Iterable[Frame] | AsyncIterable[Frame], enc: Encoding, pacer: Pacer,
+                 timeout: float | None, policy: ReconnectPolicy):
+        super().__init__(sid, enc, pacer, timeout, policy)
+        self._client = client
+        self._frames = frames
+        self._end: _End | None = None
+        self._queue: asyncio.Queue[pb.FrameRequest | _End] | None = None  # made in the loop
+        self._acked_event: asyncio.Event | None = None
+        self._results = self._run()
+
+    def __aiter__(self) -> AsyncResilientStream:
+        return self
+
+    async def __anext__(self) -> codec.FrameResult:
+        return await anext(self._results)
+
+    async def aclose(self) -> None:
+        await self._results.aclose()
+
+    async def _produce(self) -> None:
+        """Source -> encoded requests, one ahead of the sender."""
+        assert self._queue is not None
+        try:
+            async for frame in _aiter(self._frames):
+                request = await asyncio.to_thread(_encode, frame, "", False, self._enc)
+                await self._queue.put(request)
+            await self._queue.put(_End())
+        except Exception as e:
+            await self._queue.put(_End(e))
+
+    async def _run(self) -> AsyncIterator[codec.FrameResult]:
+        self._queue, self._acked_event = asyncio.Queue(maxsize=1), asyncio.Event()
+        producer = asyncio.create_task(self._produce())
+        metadata = (*self._client._metadata, ("x-fapc-session", self.session_id))
+        resume_after = -1
+        try:
+            while True:
+                self._generation += 1
+                clock, failure = SendClock(), SourceFailure()
+                call = self._client._stub.StreamFrames(
+                    self._requests(self._generation, resume_after, clock, failure),
+                    timeout=self._timeout, metadata=metadata)
+                try:
+                    async for msg in call:
+                        result = codec.frame_result(msg, clock.latency_ms(msg.index))
+                        self._acked_event.set()
+                        if self._fresh(result):
+                            yield result
+                    failure.reraise()
+                    return
+                except grpc.RpcError as e:
+                    error = from_rpc_error(e)
+                    if not isinstance(error, ServerUnavailable) or self.policy.attempts == 0:
+                        raise error from None
+                finally:
+                    self._generation += 1
+                    call.cancel()
+                resume_after = (await self._resume(error)).last_frame_index
+                self._account(resume_after)
+        finally:
+            producer.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await producer
+
+    async def _next_fresh(self, stop) -> pb.FrameRequest | _End | None:
+        """The next new request, held in the window; None when ``stop()`` while waiting."""
+        assert self._queue is not None and self._acked_event is not None
+        while not self._window.has_room():  # wait for acknowledgements, not the source
+            if stop():
+                return None
+            self._acked_event.clear()
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._acked_event.wait(), 0.1)
+        if self._end is not None:
+            return self._end
+        item = await self._queue.get()  # a cancelled get() loses nothing
+        if isinstance(item, _End):
+            self._end = item
+        else:
+            self._window.put(item)  # no await in between: held before anything else runs
+        return item
+
+    async def _requests(self, generation: int, after: int, clock: SendClock,
+                        failure: SourceFailure) -> AsyncIterator[pb.FrameRequest]:
+        cursor, first = after, True
+
+        def stop() -> bool:
+            return self._generation != generation
+
+        while not stop():
+            request = self._window.after(cursor)
+            resent = request is not None
+            if request is None:
+                item = await self._next_fresh(stop)
+                if item is None:
+                    return
+                if isinstance(item, _End):
+                    failure.error = item.error
+                    return
+                request = item
+            cursor = int(request.index)
+            if resent:
+                self._resent += 1
+            elif (wait := self._pacer.delay()) > 0:
+                await asyncio.sleep(wait)
+            if first:
+                request, first = self._first_of_call(request), False
+            clock.mark(request.index)
+            yield request
+
+    async def _resume(self, error: ServerUnavailable) -> codec.Session:
+        logger.warning("session %s: stream ended (%s); resuming", self.session_id, error.details)
+        last = error
+        for attempt in range(self.policy.attempts):
+            await asyncio.sleep(self.policy.wait_s(attempt))
+            try:
+                session = await self._client.resume_session(self.session_id)
+            except ServerUnavailable as e:
+                last = e
+                continue
+            self._reconnects += 1
+            return session
+        raise self._failed_resume(last)
