@@ -9,9 +9,11 @@ untrained light network); every session replays its own copy of one synthetic sc
 Every ``--window`` seconds: frames answered, errors, end-to-end latency p50/p99 (frames
 whose result arrived in the window), the server's RSS (``/proc/<pid>/status``), the
 maps' size (points and the sessions' own ``memory_bytes``) and RSS minus the maps —
-which must stay flat: anything else growing is a leak. The table ends with the
-baseline comparison: every window's p99 against the first steady window's (the first
-window holds the model warm-up).
+which must stay flat: anything else growing is a leak. Sessions are closed only after
+every one has streamed its scan, so the last window still holds all maps.
+
+Baseline, measured first in the same run (it also warms the server up): one session
+alone at the same FPS; each window's p99 is printed as a ratio to its p99.
 """
 
 from __future__ import annotations
@@ -120,7 +122,15 @@ class Soak:
             self.windows.append(Window(len(self.windows) * self.args.window))
         return self.windows[index]
 
-    async def session(self, client: AsyncClient, frames: list, number: int) -> None:
+    async def baseline(self, client: AsyncClient, frames: list) -> list[float]:
+        """Latencies of one session alone at the same FPS (warms the server up too)."""
+        session = await client.create_session(frames[0].intrinsics, name="soak-baseline")
+        out = [r.latency_ms or 0.0 async for r in client.stream(session, frames,
+                                                                fps=self.args.fps)]
+        await client.close_session(session)
+        return out[2:]  # the first frames compile kernels
+
+    async def session(self, client: AsyncClient, frames: list, number: int):
         session = await client.create_session(frames[0].intrinsics, name=f"soak-{number}")
         await asyncio.sleep(number / (self.args.fps * self.args.sessions))  # stagger
         sent = 0
@@ -134,56 +144,68 @@ class Soak:
             except FapcError as e:  # counted, then the stream is reopened after the frame
                 self.window().errors[e.code.name if e.code else "ERROR"] += 1
                 sent += 1
-        await client.close_session(session)
+        return session
+
+    async def sample_once(self, client: AsyncClient) -> None:
+        infos = await client.list_sessions()
+        window = self.window()
+        window.rss_mb = rss_mb(self.pid)
+        window.map_points = sum(i.map_points for i in infos)
+        window.map_mb = sum(i.memory_bytes for i in infos) / 2**20
 
     async def sample(self, client: AsyncClient, stop: asyncio.Event) -> None:
         while not stop.is_set():
-            infos = await client.list_sessions()
-            window = self.window()
-            window.rss_mb = rss_mb(self.pid)
-            window.map_points = sum(i.map_points for i in infos)
-            window.map_mb = sum(i.memory_bytes for i in infos) / 2**20
+            await self.sample_once(client)
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(stop.wait(), 1.0)
 
-    async def run(self, frames: list) -> None:
+    async def run(self, frames: list) -> list[float]:
+        """The soak; returns the baseline's latencies."""
         async with AsyncClient(self.target) as client:
-            await client.server_info()
+            base = await self.baseline(client, frames[:max(20, int(20 * self.args.fps))])
             self.t0 = time.perf_counter()
             stop = asyncio.Event()
             sampler = asyncio.create_task(self.sample(client, stop))
-            await asyncio.gather(*(self.session(client, list(frames), i)
-                                   for i in range(self.args.sessions)))
+            sessions = await asyncio.gather(*(self.session(client, list(frames), i)
+                                              for i in range(self.args.sessions)))
             stop.set()
             await sampler
+            await self.sample_once(client)  # every map still open
+            for session in sessions:
+                await client.close_session(session)
+        return base
 
 
-def report(windows: list[Window], args: argparse.Namespace, info: dict) -> dict:
-    rows = [w.row() for w in windows if w.frames or w.rss_mb]
-    steady = rows[1] if len(rows) > 2 else rows[0]
+def report(windows: list[Window], base_ms: list[float], args: argparse.Namespace,
+           info: dict) -> dict:
+    rows = [w.row() for w in windows if w.rss_mb]  # windows the sampler saw
+    base_p99 = float(np.percentile(base_ms, 99))
     print(f"soak: {args.sessions} sessions x {args.fps:g} FPS for {args.duration:g} s, "
-          f"{info['machine']}")
+          f"{info['machine']}, {info['weights']} weights")
+    print(f"baseline: 1 session alone at {args.fps:g} FPS: p50 "
+          f"{np.percentile(base_ms, 50):.1f} ms, p99 {base_p99:.1f} ms ({len(base_ms)} frames)")
     print(f"{'t (s)':>6} {'frames':>7} {'errors':>6} {'p50 ms':>8} {'p99 ms':>8} "
           f"{'p99/base':>8} {'RSS MB':>8} {'points':>9} {'maps MB':>8} {'RSS-maps':>8}")
     for r in rows:
         print(f"{r['t_s']:>6.0f} {r['frames']:>7} {r['errors']:>6} {r['p50_ms']:>8.1f} "
-              f"{r['p99_ms']:>8.1f} {r['p99_ms'] / max(steady['p99_ms'], 1e-9):>8.2f} "
+              f"{r['p99_ms']:>8.1f} {r['p99_ms'] / base_p99:>8.2f} "
               f"{r['rss_mb']:>8.1f} {r['map_points']:>9} {r['map_mb']:>8.1f} "
               f"{r['rss_minus_maps_mb']:>8.1f}")
-    last = rows[-2] if len(rows) > 2 else rows[-1]  # the final window may be partial
+    first, last = rows[0], rows[-1]
     summary = {
+        "baseline_p99_ms": base_p99,
         "frames": sum(r["frames"] for r in rows), "errors": sum(r["errors"] for r in rows),
         "errors_by_code": dict(sum((w.errors for w in windows), Counter())),
-        "rss_growth_mb": last["rss_mb"] - steady["rss_mb"],
-        "map_growth_mb": last["map_mb"] - steady["map_mb"],
-        "rss_minus_maps_growth_mb": last["rss_minus_maps_mb"] - steady["rss_minus_maps_mb"],
-        "p99_max_over_base": max(r["p99_ms"] for r in rows[1:] or rows) / steady["p99_ms"],
+        "rss_growth_mb": last["rss_mb"] - first["rss_mb"],
+        "map_growth_mb": last["map_mb"] - first["map_mb"],
+        "rss_minus_maps_growth_mb": last["rss_minus_maps_mb"] - first["rss_minus_maps_mb"],
+        "p99_max_over_base": max(r["p99_ms"] for r in rows) / base_p99,
     }
     print(f"frames {summary['frames']}, errors {summary['errors']} "
-          f"{summary['errors_by_code'] or ''}; from the first steady window to the last full "
-          f"one: RSS {summary['rss_growth_mb']:+.1f} MB, maps {summary['map_growth_mb']:+.1f} "
-          f"MB, RSS-maps {summary['rss_minus_maps_growth_mb']:+.1f} MB; p99 at most "
-          f"{summary['p99_max_over_base']:.2f}x the baseline window's")
+          f"{summary['errors_by_code'] or ''}; first to last window: RSS "
+          f"{summary['rss_growth_mb']:+.1f} MB, maps {summary['map_growth_mb']:+.1f} MB, "
+          f"RSS-maps {summary['rss_minus_maps_growth_mb']:+.1f} MB; worst window p99 "
+          f"{summary['p99_max_over_base']:.2f}x the baseline's")
     return {"config": vars(args), "machine": info, "windows": rows, "summary": summary}
 
 
@@ -208,12 +230,12 @@ def main() -> int:
         process, port = start_server(Path(folder), args.workers)
         try:
             soak = Soak(args, f"127.0.0.1:{port}", process.pid)
-            asyncio.run(soak.run(frames))
+            base_ms = asyncio.run(soak.run(frames))
         finally:
             process.terminate()
             process.wait(30)
     info["load_end"] = round(os.getloadavg()[0], 1)
-    out = report(soak.windows, args, info)
+    out = report(soak.windows, base_ms, args, info)
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=2, default=str))
     return 0 if out["summary"]["errors"] == 0 else 1

@@ -3,8 +3,10 @@ replicas (subprocesses), configured from docker/nginx.conf with this test's port
 
 Every call of one session — CreateSession (the client proposes the id it will route
 on), each StreamFrames stream, GetMap — lands on one replica; sessions spread over the
-replicas. nginx is Debian's package (``.ci/run`` installs it); without it the test is
-skipped here and fails under CI.
+replicas. The replicas share a snapshot folder (LocalDirStore): stopping one mid-scan
+(SIGTERM: drain, snapshot) moves its sessions through ResumeSession to the others, behind
+the same proxy, with no point lost. nginx is Debian's package (``.ci/run`` installs it);
+without it the tests are skipped here and fail under CI.
 """
 
 from __future__ import annotations
@@ -17,11 +19,13 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import grpc
+import numpy as np
 import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
@@ -138,7 +142,9 @@ def cluster(tmp_path_factory):
             pytest.fail("nginx is not installed (.ci/run installs Debian's package)")
         pytest.skip("nginx is not installed (apt-get install nginx; .ci/run does it)")
     folder = tmp_path_factory.mktemp("scaleout")
-    replicas = [start_replica(folder, f"replica-{i}") for i in range(REPLICAS)]
+    store = ("--set", "snapshots.store=dir", "--set", f"snapshots.path={folder / 'store'}",
+             "--set", "snapshots.every_frames=2")
+    replicas = [start_replica(folder, f"replica-{i}", store) for i in range(REPLICAS)]
     nginx = None
     try:
         for replica in replicas:
@@ -159,9 +165,11 @@ def cluster(tmp_path_factory):
 
 
 def where(replicas: list[Replica]) -> dict[str, tuple[int, int]]:
-    """session id -> (replica number, frames processed there), from each replica itself."""
+    """session id -> (replica number, frames processed there), from each live replica."""
     found: dict[str, tuple[int, int]] = {}
     for i, replica in enumerate(replicas):
+        if replica.process.poll() is not None:
+            continue
         with Client(replica.target) as direct:
             for info in direct.list_sessions():
                 assert info.id not in found, f"session {info.id} on two replicas"
@@ -189,3 +197,67 @@ def test_every_call_of_a_session_lands_on_one_replica_and_sessions_spread(cluste
         assert maps[session.id] == infos[session.id].map_points > 0
     used = {replica for replica, _ in placed.values()}
     assert len(used) >= 2, f"all {SESSIONS} sessions on one replica: {placed}"
+
+
+def stream_in_thread(target: str, session, frames, progress: threading.Semaphore, out: dict):
+    """One session's whole scan on one (reconnecting) stream, in a thread."""
+    def run() -> None:
+        try:
+            with Client(target) as client:
+                stream = client.stream(session, frames, fps=5.0)
+                for result in stream:
+                    out.setdefault("seen", []).append(result.frame_index)
+                    progress.release()
+                out["recovery"] = stream.recovery
+        except Exception as e:  # reported by the test
+            out["error"] = e
+            progress.release()
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    return thread
+
+
+def same_map(a, b) -> None:
+    assert len(a.xyz) == len(b.xyz) > 0
+    for name in ("xyz", "color", "labels", "confidence", "observations"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+
+
+def test_stopping_a_replica_moves_its_sessions_with_no_point_lost(cluster):
+    """Runs last: it stops a replica of the module's cluster."""
+    target, replicas = cluster
+    frames = list(SyntheticScan(12, num_frames=10, width=W, height=H))
+    with Client(target) as client:
+        reference = client.replay(frames, points_per_frame=128, reconnect=None)
+        assert len(list(reference)) == len(frames)
+        expected = client.get_map(reference.session_id)
+        client.close_session(reference.session_id)
+        sessions = [client.create_session(frames[0].intrinsics, points_per_frame=128)
+                    for _ in range(6)]
+    placed = where(replicas)
+    counts = [sum(placed[s.id][0] == i for s in sessions) for i in range(len(replicas))]
+    victim = int(np.argmax(counts))
+    moving = [s for s in sessions if placed[s.id][0] == victim]
+    progress = threading.Semaphore(0)
+    outs = [{} for _ in sessions]
+    threads = [stream_in_thread(target, s, frames, progress, o)
+               for s, o in zip(sessions, outs, strict=True)]
+    for _ in range(3 * len(sessions)):  # every session is mid-scan (3 results on average)
+        assert progress.acquire(timeout=120)
+    replicas[victim].process.send_signal(signal.SIGTERM)
+    assert replicas[victim].process.wait(60) == 0
+    for thread in threads:
+        thread.join(180)
+    for session, out in zip(sessions, outs, strict=True):
+        assert "error" not in out, out.get("error")
+        assert out["seen"] == [f.index for f in frames], session.id
+    placed_after = where(replicas)
+    with Client(target) as client:
+        for session, out in zip(sessions, outs, strict=True):
+            assert out["recovery"].frames_lost == 0
+            assert placed_after[session.id][0] != victim
+            assert client.get_session(session).frames_processed == len(frames)
+            same_map(client.get_map(session), expected)  # as if never interrupted
+    assert all(outs[sessions.index(s)]["recovery"].reconnects >= 1 for s in moving)
+    assert moving, counts
