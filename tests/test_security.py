@@ -37,7 +37,7 @@ from fapc.data.synthetic import SyntheticScan
 from fapc.server import MetricsConfig, ServerConfig, WorkersConfig, create_server
 from fapc.server.app import load_model
 from fapc.server.auth import RateBuckets, hash_token, parse_principals
-from fapc.server.config import AuthConfig, ModelSettings, TlsConfig
+from fapc.server.config import AuthConfig, ModelSettings, SnapshotConfig, TlsConfig
 from fapc.v1 import service_pb2_grpc as pb_grpc
 
 W, H = 80, 60
@@ -132,10 +132,12 @@ def principals_file(tmp_path: Path, **extra) -> str:
     return str(path)
 
 
-def config(tls: TlsConfig | None = None, auth: AuthConfig | None = None) -> ServerConfig:
+def config(tls: TlsConfig | None = None, auth: AuthConfig | None = None,
+           snapshots: SnapshotConfig | None = None) -> ServerConfig:
     return ServerConfig(host="127.0.0.1", port=0, grace_s=0.5, metrics=MetricsConfig(port=-1),
                         workers=WorkersConfig(workers=2, torch_threads=1),
-                        tls=tls or TlsConfig(), auth=auth or AuthConfig())
+                        tls=tls or TlsConfig(), auth=auth or AuthConfig(),
+                        snapshots=snapshots or SnapshotConfig())
 
 
 @contextlib.asynccontextmanager
@@ -272,6 +274,31 @@ async def test_another_principals_session_is_not_found_like_an_unknown_id(model,
         with pytest.raises(SessionNotFound) as err:
             await alice.get_session(session)
         assert "closed by the client" in err.value.details
+
+
+async def test_a_resumed_session_stays_its_owners_on_another_replica(model, frames, tmp_path):
+    """Two servers sharing a snapshot folder: only the owner resumes the session on the
+    second; another principal gets NOT_FOUND exactly as for an id never issued."""
+    auth = AuthConfig(principals_file=principals_file(tmp_path))
+    shared = SnapshotConfig(store="dir", path=str(tmp_path / "store"), every_frames=1)
+    async with serving(model, config(auth=auth, snapshots=shared)) as first, \
+            serving(model, config(auth=auth, snapshots=shared)) as second:
+        async with AsyncClient(first, token=ALICE) as alice:
+            session = await alice.create_session(frames[0].intrinsics, points_per_frame=128)
+            await stream_all(alice, session, frames[:2], reconnect=None)
+            points = await points_of(alice, session)
+        async with AsyncClient(second, token=BOB) as bob:
+            messages = []
+            for sid in (session.id, secrets.token_hex(16)):
+                with pytest.raises(SessionNotFound) as err:
+                    await bob.resume_session(sid)
+                messages.append(err.value.details.replace(sid, "<id>"))
+            assert messages[0] == messages[1]
+            assert await bob.list_sessions() == []
+        async with AsyncClient(second, token=ALICE) as alice:
+            resumed = await alice.resume_session(session)
+            assert resumed.id == session.id and resumed.last_frame_index == 1
+            assert await points_of(alice, session) == points
 
 
 # ------------------------------------------------------------------ per-principal limits
