@@ -31,7 +31,8 @@ class SessionNotFound(FapcError):
 
 
 class PreconditionFailed(FapcError):
-    """FAILED_PRECONDITION: a duplicate or out-of-order frame index, or a second stream."""
+    """FAILED_PRECONDITION: a duplicate or out-of-order frame index, a session id that
+    changed mid-stream, or a snapshot this server cannot continue."""
 
 
 class ServerBusy(FapcError):

@@ -352,3 +352,11 @@ async def test_async_client_resumes_on_the_other_server_after_a_drain(model, sca
         await b.stop(0)
         if stopping is None:
             await a.stop(0)
+
+
+async def test_a_server_whose_redis_store_is_unreachable_does_not_start(model):
+    url = f"redis://127.0.0.1:{_free_port()}/0"
+    config = replace(make_config(), snapshots=SnapshotConfig(store="redis", redis_url=url))
+    with pytest.raises(OSError, match="cannot reach") as e:
+        await create_server(config, model=model, model_name="untrained")
+    assert url in str(e.value)

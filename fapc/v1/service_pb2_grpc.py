@@ -92,7 +92,8 @@ class SegmentationServiceServicer:
     def StreamFrames(self, request_iterator, context):
         """Stream a session's frames and receive one FrameResult per frame, in frame order.
         The session id is in the first FrameRequest and in the `x-fapc-session` request
-        metadata (so a proxy can route on it); at most one stream per session at a time.
+        metadata (so a proxy can route on it). One stream per session at a time: a new
+        stream takes the session over, the old one ends ABORTED after its frame in progress.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
