@@ -1,6 +1,7 @@
 """Sessions surviving their server, with real ``fapc-server`` processes on free ports.
 
-Replicas share one snapshot store (a folder, or a real Redis). The client's target lists
+Replicas share one snapshot store: a folder (the SIGKILL scenarios) or a real Redis
+(SIGTERM). The client's target lists
 two replicas (``ipv4:127.0.0.1:A,127.0.0.1:B``, gRPC's pick-first: A while it serves,
 then B), so the reconnecting client reaches "another replica through the same target"
 as it would behind a proxy. Each scenario's final map is compared exactly with a run of
@@ -93,7 +94,7 @@ def fleet(names: list[str], store: list[str], folder: Path):
 def dir_fleet(tmp_path_factory):
     folder = tmp_path_factory.mktemp("replicas")
     store = ["--set", "snapshots.store=dir", "--set", f"snapshots.path={folder / 'store'}"]
-    with fleet(["b", "term", "kill_held", "kill_small"], store, folder) as replicas:
+    with fleet(["b", "kill_held", "kill_small"], store, folder) as replicas:
         yield replicas
 
 
@@ -141,18 +142,6 @@ def assert_same_map(a, b) -> None:
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
 
 
-def test_sigterm_mid_scan_continues_on_another_replica_with_the_same_map(dir_fleet, frames):
-    a, b = dir_fleet["term"], dir_fleet["b"]
-    seen, recovery, got, info = interrupted_run(a, b, frames, at=4, sig=signal.SIGTERM)
-    assert a.proc.returncode == 0, a.log()[-2000:]
-    assert seen == list(range(FRAMES))
-    assert recovery.reconnects == 1 and recovery.frames_lost == 0
-    assert recovery.resumed_at[0] >= 4  # drained after the frame in progress, none lost
-    assert info.frames_processed == FRAMES and info.last_frame_index == FRAMES - 1
-    assert '"msg": "session resumed"' in b.log()
-    assert_same_map(got, reference_map(b, frames))
-
-
 def test_sigkill_resumes_from_the_last_snapshot_and_resends_held_frames(dir_fleet, frames):
     a, b = dir_fleet["kill_held"], dir_fleet["b"]
     seen, recovery, got, info = interrupted_run(a, b, frames, at=9, sig=signal.SIGKILL)
@@ -179,13 +168,19 @@ def test_sigkill_reports_the_acknowledged_frames_it_no_longer_holds(dir_fleet, f
     assert_same_map(got, reference_map(b, kept))
 
 
-def test_sigterm_with_a_redis_store(redis_url, frames, tmp_path):  # noqa: F811
+def test_sigterm_mid_scan_continues_on_another_replica_with_the_same_map(
+        redis_url, frames, tmp_path):  # noqa: F811
+    """Replicas sharing a Redis store: the drained replica snapshots after the frame it
+    was working on, the client resumes on the other and re-sends what was not answered."""
     store = ["--set", "snapshots.store=redis", "--set", f"snapshots.redis_url={redis_url}",
              "--set", f"snapshots.redis_prefix=fapc:test-resume:{os.getpid()}:"]
     with fleet(["a", "b"], store, tmp_path) as replicas:
         a, b = replicas["a"], replicas["b"]
-        seen, recovery, got, info = interrupted_run(a, b, frames, at=3, sig=signal.SIGTERM)
-        assert a.proc.returncode == 0 and seen == list(range(FRAMES))
+        seen, recovery, got, info = interrupted_run(a, b, frames, at=4, sig=signal.SIGTERM)
+        assert a.proc.returncode == 0, a.log()[-2000:]
+        assert seen == list(range(FRAMES))
         assert recovery.reconnects == 1 and recovery.frames_lost == 0
-        assert info.frames_processed == FRAMES
+        assert recovery.resumed_at[0] >= 4  # drained after the frame in progress
+        assert info.frames_processed == FRAMES and info.last_frame_index == FRAMES - 1
+        assert '"msg": "session resumed"' in b.log()
         assert_same_map(got, reference_map(b, frames))
