@@ -16,9 +16,10 @@ from dataclasses import replace
 import grpc
 import numpy as np
 import pytest
+from test_client import ThreadServer
 from test_server import HEADER, get_map, make_config, new_session, request, serving, stream
 
-from fapc.client import AsyncClient, ReconnectPolicy
+from fapc.client import AsyncClient, Client, ReconnectPolicy, ServerUnavailable
 from fapc.data.synthetic import SyntheticScan
 from fapc.pipeline import OnlineSegmenter, SegmenterConfig
 from fapc.server import create_server
@@ -360,3 +361,20 @@ async def test_a_server_whose_redis_store_is_unreachable_does_not_start(model):
     with pytest.raises(OSError, match="cannot reach") as e:
         await create_server(config, model=model, model_name="untrained")
     assert url in str(e.value)
+
+
+def test_sync_stream_gives_up_after_its_attempts_when_nothing_can_resume(model, scan, frames):
+    """A drained server and no other replica: the stream tries ResumeSession
+    ``attempts`` times, then raises ServerUnavailable (reconnect=None raises at once)."""
+    server = ThreadServer(model, make_config())
+    with Client(f"127.0.0.1:{server.port}") as c:
+        session = c.create_session(scan.intrinsics, points_per_frame=256)
+        policy = ReconnectPolicy(attempts=2, backoff_s=0.05, max_backoff_s=0.1)
+        results = c.stream(session, frames, fps=10, reconnect=policy)
+        assert next(results).frame_index == 0
+        server.stop()
+        with pytest.raises(ServerUnavailable, match="not resumed after 2 tries"):
+            list(results)
+        assert results.recovery.reconnects == 0
+    with pytest.raises(ValueError, match="window_frames"):
+        ReconnectPolicy(window_frames=0)
