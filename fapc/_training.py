@@ -71,6 +71,8 @@ class Trainer:
         if resume:
             self._load_checkpoint()
         else:
+            if config.init_from:
+                self._init_from(config.init_from)
             (self.out / "config.yaml").write_text(yaml.safe_dump(_plain(config.to_dict()),
                                                                  sort_keys=False))
             (self.out / "log.jsonl").write_text("")
@@ -242,6 +244,16 @@ class Trainer:
         tmp = self.out / "checkpoint.pt.tmp"
         torch.save(blob, tmp)
         tmp.replace(self.out / "checkpoint.pt")
+
+    def _init_from(self, path: str) -> None:
+        blob = torch.load(path, map_location=self.device, weights_only=True)
+        state = blob.get("model", blob.get("state_dict"))
+        if state is None:
+            raise ValueError(f"{path}: neither a checkpoint nor a weights file")
+        missing, unexpected = self.model.load_state_dict(state, strict=False)
+        if unexpected:
+            raise ValueError(f"{path}: parameters this model does not have: {unexpected}")
+        log.info("initialised from %s; kept fresh: %s", path, missing)
 
     def _load_checkpoint(self) -> None:
         path = self.out / "checkpoint.pt"

@@ -80,6 +80,9 @@ class TrainConfig:
     # shared, oversubscribed 2-core dev machine
     threads: int = 1
     checkpoint_every: int = 25  # updates between checkpoints
+    # start from these weights (a weights file or a run's checkpoint.pt); parameters the
+    # file lacks (a module added since) keep their initialisation
+    init_from: str = ""
 
     def validate(self) -> None:
         s = self.schedule
@@ -127,6 +130,7 @@ FLAGS: dict[str, tuple[str | None, str, type]] = {
     "aux_weight": ("schedule", "aux_weight", float), "val_every": ("val", "every", int),
     "preset": (None, "preset", str), "out": (None, "out", str), "seed": (None, "seed", int),
     "device": (None, "device", str), "threads": (None, "threads", int),
+    "init_from": (None, "init_from", str),
 }
 
 

@@ -113,13 +113,16 @@ def pointconv_reference(conv: FusionAwarePointConv, rel, feats, valid) -> torch.
                 w = conv.weight_net(rel[i, j] / conv.coord_scale_m)  # (Cmid,)
                 acc += torch.outer(feats[i, j], w)
         rows.append(acc.reshape(-1) / max(int(valid[i].sum()), 1))
-    return conv.fc(conv.norm(torch.stack(rows)))
+    out = conv.fc(conv.norm(torch.stack(rows)))
+    return out if conv.skip is None else out + conv.skip(feats[:, 0])
 
 
-@pytest.mark.parametrize("n,k", [(0, 9), (1, 1), (5, 9), (17, 4)])
-def test_point_conv_matches_loop_reference(n, k):
+@pytest.mark.parametrize("n,k,skip", [(0, 9, False), (1, 1, True), (5, 9, False), (17, 4, True)])
+def test_point_conv_matches_loop_reference(n, k, skip):
     torch.manual_seed(n)
-    conv = FusionAwarePointConv(6, (8, 16, 16), 5, (12, 7), 0.1).eval()
+    conv = FusionAwarePointConv(6, (8, 16, 16), 5, (12, 7), 0.1, center_skip=skip).eval()
+    if skip:
+        torch.nn.init.normal_(conv.skip.weight)  # zero at init; make it matter here
     rel, feats = torch.randn(n, k, 3) * 0.1, torch.randn(n, k, 6)
     valid = torch.rand(n, k) > 0.3
     if n:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 
 import pytest
@@ -31,7 +32,7 @@ def tiny_config(scans, out, **schedule):
     sched = {"steps": 4, "scenes_per_batch": 2, "frames_per_sequence": 3,
              "points_per_frame": 300, "warmup_steps": 0, "lr": 3e-3, **schedule}
     return config_from_dict({
-        "model": TINY_MODEL, "out": str(out), "device": "cpu", "checkpoint_every": 2,
+        "model": copy.deepcopy(TINY_MODEL), "out": str(out), "device": "cpu", "checkpoint_every": 2,
         "data": {"train": str(scans / "train"), "val": str(scans / "val"), "width": 0,
                  "height": 0},
         "schedule": sched,
@@ -71,6 +72,22 @@ def test_resume_continues_exactly(scans, tmp_path):
     for (name, a), (_, b) in zip(straight.model.state_dict().items(),
                                  resumed.model.state_dict().items(), strict=True):
         torch.testing.assert_close(a, b, msg=name)
+
+
+def test_init_from_keeps_loaded_weights_and_fresh_modules(scans, tmp_path):
+    config = tiny_config(scans, tmp_path / "a", steps=1)
+    config.model["pointconv"] = {**TINY_MODEL["pointconv"], "center_skip": False}
+    result = Trainer(config, progress=False).fit()
+    grown = tiny_config(scans, tmp_path / "b", steps=1)
+    grown.model["pointconv"] = {**TINY_MODEL["pointconv"], "center_skip": True}
+    grown.init_from = str(result.final_path)
+    trainer = Trainer(grown, progress=False)
+    before = load_weights(result.final_path).state_dict()
+    for name, value in trainer.model.state_dict().items():
+        if name.startswith("point_conv.skip"):
+            assert torch.all(value == 0)
+        else:
+            torch.testing.assert_close(value, before[name], msg=name)
 
 
 def test_paper_config_trains(scans, tmp_path):

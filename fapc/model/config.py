@@ -60,6 +60,9 @@ class PointConvConfig:
     weight_out: int = 8  # Cmid: weight-net output per neighbour (paper: 32)
     fc: tuple[int, ...] = (128, 64)  # FC after (C x K)(K x Cmid); last = point feature D
     coord_scale_m: float = 0.1  # relative coordinates are divided by this
+    # add a linear map of the point's own fused 2D feature to the conv output (not in the
+    # paper: the point head lagged the 2D head by 0.06 mIoU after 200 CPU updates)
+    center_skip: bool = False
 
     def validate(self) -> None:
         if self.neighbours <= 0:
@@ -99,8 +102,8 @@ class ModelConfig:
     @classmethod
     def light(cls) -> ModelConfig:
         """Real time on a 2-core CPU: small encoder at 160x120 with HHA depth input, 32-d
-        pixels, 64-d points."""
-        return cls()
+        pixels, 64-d points, centre skip."""
+        return cls(pointconv=PointConvConfig(center_skip=True))
 
     @classmethod
     def paper(cls) -> ModelConfig:

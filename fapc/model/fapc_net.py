@@ -40,7 +40,7 @@ class FAPCNet(nn.Module):
             if self.config.aux_head else None
         self.point_conv = FusionAwarePointConv(
             enc.out_channels, tuple(pc.weight_hidden), pc.weight_out, tuple(pc.fc),
-            pc.coord_scale_m,
+            pc.coord_scale_m, pc.center_skip,
         )
         self.classifier = nn.Linear(pc.feature_dim, self.config.num_classes)
 

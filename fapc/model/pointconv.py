@@ -31,6 +31,8 @@ class FusionAwarePointConv(nn.Module):
         fc: sizes of the fully connected layers after the convolution (paper
             1024, 256, 128); the last one is the output feature size D.
         coord_scale_m: relative coordinates are divided by this before the weight net.
+        center_skip: add a linear map of the point's own feature (neighbour column 0,
+            which is the point itself) to the output (zero-initialised; not in the paper).
 
     Shapes:
         rel_xyz: (N, K, 3) float32 neighbour minus centre, metres.
@@ -51,6 +53,7 @@ class FusionAwarePointConv(nn.Module):
         weight_out: int = 32,
         fc: tuple[int, ...] = (1024, 256, 128),
         coord_scale_m: float = 0.1,
+        center_skip: bool = False,
     ) -> None:
         super().__init__()
         self.in_channels, self.weight_out = in_channels, weight_out
@@ -62,6 +65,10 @@ class FusionAwarePointConv(nn.Module):
             if isinstance(m, nn.Linear):
                 nn.init.kaiming_normal_(m.weight, nonlinearity="relu")
                 nn.init.zeros_(m.bias)
+        self.skip = nn.Linear(in_channels, fc[-1]) if center_skip else None
+        if self.skip is not None:
+            nn.init.zeros_(self.skip.weight)
+            nn.init.zeros_(self.skip.bias)
 
     def forward(
         self, rel_xyz: torch.Tensor, features: torch.Tensor, valid: torch.Tensor
@@ -74,4 +81,7 @@ class FusionAwarePointConv(nn.Module):
         conv = torch.bmm(features.transpose(1, 2), weights)  # (N, C, Cmid)
         count = valid.sum(dim=1).clamp_min(1).to(conv.dtype).view(n, 1, 1)
         conv = conv / count
-        return self.fc(self.norm(conv.reshape(n, c * self.weight_out)))  # (N, D)
+        out = self.fc(self.norm(conv.reshape(n, c * self.weight_out)))  # (N, D)
+        if self.skip is not None:
+            out = out + self.skip(features[:, 0])
+        return out
