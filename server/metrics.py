@@ -31,6 +31,13 @@ class Metrics:
         self.sessions_created = Counter("fapc_sessions_created", "Sessions created", registry=r)
         self.sessions_closed = Counter("fapc_sessions_closed", "Sessions closed, by reason",
                                        ["reason"], registry=r)
+        self.snapshots = Counter("fapc_snapshots", "Session snapshots, by why and result",
+                                 ["why", "result"], registry=r)
+        self.snapshot_seconds = Histogram("fapc_snapshot_seconds",
+                                          "Taking and writing one session snapshot",
+                                          buckets=_BUCKETS, registry=r)
+        self.sessions_resumed = Counter("fapc_sessions_resumed",
+                                        "Sessions restored from a snapshot", registry=r)
         Gauge("fapc_sessions", "Open sessions", registry=r).set_function(sessions)
         Gauge("fapc_map_points", "Map points over all open sessions",
               registry=r).set_function(map_points)

@@ -20,6 +20,7 @@ import grpc
 from fapc.model import FAPCNet
 from fapc.pipeline import OnlineSegmenter
 from fapc.server.config import SnapshotConfig
+from fapc.server.metrics import Metrics
 from fapc.server.sessions import ServiceError, Session, SessionManager
 from fapc.server.snapshots import (
     LocalDirStore,
@@ -103,18 +104,26 @@ class Snapshotter:
     Every I/O runs on ``pool`` (the server's worker threads), off the event loop.
     """
 
-    def __init__(self, config: SnapshotConfig, store: SnapshotStore, pool: ThreadPoolExecutor):
+    def __init__(self, config: SnapshotConfig, store: SnapshotStore, pool: ThreadPoolExecutor,
+                 metrics: Metrics | None = None):
         self.config = config
         self.store = store
         self.pool = pool
+        self.metrics = metrics
         self.written = 0  # snapshots written since the server started
         self.failed = 0  # snapshot writes that failed (logged; the session goes on)
 
     @classmethod
-    def from_config(cls, config: SnapshotConfig, pool: ThreadPoolExecutor
-                    ) -> Snapshotter | None:
+    def from_config(cls, config: SnapshotConfig, pool: ThreadPoolExecutor,
+                    metrics: Metrics | None = None) -> Snapshotter | None:
         store = open_store(config)
-        return cls(config, store, pool) if store is not None else None
+        return cls(config, store, pool, metrics) if store is not None else None
+
+    def _count(self, why: str, result: str, seconds: float | None = None) -> None:
+        if self.metrics is not None:
+            self.metrics.snapshots.labels(why, result).inc()
+            if seconds is not None:
+                self.metrics.snapshot_seconds.observe(seconds)
 
     def check(self) -> None:
         """Raise :class:`SnapshotStoreError` unless the store is reachable (at start)."""
@@ -145,10 +154,12 @@ class Snapshotter:
             await loop.run_in_executor(self.pool, self.store.put, session.id, data)
         except (SnapshotStoreError, ValueError) as e:
             self.failed += 1
+            self._count(why, "failed")
             log.error("snapshot failed", extra={"session": session.id, "why": why,
                                                 "error": str(e)})
             return False
         self.written += 1
+        self._count(why, "written", time.perf_counter() - t0)
         session.snapshot_index = snap.last_index
         session.snapshot_mark = (snap.frames_processed, snap.frames_dropped,
                                  snap.frames_skipped, snap.last_index)
@@ -210,4 +221,7 @@ async def resume_from_store(snapshots: Snapshotter | None, manager: SessionManag
     loop = asyncio.get_running_loop()
     session = await loop.run_in_executor(snapshots.pool, restored_session, snap,
                                          manager.model, manager.model_name)
-    return manager.adopt(session)
+    adopted = manager.adopt(session)
+    if adopted is session and snapshots.metrics is not None:
+        snapshots.metrics.sessions_resumed.inc()
+    return adopted

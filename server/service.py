@@ -63,7 +63,8 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
         self.draining = False
         self.started = time.monotonic()
         self._backlogs: dict[str, Backlog] = {}  # session id -> its attached stream's backlog
-        self.snapshots = Snapshotter.from_config(config.snapshots, self.pool)  # None: off
+        self.snapshots = Snapshotter.from_config(config.snapshots, self.pool,
+                                                 self.metrics)  # None: snapshots off
 
     def load(self, model: FAPCNet, model_name: str) -> None:
         """Serve sessions with ``model`` (shared by all of them)."""
@@ -165,7 +166,7 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
         if reason == CLIENT_CLOSE and not self.snapshots.config.keep_on_close:
             await self.snapshots.forget(session.id)
         else:
-            await self.snapshots.take(session, reason)
+            await self.snapshots.take(session, "close" if reason == CLIENT_CLOSE else "idle")
 
     async def ResumeSession(self, request: pb.SessionRef,
                             context: grpc.aio.ServicerContext) -> pb.Session:

@@ -16,6 +16,7 @@ from dataclasses import replace
 import grpc
 import numpy as np
 import pytest
+import torch
 from test_client import ThreadServer
 from test_server import HEADER, get_map, make_config, new_session, request, serving, stream
 
@@ -25,7 +26,7 @@ from fapc.pipeline import OnlineSegmenter, SegmenterConfig
 from fapc.server import create_server
 from fapc.server.app import load_model
 from fapc.server.config import ModelSettings, SnapshotConfig
-from fapc.server.resume import progress, restored_session, snapshot_of
+from fapc.server.resume import Snapshotter, progress, restored_session, snapshot_of
 from fapc.server.sessions import Session
 from fapc.server.snapshots import (
     LocalDirStore,
@@ -204,6 +205,19 @@ def test_redis_store_round_trip_is_exact(redis_url, model, scan, frames):
 # ------------------------------------------------------------------ the server's policy
 
 
+def test_due_after_n_frames_or_t_seconds_since_the_last_snapshot(scan, tmp_path):
+    config = SnapshotConfig(store="dir", path=str(tmp_path), every_frames=3, every_s=10.0)
+    policy = Snapshotter(config, LocalDirStore(tmp_path), pool=None)
+    s = Session(id="x", config=pb.SessionConfig(), intrinsics=scan.intrinsics, segmenter=None)
+    assert not policy.due(s)
+    s.frames_processed, s.frames_skipped, s.last_index = 2, 1, 2
+    assert policy.due(s)  # 3 frames (fused or skipped) since none
+    s.snapshot_mark, s.snapshot_at = progress(s), 100.0
+    assert not policy.due(s, now=200.0)  # nothing new, however long ago
+    s.frames_processed, s.last_index = 3, 3
+    assert not policy.due(s, now=105.0) and policy.due(s, now=110.0)
+
+
 def snap_config(tmp_path, **kw):
     snaps = SnapshotConfig(store="dir", path=str(tmp_path / "snaps"), **kw)
     return replace(make_config(), snapshots=snaps)
@@ -220,6 +234,9 @@ async def test_results_carry_the_snapshot_index_every_n_frames(model, scan, fram
         assert info.snapshot_index == 5
         snap = decode_snapshot((tmp_path / "snaps" / f"{sid}.snap").read_bytes(), "t")
         assert snap.last_index == 5 and snap.frames_processed == 6
+        registry = s.server.servicer.metrics.registry
+        assert registry.get_sample_value(
+            "fapc_snapshots_total", {"why": "periodic", "result": "written"}) == 2
 
 
 async def test_resume_takes_over_an_open_session_or_says_not_found(model, scan, frames,
@@ -273,6 +290,8 @@ async def test_drain_snapshots_then_ends_the_stream_telling_the_client_to_resume
     async with serving(model, config) as b:
         resumed = await b.stub.ResumeSession(pb.SessionRef(session_id=sid))
         assert (resumed.last_frame_index, resumed.resumed) == (2, True)
+        registry = b.server.servicer.metrics.registry
+        assert registry.get_sample_value("fapc_sessions_resumed_total") == 1
         after = await get_map(b.stub, sid)
         for name in ("xyz", "color", "labels", "confidence", "observations"):
             np.testing.assert_array_equal(before[name], after[name])
@@ -324,6 +343,10 @@ async def test_async_client_resumes_on_the_other_server_after_a_drain(model, sca
     moves the session to the second without the caller doing anything; same map as an
     uninterrupted run."""
     config = snap_config(tmp_path, every_frames=0)
+    threads = torch.get_num_threads()
+    # one torch thread throughout: a stopping server restores the thread count it found,
+    # and a step on another thread count may round float16 confidences differently
+    torch.set_num_threads(1)
     a, port_a = await create_server(config, model=model, model_name="untrained")
     b, port_b = await create_server(config, model=model, model_name="untrained")
     stopping = None
@@ -353,6 +376,7 @@ async def test_async_client_resumes_on_the_other_server_after_a_drain(model, sca
         await b.stop(0)
         if stopping is None:
             await a.stop(0)
+        torch.set_num_threads(threads)
 
 
 async def test_a_server_whose_redis_store_is_unreachable_does_not_start(model):
