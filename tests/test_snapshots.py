@@ -1,6 +1,7 @@
 """Session snapshots in process: the blob, the stores (a folder and a real Redis), exact
 restore, and the server's snapshot policy, ResumeSession, drain and close behaviour
-through a real grpc.aio server on port 0."""
+through a real grpc.aio server on port 0. The reconnecting clients: test_reconnect.py;
+real server processes: test_resume.py."""
 
 from __future__ import annotations
 
@@ -16,11 +17,8 @@ from dataclasses import replace
 import grpc
 import numpy as np
 import pytest
-import torch
-from test_client import ThreadServer
 from test_server import HEADER, get_map, make_config, new_session, request, serving, stream
 
-from fapc.client import AsyncClient, Client, ReconnectPolicy, ServerUnavailable
 from fapc.data.synthetic import SyntheticScan
 from fapc.pipeline import OnlineSegmenter, SegmenterConfig
 from fapc.server import create_server
@@ -337,68 +335,9 @@ async def test_a_corrupt_snapshot_is_data_loss_naming_the_checksum(model, scan, 
         assert "checksum mismatch" in e.value.details() and sid in e.value.details()
 
 
-async def test_async_client_resumes_on_the_other_server_after_a_drain(model, scan, frames,
-                                                                      tmp_path):
-    """Two servers on one store behind one two-address target: draining the first mid-scan
-    moves the session to the second without the caller doing anything; same map as an
-    uninterrupted run."""
-    config = snap_config(tmp_path, every_frames=0)
-    threads = torch.get_num_threads()
-    # one torch thread throughout: a stopping server restores the thread count it found,
-    # and a step on another thread count may round float16 confidences differently
-    torch.set_num_threads(1)
-    a, port_a = await create_server(config, model=model, model_name="untrained")
-    b, port_b = await create_server(config, model=model, model_name="untrained")
-    stopping = None
-    try:
-        async with AsyncClient(f"ipv4:127.0.0.1:{port_a},127.0.0.1:{port_b}") as c:
-            session, results = await c.replay(frames, fps=20, points_per_frame=256,
-                                              reconnect=ReconnectPolicy(backoff_s=0.05))
-            assert a.servicer.sessions.get(session.id)  # created on the first address
-            seen = []
-            async for r in results:
-                seen.append(r.frame_index)
-                if r.frame_index == 2:
-                    stopping = asyncio.create_task(a.stop(5.0))
-            await stopping
-            info, got = await c.get_session(session), await c.get_map(session)
-        assert seen == list(range(len(frames)))
-        assert results.recovery.reconnects == 1 and results.recovery.frames_lost == 0
-        assert results.recovery.resumed_at[0] >= 2
-        assert info.frames_processed == len(frames)
-        async with AsyncClient(f"127.0.0.1:{port_b}") as ref:
-            other, plain = await ref.replay(frames, points_per_frame=256, reconnect=None)
-            assert len([r async for r in plain]) == len(frames)
-            want = await ref.get_map(other)
-        for name in ("xyz", "color", "labels", "confidence", "observations"):
-            np.testing.assert_array_equal(getattr(got, name), getattr(want, name))
-    finally:
-        await b.stop(0)
-        if stopping is None:
-            await a.stop(0)
-        torch.set_num_threads(threads)
-
-
 async def test_a_server_whose_redis_store_is_unreachable_does_not_start(model):
     url = f"redis://127.0.0.1:{_free_port()}/0"
     config = replace(make_config(), snapshots=SnapshotConfig(store="redis", redis_url=url))
     with pytest.raises(OSError, match="cannot reach") as e:
         await create_server(config, model=model, model_name="untrained")
     assert url in str(e.value)
-
-
-def test_sync_stream_gives_up_after_its_attempts_when_nothing_can_resume(model, scan, frames):
-    """A drained server and no other replica: the stream tries ResumeSession
-    ``attempts`` times, then raises ServerUnavailable (reconnect=None raises at once)."""
-    server = ThreadServer(model, make_config())
-    with Client(f"127.0.0.1:{server.port}") as c:
-        session = c.create_session(scan.intrinsics, points_per_frame=256)
-        policy = ReconnectPolicy(attempts=2, backoff_s=0.05, max_backoff_s=0.1)
-        results = c.stream(session, frames, fps=10, reconnect=policy)
-        assert next(results).frame_index == 0
-        server.stop()
-        with pytest.raises(ServerUnavailable, match="not resumed after 2 tries"):
-            list(results)
-        assert results.recovery.reconnects == 0
-    with pytest.raises(ValueError, match="window_frames"):
-        ReconnectPolicy(window_frames=0)

@@ -1,0 +1,93 @@
+"""The reconnecting clients against real in-process servers: the async client moved
+between two servers sharing a store by a drain, and the sync stream's give-up path."""
+
+from __future__ import annotations
+
+import asyncio
+
+import numpy as np
+import pytest
+import torch
+from test_client import ThreadServer
+from test_server import make_config
+from test_snapshots import snap_config
+
+from fapc.client import AsyncClient, Client, ReconnectPolicy, ServerUnavailable
+from fapc.data.synthetic import SyntheticScan
+from fapc.server import create_server
+from fapc.server.app import load_model
+from fapc.server.config import ModelSettings
+
+
+@pytest.fixture(scope="module")
+def model():
+    return load_model(ModelSettings(weights="untrained"))[0]
+
+
+@pytest.fixture(scope="module")
+def scan():
+    return SyntheticScan(4, num_frames=8, width=80, height=60)
+
+
+@pytest.fixture(scope="module")
+def frames(scan):
+    return list(scan)
+
+
+async def test_async_client_resumes_on_the_other_server_after_a_drain(model, scan, frames,
+                                                                      tmp_path):
+    """Two servers on one store behind one two-address target: draining the first mid-scan
+    moves the session to the second without the caller doing anything; same map as an
+    uninterrupted run."""
+    config = snap_config(tmp_path, every_frames=0)
+    threads = torch.get_num_threads()
+    # one torch thread throughout: a stopping server restores the thread count it found,
+    # and a step on another thread count may round float16 confidences differently
+    torch.set_num_threads(1)
+    a, port_a = await create_server(config, model=model, model_name="untrained")
+    b, port_b = await create_server(config, model=model, model_name="untrained")
+    stopping = None
+    try:
+        async with AsyncClient(f"ipv4:127.0.0.1:{port_a},127.0.0.1:{port_b}") as c:
+            session, results = await c.replay(frames, fps=20, points_per_frame=256,
+                                              reconnect=ReconnectPolicy(backoff_s=0.05))
+            assert a.servicer.sessions.get(session.id)  # created on the first address
+            seen = []
+            async for r in results:
+                seen.append(r.frame_index)
+                if r.frame_index == 2:
+                    stopping = asyncio.create_task(a.stop(5.0))
+            await stopping
+            info, got = await c.get_session(session), await c.get_map(session)
+        assert seen == list(range(len(frames)))
+        assert results.recovery.reconnects == 1 and results.recovery.frames_lost == 0
+        assert results.recovery.resumed_at[0] >= 2
+        assert info.frames_processed == len(frames)
+        async with AsyncClient(f"127.0.0.1:{port_b}") as ref:
+            other, plain = await ref.replay(frames, points_per_frame=256, reconnect=None)
+            assert len([r async for r in plain]) == len(frames)
+            want = await ref.get_map(other)
+        for name in ("xyz", "color", "labels", "confidence", "observations"):
+            np.testing.assert_array_equal(getattr(got, name), getattr(want, name))
+    finally:
+        await b.stop(0)
+        if stopping is None:
+            await a.stop(0)
+        torch.set_num_threads(threads)
+
+
+def test_sync_stream_gives_up_after_its_attempts_when_nothing_can_resume(model, scan, frames):
+    """A drained server and no other replica: the stream tries ResumeSession
+    ``attempts`` times, then raises ServerUnavailable (reconnect=None raises at once)."""
+    server = ThreadServer(model, make_config())
+    with Client(f"127.0.0.1:{server.port}") as c:
+        session = c.create_session(scan.intrinsics, points_per_frame=256)
+        policy = ReconnectPolicy(attempts=2, backoff_s=0.05, max_backoff_s=0.1)
+        results = c.stream(session, frames, fps=10, reconnect=policy)
+        assert next(results).frame_index == 0
+        server.stop()
+        with pytest.raises(ServerUnavailable, match="not resumed after 2 tries"):
+            list(results)
+        assert results.recovery.reconnects == 0
+    with pytest.raises(ValueError, match="window_frames"):
+        ReconnectPolicy(window_frames=0)
