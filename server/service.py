@@ -186,6 +186,8 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
             session = self._lookup(session_id)
         except ServiceError:
             principal = current_principal()
+            if principal is not None:  # a resumed session counts against the owner's limit
+                self.sessions.check_principal(principal.name, principal.max_sessions)
             session = await resume_from_store(self.snapshots, self.sessions, session_id,
                                               principal.name if principal else None)
             return session, True

@@ -181,11 +181,7 @@ class SessionManager:
         if len(self._open) >= limit:
             raise ServiceError(grpc.StatusCode.RESOURCE_EXHAUSTED,
                                f"max_sessions: {limit} sessions are open; close one or retry later")
-        owned = sum(s.principal == principal for s in self._open.values())
-        if principal_max_sessions and owned >= principal_max_sessions:
-            raise ServiceError(grpc.StatusCode.RESOURCE_EXHAUSTED,
-                               f"max_sessions (principal): {principal!r} has {owned} sessions "
-                               f"open, its limit; close one or retry later")
+        self.check_principal(principal, principal_max_sessions)
         try:
             seg = OnlineSegmenter(segmenter_config(cfg, k, self.config), model=self.model)
         except ValueError as e:
@@ -197,6 +193,14 @@ class SessionManager:
                                            "resolution": f"{k.width}x{k.height}",
                                            "points_per_frame": cfg.points_per_frame})
         return session
+
+    def check_principal(self, principal: str, limit: int) -> None:
+        """``RESOURCE_EXHAUSTED`` when ``principal`` holds ``limit`` open sessions (0: none)."""
+        owned = sum(s.principal == principal for s in self._open.values())
+        if limit and owned >= limit:
+            raise ServiceError(grpc.StatusCode.RESOURCE_EXHAUSTED,
+                               f"max_sessions (principal): {principal!r} has {owned} sessions "
+                               f"open, its limit; close one or retry later")
 
     def _new_id(self, proposed: str) -> str:
         if PROPOSED_ID.fullmatch(proposed) and proposed not in self._open \

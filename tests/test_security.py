@@ -278,8 +278,9 @@ async def test_another_principals_session_is_not_found_like_an_unknown_id(model,
 
 async def test_a_resumed_session_stays_its_owners_on_another_replica(model, frames, tmp_path):
     """Two servers sharing a snapshot folder: only the owner resumes the session on the
-    second; another principal gets NOT_FOUND exactly as for an id never issued."""
-    auth = AuthConfig(principals_file=principals_file(tmp_path))
+    second; another principal gets NOT_FOUND exactly as for an id never issued; a resumed
+    session counts against the owner's session limit."""
+    auth = AuthConfig(principals_file=principals_file(tmp_path, alice={"max_sessions": 1}))
     shared = SnapshotConfig(store="dir", path=str(tmp_path / "store"), every_frames=1)
     async with serving(model, config(auth=auth, snapshots=shared)) as first, \
             serving(model, config(auth=auth, snapshots=shared)) as second:
@@ -296,6 +297,10 @@ async def test_a_resumed_session_stays_its_owners_on_another_replica(model, fram
             assert messages[0] == messages[1]
             assert await bob.list_sessions() == []
         async with AsyncClient(second, token=ALICE) as alice:
+            other = await alice.create_session(frames[0].intrinsics)
+            with pytest.raises(ServerBusy, match="max_sessions"):
+                await alice.resume_session(session)
+            await alice.close_session(other)
             resumed = await alice.resume_session(session)
             assert resumed.id == session.id and resumed.last_frame_index == 1
             assert await points_of(alice, session) == points
