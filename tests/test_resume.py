@@ -128,10 +128,10 @@ def interrupted_run(first: Replica, second: Replica, frames, at: int, sig: int,
         for r in replay:
             seen.append(r.frame_index)
             if r.frame_index == at:
-                with Client(target(first)) as direct:  # the session lives on `first`
-                    assert direct.get_session(replay.session_id).frames_processed == at + 1
-                first.proc.send_signal(sig)
+                first.proc.send_signal(sig)  # at once: frames after `at` are still to come
         first.proc.wait(60)
+        created = f'"msg": "session created", "session": "{replay.session_id}"'
+        assert created in first.log()  # the scan started on `first`
         return seen, replay.recovery, c.get_map(replay.session_id), \
             c.get_session(replay.session_id)
 
