@@ -70,12 +70,14 @@ class Trainer:
         self.step, self.best_miou, self.last_loss = 0, float("nan"), float("nan")
         if resume:
             self._load_checkpoint()
+            self._log({"resumed_at": self.step, "steps": config.schedule.steps})
         else:
             if config.init_from:
                 self._init_from(config.init_from)
-            (self.out / "config.yaml").write_text(yaml.safe_dump(_plain(config.to_dict()),
-                                                                 sort_keys=False))
             (self.out / "log.jsonl").write_text("")
+        # the settings in force (a resume may have changed schedule.steps)
+        (self.out / "config.yaml").write_text(yaml.safe_dump(_plain(config.to_dict()),
+                                                             sort_keys=False))
 
     def _class_weights(self) -> torch.Tensor | None:
         """(classes,) float32 loss weights from the label frequencies of sampled frames."""
