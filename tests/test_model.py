@@ -201,4 +201,4 @@ def test_shipped_weights_load_when_present():
         pytest.skip("no shipped weights in this checkout")
     model = load_default_model("cpu")
     assert model.config.encoder.kind == "light" and not model.training
-    assert math.isfinite(float(next(model.parameters()).sum()))
+    assert all(math.isfinite(float(p.detach().sum())) for p in model.parameters())

@@ -244,6 +244,24 @@ def test_cuda_device_is_refused_without_cuda():
         OnlineSegmenter(SegmenterConfig(device="cuda"), model=tiny_model())
 
 
+def test_shipped_weights_label_a_held_out_synthetic_scan():
+    from fapc.data.labels import nyu40_to_class
+    from fapc.data.synthetic import SyntheticScan
+    from fapc.model import DEFAULT_WEIGHTS, load_default_model
+
+    if not DEFAULT_WEIGHTS.exists():
+        pytest.skip("no shipped weights in this checkout")
+    scan = SyntheticScan(2003, num_frames=40, width=160, height=120)  # not a training scene
+    seg = OnlineSegmenter(SegmenterConfig(points_per_frame=2048, device="cpu"),
+                          model=load_default_model("cpu"))
+    for i in (0, 1, 2):
+        out = seg.step(scan[i], label_image=True)
+    gt = nyu40_to_class(scan[2].label)
+    scored = (gt != IGNORE) & (out.label_image != IGNORE)
+    assert scored.mean() > 0.5
+    assert (out.label_image[scored] == gt[scored]).mean() > 0.5  # chance is ~0.05
+
+
 def zbuffer_reference(rows, cols, z, values, h, w):
     image = np.full((h, w), IGNORE, np.uint8)
     zmap = np.full((h, w), np.inf, np.float32)
