@@ -316,8 +316,10 @@ def training_records(weights: Path) -> list[Path]:
 def training_seeds(weights: Path) -> set[int]:
     """Seeds of the synthetic scenes ``weights`` were trained on, from its records.
 
-    Every ``sceneNNNN_00`` name in them, and every folder they name that exists here
-    (the ``synthetic.json`` seed, else the ``sceneNNNN`` name, of each scan in it).
+    Every ``sceneNNNN_00`` name in them, the scenes of every ``fapc data synth`` command
+    they quote (``--seed S --scenes N``: scenes ``S*1000 .. S*1000+N-1``), and every
+    folder they name that exists here (the ``synthetic.json`` seed, else the
+    ``sceneNNNN`` name, of each scan in it).
     Evaluation reports (``fapc evaluate --json``) in the same folder are not records.
     """
     seeds: set[int] = set()
@@ -328,6 +330,7 @@ def training_seeds(weights: Path) -> set[int]:
             continue
         for value in _strings(record):
             seeds |= {int(m) for m in _SCENE_NAME.findall(value)}
+            seeds |= _synth_command_seeds(value)
             seeds |= _folder_seeds(value)
     return seeds
 
@@ -340,6 +343,18 @@ def _strings(node: Any) -> list[str]:
     if isinstance(node, list):
         return [s for item in node for s in _strings(item)]
     return []
+
+
+def _synth_command_seeds(text: str) -> set[int]:
+    from fapc.data.synthetic import scene_numbers
+
+    seeds: set[int] = set()
+    for command in re.split(r"&&|;|\n", text):
+        if "data synth" not in command:
+            continue
+        flags = dict(re.findall(r"--(scenes|seed)[ =](\d+)", command))
+        seeds |= set(scene_numbers(int(flags.get("scenes", 10)), int(flags.get("seed", 0))))
+    return seeds
 
 
 def _folder_seeds(text: str) -> set[int]:

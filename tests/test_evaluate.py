@@ -203,6 +203,12 @@ def test_held_out_check_reads_training_records(tmp_path):
         {"protocol": {}, "variants": {}, "data": {"seeds": [10000]}, "n": ["scene10000_00"]}))
     assert eval_report.training_seeds(run) == {1000, 1001}  # the evaluation report is skipped
     assert eval_report.check_held_out(0, 4, tmp_path / "none" / "w.pt") == 0
+    quoted = tmp_path / "quoted" / "w.pt"  # data folders gone (CI): the synth commands remain
+    quoted.parent.mkdir()
+    command = ("fapc data synth --scenes 3 --seed 1 --out /gone/train && fapc data synth "
+               "--seed 2 --scenes 2 --out /gone/val && fapc train --data /gone/train --seed 0")
+    quoted.with_suffix(".json").write_text(json.dumps({"command": command}))
+    assert eval_report.training_seeds(quoted) == {1000, 1001, 1002, 2000, 2001}
 
 
 CLEAN = SensorConfig(depth_noise_a=0, depth_noise_b=0, grazing_deg=90, grazing_ramp_deg=0,
