@@ -29,7 +29,8 @@ PROTOCOL = {
     "cohort": "the same points (observed by at least m frames, with a ground truth each "
     "time) scored at their 1st .. m-th observation",
     "mean_iou": "mean over classes present in the ground truth or the prediction; classes "
-    "absent from both are excluded",
+    "absent from both are excluded (a class only predicted counts with IoU 0)",
+    "mean_iou_gt_classes": "mean over the classes present in the ground truth only",
     "missing": "pixels with a ground-truth class but no projected map point are left out of "
     "accuracy/IoU and reported as coverage; 'strict' counts them as errors",
 }
@@ -48,6 +49,8 @@ def scores_dict(conf: Confusion) -> dict[str, Any]:
         "accuracy": _num(s.accuracy),
         "mean_iou": _num(s.mean_iou),
         "classes_in_mean": int(s.present.sum()),
+        "mean_iou_gt_classes": _num(s.iou[gt_pixels > 0].mean()) if (gt_pixels > 0).any()
+        else None,
         "coverage": _num(s.coverage),
         "scored": s.scored,
         "strict_accuracy": _num(strict.accuracy),
@@ -155,7 +158,8 @@ def _summary(name: str, v: dict[str, Any]) -> list[str]:
         f"[{name}] {v['frames']} frames, {len(v['skipped'])} skipped, "
         f"{_f(v['ms_per_frame'], 0)} ms/frame (segmenter total)",
         f"  2D online: pixel accuracy {_f(o['accuracy'], 0)}, mIoU {_f(o['mean_iou'], 0)} over "
-        f"{o['classes_in_mean']} classes, coverage {_f(o['coverage'], 0)} "
+        f"{o['classes_in_mean']} classes ({_f(o['mean_iou_gt_classes'], 0)} over the "
+        f"{sum(1 for c in o['gt_count'].values() if c)} in GT), coverage {_f(o['coverage'], 0)} "
         f"(strict: acc {_f(o['strict_accuracy'], 0)}, mIoU {_f(o['strict_mean_iou'], 0)})",
         f"  2D final:  pixel accuracy {_f(fin['accuracy'], 0)}, mIoU {_f(fin['mean_iou'], 0)}, "
         f"coverage {_f(fin['coverage'], 0)}",

@@ -285,7 +285,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     src.add_argument("--data", nargs="+", metavar="PATH",
                      help="labelled dataset(s): ScanNet export, .sens, or a folder of scenes")
     src.add_argument("--max-frames", type=int, default=None, help="frames per --data scan")
-    src.add_argument("--synthetic", type=int, default=4, metavar="N", help="synthetic scans")
+    src.add_argument("--synthetic", type=int, default=5, metavar="N",
+                     help="synthetic scans (5 = one of each room type)")
     src.add_argument("--seed", type=int, default=HELD_OUT_SEED,
                      help=f"first synthetic seed (default {HELD_OUT_SEED}: not used in training)")
     src.add_argument("--frames", type=int, default=40, help="frames per synthetic scan")

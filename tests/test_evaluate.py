@@ -161,6 +161,8 @@ def test_report_json_table_and_plot(tmp_path):
     ious = [v for v in full["iou"].values() if v is not None]
     assert full["mean_iou"] == pytest.approx(np.mean(ious), abs=1e-5)
     assert 0.0 <= full["mean_iou"] <= 1.0 and full["classes_in_mean"] == len(ious) > 6
+    in_gt = [full["iou"][n] for n, c in full["gt_count"].items() if c > 0]
+    assert len(in_gt) == 6 and full["mean_iou_gt_classes"] == pytest.approx(np.mean(in_gt))
     assert back["variants"]["full"]["frames"] == 20
     assert back["variants"]["full"]["cohort"]["points"] == 600
     assert back["variants"]["full"]["ms_per_frame"] == pytest.approx(50.0)
