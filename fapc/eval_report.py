@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from fapc.data.labels import CLASS_NAMES
+from fapc.data.labels import CLASS_NAMES, PALETTE
 from fapc.metrics import Confusion, FusionCohort, FusionCurve, scores
 
 PROTOCOL = {
@@ -262,11 +262,12 @@ def plot_fusion_curves(results, variants, out: Path, min_points: int = 50) -> No
     full = _total(results[first.name], "fusion")
     fig, axes = plt.subplots(1, 3 if sweep else 2, figsize=(16 if sweep else 11, 4.2))
     left, right = axes[0], axes[1]
-    x = full.fusions
+    x, cohort_size = full.fusions, 0
     for c, name in enumerate(CLASS_NAMES):
         ok = full.total[:, c] >= min_points
         if ok.sum() >= 2:
-            left.plot(x[ok], full.class_accuracy[ok, c], marker=".", label=name)
+            left.plot(x[ok], full.class_accuracy[ok, c], marker=".", label=name,
+                      color=PALETTE[c] / 255.0)
     left.set(title=f"per class ({first.name})", xlabel="times fused", ylabel="accuracy")
     if left.get_legend_handles_labels()[0]:
         left.legend(fontsize=7, ncol=2)
@@ -276,9 +277,11 @@ def plot_fusion_curves(results, variants, out: Path, min_points: int = 50) -> No
         cohort = _total(results[name], "cohort")
         if cohort is not None and cohort.points:
             right.plot(np.arange(1, cohort.correct.size + 1), cohort.accuracy, ls="--",
-                       color=line.get_color(), label=f"{name}: same {cohort.points} points")
-    right.set(title="accuracy (dashed: a fixed set of points)",
-              xlabel="times fused (last point: or more)")
+                       color=line.get_color())
+            cohort_size = cohort.points
+    right.set(title="accuracy by times fused", xlabel="times fused (last point: or more)")
+    if cohort_size:
+        right.plot([], [], ls="--", color="grey", label=f"same {cohort_size} points")
     if right.get_legend_handles_labels()[0]:
         right.legend(fontsize=8)
     if sweep:
