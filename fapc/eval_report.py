@@ -90,6 +90,14 @@ def _total(results, attr: str):
     return total
 
 
+def _stages(results: Sequence, frames: int) -> dict[str, float | None]:
+    stages: dict[str, float] = {}
+    for r in results:
+        for stage, ms in r.stage_ms.items():
+            stages[stage] = stages.get(stage, 0.0) + ms
+    return {k: _num(v / frames) for k, v in stages.items()} if frames else {}
+
+
 def variant_dict(variant, results: Sequence) -> dict[str, Any]:
     frames = sum(r.frames for r in results)
     total_ms = sum(r.total_ms for r in results)
@@ -105,6 +113,7 @@ def variant_dict(variant, results: Sequence) -> dict[str, Any]:
         "frames": frames,
         "skipped": [f"{r.name} {s}" for r in results for s in r.skipped],
         "ms_per_frame": _num(total_ms / frames) if frames else None,
+        "stage_ms_per_frame": _stages(results, frames),
         "scans": [
             {
                 "name": r.name,
@@ -166,6 +175,10 @@ def _summary(name: str, v: dict[str, Any]) -> list[str]:
     ]
     if p3 is not None:
         lines.append(f"  3D points: accuracy {_f(p3['accuracy'], 0)}, mIoU {_f(p3['mean_iou'], 0)}")
+    if v["stage_ms_per_frame"]:
+        stages = ", ".join(f"{k} {ms:.1f}" for k, ms in v["stage_ms_per_frame"].items()
+                           if ms is not None and k != "total")
+        lines.append(f"  ms per frame by stage: {stages}")
     return lines
 
 

@@ -130,6 +130,7 @@ class ScanResult:
     frames: int = 0  # frames fused
     skipped: list[str] = field(default_factory=list)  # "index: reason" of rejected frames
     total_ms: float = 0.0  # sum of the segmenter's per-frame "total" timings
+    stage_ms: dict[str, float] = field(default_factory=dict)  # sums of every timing key
     map_points: int = 0  # map size at the end
     cohort: FusionCohort | None = None  # the same points through their first observations
 
@@ -156,6 +157,8 @@ def _online_step(seg, frame: Frame, result: ScanResult, counter: FusionCounter,
     out = seg.step(frame)
     result.frames += 1
     result.total_ms += float(out.timings_ms.get("total", 0.0))
+    for stage, ms in out.timings_ms.items():
+        result.stage_ms[stage] = result.stage_ms.get(stage, 0.0) + float(ms)
     predicted = seg.render_labels(frame.intrinsics, frame.pose, frame.depth)
     result.online += frame_confusion(frame, predicted)
     fusions = counter.observe(out.point_ids)

@@ -146,7 +146,8 @@ def made_up_result(rng, name, quality) -> ScanResult:
     conf = confusion_matrix(gt, pred)
     curve = accuracy_by_fusions(fusions, gt, pred, max_fusions=5)
     history = (rng.random((300, 3)) < quality).astype(np.int8)
-    return ScanResult(name, conf, conf, conf, curve, frames=10, total_ms=500.0, map_points=99,
+    return ScanResult(name, conf, conf, conf, curve, frames=10, total_ms=500.0,
+                      stage_ms={"encoder2d": 200.0, "total": 500.0}, map_points=99,
                       cohort=fusion_cohort(history))
 
 
@@ -166,6 +167,7 @@ def test_report_json_table_and_plot(tmp_path):
     assert back["variants"]["full"]["frames"] == 20
     assert back["variants"]["full"]["cohort"]["points"] == 600
     assert back["variants"]["full"]["ms_per_frame"] == pytest.approx(50.0)
+    assert back["variants"]["full"]["stage_ms_per_frame"]["encoder2d"] == pytest.approx(20.0)
     table = eval_report.format_report(report)
     assert "ablations" in table and "euclidean kNN" in table and "coverage" in table
     png = tmp_path / "curve.png"
@@ -297,6 +299,7 @@ def test_fapc_evaluate_end_to_end(tmp_path, random_weights, capsys):
             assert len(ious) == fig["classes_in_mean"]
         assert 0.0 < v["online_2d"]["coverage"] <= 1.0
         assert sum(v["fusion"]["points"]) > 0 and v["ms_per_frame"] > 0
+        assert v["stage_ms_per_frame"]["total"] == pytest.approx(v["ms_per_frame"], rel=1e-4)
     assert out_png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
