@@ -166,8 +166,11 @@ def stream_scan(client: Client, session: Session, frames: Sequence[Frame],
     window = Window(config.in_flight)
     t0 = time.perf_counter()
     try:
+        # reconnect=None: the embedded server does not move, and re-sent frames would
+        # free in-flight slots twice
         for result in client.stream(session, window.frames(frames), fps=config.fps,
-                                    encoding=config.encoding, want_label_image=True):
+                                    encoding=config.encoding, want_label_image=True,
+                                    reconnect=None):
             window.answered()
             stats.results.append(result)
             _score(stats, result, by_index.get(result.frame_index))
