@@ -229,7 +229,7 @@ def _verdicts(variants: dict[str, Any]) -> list[str]:
             continue
         if miou[n] is not None and miou[twin] is not None:
             verdict = "beats" if miou[n] > miou[twin] else "does NOT beat"
-            lines.append(f"K={k}: octree {verdict} euclidean ({miou[n]:.3f} vs {miou[twin]:.3f})")
+            lines.append(f"K={k}: octree {verdict} euclidean ({miou[n]:.4f} vs {miou[twin]:.4f})")
     return lines
 
 

@@ -304,6 +304,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cohort", type=int, default=EvalConfig.cohort_fusions,
                         help="follow the points observed at least this many times")
     parser.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
+    parser.add_argument("--threads", type=int, default=0,
+                        help="torch CPU threads (0 = torch's default; on a busy machine 1 "
+                        "avoids oversubscription, which slowed the encoder 20x on 2 cores)")
     parser.add_argument("--ablations", action="store_true",
                         help="also run the ablations and print full vs each")
     parser.add_argument("--neighbourhood-sizes", type=int, nargs="+", default=(), metavar="K",
@@ -314,8 +317,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="PNG plot of accuracy by number of fusions")
 
 
-def _load_model(weights: Path | None, device: str):
+def _load_model(weights: Path | None, device: str, threads: int):
+    import torch
+
     from fapc.model import load_default_model, load_weights
+
+    if threads > 0:
+        torch.set_num_threads(threads)
 
     dev = None if device == "auto" else device
     return load_default_model(device=dev) if weights is None else load_weights(weights, dev)
@@ -344,6 +352,8 @@ def _scans(args: argparse.Namespace) -> tuple[Iterable[Scan], dict]:
 
 
 def run(args: argparse.Namespace) -> int:
+    import torch
+
     from fapc import eval_report
 
     try:
@@ -356,10 +366,11 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as err:  # bad settings or a seed range used in training
         print(f"fapc evaluate: error: {err}", file=sys.stderr)
         return 2
-    model = _load_model(args.weights, args.device)
+    model = _load_model(args.weights, args.device, args.threads)
     variants = (ABLATIONS if args.ablations else (FULL,)) + sweep
     results = evaluate(scans, variants, config, model)
     report = eval_report.build_report(results, variants, config, described, args.weights)
+    report["torch_threads"] = torch.get_num_threads()
     print(eval_report.format_report(report))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
