@@ -29,15 +29,8 @@ from fapc.data import DatasetError
 from fapc.data.scannet import ScanNetWriter
 from fapc.data.synthetic import SyntheticScan
 from fapc.server import LimitsConfig, MetricsConfig, ServerConfig, WorkersConfig, create_server
-from fapc.server.app import load_model
-from fapc.server.config import ModelSettings
 
 W, H = 80, 60
-
-
-@pytest.fixture(scope="module")
-def model():
-    return load_model(ModelSettings(weights="untrained"))[0]
 
 
 @pytest.fixture(scope="module")

@@ -18,8 +18,6 @@ import pytest
 import yaml
 
 from fapc.server import MetricsConfig, ServerConfig, WorkersConfig, create_server
-from fapc.server.app import load_model
-from fapc.server.config import ModelSettings
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCKER = ROOT / "docker"
@@ -33,12 +31,11 @@ def _probe(port: int) -> subprocess.CompletedProcess:
     )
 
 
-async def test_probe_reports_serving_then_fails_once_the_server_is_gone():
+async def test_probe_reports_serving_then_fails_once_the_server_is_gone(model):
     config = ServerConfig(
         host="127.0.0.1", port=0, grace_s=0.5, metrics=MetricsConfig(port=-1),
         workers=WorkersConfig(workers=1, torch_threads=1),
     )
-    model = load_model(ModelSettings(weights="untrained"))[0]
     server, port = await create_server(config, model=model)
     try:
         ok = await asyncio.to_thread(_probe, port)

@@ -15,13 +15,6 @@ from test_snapshots import snap_config
 from fapc.client import AsyncClient, Client, ReconnectPolicy, ServerUnavailable
 from fapc.data.synthetic import SyntheticScan
 from fapc.server import create_server
-from fapc.server.app import load_model
-from fapc.server.config import ModelSettings
-
-
-@pytest.fixture(scope="module")
-def model():
-    return load_model(ModelSettings(weights="untrained"))[0]
 
 
 @pytest.fixture(scope="module")

@@ -35,9 +35,8 @@ from fapc.client import (
 )
 from fapc.data.synthetic import SyntheticScan
 from fapc.server import MetricsConfig, ServerConfig, WorkersConfig, create_server
-from fapc.server.app import load_model
 from fapc.server.auth import RateBuckets, hash_token, parse_principals
-from fapc.server.config import AuthConfig, ModelSettings, SnapshotConfig, TlsConfig
+from fapc.server.config import AuthConfig, SnapshotConfig, TlsConfig
 from fapc.v1 import service_pb2_grpc as pb_grpc
 
 W, H = 80, 60
@@ -111,11 +110,6 @@ def pki(ca, tmp_path_factory):
 
 
 # ------------------------------------------------------------------ servers
-
-@pytest.fixture(scope="module")
-def model():
-    return load_model(ModelSettings(weights="untrained"))[0]
-
 
 @pytest.fixture(scope="module")
 def frames():

@@ -19,8 +19,6 @@ from fapc.client import frame_request, session_config
 from fapc.data.synthetic import SyntheticScan
 from fapc.pipeline import OnlineSegmenter, SegmenterConfig
 from fapc.server import LimitsConfig, MetricsConfig, ServerConfig, WorkersConfig, create_server
-from fapc.server.app import load_model
-from fapc.server.config import ModelSettings
 from fapc.v1 import service_pb2 as pb
 from fapc.v1 import service_pb2_grpc as pb_grpc
 from fapc.wire import decode_color, decode_depth
@@ -28,11 +26,6 @@ from fapc.wire import decode_color, decode_depth
 W, H = 80, 60
 POINTS = 256
 HEADER = "x-fapc-session"
-
-
-@pytest.fixture(scope="module")
-def model():
-    return load_model(ModelSettings(weights="untrained"))[0]
 
 
 @pytest.fixture(scope="module")

@@ -21,16 +21,9 @@ from test_server import HEADER, make_config, new_session, request, serving, stre
 
 from fapc.data.synthetic import SyntheticScan
 from fapc.server import MetricsConfig
-from fapc.server.app import load_model
-from fapc.server.config import ModelSettings
 from fapc.v1 import service_pb2 as pb
 
 SERVICE = "fapc.v1.SegmentationService"
-
-
-@pytest.fixture(scope="module")
-def model():
-    return load_model(ModelSettings(weights="untrained"))[0]
 
 
 @pytest.fixture(scope="module")

@@ -22,8 +22,7 @@ from test_server import HEADER, get_map, make_config, new_session, request, serv
 from fapc.data.synthetic import SyntheticScan
 from fapc.pipeline import OnlineSegmenter, SegmenterConfig
 from fapc.server import create_server
-from fapc.server.app import load_model
-from fapc.server.config import ModelSettings, SnapshotConfig
+from fapc.server.config import SnapshotConfig
 from fapc.server.resume import Snapshotter, progress, restored_session, snapshot_of
 from fapc.server.sessions import Session
 from fapc.server.snapshots import (
@@ -38,11 +37,6 @@ from fapc.v1 import service_pb2 as pb
 from fapc.wire import decode_color, decode_depth
 
 W, H = 80, 60
-
-
-@pytest.fixture(scope="module")
-def model():
-    return load_model(ModelSettings(weights="untrained"))[0]
 
 
 @pytest.fixture(scope="module")
