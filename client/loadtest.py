@@ -3,6 +3,7 @@
     fapc-loadtest --embedded --synthetic --sessions 4 --frames 60 --warmup 10 \\
         --json run.json --plot run.png
     fapc-loadtest --target host:50051 --data scans/scene0000_00 --fps 15 --policy latest
+    fapc-loadtest --target fapc.example:443 --tls-ca ca.pem --token-file token.txt
     fapc-loadtest --compare a.json b.json
 
 Every session streams the same frames (read or rendered once, before the clock starts)
@@ -21,13 +22,14 @@ import os
 import platform
 import sys
 import time
-from collections.abc import AsyncIterator, Sequence
+from collections.abc import AsyncIterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, replace
 from typing import Any
 
 import cv2
 import numpy as np
 
+from fapc.client import _cli
 from fapc.client import _report as report_mod
 from fapc.client._aio import AsyncClient
 from fapc.client._codec import COLOR_ENCODINGS, DEPTH_ENCODINGS, FrameResult
@@ -184,12 +186,14 @@ def _sample(log: SessionLog, result: FrameResult, t0: float, warmup: int) -> Sam
 
 
 async def _run_session(target: str, config: LoadConfig, frames: Sequence[Frame],
-                       log: SessionLog, t0: float, progress: _Progress) -> str:
-    """One session: create, stream every frame, record each result, close.
+                       log: SessionLog, t0: float, progress: _Progress,
+                       options: Mapping[str, Any]) -> str:
+    """One session on its own channel (``options``: AsyncClient's credentials): create,
+    stream every frame, record each result, close.
 
     Returns the model the session ran (its effective config names it).
     """
-    async with AsyncClient(target) as client:
+    async with AsyncClient(target, **options) as client:
         try:
             session = await client.create_session(
                 frames[0].intrinsics, backlog=config.policy, frame_errors="report",
@@ -224,27 +228,34 @@ def _machine() -> dict[str, Any]:
             "python": platform.python_version(), "load_average": list(os.getloadavg())}
 
 
-async def _server_info(target: str) -> dict[str, Any]:
-    async with AsyncClient(target) as client:
+async def _server_info(target: str, options: Mapping[str, Any]) -> dict[str, Any]:
+    async with AsyncClient(target, **options) as client:
         info = await client.server_info()
-    return {"target": target, "version": info.version, "model": info.model,
+    return {"target": target, **_cli.describe(options), "version": info.version,
+            "model": info.model,
             "device": info.device, "workers": info.workers,
             "torch_threads": info.torch_threads}
 
 
-async def run_load(target: str, config: LoadConfig, frames: Sequence[Frame] | None = None
-                   ) -> dict[str, Any]:
-    """Run the load test against ``target`` and return its report (see :mod:`_report`)."""
+async def run_load(target: str, config: LoadConfig, frames: Sequence[Frame] | None = None,
+                   client_options: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """Run the load test against ``target`` and return its report (see :mod:`_report`).
+
+    ``client_options``: keyword arguments of every channel's :class:`AsyncClient` (token,
+    TLS PEMs: :func:`fapc.client._cli.connection_options`); the report's ``server``
+    records whether TLS, a client certificate and a token were used, never the token.
+    """
     frames = list(frames) if frames is not None else load_frames(config)
     if len(frames) != config.frames:
         raise ValueError(f"frames: expected {config.frames}, got {len(frames)}")
-    server = await _server_info(target)
+    options = dict(client_options or {})
+    server = await _server_info(target, options)
     logs = [SessionLog(number=n) for n in range(config.sessions)]
     progress = _Progress(config.sessions * config.frames, config.progress)
     t0 = time.perf_counter()
     try:
-        models = await asyncio.gather(*(_run_session(target, config, frames, log, t0, progress)
-                                        for log in logs))
+        models = await asyncio.gather(*(_run_session(target, config, frames, log, t0, progress,
+                                                     options) for log in logs))
     finally:
         progress.close()
     duration = time.perf_counter() - t0
@@ -313,6 +324,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="--embedded: worker pool size (0 = the server's default)")
     p.add_argument("--compare", nargs=2, metavar=("A.json", "B.json"),
                    help="print two reports side by side and exit")
+    _cli.add_connection_arguments(p)
     return p
 
 
@@ -337,10 +349,11 @@ def _compare(paths: Sequence[str]) -> int:
     return 0
 
 
-def _run(args: argparse.Namespace, config: LoadConfig) -> dict[str, Any]:
+def _run(args: argparse.Namespace, config: LoadConfig, options: dict[str, Any]
+         ) -> dict[str, Any]:
     frames = load_frames(config)
     if args.target:
-        return asyncio.run(run_load(args.target, config, frames))
+        return asyncio.run(run_load(args.target, config, frames, client_options=options))
     from fapc.client._embedded import EmbeddedServer, embedded_config
 
     server_config = embedded_config(weights=args.weights, workers=args.workers,
@@ -357,14 +370,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _compare(args.compare)
     if not args.target and not args.embedded:
         parser.error("give --target HOST:PORT or --embedded (or --compare A.json B.json)")
+    if args.embedded and _cli.uses_connection_flags(args):
+        parser.error("--token/--token-file/--tls*: for --target only (--embedded is plaintext)")
     try:
         config = config_from_args(args)
+        options = _cli.connection_options(args) if args.target else {}
     except ValueError as e:
         parser.error(str(e))
     try:
-        report = _run(args, config)
-    except FapcError as e:  # e.g. nothing listening at --target
-        print(f"fapc-loadtest: {args.target or 'embedded server'}: {e}", file=sys.stderr)
+        report = _run(args, config, options)
+    except FapcError as e:  # nothing listening at --target, credentials refused, ...
+        where = args.target or "embedded server"
+        print(f"fapc-loadtest: {where}: {_cli.explain(e, options)}", file=sys.stderr)
         return 1
     except (OSError, ValueError) as e:  # the dataset could not be read
         print(f"fapc-loadtest: {e}", file=sys.stderr)
