@@ -88,10 +88,16 @@ def _tls(args: argparse.Namespace) -> dict[str, Any]:
 def connection_options(args: argparse.Namespace) -> dict[str, Any]:
     """Keyword arguments of :class:`Client` / :class:`AsyncClient` from the parsed flags.
 
-    PEM files are read here, once (bytes in the result). Raises ``ValueError`` naming
-    the flag: an unreadable or non-PEM file, ``--tls-cert`` without ``--tls-key`` (or the
-    reverse), an empty token.
+    PEM files are read here, once (bytes in the result). Without ``args.target`` (an
+    embedded, plaintext server) there are none. Raises ``ValueError`` naming the flag: an
+    unreadable or non-PEM file, ``--tls-cert`` without ``--tls-key`` (or the reverse), an
+    empty token, any of the flags without ``--target``.
     """
+    if not getattr(args, "target", None):
+        if _uses_connection_flags(args):
+            raise ValueError("--token/--token-file/--tls*: for --target only (the embedded "
+                             "server is plaintext)")
+        return {}
     options = _tls(args)
     token = _token(args)
     if token is not None:
@@ -108,10 +114,18 @@ def describe(options: Mapping[str, Any]) -> dict[str, bool]:
             "token": options.get("token") is not None}
 
 
-def uses_connection_flags(args: argparse.Namespace) -> bool:
+def _uses_connection_flags(args: argparse.Namespace) -> bool:
     """Whether any connection flag was given (the environment's token does not count)."""
     return bool(args.token is not None or args.token_file is not None or args.tls
                 or args.tls_ca or args.tls_cert or args.tls_key)
+
+
+def parse_size(text: str, flag: str = "--size") -> tuple[int, int]:
+    """``"WIDTHxHEIGHT"`` -> (width, height), both >= 1; ``ValueError`` naming ``flag``."""
+    w, sep, h = text.lower().partition("x")
+    if not sep or not w.isdigit() or not h.isdigit() or int(w) < 1 or int(h) < 1:
+        raise ValueError(f"{flag} takes WIDTHxHEIGHT, e.g. 320x240, got {text!r}")
+    return int(w), int(h)
 
 
 def explain(error: FapcError, options: Mapping[str, Any]) -> str:

@@ -3,9 +3,11 @@
     fapc demo                          # a small synthetic scan, about a minute on 2 cores
     fapc demo --data scans/scene0000_00 --out demo-scannet
     fapc demo --data /work/shared/data/tum_rgbd_fr1_xyz   # no labels: no mIoU
+    fapc demo --target fapc.example:50051 --tls-ca ca.pem --token-file token.txt
 
 It starts a server on a free local port (the production server, in a thread of this
-process), streams the scan's frames with a progress bar, and prints FPS, end-to-end
+process; or uses the running one at ``--target``, credentials: :mod:`fapc.client._cli`),
+streams the scan's frames with a progress bar, and prints FPS, end-to-end
 latency and the 2D mIoU: each frame's label image (the map's labels projected into the
 frame with a z-buffer, after the frame was fused: the paper's online protocol) against
 the frame's ground truth, over the 20 ScanNet classes (classes absent from both are left
@@ -28,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from fapc.client import _cli
 from fapc.client._client import Client
 from fapc.client._codec import COLOR_ENCODINGS, FrameResult, MapData, Session
 from fapc.client._errors import FapcError
@@ -56,6 +59,7 @@ class DemoConfig:
     encoding: str = "jpeg"  # colour on the wire
     points_per_frame: int = 0  # 0 = the server's default
     weights: str | None = None  # None = the shipped weights (untrained if missing)
+    target: str | None = None  # HOST:PORT of a running server; None = start an embedded one
     out: str = DEFAULT_OUT  # output folder
     cut_height: float = 1.8  # top view: points higher than this above the floor are cut
     progress: bool = True
@@ -69,6 +73,8 @@ class DemoConfig:
             raise ValueError(f"in_flight must be >= 0, got {self.in_flight}")
         if self.encoding not in COLOR_ENCODINGS:
             raise ValueError(f"encoding must be one of {COLOR_ENCODINGS}, got {self.encoding!r}")
+        if self.target is not None and self.weights is not None:
+            raise ValueError("weights: for the embedded server only, not with a target")
 
 
 @dataclass
@@ -166,8 +172,8 @@ def stream_scan(client: Client, session: Session, frames: Sequence[Frame],
     window = Window(config.in_flight)
     t0 = time.perf_counter()
     try:
-        # reconnect=None: the embedded server does not move, and re-sent frames would
-        # free in-flight slots twice
+        # reconnect=None: a demo shows failures, and re-sent frames would free in-flight
+        # slots twice
         for result in client.stream(session, window.frames(frames), fps=config.fps,
                                     encoding=config.encoding, want_label_image=True,
                                     reconnect=None):
@@ -287,21 +293,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cut-height", type=float, default=1.8,
                         help="top view: leave out points this far above the floor (0 = none)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    parser.add_argument("--target", metavar="HOST:PORT",
+                        help="a running server (default: start an embedded one)")
+    _cli.add_connection_arguments(parser)
 
 
 def config_from_args(args: argparse.Namespace) -> DemoConfig:
     width, height, resize = 320, 240, False
     if args.size:
-        w, sep, h = args.size.lower().partition("x")
-        if not sep or not w.isdigit() or not h.isdigit():
-            raise ValueError(f"--size takes WIDTHxHEIGHT, e.g. 320x240, got {args.size!r}")
-        width, height, resize = int(w), int(h), args.data is not None
+        (width, height), resize = _cli.parse_size(args.size), args.data is not None
     return DemoConfig(
         data=args.data, frames=args.frames, stride=args.stride, width=width, height=height,
         resize=resize, seed=args.seed, fps=args.fps, in_flight=args.in_flight,
         encoding=args.encoding,
         points_per_frame=args.points_per_frame, weights=args.weights, out=args.out,
-        cut_height=args.cut_height, progress=not args.no_progress,
+        cut_height=args.cut_height, progress=not args.no_progress, target=args.target,
     )
 
 
@@ -313,42 +319,55 @@ def _describe(source: Any, frames: Sequence[Frame], config: DemoConfig) -> str:
 
 @dataclass
 class Served:
-    """What the embedded server answered for the scan."""
+    """What the server answered for the scan."""
 
     stats: StreamStats
     map_data: MapData
     server: dict[str, Any]  # model, device, workers, torch threads, start time
 
 
-def serve_and_stream(frames: Sequence[Frame], config: DemoConfig) -> Served:
-    """Start the embedded server, stream the scan, fetch the map, stop the server."""
+def _stream_on(client: Client, frames: Sequence[Frame], config: DemoConfig,
+               start_s: float | None) -> Served:
+    """Create a session, stream the scan, fetch the map, close the session."""
+    session = client.create_session(frames[0].intrinsics, frame_errors="report",
+                                    points_per_frame=config.points_per_frame, name="fapc-demo")
+    info = client.server_info()
+    model = session.config.model  # the effective config names the server's model
+    warning = " (UNTRAINED: labels are meaningless)" if model == "untrained" else ""
+    ready = "" if start_s is None else f" ready in {start_s:.1f} s"
+    print(f"server   {client.target}{ready}: model {model}{warning} on {info.device}, "
+          f"{info.workers} workers x {info.torch_threads} torch threads")
+    stats = stream_scan(client, session, frames, config)
+    map_data = client.get_map(session)
+    client.close_session(session)
+    return Served(stats, map_data, {"model": model, "device": info.device, "workers": info.workers,
+                                    "torch_threads": info.torch_threads, "start_s": start_s})
+
+
+def serve_and_stream(frames: Sequence[Frame], config: DemoConfig,
+                     client_options: dict[str, Any] | None = None) -> Served:
+    """Stream the scan and fetch its map on ``config.target`` (``client_options``: the
+    Client's credentials) or on an embedded server started and stopped here."""
+    options = client_options or {}
+    if config.target is not None:
+        with Client(config.target, **options) as client:
+            served = _stream_on(client, frames, config, None)
+        served.server.update(target=config.target, **_cli.describe(options))
+        return served
     from fapc.client._embedded import EmbeddedServer, embedded_config
 
     server_config = embedded_config(weights=config.weights, max_sessions=4)
     with EmbeddedServer(server_config, mode="thread") as server, Client(server.target) as client:
-        session = client.create_session(frames[0].intrinsics, frame_errors="report",
-                                        points_per_frame=config.points_per_frame,
-                                        name="fapc-demo")
-        info = client.server_info()
-        model = session.config.model  # the effective config names the server's model
-        warning = " (UNTRAINED: labels are meaningless)" if model == "untrained" else ""
-        print(f"server   {server.target} ready in {server.start_s:.1f} s: model {model}"
-              f"{warning} on {info.device}, {info.workers} workers x {info.torch_threads} "
-              "torch threads")
-        stats = stream_scan(client, session, frames, config)
-        map_data = client.get_map(session)
-        client.close_session(session)
-    return Served(stats, map_data, {"model": model, "device": info.device,
-                                    "workers": info.workers,
-                                    "torch_threads": info.torch_threads,
-                                    "start_s": server.start_s})
+        return _stream_on(client, frames, config, server.start_s)
 
 
 def run_demo(config: DemoConfig, source: Any = None, frames: Sequence[Frame] | None = None,
-             t_start: float | None = None) -> dict[str, Any]:
+             t_start: float | None = None, client_options: dict[str, Any] | None = None
+             ) -> dict[str, Any]:
     """The whole demo; prints as it goes and returns what it wrote into ``demo.json``.
 
-    ``source`` and ``frames`` are opened from ``config`` unless given.
+    ``source`` and ``frames`` are opened from ``config`` unless given; ``client_options``
+    are the credentials for ``config.target`` (:func:`fapc.client._cli.connection_options`).
     """
     t_start = time.perf_counter() if t_start is None else t_start
     out = Path(config.out)
@@ -358,7 +377,7 @@ def run_demo(config: DemoConfig, source: Any = None, frames: Sequence[Frame] | N
         frames = load_frames(source, config)
     scan = _describe(source, frames, config)
     print(f"scan     {scan}")
-    served = serve_and_stream(frames, config)
+    served = serve_and_stream(frames, config, client_options)
     truth = ground_truth_points(source, frames, served.map_data.xyz)
     truth_3d = truth.classes if truth is not None and truth.of_map_points else None
     fig = figures(served.stats, served.map_data, truth_3d)
@@ -378,6 +397,7 @@ def run_demo(config: DemoConfig, source: Any = None, frames: Sequence[Frame] | N
 def run(args: argparse.Namespace) -> int:
     try:
         config = config_from_args(args)
+        options = _cli.connection_options(args)
     except ValueError as e:
         print(f"fapc demo: {e}")
         return 2
@@ -388,6 +408,10 @@ def run(args: argparse.Namespace) -> int:
     except (OSError, ValueError) as e:  # --data is not a readable scan (DatasetError too)
         print(f"fapc demo: {e}")
         return 2
-    record = run_demo(config, source, frames, t_start)
+    try:
+        record = run_demo(config, source, frames, t_start, options)
+    except FapcError as e:  # --target: nothing listening, credentials refused, ...
+        print(f"fapc demo: {config.target}: {_cli.explain(e, options)}")
+        return 1
     return 0 if record["processed"] > 0 and record["error"] is None else 1
 

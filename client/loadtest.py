@@ -281,10 +281,10 @@ def _fps_arg(value: str) -> float | None:
 
 
 def _size_arg(value: str) -> tuple[int, int]:
-    w, sep, h = value.lower().partition("x")
-    if not sep or not w.isdigit() or not h.isdigit() or int(w) < 1 or int(h) < 1:
-        raise argparse.ArgumentTypeError(f"--size takes WIDTHxHEIGHT, e.g. 320x240, got {value!r}")
-    return int(w), int(h)
+    try:
+        return _cli.parse_size(value)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -370,11 +370,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _compare(args.compare)
     if not args.target and not args.embedded:
         parser.error("give --target HOST:PORT or --embedded (or --compare A.json B.json)")
-    if args.embedded and _cli.uses_connection_flags(args):
-        parser.error("--token/--token-file/--tls*: for --target only (--embedded is plaintext)")
     try:
         config = config_from_args(args)
-        options = _cli.connection_options(args) if args.target else {}
+        options = _cli.connection_options(args)
     except ValueError as e:
         parser.error(str(e))
     try:

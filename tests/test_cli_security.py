@@ -1,5 +1,5 @@
-"""The command lines against secured servers: fapc-loadtest with TLS, mTLS and bearer
-tokens (client/_cli.py), authentication failures as one-line errors with rc 1.
+"""The command lines against secured servers: fapc-loadtest and ``fapc demo --target``
+with TLS, mTLS and bearer tokens (client/_cli.py), refused credentials as one line, rc 1.
 
 Real servers (``create_server`` on a free port, the untrained network from conftest's
 ``model``) run on their own event loop in a thread, so ``main()`` runs as a user runs it.
@@ -20,6 +20,8 @@ import grpc
 import pytest
 from test_security import ALICE, CA, principals_file
 
+from fapc.cli import main as fapc_main
+from fapc.client import read_ply
 from fapc.client._cli import (
     TOKEN_ENV,
     add_connection_arguments,
@@ -150,6 +152,29 @@ def test_mtls_needs_the_client_certificate(mtls_target, pki, tmp_path, capsys) -
     assert report["server"]["client_certificate"] and not report["server"]["token"]
 
 
+def test_demo_against_a_running_secured_server(tls_target, pki, tmp_path, capsys) -> None:
+    out = tmp_path / "demo"
+    argv = ["demo", "--target", tls_target, "--frames", "3", "--size", "80x60",
+            "--points-per-frame", "256", "--no-progress", "--out", str(out),
+            "--tls-ca", str(pki["ca"])]
+    assert fapc_main([*argv, "--token-file", _token_file(tmp_path, ALICE)]) == 0
+    assert tls_target in capsys.readouterr().out
+    text = (out / "demo.json").read_text()
+    record = json.loads(text)
+    assert record["processed"] == 3 and record["error"] is None
+    assert len(read_ply(out / "map.ply")) == record["map_points"] > 0
+    server = record["server"]
+    assert (server["target"], server["tls"], server["token"]) == (tls_target, True, True)
+    assert ALICE not in text
+    assert fapc_main([*argv, "--token", "wrong"]) == 1
+    printed = capsys.readouterr().out
+    assert "UNAUTHENTICATED" in printed and "the token was refused" in printed
+    assert fapc_main([*argv, "--weights", "untrained"]) == 2  # weights: embedded only
+    assert "weights" in capsys.readouterr().out
+    assert fapc_main(["demo", "--no-progress", "--tls"]) == 2  # no --target: plaintext
+    assert "for --target only" in capsys.readouterr().out
+
+
 # ---------------------------------------------------------------- parsing, no server
 
 def _parse_error(argv: list[str], capsys) -> str:
@@ -180,11 +205,12 @@ def test_unreadable_or_non_pem_files_name_the_flag(tmp_path, capsys) -> None:
     err = _parse_error([*base, "--token", "a", "--token-file", str(not_pem)], capsys)
     assert "not allowed with" in err
     err = _parse_error(["--embedded", *RUN, "--tls"], capsys)
-    assert "--target only" in err
+    assert "for --target only" in err
 
 
-def _options(argv: list[str]) -> dict:
+def _options(argv: list[str], target: str | None = "fapc.example:50051") -> dict:
     parser = argparse.ArgumentParser()
+    parser.add_argument("--target", default=target)
     add_connection_arguments(parser)
     return connection_options(parser.parse_args(argv))
 
@@ -194,6 +220,7 @@ def test_connection_options_from_each_source(pki, tmp_path, monkeypatch) -> None
         "tls": False, "client_certificate": False, "token": False}
     monkeypatch.setenv(TOKEN_ENV, " from-env ")
     assert _options([]) == {"token": "from-env"}
+    assert _options([], target=None) == {}  # an embedded server: no credentials
     assert _options(["--token-file", _token_file(tmp_path, "from-file")]) == {
         "token": "from-file"}  # the flag wins over the environment
     system_roots = _options(["--tls"])
