@@ -331,7 +331,7 @@ def _load_model(weights: Path | None, device: str, threads: int):
 
 def _scans(args: argparse.Namespace) -> tuple[Iterable[Scan], dict]:
     """The scans to evaluate and a description of them for the report."""
-    from fapc import eval_report
+    from fapc import eval_heldout
 
     if args.data:
         described = {"data": list(args.data), "max_frames": args.max_frames}
@@ -339,7 +339,7 @@ def _scans(args: argparse.Namespace) -> tuple[Iterable[Scan], dict]:
     from fapc.model import DEFAULT_WEIGHTS
 
     weights = args.weights or DEFAULT_WEIGHTS
-    known = eval_report.check_held_out(args.seed, args.synthetic, weights)
+    known = eval_heldout.check_held_out(args.seed, args.synthetic, weights)
     if not known:
         log.warning("no training scenes recorded beside %s: held-out status unverified", weights)
     described = {

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from fapc import cli, eval_report
+from fapc import cli, eval_heldout, eval_report
 from fapc.data.frame import Frame, Intrinsics
 from fapc.data.labels import IGNORE, NUM_CLASSES, NYU40, nyu40_to_class
 from fapc.data.synthetic import SensorConfig, SyntheticScan
@@ -196,23 +196,23 @@ def test_held_out_check_reads_training_records(tmp_path):
     record = {"data": {"train": str(data), "val": "runs/val/scene2000_00"}, "seed": 0}
     shipped.with_suffix(".json").write_text(json.dumps(record))
     (shipped.parent / "other.json").write_text(json.dumps({"x": "scene0042_00"}))  # not paired
-    assert eval_report.training_seeds(shipped) == {1000, 1001, 2000}
-    assert eval_report.check_held_out(10_000, 4, shipped) == 3
+    assert eval_heldout.training_seeds(shipped) == {1000, 1001, 2000}
+    assert eval_heldout.check_held_out(10_000, 4, shipped) == 3
     with pytest.raises(ValueError, match=r"scenes \[1001\] were used in training"):
-        eval_report.check_held_out(1001, 4, shipped)
+        eval_heldout.check_held_out(1001, 4, shipped)
     run = tmp_path / "run" / "best.pt"  # a fapc train run folder: config.yaml records data
     run.parent.mkdir()
     (run.parent / "config.yaml").write_text(f"data:\n  train: {data}\n")
     (run.parent / "eval.json").write_text(json.dumps(
         {"protocol": {}, "variants": {}, "data": {"seeds": [10000]}, "n": ["scene10000_00"]}))
-    assert eval_report.training_seeds(run) == {1000, 1001}  # the evaluation report is skipped
-    assert eval_report.check_held_out(0, 4, tmp_path / "none" / "w.pt") == 0
+    assert eval_heldout.training_seeds(run) == {1000, 1001}  # the evaluation report is skipped
+    assert eval_heldout.check_held_out(0, 4, tmp_path / "none" / "w.pt") == 0
     quoted = tmp_path / "quoted" / "w.pt"  # data folders gone (CI): the synth commands remain
     quoted.parent.mkdir()
     command = ("fapc data synth --scenes 3 --seed 1 --out /gone/train && fapc data synth "
                "--seed 2 --scenes 2 --out /gone/val && fapc train --data /gone/train --seed 0")
     quoted.with_suffix(".json").write_text(json.dumps({"command": command}))
-    assert eval_report.training_seeds(quoted) == {1000, 1001, 1002, 2000, 2001}
+    assert eval_heldout.training_seeds(quoted) == {1000, 1001, 1002, 2000, 2001}
 
 
 CLEAN = SensorConfig(depth_noise_a=0, depth_noise_b=0, grazing_deg=90, grazing_ramp_deg=0,
