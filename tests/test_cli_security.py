@@ -3,7 +3,7 @@ with TLS, mTLS and bearer tokens (client/_cli.py), refused credentials as one li
 
 Real servers (``create_server`` on a free port, the untrained network from conftest's
 ``model``) run on their own event loop in a thread, so ``main()`` runs as a user runs it.
-The CA and principals come from tests/test_security.py's helpers.
+The CA, tokens and principals come from tests/_pki.py.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from pathlib import Path
 
 import grpc
 import pytest
-from test_security import ALICE, CA, principals_file
+from _pki import ALICE, CA, principals_file
 
 from fapc.cli import main as fapc_main
 from fapc.client import read_ply
@@ -73,7 +73,7 @@ def pki(tmp_path_factory) -> dict[str, Path]:
 
 @pytest.fixture(scope="module")
 def tls_target(model, pki, tmp_path_factory) -> Iterator[str]:
-    """TLS and bearer tokens (alice's and bob's, tests/test_security.py)."""
+    """TLS and bearer tokens (alice's and bob's, tests/_pki.py)."""
     tls = TlsConfig(cert_file=str(pki["cert"]), key_file=str(pki["key"]))
     auth = AuthConfig(principals_file=principals_file(tmp_path_factory.mktemp("auth")))
     with serving_in_thread(model, tls, auth) as target:

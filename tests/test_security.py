@@ -9,19 +9,11 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import datetime
-import ipaddress
 import secrets
-from dataclasses import dataclass
-from pathlib import Path
 
 import grpc
 import pytest
-import yaml
-from cryptography import x509
-from cryptography.hazmat.primitives import hashes, serialization
-from cryptography.hazmat.primitives.asymmetric import ec
-from cryptography.x509.oid import NameOID
+from _pki import ALICE, BOB, CA, principals_file
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from fapc.client import (
@@ -40,56 +32,9 @@ from fapc.server.config import AuthConfig, SnapshotConfig, TlsConfig
 from fapc.v1 import service_pb2_grpc as pb_grpc
 
 W, H = 80, 60
-ALICE, BOB = "alice-token-" + "a" * 20, "bob-token-" + "b" * 20
 
 
-# ------------------------------------------------------------------ a CA made here
-
-@dataclass(frozen=True)
-class Pem:
-    cert: bytes
-    key: bytes
-
-
-def _key() -> ec.EllipticCurvePrivateKey:
-    return ec.generate_private_key(ec.SECP256R1())
-
-
-def _pem_key(key: ec.EllipticCurvePrivateKey) -> bytes:
-    return key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
-                             serialization.NoEncryption())
-
-
-def _cert(cn: str, key, issuer_name, issuer_key, *, ca: bool, sans=()) -> x509.Certificate:
-    now = datetime.datetime.now(datetime.UTC)
-    builder = (x509.CertificateBuilder()
-               .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, cn)]))
-               .issuer_name(issuer_name or x509.Name([x509.NameAttribute(NameOID.COMMON_NAME,
-                                                                          cn)]))
-               .public_key(key.public_key()).serial_number(x509.random_serial_number())
-               .not_valid_before(now - datetime.timedelta(minutes=5))
-               .not_valid_after(now + datetime.timedelta(days=1))
-               .add_extension(x509.BasicConstraints(ca=ca, path_length=None), critical=True))
-    if sans:
-        builder = builder.add_extension(x509.SubjectAlternativeName(list(sans)), critical=False)
-    return builder.sign(issuer_key, hashes.SHA256())
-
-
-class CA:
-    """A certificate authority minting server and client certificates."""
-
-    def __init__(self, name: str):
-        self.key = _key()
-        self.cert = _cert(name, self.key, None, self.key, ca=True)
-        self.pem = self.cert.public_bytes(serialization.Encoding.PEM)
-
-    def issue(self, cn: str, *, server: bool = False) -> Pem:
-        key = _key()
-        sans = ([x509.DNSName("localhost"), x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]
-                if server else [])
-        cert = _cert(cn, key, self.cert.subject, self.key, ca=False, sans=sans)
-        return Pem(cert.public_bytes(serialization.Encoding.PEM), _pem_key(key))
-
+# ------------------------------------------------------------------ certificates (tests/_pki.py)
 
 @pytest.fixture(scope="module")
 def ca():
@@ -114,16 +59,6 @@ def pki(ca, tmp_path_factory):
 @pytest.fixture(scope="module")
 def frames():
     return list(SyntheticScan(5, num_frames=4, width=W, height=H))
-
-
-def principals_file(tmp_path: Path, **extra) -> str:
-    data = {"principals": {
-        "alice": {"token_sha256": [hash_token(ALICE)], **extra.get("alice", {})},
-        "bob": {"token_sha256": [hash_token(BOB)], "cert_names": ["bob-laptop"]},
-    }}
-    path = tmp_path / "principals.yaml"
-    path.write_text(yaml.safe_dump(data))
-    return str(path)
 
 
 def config(tls: TlsConfig | None = None, auth: AuthConfig | None = None,
