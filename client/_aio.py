@@ -4,28 +4,20 @@ from __future__ import annotations
 
 import asyncio
 import logging
-from collections.abc import AsyncIterable, AsyncIterator, Callable, Iterable, Sequence
+from collections.abc import AsyncIterable, AsyncIterator, Callable, Iterable
 from typing import Any
 
 import grpc
 
 from fapc.client import _codec as codec
 from fapc.client._aresume import AsyncResilientStream
-from fapc.client._auth import (
-    PemLike,
-    call_metadata,
-    channel_credentials,
-    proposed_session_id,
-)
+from fapc.client._auth import proposed_session_id
+from fapc.client._channel import SESSION_HEADER, Connection
 from fapc.client._client import (
-    DEFAULT_MAX_MESSAGE_BYTES,
-    DEFAULT_TIMEOUT_S,
     MAP_TIMEOUT_S,
     RETRY_ATTEMPTS,
     RETRY_BACKOFF_S,
-    SESSION_HEADER,
     SessionLike,
-    channel_options,
     map_chunk_points,
     session_id,
 )
@@ -42,42 +34,17 @@ from fapc.client.replay import (
 )
 from fapc.data.frame import Frame, Intrinsics
 from fapc.v1 import service_pb2 as pb
-from fapc.v1 import service_pb2_grpc as pb_grpc
 
 logger = logging.getLogger(__name__)
 
 
-class AsyncClient:
+class AsyncClient(Connection):
     """Asyncio client of a FAPC server: ``async with AsyncClient(target) as client: ...``.
 
     Arguments as :class:`fapc.client.Client`. Create it inside the event loop that uses it.
     """
 
-    def __init__(
-        self,
-        target: str,
-        *,
-        timeout: float = DEFAULT_TIMEOUT_S,
-        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
-        credentials: grpc.ChannelCredentials | None = None,
-        metadata: Sequence[tuple[str, str]] = (),
-        token: str | None = None,
-        root_certificates: PemLike | None = None,
-        certificate_chain: PemLike | None = None,
-        private_key: PemLike | None = None,
-    ):
-        options = channel_options(max_message_bytes)
-        credentials = channel_credentials(credentials, root_certificates, certificate_chain,
-                                          private_key)
-        if credentials is None:
-            self._channel = grpc.aio.insecure_channel(target, options=options)
-        else:
-            self._channel = grpc.aio.secure_channel(target, credentials, options=options)
-        self._stub = pb_grpc.SegmentationServiceStub(self._channel)
-        self.target = target
-        self.timeout = timeout
-        self.max_message_bytes = max_message_bytes
-        self._metadata = call_metadata(metadata, token, credentials is not None, target)
+    transport = grpc.aio
 
     async def __aenter__(self) -> AsyncClient:
         return self
@@ -93,7 +60,7 @@ class AsyncClient:
         self, method: Callable[..., Any], request: Any, *, idempotent: bool, sid: str = ""
     ) -> Any:
         """One unary call: deadline, metadata, retries on UNAVAILABLE, errors mapped."""
-        metadata = self._metadata + (((SESSION_HEADER, sid),) if sid else ())
+        metadata = self._metadata_for(sid)
         attempts = RETRY_ATTEMPTS if idempotent else 1
         for attempt in range(attempts):
             try:
@@ -152,7 +119,7 @@ class AsyncClient:
         sid = session_id(session)
         per_chunk = map_chunk_points(self.max_message_bytes, max_points_per_chunk)
         request = pb.GetMapRequest(session_id=sid, max_points_per_chunk=per_chunk)
-        metadata = (*self._metadata, (SESSION_HEADER, sid))
+        metadata = self._metadata_for(sid)
         try:
             call = self._stub.GetMap(request, timeout=MAP_TIMEOUT_S, metadata=metadata)
             chunks = [chunk async for chunk in call]
@@ -185,7 +152,7 @@ class AsyncClient:
                       enc: Encoding, pacer: Pacer, timeout: float | None
                       ) -> AsyncIterator[codec.FrameResult]:
         clock, failure = SendClock(), SourceFailure()
-        metadata = (*self._metadata, (SESSION_HEADER, sid))
+        metadata = self._metadata_for(sid)
         call = self._stub.StreamFrames(
             arequests(frames, sid, enc, pacer, clock, failure), timeout=timeout, metadata=metadata
         )

@@ -71,7 +71,7 @@ class AsyncResilientStream(StreamBook, AsyncIterator[codec.FrameResult]):
     async def _run(self) -> AsyncIterator[codec.FrameResult]:
         self._queue, self._acked_event = asyncio.Queue(maxsize=1), asyncio.Event()
         producer = asyncio.create_task(self._produce())
-        metadata = (*self._client._metadata, ("x-fapc-session", self.session_id))
+        metadata = self._client._metadata_for(self.session_id)
         resume_after = -1
         try:
             while True:

@@ -4,17 +4,17 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator
 from typing import Any
 
 import grpc
 
 from fapc.client import _codec as codec
-from fapc.client._auth import (
-    PemLike,
-    call_metadata,
-    channel_credentials,
-    proposed_session_id,
+from fapc.client._auth import proposed_session_id
+from fapc.client._channel import (
+    SESSION_HEADER,
+    Connection,
+    channel_options,  # noqa: F401 (fapc.client exports it)
 )
 from fapc.client._errors import ServerUnavailable, from_rpc_error
 from fapc.client._resume import ReconnectPolicy, Recovery, ResilientStream
@@ -29,13 +29,9 @@ from fapc.client.replay import (
 )
 from fapc.data.frame import Frame, Intrinsics
 from fapc.v1 import service_pb2 as pb
-from fapc.v1 import service_pb2_grpc as pb_grpc
 
 logger = logging.getLogger(__name__)
 
-SESSION_HEADER = "x-fapc-session"  # request metadata a proxy routes on
-DEFAULT_MAX_MESSAGE_BYTES = 64 * 1024 * 1024
-DEFAULT_TIMEOUT_S = 30.0  # deadline of unary calls
 MAP_TIMEOUT_S = 600.0  # deadline of GetMap (a big map is many chunks)
 RETRY_ATTEMPTS = 3  # tries of an idempotent call that met UNAVAILABLE
 RETRY_BACKOFF_S = 0.2  # first wait between tries, doubled each time
@@ -48,22 +44,6 @@ def map_chunk_points(max_message_bytes: int, requested: int) -> int:
     return min(fit, requested) if requested > 0 else fit
 
 SessionLike = str | codec.Session  # a session id or the Session create_session returned
-
-
-def channel_options(max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES) -> list[tuple[str, Any]]:
-    """Message size and keepalive options of every client channel (one place).
-
-    Keepalive pings every 30 s (even on an idle stream) detect a dead server or a
-    dropped NAT mapping within ~40 s; the server permits pings this often.
-    """
-    return [
-        ("grpc.max_send_message_length", max_message_bytes),
-        ("grpc.max_receive_message_length", max_message_bytes),
-        ("grpc.keepalive_time_ms", 30_000),
-        ("grpc.keepalive_timeout_ms", 10_000),
-        ("grpc.keepalive_permit_without_calls", 1),
-        ("grpc.http2.max_pings_without_data", 0),
-    ]
 
 
 def session_id(session: SessionLike) -> str:
@@ -91,7 +71,7 @@ class Replay(Iterator[codec.FrameResult]):
         return getattr(self._results, "recovery", None)
 
 
-class Client:
+class Client(Connection):
     """Synchronous client of a FAPC server.
 
     ``with Client("localhost:50051") as client: ...``; every method raises the
@@ -107,33 +87,12 @@ class Client:
         root_certificates: PEM (bytes or a path) of the CA that signed the server's
             certificate; ``None`` with a client certificate = the system's roots.
         certificate_chain, private_key: PEM of a client certificate (mTLS).
+        server_name: the name TLS checks the server's certificate for (and the calls'
+            ``:authority``) instead of ``target``'s host: dialling an address the
+            certificate does not name. TLS only.
     """
 
-    def __init__(
-        self,
-        target: str,
-        *,
-        timeout: float = DEFAULT_TIMEOUT_S,
-        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
-        credentials: grpc.ChannelCredentials | None = None,
-        metadata: Sequence[tuple[str, str]] = (),
-        token: str | None = None,
-        root_certificates: PemLike | None = None,
-        certificate_chain: PemLike | None = None,
-        private_key: PemLike | None = None,
-    ):
-        options = channel_options(max_message_bytes)
-        credentials = channel_credentials(credentials, root_certificates, certificate_chain,
-                                          private_key)
-        if credentials is None:
-            self._channel = grpc.insecure_channel(target, options=options)
-        else:
-            self._channel = grpc.secure_channel(target, credentials, options=options)
-        self._stub = pb_grpc.SegmentationServiceStub(self._channel)
-        self.target = target
-        self.timeout = timeout
-        self.max_message_bytes = max_message_bytes
-        self._metadata = call_metadata(metadata, token, credentials is not None, target)
+    transport = grpc
 
     def __enter__(self) -> Client:
         return self
@@ -149,7 +108,7 @@ class Client:
         self, method: Callable[..., Any], request: Any, *, idempotent: bool, sid: str = ""
     ) -> Any:
         """One unary call: deadline, metadata, retries on UNAVAILABLE, errors mapped."""
-        metadata = self._metadata + (((SESSION_HEADER, sid),) if sid else ())
+        metadata = self._metadata_for(sid)
         attempts = RETRY_ATTEMPTS if idempotent else 1
         for attempt in range(attempts):
             try:
@@ -211,7 +170,7 @@ class Client:
         sid = session_id(session)
         per_chunk = map_chunk_points(self.max_message_bytes, max_points_per_chunk)
         request = pb.GetMapRequest(session_id=sid, max_points_per_chunk=per_chunk)
-        metadata = (*self._metadata, (SESSION_HEADER, sid))
+        metadata = self._metadata_for(sid)
         try:
             chunks = list(self._stub.GetMap(request, timeout=MAP_TIMEOUT_S, metadata=metadata))
         except grpc.RpcError as e:
@@ -256,7 +215,7 @@ class Client:
     def _stream(self, sid: str, frames: Iterable[Frame], enc: Encoding, pacer: Pacer,
                 timeout: float | None) -> Iterator[codec.FrameResult]:
         clock, failure = SendClock(), SourceFailure()
-        metadata = (*self._metadata, (SESSION_HEADER, sid))
+        metadata = self._metadata_for(sid)
         call = self._stub.StreamFrames(
             requests(frames, sid, enc, pacer, clock, failure), timeout=timeout, metadata=metadata
         )

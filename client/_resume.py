@@ -213,7 +213,7 @@ class ResilientStream(StreamBook, Iterator[codec.FrameResult]):
 
     def _run(self) -> Iterator[codec.FrameResult]:
         resume_after = -1
-        metadata = (*self._client._metadata, ("x-fapc-session", self.session_id))
+        metadata = self._client._metadata_for(self.session_id)
         while True:
             self._generation += 1
             clock, failure = SendClock(), SourceFailure()

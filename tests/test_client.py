@@ -1,5 +1,6 @@
 """The client library against a real server: sync client (server on its own loop in a
-thread), asyncio client, replay of a ScanNet folder on disk, errors, PLY."""
+thread), asyncio client, replay of a ScanNet folder on disk, errors, PLY, the TLS name
+override (a server whose certificate names another host than the one dialled)."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ from dataclasses import replace
 import grpc
 import numpy as np
 import pytest
+from _pki import CA
 
 from fapc.client import (
     AsyncClient,
@@ -19,6 +21,7 @@ from fapc.client import (
     MessageTooLarge,
     PreconditionFailed,
     ServerBusy,
+    ServerUnavailable,
     SessionNotFound,
     read_ply,
     write_ply,
@@ -29,6 +32,7 @@ from fapc.data import DatasetError
 from fapc.data.scannet import ScanNetWriter
 from fapc.data.synthetic import SyntheticScan
 from fapc.server import LimitsConfig, MetricsConfig, ServerConfig, WorkersConfig, create_server
+from fapc.server.config import TlsConfig
 
 W, H = 80, 60
 
@@ -217,6 +221,62 @@ async def test_async_client_replays_and_reads_the_map(server, scan):
         await client.close_session(session)
         with pytest.raises(SessionNotFound):
             await client.get_map(session)
+
+
+@pytest.fixture(scope="module")
+def named_tls(model, tmp_path_factory):
+    """A TLS server whose certificate names ``fapc.test`` only; (its port, the CA's PEM)."""
+    ca, folder = CA("fapc client test CA"), tmp_path_factory.mktemp("named-tls")
+    pem = ca.issue("fapc.test", server=True, names=["fapc.test"])
+    (folder / "cert.pem").write_bytes(pem.cert)
+    (folder / "key.pem").write_bytes(pem.key)
+    config = ServerConfig(host="127.0.0.1", port=0, metrics=MetricsConfig(port=-1),
+                          workers=WorkersConfig(workers=1, torch_threads=1),
+                          tls=TlsConfig(cert_file=str(folder / "cert.pem"),
+                                        key_file=str(folder / "key.pem")))
+    running = ThreadServer(model, config)
+    yield running.port, ca.pem
+    running.stop()
+
+
+def test_server_name_reaches_a_certificate_naming_another_host(named_tls, scan):
+    port, ca_pem = named_tls
+    target = f"127.0.0.1:{port}"  # the certificate does not name 127.0.0.1
+    with Client(target, root_certificates=ca_pem, timeout=5) as plain, pytest.raises(
+            ServerUnavailable):
+        plain.server_info()  # the handshake checks 127.0.0.1 against "fapc.test"
+    with Client(target, root_certificates=ca_pem, timeout=5, server_name="other.test") as c, \
+            pytest.raises(ServerUnavailable):
+        c.server_info()  # a name the certificate does not carry either
+    with Client(target, root_certificates=ca_pem, server_name="fapc.test") as client:
+        assert client.server_name == "fapc.test"
+        session = client.create_session(scan.intrinsics, points_per_frame=250)
+        got = list(client.stream(session, scan))
+        assert [r.frame_index for r in got] == [0, 1, 2, 3]
+        assert len(client.get_map(session)) == got[-1].map_points > 0
+        client.close_session(session)
+
+
+async def test_async_server_name_reaches_a_certificate_naming_another_host(named_tls):
+    port, ca_pem = named_tls
+    async with AsyncClient(f"127.0.0.1:{port}", root_certificates=ca_pem,
+                           server_name="fapc.test") as client:
+        assert (await client.server_info()).version
+        assert await client.list_sessions() == []
+    async with AsyncClient(f"127.0.0.1:{port}", root_certificates=ca_pem, timeout=5) as plain:
+        with pytest.raises(ServerUnavailable):
+            await plain.server_info()
+
+
+def test_server_name_needs_tls_and_a_name():
+    for make in (Client, AsyncClient):
+        with pytest.raises(ValueError, match="server_name: only with TLS"):
+            make("127.0.0.1:1", server_name="fapc.test")
+        with pytest.raises(ValueError, match="server_name: must be a host name"):
+            make("127.0.0.1:1", credentials=grpc.ssl_channel_credentials(), server_name="")
+        with pytest.raises(ValueError, match="server_name: must be a host name"):
+            make("127.0.0.1:1", credentials=grpc.ssl_channel_credentials(),
+                 server_name="fapc test")
 
 
 def test_error_mapping_covers_the_service_codes():

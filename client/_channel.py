@@ -1,0 +1,140 @@
+"""How both clients reach their server: every connection option, in one place.
+
+:meth:`ChannelSpec.build` turns the clients' keyword arguments (message size, TLS PEMs or
+credentials, the name TLS checks, metadata, a bearer token) into channel options,
+credentials and call metadata, and :meth:`ChannelSpec.open` opens a ``grpc`` or
+``grpc.aio`` channel from them. :class:`Connection` is the constructor that
+:class:`~fapc.client.Client` and :class:`~fapc.client.AsyncClient` share: a new connection
+option is one keyword there and one in :meth:`ChannelSpec.build`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from types import ModuleType
+from typing import Any, ClassVar
+
+import grpc
+
+from fapc.client._auth import PemLike, call_metadata, channel_credentials
+from fapc.v1 import service_pb2_grpc as pb_grpc
+
+SESSION_HEADER = "x-fapc-session"  # request metadata a proxy routes on
+DEFAULT_MAX_MESSAGE_BYTES = 64 * 1024 * 1024
+DEFAULT_TIMEOUT_S = 30.0  # deadline of unary calls
+
+Metadata = tuple[tuple[str, str], ...]
+
+
+def channel_options(max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES) -> list[tuple[str, Any]]:
+    """Message size and keepalive options of every client channel (one place).
+
+    Keepalive pings every 30 s (even on an idle stream) detect a dead server or a
+    dropped NAT mapping within ~40 s; the server permits pings this often.
+    """
+    return [
+        ("grpc.max_send_message_length", max_message_bytes),
+        ("grpc.max_receive_message_length", max_message_bytes),
+        ("grpc.keepalive_time_ms", 30_000),
+        ("grpc.keepalive_timeout_ms", 10_000),
+        ("grpc.keepalive_permit_without_calls", 1),
+        ("grpc.http2.max_pings_without_data", 0),
+    ]
+
+
+def server_name_options(server_name: str | None, tls: bool) -> list[tuple[str, str]]:
+    """Options making TLS check the server's certificate for ``server_name`` (and send it
+    as the calls' ``:authority``) whichever address the target dials; ``[]`` for ``None``.
+
+    ``ValueError`` naming ``server_name`` without TLS or for an empty or spaced name.
+    """
+    if server_name is None:
+        return []
+    if not tls:
+        raise ValueError("server_name: only with TLS (root_certificates, a client "
+                         "certificate or credentials)")
+    if not server_name or any(c.isspace() for c in server_name):
+        raise ValueError(f"server_name: must be a host name without whitespace, "
+                         f"got {server_name!r}")
+    return [("grpc.ssl_target_name_override", server_name),
+            ("grpc.default_authority", server_name)]
+
+
+@dataclass(frozen=True)
+class ChannelSpec:
+    """Everything a client's channel and calls are made from."""
+
+    target: str  # host:port (or any gRPC target)
+    options: tuple[tuple[str, Any], ...]  # channel options: sizes, keepalive, TLS name
+    credentials: grpc.ChannelCredentials | None  # None = plaintext
+    metadata: Metadata  # on every call (the bearer token among it)
+
+    @property
+    def tls(self) -> bool:
+        return self.credentials is not None
+
+    @classmethod
+    def build(
+        cls,
+        target: str,
+        *,
+        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+        credentials: grpc.ChannelCredentials | None = None,
+        metadata: Sequence[tuple[str, str]] = (),
+        token: str | None = None,
+        root_certificates: PemLike | None = None,
+        certificate_chain: PemLike | None = None,
+        private_key: PemLike | None = None,
+        server_name: str | None = None,
+    ) -> ChannelSpec:
+        """The spec of :class:`Connection`'s arguments; ``ValueError`` naming a bad one."""
+        creds = channel_credentials(credentials, root_certificates, certificate_chain,
+                                    private_key)
+        tls = creds is not None
+        options = channel_options(max_message_bytes) + server_name_options(server_name, tls)
+        return cls(target, tuple(options), creds, call_metadata(metadata, token, tls, target))
+
+    def open(self, transport: ModuleType) -> Any:
+        """A new channel of ``transport``: ``grpc`` or ``grpc.aio`` (the same factories)."""
+        if self.credentials is None:
+            return transport.insecure_channel(self.target, options=self.options)
+        return transport.secure_channel(self.target, self.credentials, options=self.options)
+
+
+class Connection:
+    """The constructor both clients share: the channel (of the subclass's ``transport``),
+    the stub and every call's metadata. Arguments: :class:`fapc.client.Client`."""
+
+    transport: ClassVar[ModuleType]  # grpc (Client) or grpc.aio (AsyncClient)
+
+    def __init__(
+        self,
+        target: str,
+        *,
+        timeout: float = DEFAULT_TIMEOUT_S,
+        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+        credentials: grpc.ChannelCredentials | None = None,
+        metadata: Sequence[tuple[str, str]] = (),
+        token: str | None = None,
+        root_certificates: PemLike | None = None,
+        certificate_chain: PemLike | None = None,
+        private_key: PemLike | None = None,
+        server_name: str | None = None,
+    ):
+        spec = ChannelSpec.build(
+            target, max_message_bytes=max_message_bytes, credentials=credentials,
+            metadata=metadata, token=token, root_certificates=root_certificates,
+            certificate_chain=certificate_chain, private_key=private_key,
+            server_name=server_name)
+        self._channel = spec.open(self.transport)
+        self._stub = pb_grpc.SegmentationServiceStub(self._channel)
+        self.target = target
+        self.timeout = timeout
+        self.max_message_bytes = max_message_bytes
+        self.server_name = server_name
+        self._metadata = spec.metadata
+
+    def _metadata_for(self, sid: str = "") -> Metadata:
+        """Every call's metadata, plus the session header a proxy routes on (``sid``)."""
+        return self._metadata + (((SESSION_HEADER, sid),) if sid else ())
