@@ -11,10 +11,8 @@
 Token sources, first found wins: ``--token``, ``--token-file`` (its first line: the secret
 stays out of ``ps``), the environment variable ``FAPC_TOKEN``. TLS is on with ``--tls``
 (the system's roots) or any of ``--tls-ca`` / ``--tls-cert`` + ``--tls-key`` (mTLS).
-
-There is no ``--tls-server-name``: the client library builds its channels' options
-itself and has no way to pass ``grpc.ssl_target_name_override``; connect by a name the
-server's certificate carries.
+``--tls-server-name NAME`` (with TLS only) checks the server's certificate for ``NAME``
+instead of the ``--target`` host: dialling an address the certificate does not carry.
 """
 
 from __future__ import annotations
@@ -51,6 +49,9 @@ def add_connection_arguments(parser: argparse.ArgumentParser) -> None:
                        help="client certificate chain for mTLS (needs --tls-key; implies --tls)")
     group.add_argument("--tls-key", metavar="PEM",
                        help="private key of --tls-cert (needs --tls-cert)")
+    group.add_argument("--tls-server-name", metavar="NAME",
+                       help="the name the server's certificate must carry, when --target "
+                            "dials another (an IP, a tunnel); needs TLS")
 
 
 def _token(args: argparse.Namespace) -> str | None:
@@ -79,10 +80,21 @@ def _tls(args: argparse.Namespace) -> dict[str, Any]:
     pems = {"root_certificates": read_pem(args.tls_ca, "--tls-ca"),
             "certificate_chain": read_pem(args.tls_cert, "--tls-cert"),
             "private_key": read_pem(args.tls_key, "--tls-key")}
-    pems = {k: v for k, v in pems.items() if v is not None}
-    if pems:
-        return pems
-    return {"credentials": grpc.ssl_channel_credentials()} if args.tls else {}
+    tls: dict[str, Any] = {k: v for k, v in pems.items() if v is not None}
+    if not tls and args.tls:
+        tls = {"credentials": grpc.ssl_channel_credentials()}
+    if args.tls_server_name is not None:
+        tls["server_name"] = _server_name(args.tls_server_name, bool(tls))
+    return tls
+
+
+def _server_name(text: str, tls: bool) -> str:
+    if not tls:
+        raise ValueError("--tls-server-name: only with TLS (--tls, --tls-ca or --tls-cert)")
+    name = text.strip()
+    if not name or any(c.isspace() for c in name):
+        raise ValueError(f"--tls-server-name: must be a host name, got {text!r}")
+    return name
 
 
 def connection_options(args: argparse.Namespace) -> dict[str, Any]:
@@ -91,7 +103,7 @@ def connection_options(args: argparse.Namespace) -> dict[str, Any]:
     PEM files are read here, once (bytes in the result). Without ``args.target`` (an
     embedded, plaintext server) there are none. Raises ``ValueError`` naming the flag: an
     unreadable or non-PEM file, ``--tls-cert`` without ``--tls-key`` (or the reverse), an
-    empty token, any of the flags without ``--target``.
+    empty token, ``--tls-server-name`` without TLS, any of the flags without ``--target``.
     """
     if not getattr(args, "target", None):
         if _uses_connection_flags(args):
@@ -117,7 +129,8 @@ def describe(options: Mapping[str, Any]) -> dict[str, bool]:
 def _uses_connection_flags(args: argparse.Namespace) -> bool:
     """Whether any connection flag was given (the environment's token does not count)."""
     return bool(args.token is not None or args.token_file is not None or args.tls
-                or args.tls_ca or args.tls_cert or args.tls_key)
+                or args.tls_ca or args.tls_cert or args.tls_key
+                or args.tls_server_name is not None)
 
 
 def parse_size(text: str, flag: str = "--size") -> tuple[int, int]:
@@ -140,7 +153,8 @@ def explain(error: FapcError, options: Mapping[str, Any]) -> str:
     elif code == grpc.StatusCode.UNAVAILABLE and not used["tls"]:
         hint = "if the server speaks TLS, give --tls or --tls-ca"
     elif code == grpc.StatusCode.UNAVAILABLE and not used["client_certificate"]:
-        hint = ("TLS: check --tls-ca; a server with mTLS also needs --tls-cert and --tls-key")
+        hint = ("TLS: check --tls-ca and that the certificate names the --target host (else "
+                "--tls-server-name); a server with mTLS also needs --tls-cert and --tls-key")
     elif code == grpc.StatusCode.UNAVAILABLE:
         hint = "TLS: check --tls-ca and that the server trusts the --tls-cert's CA"
     else:

@@ -37,8 +37,9 @@ RUN = ["--synthetic", "--size", "80x60", "--frames", "3", "--warmup", "0",
 
 
 @contextlib.contextmanager
-def serving_in_thread(model, tls: TlsConfig, auth: AuthConfig) -> Iterator[str]:
-    """The production server on its own event loop in a thread; yields ``localhost:PORT``."""
+def serving_in_thread(model, tls: TlsConfig, auth: AuthConfig, host: str = "localhost"
+                      ) -> Iterator[str]:
+    """The production server on its own event loop in a thread; yields ``HOST:PORT``."""
     cfg = ServerConfig(host="127.0.0.1", port=0, grace_s=0.5, metrics=MetricsConfig(port=-1),
                        workers=WorkersConfig(workers=1, torch_threads=1), tls=tls, auth=auth)
     loop = asyncio.new_event_loop()
@@ -48,7 +49,7 @@ def serving_in_thread(model, tls: TlsConfig, auth: AuthConfig) -> Iterator[str]:
         start = create_server(cfg, model=model, model_name="untrained")
         server, port = asyncio.run_coroutine_threadsafe(start, loop).result(120)
         try:
-            yield f"localhost:{port}"
+            yield f"{host}:{port}"
         finally:
             asyncio.run_coroutine_threadsafe(server.stop(0), loop).result(30)
     finally:
@@ -59,12 +60,15 @@ def serving_in_thread(model, tls: TlsConfig, auth: AuthConfig) -> Iterator[str]:
 
 @pytest.fixture(scope="module")
 def pki(tmp_path_factory) -> dict[str, Path]:
-    """Files: the CA, the server's certificate and key, a client certificate and key."""
+    """Files: the CA, the server's certificate and key, a client certificate and key, a
+    server certificate naming ``fapc.test`` only and its key."""
     ca = CA("fapc cli test CA")
     folder = tmp_path_factory.mktemp("pki")
     server, client = ca.issue("localhost", server=True), ca.issue("loadtest-bot")
+    named = ca.issue("fapc.test", server=True, names=["fapc.test"])
     files = {"ca": ca.pem, "cert": server.cert, "key": server.key,
-             "client_cert": client.cert, "client_key": client.key}
+             "client_cert": client.cert, "client_key": client.key,
+             "named_cert": named.cert, "named_key": named.key}
     paths = {name: folder / f"{name}.pem" for name in files}
     for name, data in files.items():
         paths[name].write_bytes(data)
@@ -88,6 +92,15 @@ def mtls_target(model, pki, tmp_path_factory) -> Iterator[str]:
     auth = AuthConfig(principals_file=principals_file(tmp_path_factory.mktemp("auth")),
                       cert_principals=True)
     with serving_in_thread(model, tls, auth) as target:
+        yield target
+
+
+@pytest.fixture(scope="module")
+def named_target(model, pki, tmp_path_factory) -> Iterator[str]:
+    """TLS with a certificate naming ``fapc.test`` only, dialled as ``127.0.0.1:PORT``."""
+    tls = TlsConfig(cert_file=str(pki["named_cert"]), key_file=str(pki["named_key"]))
+    auth = AuthConfig(principals_file=principals_file(tmp_path_factory.mktemp("auth")))
+    with serving_in_thread(model, tls, auth, host="127.0.0.1") as target:
         yield target
 
 
@@ -152,6 +165,28 @@ def test_mtls_needs_the_client_certificate(mtls_target, pki, tmp_path, capsys) -
     assert report["server"]["client_certificate"] and not report["server"]["token"]
 
 
+def test_tls_server_name_reaches_a_certificate_naming_another_host(named_target, pki,
+                                                                  tmp_path, capsys) -> None:
+    base = ["--target", named_target, *RUN, "--tls-ca", str(pki["ca"]),
+            "--token-file", _token_file(tmp_path, ALICE)]
+    assert main(base) == 1  # 127.0.0.1 is not a name of the certificate
+    err = capsys.readouterr().err
+    assert "UNAVAILABLE" in err and "--tls-server-name" in err and "Traceback" not in err
+    out = tmp_path / "named.json"
+    assert main([*base, "--tls-server-name", "fapc.test", "--json", str(out)]) == 0, \
+        capsys.readouterr().err
+    report = json.loads(out.read_text())
+    assert report["aggregate"]["processed"] == 3 and report["server"]["tls"]
+    assert main([*base, "--tls-server-name", "other.test"]) == 1
+    assert "UNAVAILABLE" in capsys.readouterr().err
+    demo = tmp_path / "demo"
+    assert fapc_main(["demo", "--target", named_target, "--frames", "2", "--size", "80x60",
+                      "--points-per-frame", "256", "--no-progress", "--out", str(demo),
+                      "--tls-ca", str(pki["ca"]), "--tls-server-name", "fapc.test",
+                      "--token", ALICE]) == 0
+    assert json.loads((demo / "demo.json").read_text())["processed"] == 2
+
+
 def test_demo_against_a_running_secured_server(tls_target, pki, tmp_path, capsys) -> None:
     out = tmp_path / "demo"
     argv = ["demo", "--target", tls_target, "--frames", "3", "--size", "80x60",
@@ -206,6 +241,12 @@ def test_unreadable_or_non_pem_files_name_the_flag(tmp_path, capsys) -> None:
     assert "not allowed with" in err
     err = _parse_error(["--embedded", *RUN, "--tls"], capsys)
     assert "for --target only" in err
+    err = _parse_error([*base, "--tls-server-name", "fapc.test"], capsys)  # plaintext
+    assert "--tls-server-name: only with TLS" in err
+    err = _parse_error([*base, "--tls", "--tls-server-name", " "], capsys)
+    assert "--tls-server-name: must be a host name" in err
+    err = _parse_error(["--embedded", *RUN, "--tls-server-name", "fapc.test"], capsys)
+    assert "for --target only" in err
 
 
 def _options(argv: list[str], target: str | None = "fapc.example:50051") -> dict:
@@ -232,5 +273,8 @@ def test_connection_options_from_each_source(pki, tmp_path, monkeypatch) -> None
     assert mtls["certificate_chain"] == pki["client_cert"].read_bytes()
     assert mtls["private_key"] == pki["client_key"].read_bytes()
     assert describe(mtls) == {"tls": True, "client_certificate": True, "token": True}
+    named = _options(["--tls-ca", str(pki["ca"]), "--tls-server-name", " fapc.test "])
+    assert named["server_name"] == "fapc.test" and describe(named)["tls"]
+    assert _options(["--tls", "--tls-server-name", "fapc.test"])["server_name"] == "fapc.test"
     with pytest.raises(ValueError, match="--token: must not contain whitespace"):
         _options(["--token", "two words"])
