@@ -38,7 +38,9 @@ print('torch', torch.__version__)"
 # No system libraries beyond the base: opencv-python-headless bundles its own (cv2 encodes
 # and decodes JPEG/PNG without libGL/GLib; libgl1 would add 350 MB of Mesa).
 FROM ${PYTHON_IMAGE}
-RUN useradd --create-home --uid 10001 fapc
+# /snapshots: the snapshot folder (snapshots.path) when a volume is mounted there; owned by
+# fapc so that a fresh named volume (which copies the image's folder) is writable.
+RUN useradd --create-home --uid 10001 fapc && install -d -o fapc -g fapc /snapshots
 COPY --from=build /opt/venv /opt/venv
 COPY docker/healthcheck.py /app/docker/healthcheck.py
 ENV PATH=/opt/venv/bin:$PATH PYTHONUNBUFFERED=1 FAPC_HOST=[::] FAPC_PORT=50051

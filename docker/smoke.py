@@ -9,6 +9,12 @@ uninterrupted run of the same frames on the second.
 
     python docker/smoke.py [--image fapc-server:cpu] [--frames 24] [--network bridge|host]
 
+With ``--proxy HOST:PORT`` (compose.yaml up) it instead streams sessions through the proxy,
+stops the replica holding the first mid-scan and checks that its sessions resumed on the
+others with every frame:
+
+    python docker/smoke.py --proxy localhost:50051 --frames 16 --fps 3 --stop-after 4
+
 tests/test_docker_build.py runs :func:`drill` (opt-in: ``FAPC_TEST_DOCKER=1``).
 """
 
@@ -276,6 +282,76 @@ def _drive(first: Replica, second: Replica, scan: list, stop_after: int, fps: fl
     )
 
 
+class ProxyReport(NamedTuple):
+    placement: dict[str, str]  # session -> replica (container) that created it
+    stopped: str  # the replica stopped mid-scan (the first session's)
+    moved: dict[str, str]  # its sessions -> the replica that resumed them
+    indices_complete: bool  # every session got every frame's result once, in order
+    reconnects: int  # over all sessions
+    frames_lost: int  # over all sessions
+    exit_code: int  # the stopped replica's
+
+
+def _replicas_logging(replicas: list[str], msg: str) -> dict[str, str]:
+    """session -> the replica whose logs have ``msg`` for it (the last one listed wins)."""
+    found = {}
+    for name in replicas:
+        for r in log_records(name):
+            if r.get("msg") == msg and "session" in r:
+                found[r["session"]] = name
+    return found
+
+
+def _session_worker(target: str, scan: list, fps: float, out: dict, key: int) -> None:
+    policy = ReconnectPolicy(attempts=12, backoff_s=0.2, max_backoff_s=2.0)
+    with Client(target, timeout=60) as client:
+        replay = client.replay(scan, fps=fps, reconnect=policy)
+        out[key] = {"session": replay.session_id, "indices": []}
+        for result in replay:
+            out[key]["indices"].append(result.frame_index)
+        out[key]["recovery"] = replay.recovery
+
+
+def proxy_drill(target: str, replicas: list[str], sessions: int = 3, frames: int = 16,
+                fps: float = 3.0, stop_after: int = 4) -> ProxyReport:
+    """Sessions through the proxy at ``target``; the replica of the first is stopped after
+    its ``stop_after``-th result; all sessions must finish with every frame."""
+    scan = list(SyntheticScan(seed=4, num_frames=frames))
+    out: dict[int, dict] = {}
+    threads = [threading.Thread(target=_session_worker, args=(target, scan, fps, out, k),
+                                daemon=True) for k in range(sessions)]
+    for t in threads:
+        t.start()
+    deadline = time.monotonic() + 120
+    while len(out.get(0, {}).get("indices", ())) < stop_after:
+        if time.monotonic() > deadline or not threads[0].is_alive():
+            raise RuntimeError(f"the first session did not reach {stop_after} results")
+        time.sleep(0.1)
+    placement = _replicas_logging(replicas, "session created")
+    victim = placement[out[0]["session"]]
+    _, exit_code = stop(victim)
+    for t in threads:
+        t.join(300)
+    if len(out) != sessions or any("recovery" not in v for v in out.values()):
+        raise RuntimeError(f"a session did not finish: {out}")
+    resumed = _replicas_logging([r for r in replicas if r != victim], "session resumed")
+    ours = {v["session"] for v in out.values()}
+    return ProxyReport(
+        placement={sid: placement.get(sid, "") for sid in ours},
+        stopped=victim,
+        moved={sid: resumed.get(sid, "") for sid in ours if placement.get(sid) == victim},
+        indices_complete=all(v["indices"] == list(range(frames)) for v in out.values()),
+        reconnects=sum(v["recovery"].reconnects for v in out.values()),
+        frames_lost=sum(v["recovery"].frames_lost for v in out.values()),
+        exit_code=exit_code,
+    )
+
+
+def _print(report: NamedTuple) -> None:
+    for key, value in report._asdict().items():
+        print(f"{key:18} {value}")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--image", default=DEFAULT_IMAGE)
@@ -285,10 +361,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--fps", type=float, default=4.0)
     parser.add_argument("--network", choices=["bridge", "host"], default="bridge")
     parser.add_argument("--keep", action="store_true", help="leave the containers")
+    parser.add_argument("--proxy", metavar="HOST:PORT",
+                        help="instead: sessions through this proxy (compose.yaml running)")
+    parser.add_argument("--replicas", default="fapc_fapc-1_1,fapc_fapc-2_1,fapc_fapc-3_1",
+                        help="--proxy: the replicas' container names")
+    parser.add_argument("--sessions", type=int, default=3, help="--proxy: sessions")
     args = parser.parse_args(argv)
+    if args.proxy:
+        proxied = proxy_drill(args.proxy, args.replicas.split(","), args.sessions,
+                              args.frames, args.fps, args.stop_after)
+        _print(proxied)
+        ok = (proxied.indices_complete and proxied.frames_lost == 0 and proxied.exit_code == 0
+              and all(proxied.moved.values()) and bool(proxied.moved))
+        print("proxy drill", "passed" if ok else "FAILED")
+        return 0 if ok else 1
     report = drill(args.image, args.frames, args.stop_after, args.fps, args.network, args.keep)
-    for key, value in report._asdict().items():
-        print(f"{key:18} {value}")
+    _print(report)
     ok = (report.indices == tuple(range(report.frames)) and report.frames_lost == 0
           and report.reconnects >= 1 and report.exit_code == 0 and report.drain.signal
           and report.drain.snapshot_why == "drain" and report.resumed_on_second
