@@ -36,6 +36,10 @@ class Metrics:
         self.snapshot_seconds = Histogram("fapc_snapshot_seconds",
                                           "Taking and writing one session snapshot",
                                           buckets=_BUCKETS, registry=r)
+        self.snapshots_fenced = Counter(
+            "fapc_snapshots_fenced", "Snapshot writes or deletes refused because another "
+            "replica claimed the session since (the session is dropped here), by why",
+            ["why"], registry=r)
         self.sessions_resumed = Counter("fapc_sessions_resumed",
                                         "Sessions restored from a snapshot", registry=r)
         Gauge("fapc_sessions", "Open sessions", registry=r).set_function(sessions)

@@ -6,6 +6,10 @@ session between two frames (under its locks, in a worker thread) and writes the 
 the store; :func:`restored_session` turns a snapshot back into a :class:`Session` with
 the same id, counters and map. Callers hold the session's asyncio ``lock`` while taking
 a snapshot, so the state is the one after a whole frame, never in the middle of one.
+
+Fencing: a session created or resumed here claims the next ownership epoch in the store
+(:func:`claim_new`, :func:`resume_from_store`) and every write passes it; a refused one
+raises :class:`SessionFenced`, and the servicer drops the session (docs/sessions.md).
 """
 
 from __future__ import annotations
@@ -21,12 +25,13 @@ from fapc.model import FAPCNet
 from fapc.pipeline import OnlineSegmenter
 from fapc.server.config import SnapshotConfig
 from fapc.server.metrics import Metrics
-from fapc.server.sessions import ServiceError, Session, SessionManager
+from fapc.server.sessions import ServiceError, Session, SessionFenced, SessionManager
 from fapc.server.snapshots import (
     LocalDirStore,
     RedisStore,
     SessionSnapshot,
     SnapshotCorrupt,
+    SnapshotFenced,
     SnapshotStore,
     SnapshotStoreError,
     check_id,
@@ -67,7 +72,16 @@ def snapshot_of(session: Session) -> SessionSnapshot:
             created_unix=session.created_unix, frames_processed=session.frames_processed,
             frames_dropped=session.frames_dropped, frames_rejected=session.frames_rejected,
             frames_skipped=session.frames_skipped, last_index=session.last_index,
-            taken_unix=time.time(), state=seg.state_bytes())
+            taken_unix=time.time(), state=seg.state_bytes(), epoch=session.epoch)
+
+
+def check_model(snap: SessionSnapshot, model_name: str) -> None:
+    """FAILED_PRECONDITION when the snapshot was made with another model than this one."""
+    model = pb.SessionConfig.FromString(snap.config).model
+    if model != model_name:
+        raise ServiceError(grpc.StatusCode.FAILED_PRECONDITION,
+                           f"session {snap.session_id}: its snapshot was made with model "
+                           f"{model!r}; this server runs {model_name!r}")
 
 
 def restored_session(snap: SessionSnapshot, model: FAPCNet, model_name: str) -> Session:
@@ -76,11 +90,9 @@ def restored_session(snap: SessionSnapshot, model: FAPCNet, model_name: str) -> 
     ``ServiceError(FAILED_PRECONDITION)`` when this server cannot continue it (another
     model, a state its pipeline rejects).
     """
+    check_model(snap, model_name)
     cfg = pb.SessionConfig.FromString(snap.config)
     refuse = grpc.StatusCode.FAILED_PRECONDITION
-    if cfg.model != model_name:
-        raise ServiceError(refuse, f"session {snap.session_id}: its snapshot was made with "
-                                   f"model {cfg.model!r}; this server runs {model_name!r}")
     try:
         k = intrinsics_from_pb(cfg.intrinsics, "intrinsics")
         seg = OnlineSegmenter.from_state_bytes(snap.state, model=model)
@@ -141,17 +153,49 @@ class Snapshotter:
         by_time = cfg.every_s > 0 and now - session.snapshot_at >= cfg.every_s
         return by_count or by_time
 
+    async def _run(self, fn, *args):
+        return await asyncio.get_running_loop().run_in_executor(self.pool, fn, *args)
+
+    async def claim(self, session_id: str) -> int:
+        """The session's next ownership epoch (``ServiceError(UNAVAILABLE)``: no store)."""
+        try:
+            return await self._run(self.store.claim, session_id)
+        except SnapshotStoreError as e:
+            raise ServiceError(grpc.StatusCode.UNAVAILABLE, str(e)) from None
+
+    async def owner_epoch(self, session_id: str) -> int:
+        """The store's epoch of the session now (raises :class:`SnapshotStoreError`)."""
+        return await self._run(self.store.current, session_id)
+
+    def fenced(self, session: Session, refused: SnapshotFenced, why: str) -> SessionFenced:
+        """Count and log a refused write; the error to end the session's calls with."""
+        error = SessionFenced(session.id, refused.epoch, refused.current)
+        session.fenced = error
+        if self.metrics is not None:
+            self.metrics.snapshots_fenced.labels(why).inc()
+        self._count(why, "fenced")
+        log.warning("snapshot fenced", extra={
+            "session": session.id, "why": why, "epoch": refused.epoch,
+            "current_epoch": refused.current, "store": self.store.describe(),
+            "detail": "another replica claimed the session: dropped here"})
+        return error
+
     async def take(self, session: Session, why: str) -> bool:
         """Snapshot ``session`` (the caller holds its lock) unless nothing changed since the
-        last one; a failed write is logged and returns False (the session goes on)."""
-        if session.segmenter is None or session.snapshot_mark == progress(session):
+        last one; a failed write is logged and returns False (the session goes on); a
+        fenced one raises :class:`SessionFenced` (the caller drops the session)."""
+        if session.fenced is not None:
+            raise session.fenced
+        if session.segmenter is None or session.snapshot_mark == progress(session) \
+                or session.epoch == 0:  # 0: CreateSession has not claimed it yet
             return False
-        loop = asyncio.get_running_loop()
         t0 = time.perf_counter()
-        snap = await loop.run_in_executor(self.pool, snapshot_of, session)
+        snap = await self._run(snapshot_of, session)
         data = encode_snapshot(snap)
         try:
-            await loop.run_in_executor(self.pool, self.store.put, session.id, data)
+            await self._run(self.store.put, session.id, data, session.epoch)
+        except SnapshotFenced as e:
+            raise self.fenced(session, e, why) from None
         except (SnapshotStoreError, ValueError) as e:
             self.failed += 1
             self._count(why, "failed")
@@ -166,7 +210,8 @@ class Snapshotter:
         session.snapshot_at = time.monotonic()
         log.info("snapshot written", extra={
             "session": session.id, "why": why, "last_index": snap.last_index,
-            "bytes": len(data), "ms": round((time.perf_counter() - t0) * 1000.0, 2),
+            "epoch": session.epoch, "bytes": len(data),
+            "ms": round((time.perf_counter() - t0) * 1000.0, 2),
             "store": self.store.describe()})
         return True
 
@@ -182,13 +227,60 @@ class Snapshotter:
         return decode_snapshot(data, f"snapshot of session {session_id} in "
                                      f"{self.store.describe()}")
 
-    async def forget(self, session_id: str) -> None:
-        """Delete the session's snapshot (a closed session that is not to be kept)."""
-        loop = asyncio.get_running_loop()
+    async def forget(self, session: Session) -> None:
+        """Delete the session's snapshot and epoch (a closed session that is not to be
+        kept); :class:`SessionFenced` when another replica owns it now."""
+        if session.fenced is not None:
+            raise session.fenced
         try:
-            await loop.run_in_executor(self.pool, self.store.delete, session_id)
+            await self._run(self.store.delete, session.id, session.epoch)
+        except SnapshotFenced as e:
+            raise self.fenced(session, e, "close") from None
         except (SnapshotStoreError, ValueError) as e:
-            log.error("snapshot delete failed", extra={"session": session_id, "error": str(e)})
+            log.error("snapshot delete failed", extra={"session": session.id, "error": str(e)})
+
+
+async def claim_new(snapshots: Snapshotter | None, manager: SessionManager,
+                    session: Session) -> None:
+    """CreateSession: claim the new session's first epoch; without the store, no session
+    (``UNAVAILABLE``: its snapshots could not be fenced)."""
+    if snapshots is None:
+        return
+    try:
+        session.epoch = await snapshots.claim(session.id)
+    except ServiceError:
+        manager.close(session, "not created: the snapshot store is unreachable")
+        raise
+
+
+async def stale(snapshots: Snapshotter | None, session: Session) -> SessionFenced | None:
+    """ResumeSession of a session open here: the error to drop it with when another
+    replica claimed it since (an unreachable store: None, this replica keeps it)."""
+    if snapshots is None or session.epoch == 0:
+        return session.fenced
+    try:
+        current = await snapshots.owner_epoch(session.id)
+    except (SnapshotStoreError, ValueError) as e:
+        log.warning("epoch check failed", extra={"session": session.id, "error": str(e)})
+        return session.fenced
+    if current == session.epoch:
+        return session.fenced
+    return snapshots.fenced(session, SnapshotFenced(snapshots.store.describe(), session.id,
+                                                    session.epoch, current), "resume")
+
+
+async def _owned_snapshot(snapshots: Snapshotter, session_id: str, principal: str | None,
+                          missing: ServiceError) -> SessionSnapshot:
+    """The session's latest snapshot, if ``principal`` (None: auth off) owns it."""
+    try:
+        snap = await snapshots.load(session_id)
+    except SnapshotCorrupt as e:
+        raise ServiceError(grpc.StatusCode.DATA_LOSS, str(e)) from None
+    except SnapshotStoreError as e:
+        raise ServiceError(grpc.StatusCode.UNAVAILABLE, str(e)) from None
+    if snap is None or (principal is not None and snap.principal != principal):
+        raise missing
+    return snap
 
 
 async def resume_from_store(snapshots: Snapshotter | None, manager: SessionManager,
@@ -196,9 +288,12 @@ async def resume_from_store(snapshots: Snapshotter | None, manager: SessionManag
     """ResumeSession for a session not open here: its latest snapshot, restored and opened.
 
     ``principal`` (None: authentication off) must own it; another principal's snapshot is
-    answered exactly as a missing one. Errors are :class:`ServiceError`: NOT_FOUND (no
-    store, no snapshot), DATA_LOSS (corrupt), UNAVAILABLE (store unreachable),
-    FAILED_PRECONDITION (another model), RESOURCE_EXHAUSTED (max_sessions).
+    answered exactly as a missing one. The snapshot is checked (owner, model, room here)
+    before the session is claimed, so a refused resume fences nobody, then read again
+    after the claim: the state is the last one its previous owner wrote before it lost
+    the claim. Errors are :class:`ServiceError`: NOT_FOUND (no store, no snapshot),
+    DATA_LOSS (corrupt), UNAVAILABLE (store unreachable), FAILED_PRECONDITION (another
+    model), RESOURCE_EXHAUSTED (max_sessions).
     """
     if snapshots is None:
         raise ServiceError(grpc.StatusCode.NOT_FOUND,
@@ -209,18 +304,15 @@ async def resume_from_store(snapshots: Snapshotter | None, manager: SessionManag
                            f"or not snapshotted yet)")
     try:
         check_id(session_id)
-        snap = await snapshots.load(session_id)
-    except SnapshotCorrupt as e:
-        raise ServiceError(grpc.StatusCode.DATA_LOSS, str(e)) from None
-    except SnapshotStoreError as e:
-        raise ServiceError(grpc.StatusCode.UNAVAILABLE, str(e)) from None
     except ValueError:
         raise missing from None
-    if snap is None or (principal is not None and snap.principal != principal):
-        raise missing
-    loop = asyncio.get_running_loop()
-    session = await loop.run_in_executor(snapshots.pool, restored_session, snap,
-                                         manager.model, manager.model_name)
+    snap = await _owned_snapshot(snapshots, session_id, principal, missing)
+    check_model(snap, manager.model_name)
+    manager.check_room(session_id)
+    epoch = await snapshots.claim(session_id)  # from here on the previous owner is fenced
+    snap = await _owned_snapshot(snapshots, session_id, principal, missing)  # its last write
+    session = await snapshots._run(restored_session, snap, manager.model, manager.model_name)
+    session.epoch = epoch
     adopted = manager.adopt(session)
     if adopted is session and snapshots.metrics is not None:
         snapshots.metrics.sessions_resumed.inc()

@@ -11,6 +11,7 @@ either way the frame changes nothing in the map.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import time
 from collections.abc import AsyncIterator
@@ -25,10 +26,11 @@ from fapc.server import codec
 from fapc.server.auth import current_principal
 from fapc.server.backlog import Backlog, Dropped, End, Fail, Pending, make_backlog
 from fapc.server.config import ServerConfig
+from fapc.server.fencing import Fence
 from fapc.server.frames import FrameProcessor
 from fapc.server.metrics import Metrics
-from fapc.server.resume import Snapshotter, resume_from_store
-from fapc.server.sessions import ServiceError, Session, SessionManager
+from fapc.server.resume import Snapshotter, claim_new, resume_from_store
+from fapc.server.sessions import ServiceError, Session, SessionFenced, SessionManager
 from fapc.v1 import service_pb2 as pb
 from fapc.v1 import service_pb2_grpc as pb_grpc
 
@@ -65,6 +67,7 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
         self._backlogs: dict[str, Backlog] = {}  # session id -> its attached stream's backlog
         self.snapshots = Snapshotter.from_config(config.snapshots, self.pool,
                                                  self.metrics)  # None: snapshots off
+        self.fence = Fence(self.snapshots, self._backlogs, lambda: self.sessions, self.metrics)
 
     def load(self, model: FAPCNet, model_name: str) -> None:
         """Serve sessions with ``model`` (shared by all of them)."""
@@ -123,6 +126,7 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
                 request, proposed_id=_header(context, SESSION_HEADER),
                 principal=principal.name if principal else "",
                 principal_max_sessions=principal.max_sessions if principal else 0)
+            await claim_new(self.snapshots, self.sessions, session)  # epoch 1 for a new id
         except ServiceError as e:
             await self._abort(context, "CreateSession", e)
         self.metrics.sessions_created.inc()
@@ -140,33 +144,24 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
                            context: grpc.aio.ServicerContext) -> pb.SessionInfo:
         try:
             session = self._lookup(request.session_id, touch=False)
+            await self.close_session(session, CLIENT_CLOSE)
         except ServiceError as e:
             await self._abort(context, "CloseSession", e)
-        await self.close_session(session, CLIENT_CLOSE)
         return session.info()
 
     async def close_session(self, session: Session, reason: str) -> None:
-        """End the attached stream (after its frame in progress), then free the session."""
+        """End the attached stream (after its frame in progress), then free the session
+        (:class:`SessionFenced`: dropped instead, another replica owns it)."""
         backlog = self._backlogs.get(session.id)
         if backlog is not None:
             backlog.interrupt(Fail(grpc.StatusCode.NOT_FOUND, f"session {session.id} was {reason}"))
         async with session.lock:
             info = session.info()
-            await self._final_snapshot(session, reason)
+            await self.fence.final(session, reason == CLIENT_CLOSE)
             self.sessions.close(session, reason)
         self.metrics.sessions_closed.labels(reason.split()[0]).inc()
         log.debug("session final counters", extra={"session": session.id,
                                                    "map_points": info.map_points})
-
-    async def _final_snapshot(self, session: Session, reason: str) -> None:
-        """Closing: the client's close deletes the snapshot (unless ``keep_on_close``);
-        idle expiry keeps a final one, so the session can still be resumed."""
-        if self.snapshots is None:
-            return
-        if reason == CLIENT_CLOSE and not self.snapshots.config.keep_on_close:
-            await self.snapshots.forget(session.id)
-        else:
-            await self.snapshots.take(session, "close" if reason == CLIENT_CLOSE else "idle")
 
     async def ResumeSession(self, request: pb.SessionRef,
                             context: grpc.aio.ServicerContext) -> pb.Session:
@@ -184,7 +179,8 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
         """The session open here (its stream taken over) or restored from the store."""
         try:
             session = self._lookup(session_id)
-        except ServiceError:
+            await self.fence.check(session)  # SessionFenced: another replica claimed it since
+        except ServiceError:  # not open here (or no longer ours): from the store
             principal = current_principal()
             if principal is not None:  # a resumed session counts against the owner's limit
                 self.sessions.check_principal(principal.name, principal.max_sessions)
@@ -341,7 +337,7 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
                 return
             if isinstance(item, Fail):
                 if item.resume:  # drain: durable before the client resumes elsewhere
-                    await self._snapshot(session, "drain")
+                    await self.fence.snapshot(session, "drain")
                 raise ServiceError(item.code, item.message, RESUME_TRAILER if item.resume else ())
             if isinstance(item, Dropped):
                 yield self._stamp(session, self.frames.dropped(session, item))
@@ -349,13 +345,8 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
             result = await self.frames.frame(session, item)
             if result is not None:
                 if self.snapshots is not None and self.snapshots.due(session):
-                    await self._snapshot(session, "periodic")
+                    await self.fence.snapshot(session, "periodic")
                 yield self._stamp(session, result)
-
-    async def _snapshot(self, session: Session, why: str) -> None:
-        if self.snapshots is not None:
-            async with session.lock:
-                await self.snapshots.take(session, why)
 
     @staticmethod
     def _stamp(session: Session, result: pb.FrameResult) -> pb.FrameResult:
@@ -369,7 +360,8 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
         """Close sessions idle past the timeout; returns how many."""
         idle = self.sessions.idle()
         for session in idle:
-            await self.close_session(session, "closed after the idle timeout")
+            with contextlib.suppress(SessionFenced):  # dropped: another replica owns it
+                await self.close_session(session, "closed after the idle timeout")
         return len(idle)
 
     async def reap_forever(self) -> None:
@@ -390,7 +382,8 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
                                    "server is draining: reconnect and resume the session",
                                    resume=True))
         for session in self._sessions.sessions() if self._sessions is not None else []:
-            await self._snapshot(session, "drain")
+            with contextlib.suppress(SessionFenced):  # dropped: another replica owns it
+                await self.fence.snapshot(session, "drain")
 
     def shutdown(self) -> None:
         self.pool.shutdown(wait=False, cancel_futures=True)

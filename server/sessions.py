@@ -43,6 +43,25 @@ class ServiceError(Exception):
         super().__init__(f"{code.name}: {message}")
 
 
+class SessionFenced(ServiceError):
+    """FAILED_PRECONDITION: this replica's claim on the session is stale — the store's
+    ownership epoch is ``current``, not this replica's ``epoch`` (docs/sessions.md,
+    Fencing). ``reason`` is what later calls for the id are told it "was"."""
+
+    def __init__(self, session_id: str, epoch: int, current: int):
+        self.epoch, self.current = epoch, current
+        if current > epoch:
+            self.reason = f"moved to another replica (epoch {current} > {epoch})"
+            message = f"session {session_id} is now served by another replica " \
+                      f"(epoch {current} > {epoch})"
+        else:  # the record is gone (closed or expired elsewhere) or was reset
+            self.reason = f"closed or expired by another replica (epoch {current}, " \
+                          f"this replica's {epoch})"
+            message = f"session {session_id} is no longer owned by this replica: it was " \
+                      f"{self.reason}"
+        super().__init__(grpc.StatusCode.FAILED_PRECONDITION, message)
+
+
 @dataclass
 class Session:
     """One scan's state on the server."""
@@ -65,6 +84,8 @@ class Session:
     snapshot_index: int | None = None  # last index the latest snapshot covers (None: none)
     snapshot_mark: tuple[int, ...] | None = None  # resume.progress() at it; None: never
     snapshot_at: float = field(default_factory=time.monotonic)  # when (every_s policy)
+    epoch: int = 0  # ownership epoch claimed in the snapshot store (0: none, or no store)
+    fenced: SessionFenced | None = None  # set when a write found the claim stale
     lock: asyncio.Lock = field(default_factory=asyncio.Lock)  # orders frames, GetMap, close
     step_lock: threading.Lock = field(default_factory=threading.Lock)  # worker-thread side
 
@@ -245,18 +266,23 @@ class SessionManager:
         when a concurrent resume won. ``RESOURCE_EXHAUSTED`` at ``max_sessions``."""
         current = self._open.get(session.id)
         if current is not None:
+            current.epoch = max(current.epoch, session.epoch)  # this replica's latest claim
             return current
-        limit = self.config.limits.max_sessions
-        if len(self._open) >= limit:
-            raise ServiceError(grpc.StatusCode.RESOURCE_EXHAUSTED,
-                               f"max_sessions: {limit} sessions are open; cannot resume "
-                               f"{session.id} here now")
+        self.check_room(session.id)
         self._open[session.id] = session
         self._gone.pop(session.id, None)
         log.info("session resumed", extra={"session": session.id,
                                            "last_index": session.last_index,
                                            "map_points": session.map_points})
         return session
+
+    def check_room(self, session_id: str) -> None:
+        """``RESOURCE_EXHAUSTED`` when resuming ``session_id`` would pass ``max_sessions``."""
+        limit = self.config.limits.max_sessions
+        if session_id not in self._open and len(self._open) >= limit:
+            raise ServiceError(grpc.StatusCode.RESOURCE_EXHAUSTED,
+                               f"max_sessions: {limit} sessions are open; cannot resume "
+                               f"{session_id} here now")
 
     def idle(self, now: float | None = None) -> list[Session]:
         """Open sessions without activity for longer than the idle timeout (a session whose

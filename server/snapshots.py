@@ -14,17 +14,29 @@ Blob layout (every integer little-endian)::
 :class:`SnapshotCorrupt` naming the session, never a half-restored session. Stores only
 move bytes: :class:`LocalDirStore` (a folder, one file per session, written atomically)
 and :class:`RedisStore` (one key per session, shared by every replica that reaches it).
+
+**Fencing.** Beside each snapshot a store keeps the session's *ownership epoch*, a
+counter that :meth:`claim` increments atomically: a replica that creates or resumes a
+session claims it and writes (``put``/``delete``) only with the epoch it got. A write
+whose epoch is no longer the stored one is refused with :class:`SnapshotFenced`, so a
+replica that lost the session (it was resumed elsewhere) cannot overwrite the new
+owner's snapshot. A session without an ownership record (a snapshot written before
+fencing existed) has epoch 0: the next claim makes it 1. The header's ``epoch`` (absent
+in older snapshots, read as 0) only records which owner wrote the blob.
 """
 
 from __future__ import annotations
 
 import base64
+import contextlib
+import fcntl
 import hashlib
 import json
 import os
 import re
 import struct
 import uuid
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
@@ -43,6 +55,18 @@ class SnapshotStoreError(OSError):
     """The store could not be read or written (I/O error, Redis unreachable)."""
 
 
+class SnapshotFenced(SnapshotStoreError):
+    """A write refused: the session was claimed by a later owner since the writer's claim.
+
+    ``current`` is the stored epoch (0: the session's record is gone: closed or expired).
+    """
+
+    def __init__(self, store: str, session_id: str, epoch: int, current: int):
+        self.session_id, self.epoch, self.current = session_id, epoch, current
+        super().__init__(f"snapshot store {store}: session {session_id} is owned by epoch "
+                         f"{current}, not by this writer's epoch {epoch}: not written")
+
+
 @dataclass(frozen=True)
 class SessionSnapshot:
     """One session's whole state, as written to and read from a store."""
@@ -58,6 +82,7 @@ class SessionSnapshot:
     last_index: int  # last frame index the state includes; -1 before the first
     taken_unix: float  # when the snapshot was taken
     state: bytes  # OnlineSegmenter.state_bytes()
+    epoch: int = 0  # the ownership epoch of the replica that wrote it; 0: before fencing
 
 
 _HEADER_FIELDS = ("session_id", "principal", "created_unix", "frames_processed",
@@ -69,6 +94,7 @@ def encode_snapshot(snap: SessionSnapshot) -> bytes:
     """The blob of ``snap`` (layout in the module docstring)."""
     header = {name: getattr(snap, name) for name in _HEADER_FIELDS}
     header["version"] = VERSION
+    header["epoch"] = snap.epoch  # an extra key: readers before fencing ignore it
     header["config"] = base64.b64encode(snap.config).decode()
     blob = json.dumps(header, sort_keys=True).encode()
     rest = struct.pack("<I", len(blob)) + blob + snap.state
@@ -92,8 +118,9 @@ def decode_snapshot(data: bytes, where: str) -> SessionSnapshot:
             raise SnapshotCorrupt(f"{where}: snapshot version {header.get('version')!r} is "
                                   f"not {VERSION}")
         fields = {name: header[name] for name in _HEADER_FIELDS}
+        fields["epoch"] = int(header.get("epoch", 0))  # absent: written before fencing
         config = base64.b64decode(header["config"], validate=True)
-    except (UnicodeDecodeError, json.JSONDecodeError, KeyError, ValueError) as e:
+    except (UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
         if isinstance(e, SnapshotCorrupt):
             raise
         raise SnapshotCorrupt(f"{where}: snapshot header is unreadable: {e}") from None
@@ -101,13 +128,18 @@ def decode_snapshot(data: bytes, where: str) -> SessionSnapshot:
 
 
 class SnapshotStore(Protocol):
-    """Where snapshots live: bytes by session id (the blob is checked by the reader)."""
+    """Where snapshots live: bytes by session id (the blob is checked by the reader), and
+    each session's ownership epoch (see the module docstring)."""
 
-    def put(self, session_id: str, data: bytes) -> None: ...
+    def claim(self, session_id: str) -> int: ...  # the next epoch, atomically (first: 1)
+
+    def current(self, session_id: str) -> int: ...  # the stored epoch; 0: never claimed
+
+    def put(self, session_id: str, data: bytes, epoch: int) -> None: ...  # or SnapshotFenced
 
     def get(self, session_id: str) -> bytes | None: ...  # None: no snapshot
 
-    def delete(self, session_id: str) -> None: ...
+    def delete(self, session_id: str, epoch: int) -> None: ...  # snapshot and epoch; fenced
 
     def describe(self) -> str: ...
 
@@ -120,10 +152,14 @@ def check_id(session_id: str) -> str:
 
 
 class LocalDirStore:
-    """One file per session in ``path``, written through a temporary file, fsync and rename.
+    """One folder, per session: ``<id>.snap`` (the blob), ``<id>.owner`` (its epoch) and
+    ``<id>.lock`` (what claims and writes ``flock``; several processes or hosts may share
+    the folder where the file system honours ``flock``, e.g. a local disk or NFSv4).
 
-    A reader sees either the previous snapshot or the new one, never a partial file; a
-    crash mid-write leaves at most a ``.tmp`` file, which is never read.
+    Files are written through a temporary file, fsync and rename, so a reader sees either
+    the previous version or the new one, never a partial file; a crash mid-write leaves
+    at most a ``.tmp`` file, which is never read. A snapshot's bytes are staged outside
+    the lock; only the epoch check and the rename run under it.
     """
 
     def __init__(self, path: str | Path):
@@ -133,28 +169,103 @@ class LocalDirStore:
     def file(self, session_id: str) -> Path:
         return self.path / f"{check_id(session_id)}.snap"
 
-    def put(self, session_id: str, data: bytes) -> None:
-        final = self.file(session_id)
+    def owner_file(self, session_id: str) -> Path:
+        return self.path / f"{check_id(session_id)}.owner"
+
+    def _fail(self, what: str, e: OSError) -> SnapshotStoreError:
+        return SnapshotStoreError(f"snapshot store {self.path}: cannot {what}: {e}")
+
+    @contextlib.contextmanager
+    def _locked(self, session_id: str) -> Iterator[None]:
+        """Hold the session's lock file (exclusive ``flock``).
+
+        ``delete`` unlinks the lock file while holding it; a waiter that then gets the
+        lock on the unlinked file sees another inode (or none) at the path and retries.
+        """
+        path = self.path / f"{check_id(session_id)}.lock"
+        while True:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX)
+                try:
+                    same = os.stat(path).st_ino == os.fstat(fd).st_ino
+                except FileNotFoundError:
+                    same = False
+                if same:
+                    yield
+                    return
+            finally:
+                os.close(fd)  # releases the lock
+
+    def _stage(self, session_id: str, data: bytes) -> Path:
+        """A temporary file in the folder holding ``data``, flushed to disk."""
         tmp = self.path / f".{session_id}.{uuid.uuid4().hex}.tmp"
         try:
             with open(tmp, "wb") as f:
                 f.write(data)
                 f.flush()
                 os.fsync(f.fileno())
-            os.replace(tmp, final)
-            self._sync_dir()
-        except OSError as e:
+        except OSError:
             tmp.unlink(missing_ok=True)
-            raise SnapshotStoreError(f"snapshot store {self.path}: cannot write {final.name}: "
-                                     f"{e}") from None
+            raise
+        return tmp
 
     def _sync_dir(self) -> None:
-        """Make the rename itself durable (POSIX: fsync the directory)."""
+        """Make a rename itself durable (POSIX: fsync the directory)."""
         fd = os.open(self.path, os.O_RDONLY)
         try:
             os.fsync(fd)
         finally:
             os.close(fd)
+
+    def _epoch(self, session_id: str) -> int:
+        """The stored epoch (0 without an owner file); a damaged one is a store error."""
+        path = self.owner_file(session_id)
+        try:
+            record = json.loads(path.read_text())
+            if record.get("owner_record") != 1 or not isinstance(record.get("epoch"), int):
+                raise ValueError(f"unexpected fields {sorted(record)}")
+            return record["epoch"]
+        except FileNotFoundError:
+            return 0
+        except (ValueError, AttributeError) as e:
+            raise SnapshotStoreError(f"snapshot store {self.path}: {path.name} is not an "
+                                     f"ownership record: {e}") from None
+
+    def claim(self, session_id: str) -> int:
+        try:
+            with self._locked(session_id):
+                epoch = self._epoch(session_id) + 1
+                record = json.dumps({"owner_record": 1, "epoch": epoch}).encode()
+                os.replace(self._stage(session_id, record), self.owner_file(session_id))
+                self._sync_dir()
+                return epoch
+        except SnapshotStoreError:
+            raise
+        except OSError as e:
+            raise self._fail(f"claim {session_id}", e) from None
+
+    def current(self, session_id: str) -> int:
+        return self._epoch(session_id)
+
+    def put(self, session_id: str, data: bytes, epoch: int) -> None:
+        final = self.file(session_id)
+        tmp = None
+        try:
+            tmp = self._stage(session_id, data)
+            with self._locked(session_id):
+                current = self._epoch(session_id)
+                if current != epoch:
+                    raise SnapshotFenced(f"dir:{self.path}", session_id, epoch, current)
+                os.replace(tmp, final)
+            self._sync_dir()
+        except SnapshotStoreError:
+            raise
+        except OSError as e:
+            raise self._fail(f"write {final.name}", e) from None
+        finally:
+            if tmp is not None:
+                tmp.unlink(missing_ok=True)  # gone after the rename; left when refused
 
     def get(self, session_id: str) -> bytes | None:
         try:
@@ -162,18 +273,63 @@ class LocalDirStore:
         except FileNotFoundError:
             return None
         except OSError as e:
-            raise SnapshotStoreError(f"snapshot store {self.path}: cannot read "
-                                     f"{session_id}: {e}") from None
+            raise self._fail(f"read {session_id}", e) from None
 
-    def delete(self, session_id: str) -> None:
-        self.file(session_id).unlink(missing_ok=True)
+    def delete(self, session_id: str, epoch: int) -> None:
+        try:
+            with self._locked(session_id):
+                current = self._epoch(session_id)
+                if current != epoch:
+                    raise SnapshotFenced(f"dir:{self.path}", session_id, epoch, current)
+                self.file(session_id).unlink(missing_ok=True)
+                self.owner_file(session_id).unlink(missing_ok=True)
+                (self.path / f"{session_id}.lock").unlink(missing_ok=True)
+        except SnapshotStoreError:
+            raise
+        except OSError as e:
+            raise self._fail(f"delete {session_id}", e) from None
 
     def describe(self) -> str:
         return f"dir:{self.path}"
 
 
+# KEYS[1] snapshot, KEYS[2] owner; ARGV[1] blob, ARGV[2] epoch, ARGV[3] ttl ms (0: none).
+# Returns -1 when written, else the stored epoch (-2: not a number).
+_PUT = """
+local current = tonumber(redis.call('GET', KEYS[2]) or '0') or -2
+if current ~= tonumber(ARGV[2]) then return current end
+local ttl = tonumber(ARGV[3])
+if ttl > 0 then
+  redis.call('SET', KEYS[1], ARGV[1], 'PX', ttl)
+  redis.call('PEXPIRE', KEYS[2], ttl)
+else
+  redis.call('SET', KEYS[1], ARGV[1])
+end
+return -1
+"""
+# KEYS[1] snapshot, KEYS[2] owner; ARGV[1] epoch. Returns as _PUT.
+_DELETE = """
+local current = tonumber(redis.call('GET', KEYS[2]) or '0') or -2
+if current ~= tonumber(ARGV[1]) then return current end
+redis.call('DEL', KEYS[1], KEYS[2])
+return -1
+"""
+# KEYS[1] owner; ARGV[1] ttl ms (0: none). Returns the new epoch.
+_CLAIM = """
+local epoch = redis.call('INCR', KEYS[1])
+local ttl = tonumber(ARGV[1])
+if ttl > 0 then redis.call('PEXPIRE', KEYS[1], ttl) end
+return epoch
+"""
+
+
 class RedisStore:
-    """One Redis key per session (``prefix + id``), optionally expiring after ``ttl_s``."""
+    """One Redis key per session (``prefix + id``) and its epoch (``prefix + "owner:" +
+    id``), both expiring ``ttl_s`` after the last write or claim (0: never).
+
+    The epoch check and the write are one Lua script, so they are atomic on the server
+    (a single Redis, not a cluster: the two keys may hash to different slots).
+    """
 
     def __init__(self, url: str, *, prefix: str = "fapc:snapshot:", ttl_s: float = 0.0,
                  timeout_s: float = 5.0):
@@ -185,19 +341,54 @@ class RedisStore:
         self.ttl_s = ttl_s
         self._redis = redis.Redis.from_url(url, socket_timeout=timeout_s,
                                            socket_connect_timeout=timeout_s)
+        self._put = self._redis.register_script(_PUT)
+        self._delete = self._redis.register_script(_DELETE)
+        self._claim = self._redis.register_script(_CLAIM)
 
     def key(self, session_id: str) -> str:
         return self.prefix + check_id(session_id)
 
+    def owner_key(self, session_id: str) -> str:
+        return f"{self.prefix}owner:{check_id(session_id)}"
+
     def _fail(self, what: str, e: Exception) -> SnapshotStoreError:
         return SnapshotStoreError(f"snapshot store {self.describe()}: cannot {what}: {e}")
 
-    def put(self, session_id: str, data: bytes) -> None:
-        ttl = int(self.ttl_s * 1000) or None
+    def _ttl_ms(self) -> int:
+        return int(self.ttl_s * 1000)
+
+    def _checked(self, session_id: str, epoch: int, answer: int) -> None:
+        """Raise unless a _PUT/_DELETE ``answer`` says the write was done."""
+        if answer == -2:
+            raise SnapshotStoreError(f"snapshot store {self.describe()}: "
+                                     f"{self.owner_key(session_id)} is not an epoch")
+        if answer != -1:
+            raise SnapshotFenced(self.describe(), session_id, epoch, int(answer))
+
+    def claim(self, session_id: str) -> int:
         try:
-            self._redis.set(self.key(session_id), data, px=ttl)  # one SET: atomic
+            return int(self._claim(keys=[self.owner_key(session_id)], args=[self._ttl_ms()]))
+        except self._errors as e:
+            raise self._fail(f"claim {session_id}", e) from None
+
+    def current(self, session_id: str) -> int:
+        try:
+            value = self._redis.get(self.owner_key(session_id))
+        except self._errors as e:
+            raise self._fail(f"read the epoch of {session_id}", e) from None
+        try:
+            return int(value or 0)
+        except ValueError:
+            raise SnapshotStoreError(f"snapshot store {self.describe()}: "
+                                     f"{self.owner_key(session_id)} is not an epoch") from None
+
+    def put(self, session_id: str, data: bytes, epoch: int) -> None:
+        keys = [self.key(session_id), self.owner_key(session_id)]
+        try:
+            answer = self._put(keys=keys, args=[data, int(epoch), self._ttl_ms()])
         except self._errors as e:
             raise self._fail(f"write {session_id}", e) from None
+        self._checked(session_id, epoch, answer)
 
     def get(self, session_id: str) -> bytes | None:
         try:
@@ -205,11 +396,13 @@ class RedisStore:
         except self._errors as e:
             raise self._fail(f"read {session_id}", e) from None
 
-    def delete(self, session_id: str) -> None:
+    def delete(self, session_id: str, epoch: int) -> None:
+        keys = [self.key(session_id), self.owner_key(session_id)]
         try:
-            self._redis.delete(self.key(session_id))
+            answer = self._delete(keys=keys, args=[int(epoch)])
         except self._errors as e:
             raise self._fail(f"delete {session_id}", e) from None
+        self._checked(session_id, epoch, answer)
 
     def ping(self) -> None:
         """Raise :class:`SnapshotStoreError` unless the server answers."""

@@ -129,11 +129,12 @@ def test_snapshot_restores_the_session_exactly_and_the_scan_continues_identicall
         seg.step(f)
     session = session_with(seg, scan, last_index=3)
     store = LocalDirStore(tmp_path / "snaps")
-    store.put(session.id, encode_snapshot(snapshot_of(session)))
+    session.epoch = store.claim(session.id)
+    store.put(session.id, encode_snapshot(snapshot_of(session)), session.epoch)
     snap = decode_snapshot(store.get(session.id), "test")
     back = restored_session(snap, model, "untrained")
     assert (back.id, back.principal, back.last_index, back.frames_processed,
-            back.frames_rejected) == (session.id, "alice", 3, 4, 2)
+            back.frames_rejected, snap.epoch) == (session.id, "alice", 3, 4, 2, 1)
     assert back.config == session.config and back.intrinsics == scan.intrinsics
     assert back.snapshot_index == 3 and back.snapshot_mark == progress(back)
     assert_same_map(seg, back.segmenter)
@@ -154,14 +155,15 @@ def _snapshot(state=b"state bytes") -> SessionSnapshot:
 
 def test_local_store_replaces_atomically_and_leaves_no_temporary_file(tmp_path):
     store = LocalDirStore(tmp_path)
-    store.put("abc", encode_snapshot(_snapshot(b"one")))
-    store.put("abc", encode_snapshot(_snapshot(b"two")))
+    epoch = store.claim("abc")
+    store.put("abc", encode_snapshot(_snapshot(b"one")), epoch)
+    store.put("abc", encode_snapshot(_snapshot(b"two")), epoch)
     assert decode_snapshot(store.get("abc"), "t").state == b"two"
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["abc.snap"]
-    store.delete("abc")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["abc.lock", "abc.owner", "abc.snap"]
+    store.delete("abc", epoch)
     assert store.get("abc") is None and list(tmp_path.iterdir()) == []
     with pytest.raises(ValueError, match="session_id"):
-        store.put("../escape", b"x")
+        store.put("../escape", b"x", 1)
 
 
 @pytest.mark.parametrize("damage, match", [
@@ -184,12 +186,13 @@ def test_redis_store_round_trip_is_exact(redis_url, model, scan, frames):
         seg.step(decoded(f))
     blob = encode_snapshot(snapshot_of(session_with(seg, scan, last_index=2)))
     store = RedisStore(redis_url, prefix=f"fapc:test:{os.getpid()}:")
-    store.put("s" * 24, blob)
+    epoch = store.claim("s" * 24)
+    store.put("s" * 24, blob, epoch)
     assert store.get("s" * 24) == blob
     back = restored_session(decode_snapshot(store.get("s" * 24), "redis"), model, "untrained")
     assert_same_map(seg, back.segmenter)
-    store.delete("s" * 24)
-    assert store.get("s" * 24) is None
+    store.delete("s" * 24, epoch)
+    assert store.get("s" * 24) is None and store.current("s" * 24) == 0
     with pytest.raises(OSError, match="redis"):
         RedisStore(f"redis://127.0.0.1:{_free_port()}/0", timeout_s=0.5).ping()
 
