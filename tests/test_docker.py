@@ -1,15 +1,19 @@
 """docker/: the health probe against a real server, and the deployment files' invariants.
 
-No Docker engine runs on this project's machines, so the images are not built here; these
-tests hold what can be checked without one: the probe the images run answers for real,
-and the compose file, Kubernetes manifests and proxy configuration agree with each other
-and with the server's defaults.
+These need no Docker engine (tests/test_docker_build.py builds and runs the image, opt-in):
+the probe the images run answers for real, both nginx configurations pass `nginx -t`, the
+compose file, Kubernetes manifests and proxy configuration agree with each other and with
+the server's defaults, the replicas share a snapshot store, and the build context
+(.dockerignore) holds what the Dockerfiles copy and nothing of .git, .venv or data.
 """
 
 from __future__ import annotations
 
 import asyncio
+import fnmatch
+import os
 import re
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -103,3 +107,101 @@ def test_images_run_as_non_root_with_a_grpc_health_check(name):
     assert "torch==2.13.0" in text
     assert text.count("FROM ") >= 2, "multi-stage"
     assert re.search(r'^ENTRYPOINT \["fapc-server"\]$', text, re.M)
+
+
+@pytest.mark.parametrize("name", ["Dockerfile", "Dockerfile.cuda"])
+def test_images_default_to_the_public_bases_and_take_a_local_wheelhouse(name):
+    text = (DOCKER / name).read_text()
+    base = {"Dockerfile": "ARG PYTHON_IMAGE=python:3.11-slim",
+            "Dockerfile.cuda": "ARG CUDA_IMAGE=nvidia/cuda:"}[name]
+    assert base in text
+    assert re.search(r"^ARG PIP_NO_INDEX=0$", text, re.M), "indexes on by default"
+    assert "COPY docker/wheels /wheels" in text
+    assert text.count("--find-links /wheels") == 2, "torch and the project"
+    assert "torch.version.cuda" in text, "the build checks which torch it installed"
+    assert re.search(r"^STOPSIGNAL SIGTERM$", text, re.M)
+    assert "--uid 10001" in text and "install -d -o fapc -g fapc /snapshots" in text
+
+
+def _dockerignored(path: str, rules: list[str]) -> bool:
+    """Docker's rule: the last pattern matching the path or a folder above it wins."""
+    parts = path.split("/")
+    prefixes = ["/".join(parts[: i + 1]) for i in range(len(parts))]
+    ignored = False
+    for rule in rules:
+        keep = rule.startswith("!")
+        pattern = rule[1:] if keep else rule
+        if any(fnmatch.fnmatchcase(p, pattern) for p in prefixes):
+            ignored = not keep
+    return ignored
+
+
+def test_build_context_holds_what_the_dockerfiles_copy_and_no_repository_clutter():
+    lines = (ROOT / ".dockerignore").read_text().splitlines()
+    rules = [x.strip() for x in lines if x.strip() and not x.startswith("#")]
+    copied = set()
+    for name in ["Dockerfile", "Dockerfile.cuda"]:
+        for line in (DOCKER / name).read_text().splitlines():
+            if line.startswith("COPY ") and "--from" not in line:
+                copied.update(line.split()[1:-1])
+    assert {"fapc", "server", "client", "docker/wheels", "docker/healthcheck.py"} <= copied
+    for path in sorted(copied):
+        assert (ROOT / path).exists(), path
+        assert not _dockerignored(path, rules), f"{path} is copied but .dockerignore drops it"
+    for clutter in [".git", ".venv", "runs", "data", "tests", "benchmarks",
+                    "fapc/__pycache__", "fapc.egg-info"]:
+        assert _dockerignored(clutter, rules), f"{clutter} would be sent to the daemon"
+
+
+def test_replicas_share_a_snapshot_store():
+    compose = yaml.safe_load((DOCKER / "compose.yaml").read_text())
+    replicas = [v for k, v in compose["services"].items() if k.startswith("fapc-")]
+    for svc in replicas:
+        env = svc["environment"]
+        assert env["FAPC_SNAPSHOTS_STORE"] == "dir"
+        volume = f"{next(iter(compose['volumes']))}:{env['FAPC_SNAPSHOTS_PATH']}"
+        assert volume in svc["volumes"], "the snapshot folder is the shared named volume"
+    docs = {(d["kind"], d["metadata"]["name"]): d for d in _k8s_docs()}
+    (container,) = docs[("StatefulSet", "fapc")]["spec"]["template"]["spec"]["containers"]
+    env = {e["name"]: e["value"] for e in container["env"]}
+    assert env["FAPC_SNAPSHOTS_STORE"] == "redis"
+    url = re.fullmatch(r"redis://([\w-]+):(\d+)/\d+", env["FAPC_SNAPSHOTS_REDIS_URL"])
+    host, port = url.groups()
+    service = docs[("Service", host)]
+    assert int(port) in [p["port"] for p in service["spec"]["ports"]]
+    kustomization = yaml.safe_load((DOCKER / "k8s" / "kustomization.yaml").read_text())
+    manifests = {p.name for p in (DOCKER / "k8s").glob("*.yaml")} - {"kustomization.yaml"}
+    assert set(kustomization["resources"]) == manifests
+
+
+def _nginx() -> str:
+    binary = shutil.which("nginx") or ("/usr/sbin/nginx" if Path("/usr/sbin/nginx").exists()
+                                       else None)
+    if binary is None:
+        if os.environ.get("CI"):
+            pytest.fail("nginx missing under CI (.ci/run installs Debian's package)")
+        pytest.skip("nginx is not installed")
+    return binary
+
+
+@pytest.mark.parametrize("which", ["compose", "k8s"])
+def test_proxy_configurations_pass_nginx_t(which, tmp_path):
+    if which == "compose":
+        conf = (DOCKER / "nginx.conf").read_text()
+    else:
+        docs = {(d["kind"], d["metadata"]["name"]): d for d in _k8s_docs()}
+        conf = docs[("ConfigMap", "fapc-proxy")]["data"]["nginx.conf"]
+    # the replicas' names resolve only inside compose/the cluster; files go under tmp_path
+    conf = re.sub(r"server fapc-\d+(\.fapc-headless)?:", "server 127.0.0.1:", conf)
+    temps = "".join(f"{kind}_temp_path {tmp_path}/{kind}; "
+                    for kind in ("client_body", "proxy", "fastcgi", "uwsgi", "scgi"))
+    conf = conf.replace("worker_processes auto;",
+                        f"worker_processes auto; pid {tmp_path}/nginx.pid; "
+                        f"error_log {tmp_path}/error.log;", 1)
+    conf = re.sub(r"http \{", f"http {{ access_log off; {temps}", conf, count=1)
+    path = tmp_path / "nginx.conf"
+    path.write_text(conf)
+    done = subprocess.run([_nginx(), "-t", "-q", "-c", str(path), "-p", str(tmp_path),
+                           "-e", str(tmp_path / "error.log")],
+                          capture_output=True, text=True, timeout=30)
+    assert done.returncode == 0, done.stderr

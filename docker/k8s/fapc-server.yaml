@@ -42,6 +42,10 @@ spec:
             - { name: FAPC_GRACE_S, value: "30" }
             - { name: FAPC_LIMITS_MAX_SESSIONS, value: "16" }
             - { name: FAPC_WORKERS_WORKERS, value: "2" }
+            # the shared snapshot store (redis.yaml): drained sessions resume on any replica
+            - { name: FAPC_SNAPSHOTS_STORE, value: redis }
+            - { name: FAPC_SNAPSHOTS_REDIS_URL, value: "redis://fapc-redis:6379/0" }
+            - { name: FAPC_SNAPSHOTS_TTL_S, value: "86400" }
           ports:
             - { name: grpc, containerPort: 50051 }
             - { name: metrics, containerPort: 9464 }

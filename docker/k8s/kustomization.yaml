@@ -3,3 +3,4 @@ kind: Kustomization
 resources:
   - fapc-server.yaml
   - proxy.yaml
+  - redis.yaml

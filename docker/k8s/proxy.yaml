@@ -20,9 +20,12 @@ data:
         client_max_body_size 32m;
         grpc_read_timeout 1h;
         grpc_send_timeout 1h;
+        grpc_socket_keepalive on;
         location / {
           grpc_pass grpc://fapc;
-          grpc_next_upstream error timeout unavailable;
+          # another replica only when this one cannot be reached (nginx has no
+          # "unavailable" condition: `nginx -t` rejects it)
+          grpc_next_upstream error timeout;
         }
       }
     }
