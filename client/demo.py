@@ -13,32 +13,27 @@ frame with a z-buffer, after the frame was fused: the paper's online protocol) a
 the frame's ground truth, over the 20 ScanNet classes (classes absent from both are left
 out of the mean). Into ``--out`` it writes ``map.ply`` (the labelled map), ``topview.png``
 (the map seen from above, coloured by label, beside the ground truth) and
-``demo.json`` (every printed figure).
+``demo.json`` (every printed figure; they are made in :mod:`fapc.client._demo_report`).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import math
 import threading
 import time
 from collections.abc import Iterator, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from fapc.client import _cli
 from fapc.client._client import Client
-from fapc.client._codec import COLOR_ENCODINGS, FrameResult, MapData, Session
+from fapc.client._codec import COLOR_ENCODINGS, MapData, Session
+from fapc.client._demo_report import StreamStats, figures, fmt, summary_lines
 from fapc.client._errors import FapcError
-from fapc.client._report import percentiles
 from fapc.client._topview import ground_truth_points, write_picture
 from fapc.data.frame import Frame
-from fapc.data.labels import CLASS_NAMES, nyu40_to_class
-from fapc.metrics import Confusion, confusion_matrix, scores
 
 DEFAULT_OUT = "fapc-demo"
 
@@ -75,17 +70,6 @@ class DemoConfig:
             raise ValueError(f"encoding must be one of {COLOR_ENCODINGS}, got {self.encoding!r}")
         if self.target is not None and self.weights is not None:
             raise ValueError("weights: for the embedded server only, not with a target")
-
-
-@dataclass
-class StreamStats:
-    """What streaming the scan measured."""
-
-    results: list[FrameResult] = field(default_factory=list)
-    confusion: Confusion = field(default_factory=Confusion.empty)
-    labelled_frames: int = 0  # frames whose label image was scored against ground truth
-    seconds: float = 0.0  # first frame sent -> last result read
-    error: str | None = None  # what ended the stream early
 
 
 # ---------------------------------------------------------------- the scan
@@ -153,14 +137,6 @@ class Window:
         self._closed = True
 
 
-def _score(stats: StreamStats, result: FrameResult, frame: Frame | None) -> None:
-    if result.label_image is None or frame is None or frame.label is None:
-        return
-    gt = nyu40_to_class(frame.label)
-    stats.confusion = stats.confusion + confusion_matrix(gt, result.label_image)
-    stats.labelled_frames += 1
-
-
 def stream_scan(client: Client, session: Session, frames: Sequence[Frame],
                 config: DemoConfig) -> StreamStats:
     """Stream ``frames`` on ``session`` (a label image with each) and score them."""
@@ -178,8 +154,7 @@ def stream_scan(client: Client, session: Session, frames: Sequence[Frame],
                                     encoding=config.encoding, want_label_image=True,
                                     reconnect=None):
             window.answered()
-            stats.results.append(result)
-            _score(stats, result, by_index.get(result.frame_index))
+            stats.add(result, by_index.get(result.frame_index))
             bar.update(1)
             if result.latency_ms is not None:
                 bar.set_postfix(latency_ms=f"{result.latency_ms:.0f}",
@@ -191,84 +166,6 @@ def stream_scan(client: Client, session: Session, frames: Sequence[Frame],
         bar.close()
     stats.seconds = time.perf_counter() - t0
     return stats
-
-
-# ---------------------------------------------------------------- figures
-
-def _nan_none(value: float) -> float | None:
-    return None if value is None or not math.isfinite(value) else float(value)
-
-
-def _iou_figures(conf: Confusion) -> dict[str, Any] | None:
-    if int(conf.counts.sum()) + int(conf.missing.sum()) == 0:
-        return None
-    s = scores(conf)
-    return {
-        "miou": _nan_none(s.mean_iou),
-        "pixel_accuracy": _nan_none(s.accuracy),
-        "coverage": _nan_none(s.coverage),
-        "iou": {CLASS_NAMES[c]: float(s.iou[c]) for c in range(len(s.iou)) if s.present[c]},
-    }
-
-
-def figures(stats: StreamStats, map_data: MapData, truth_3d: np.ndarray | None
-            ) -> dict[str, Any]:
-    """Everything the demo prints (JSON-ready)."""
-    by_status = {k: sum(r.status == k for r in stats.results)
-                 for k in ("processed", "skipped", "rejected", "dropped")}
-    processed = [r for r in stats.results if r.status == "processed"]
-    latency = percentiles(r.latency_ms for r in processed)
-    pipeline = percentiles(r.timings_ms.get("total") for r in processed)
-    iou_3d = None
-    if truth_3d is not None:
-        iou_3d = _iou_figures(confusion_matrix(truth_3d, map_data.labels))
-    return {
-        "results": len(stats.results),
-        **by_status,
-        "seconds": stats.seconds,
-        "fps": by_status["processed"] / stats.seconds if stats.seconds > 0 else None,
-        "latency_ms": {k: _nan_none(v) for k, v in latency._asdict().items() if k != "count"},
-        "server_pipeline_ms": _nan_none(pipeline.mean),
-        "map_points": len(map_data),
-        "labelled_frames": stats.labelled_frames,
-        "iou_2d": _iou_figures(stats.confusion) if stats.labelled_frames else None,
-        "iou_3d": iou_3d,
-        "error": stats.error,
-        "rejections": [str(r.error) for r in stats.results if r.error is not None][:5],
-    }
-
-
-def _fmt(value: float | None, spec: str = ".1f") -> str:
-    return "-" if value is None else format(value, spec)
-
-
-def summary_lines(fig: dict[str, Any]) -> list[str]:
-    lat = fig["latency_ms"]
-    lines = [
-        f"frames   {fig['processed']} processed, {fig['skipped']} skipped (no pose), "
-        f"{fig['rejected']} rejected",
-        f"speed    {_fmt(fig['fps'])} FPS; end-to-end latency p50 {_fmt(lat['p50'], '.0f')} ms, "
-        f"p90 {_fmt(lat['p90'], '.0f')}, p99 {_fmt(lat['p99'], '.0f')}, "
-        f"max {_fmt(lat['max'], '.0f')}; server pipeline {_fmt(fig['server_pipeline_ms'])} "
-        "ms/frame",
-        f"map      {fig['map_points']} points",
-    ]
-    iou = fig["iou_2d"]
-    if iou is None:
-        lines.append("2D mIoU  - (the scan has no ground-truth labels)")
-    else:
-        lines.append(f"2D mIoU  {_fmt(iou['miou'], '.3f')} (pixel accuracy "
-                     f"{_fmt(iou['pixel_accuracy'], '.3f')}, coverage "
-                     f"{_fmt(iou['coverage'], '.3f')}, {fig['labelled_frames']} frames)")
-        per_class = ", ".join(f"{k} {v:.2f}" for k, v in iou["iou"].items())
-        lines.append(f"         per class: {per_class}")
-    if fig["iou_3d"] is not None:
-        lines.append(f"3D mIoU  {_fmt(fig['iou_3d']['miou'], '.3f')} (map points against the "
-                     "synthetic scene's surfaces)")
-    if fig["error"]:
-        lines.append(f"stream ended early: {fig['error']}")
-    lines += [f"rejected: {text}" for text in fig["rejections"]]
-    return lines
 
 
 # ---------------------------------------------------------------- the command
@@ -386,7 +283,7 @@ def run_demo(config: DemoConfig, source: Any = None, frames: Sequence[Frame] | N
     ply = served.map_data.write_ply(out / "map.ply")
     miou = fig["iou_2d"]["miou"] if fig["iou_2d"] else None
     png = write_picture(out / "topview.png", served.map_data, truth, config.cut_height,
-                        f"{scan}: 2D mIoU {_fmt(miou, '.3f')}")
+                        f"{scan}: 2D mIoU {fmt(miou, '.3f')}")
     record = {"scan": scan, "config": asdict(config), "server": served.server, **fig,
               "total_s": time.perf_counter() - t_start}
     (out / "demo.json").write_text(json.dumps(record, indent=1) + "\n")

@@ -12,8 +12,8 @@ import pytest
 from fapc.cli import main as fapc_main
 from fapc.client import read_ply
 from fapc.client._codec import FrameResult, MapData
+from fapc.client._demo_report import StreamStats, figures
 from fapc.client._topview import top_view
-from fapc.client.demo import StreamStats, _score, figures
 from fapc.data.labels import nyu40_to_class
 from fapc.data.synthetic import SyntheticScan
 
@@ -60,8 +60,7 @@ def test_ground_truth_as_prediction_scores_one() -> None:
     for frame in scan:
         perfect = nyu40_to_class(frame.label).astype(np.uint8)
         result = _result(frame.index, perfect)
-        stats.results.append(result)
-        _score(stats, result, frame)
+        stats.add(result, frame)
     empty_map = MapData(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8),
                         np.zeros(0, np.uint8), np.zeros(0, np.float32), np.zeros(0, np.int32))
     fig = figures(stats, empty_map, None)
