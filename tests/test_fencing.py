@@ -1,0 +1,309 @@
+"""Fencing tokens: a replica that lost a session cannot overwrite its new owner's snapshot.
+
+Store level (a folder and a real Redis): claims count up atomically, also from threads
+and from two processes; a write or delete with a stale epoch is refused and leaves the
+stored bytes as they were. Service level, real grpc.aio servers on free ports sharing
+one store: replica A serves a session, replica B resumes it and fuses more frames, then
+A writes (its periodic policy, a drain, idle expiry, a close): A is fenced, its stream
+ends FAILED_PRECONDITION, the store keeps B's snapshot and a third replica resuming it
+gets B's map. A snapshot written before fencing (no epoch, no ownership record) resumes.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import hashlib
+import json
+import struct
+import subprocess
+import sys
+import uuid
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import replace
+
+import grpc
+import numpy as np
+import pytest
+from test_server import HEADER, get_map, make_config, new_session, request, serving, stream
+from test_snapshots import redis_url  # noqa: F401 (the fixture)
+
+from fapc.data.synthetic import SyntheticScan
+from fapc.server.config import SnapshotConfig
+from fapc.server.snapshots import (
+    MAGIC,
+    LocalDirStore,
+    RedisStore,
+    SnapshotFenced,
+    decode_snapshot,
+)
+from fapc.v1 import service_pb2 as pb
+
+SID = "f" * 32
+
+
+@pytest.fixture(scope="module")
+def scan():
+    return SyntheticScan(5, num_frames=10, width=80, height=60)
+
+
+@pytest.fixture(scope="module")
+def frames(scan):
+    return list(scan)
+
+
+@pytest.fixture(params=["dir", "redis"])
+def snapshots(request, tmp_path) -> SnapshotConfig:
+    """The shared store's settings: a folder, or a real Redis under a fresh key prefix."""
+    if request.param == "dir":
+        return SnapshotConfig(store="dir", path=str(tmp_path / "store"), every_frames=2)
+    url = request.getfixturevalue("redis_url")
+    return SnapshotConfig(store="redis", redis_url=url, every_frames=2,
+                          redis_prefix=f"fapc:test-fencing:{uuid.uuid4().hex}:")
+
+
+def open_store(config: SnapshotConfig):
+    if config.store == "dir":
+        return LocalDirStore(config.path)
+    return RedisStore(config.redis_url, prefix=config.redis_prefix, ttl_s=config.ttl_s)
+
+
+# ------------------------------------------------------------------ store level
+
+
+def test_claims_count_up_and_a_stale_write_or_delete_changes_nothing(snapshots):
+    store = open_store(snapshots)
+    assert store.current(SID) == 0  # never claimed
+    with pytest.raises(SnapshotFenced):
+        store.put(SID, b"unclaimed", 1)
+    assert store.get(SID) is None
+    first = store.claim(SID)
+    store.put(SID, b"first owner", first)
+    second = store.claim(SID)
+    assert (first, second, store.current(SID)) == (1, 2, 2)
+    for stale_write in (lambda: store.put(SID, b"stale", first),
+                        lambda: store.delete(SID, first)):
+        with pytest.raises(SnapshotFenced) as e:
+            stale_write()
+        assert (e.value.session_id, e.value.epoch, e.value.current) == (SID, 1, 2)
+        assert SID in str(e.value) and "epoch 2" in str(e.value) and "epoch 1" in str(e.value)
+        assert store.get(SID) == b"first owner" and store.current(SID) == 2
+    store.put(SID, b"second owner", second)
+    assert store.get(SID) == b"second owner"
+    store.delete(SID, second)
+    assert store.get(SID) is None and store.current(SID) == 0
+
+
+def test_a_refused_folder_write_leaves_no_temporary_file(tmp_path):
+    store = LocalDirStore(tmp_path)
+    store.put(SID, b"one", store.claim(SID))
+    store.claim(SID)
+    with pytest.raises(SnapshotFenced):
+        store.put(SID, b"two", 1)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [f"{SID}.{x}"
+                                                          for x in ("lock", "owner", "snap")]
+    (tmp_path / f"{SID}.owner").write_text("not a record")
+    with pytest.raises(OSError, match="ownership record"):
+        store.claim(SID)  # a damaged record is an error, never read as "no owner"
+
+
+def test_redis_epochs_expire_with_their_snapshots(redis_url):  # noqa: F811
+    store = RedisStore(redis_url, prefix=f"fapc:test-fencing:{uuid.uuid4().hex}:", ttl_s=60)
+    epoch = store.claim(SID)
+    assert 0 < store._redis.pttl(store.owner_key(SID)) <= 60_000
+    store.put(SID, b"x", epoch)
+    assert 0 < store._redis.pttl(store.key(SID)) <= 60_000
+    assert 0 < store._redis.pttl(store.owner_key(SID)) <= 60_000
+
+
+def test_concurrent_claims_from_threads_never_share_an_epoch(snapshots):
+    store = open_store(snapshots)
+    with ThreadPoolExecutor(8) as pool:
+        epochs = list(pool.map(lambda _: store.claim(SID), range(200)))
+    assert sorted(epochs) == list(range(1, 201))
+
+
+CLAIMER = """
+import os, sys, time
+from fapc.server.snapshots import LocalDirStore
+store, go, n = LocalDirStore(sys.argv[1]), sys.argv[2], int(sys.argv[3])
+while not os.path.exists(go):
+    time.sleep(0.002)
+print(" ".join(str(store.claim("shared")) for _ in range(n)))
+"""
+
+
+def test_concurrent_claims_from_two_processes_never_share_an_epoch(tmp_path):
+    go, n = tmp_path / "go", 60
+    procs = [subprocess.Popen([sys.executable, "-c", CLAIMER, str(tmp_path / "store"), str(go),
+                               str(n)], stdout=subprocess.PIPE, text=True) for _ in range(2)]
+    go.touch()  # both start claiming together
+    outs = [p.communicate(timeout=120)[0] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0]
+    mine = [[int(x) for x in out.split()] for out in outs]
+    assert all(e == sorted(e) for e in mine)  # each process sees its epochs increase
+    assert sorted(mine[0] + mine[1]) == list(range(1, 2 * n + 1))
+
+
+# ------------------------------------------------------------------ service level
+
+
+class OpenStream:
+    """A StreamFrames call whose requests the test sends one at a time."""
+
+    def __init__(self, stub, sid: str):
+        self.queue: asyncio.Queue = asyncio.Queue()
+
+        async def requests():
+            while (item := await self.queue.get()) is not None:
+                yield item
+
+        self.call = stub.StreamFrames(requests(), metadata=((HEADER, sid),))
+
+    async def frame(self, req) -> pb.FrameResult:
+        await self.queue.put(req)
+        return await self.call.read()
+
+    async def status(self, bound_s: float = 60.0) -> tuple[grpc.StatusCode, str, tuple]:
+        """How the call ended (``bound_s``: a bound on a hang, not a timing assertion)."""
+        try:
+            async with asyncio.timeout(bound_s):
+                with contextlib.suppress(grpc.aio.AioRpcError):
+                    while await self.call.read() is not grpc.aio.EOF:
+                        pass
+        except TimeoutError:
+            self.call.cancel()
+            raise AssertionError(f"the stream did not end within {bound_s} s") from None
+        return (await self.call.code(), await self.call.details(),
+                tuple(await self.call.trailing_metadata() or ()))
+
+
+def config_with(snapshots: SnapshotConfig):
+    return replace(make_config(), snapshots=snapshots)
+
+
+def fenced_count(served, why: str) -> float | None:
+    return served.server.servicer.metrics.registry.get_sample_value(
+        "fapc_snapshots_fenced_total", {"why": why})
+
+
+async def a_then_b(a, b, scan, frames) -> tuple[str, OpenStream, dict]:
+    """A serves frames 0-3 (snapshots after 1 and 3) and keeps its stream open; B resumes
+    the session and fuses 4-7 (snapshots after 5 and 7). Returns (id, A's stream, B's map)."""
+    sid = await new_session(a.stub, scan)
+    on_a = OpenStream(a.stub, sid)
+    results = [await on_a.frame(request(f, sid)) for f in frames[:4]]
+    assert [r.index for r in results] == [0, 1, 2, 3] and results[-1].snapshot_index == 3
+    resumed = await b.stub.ResumeSession(pb.SessionRef(session_id=sid))
+    assert (resumed.last_frame_index, resumed.resumed) == (3, True)
+    results, error = await stream(b.stub, sid, [request(f, sid) for f in frames[4:8]])
+    assert error is None and results[-1].snapshot_index == 7
+    return sid, on_a, await get_map(b.stub, sid)
+
+
+async def a_writes(a, on_a: OpenStream, sid: str, frames, how: str) -> tuple[str, str]:
+    """A, which lost the session to B, fuses frame 4 of its own and then writes (``how``).
+    Returns the status code name and message A answered the write with."""
+    assert (await on_a.frame(request(frames[4], sid))).index == 4
+    if how == "periodic":  # frame 5 makes two since A's last snapshot: due
+        await on_a.queue.put(request(frames[5], sid))
+        code, details, _ = await on_a.status()
+        return code.name, details
+    if how == "drain":
+        await a.server.servicer.drain()
+        code, details, trailers = await on_a.status()
+        assert ("x-fapc-resume", "1") not in trailers  # not "resume elsewhere": it moved
+        return code.name, details
+    await on_a.queue.put(None)  # the client ends A's stream: the session stays open on A
+    assert (await on_a.status())[0] == grpc.StatusCode.OK
+    if how == "idle":
+        a.server.servicer.sessions.get(sid).last_active -= 10**6
+        assert await a.server.servicer.expire_idle() == 1
+        return "", ""
+    with pytest.raises(grpc.aio.AioRpcError) as e:
+        await a.stub.CloseSession(pb.SessionRef(session_id=sid))
+    return e.value.code().name, e.value.details()
+
+
+@pytest.mark.parametrize("how", ["periodic", "drain", "idle", "close"])
+async def test_a_replica_that_lost_the_session_cannot_overwrite_the_new_owners_snapshot(
+        model, scan, frames, snapshots, how):
+    config = config_with(snapshots)
+    async with serving(model, config) as a, serving(model, config) as b:
+        sid, on_a, b_map = await a_then_b(a, b, scan, frames)
+        code, details = await a_writes(a, on_a, sid, frames, how)
+        if how != "idle":  # the idle reaper has no caller to answer
+            assert code == "FAILED_PRECONDITION"
+            assert details == f"session {sid} is now served by another replica (epoch 2 > 1)"
+        assert fenced_count(a, "close" if how == "close" else how) == 1
+        with pytest.raises(grpc.aio.AioRpcError) as e:  # dropped from A's memory
+            await a.stub.GetSession(pb.SessionRef(session_id=sid))
+        assert e.value.code() == grpc.StatusCode.NOT_FOUND
+        assert "moved to another replica (epoch 2 > 1)" in e.value.details()
+        assert a.server.servicer.sessions.sessions() == []
+        snap = decode_snapshot(open_store(snapshots).get(sid), "test")
+        assert (snap.last_index, snap.frames_processed, snap.epoch) == (7, 8, 2)  # B's
+    async with serving(model, config) as c:
+        resumed = await c.stub.ResumeSession(pb.SessionRef(session_id=sid))
+        assert (resumed.last_frame_index, resumed.resumed) == (7, True)
+        c_map = await get_map(c.stub, sid)
+    for name in ("xyz", "color", "labels", "confidence", "observations"):
+        np.testing.assert_array_equal(c_map[name], b_map[name], err_msg=name)
+
+
+async def test_resuming_on_the_replica_that_lost_the_session_takes_the_stores_state(
+        model, scan, frames, snapshots):
+    """A still has the session open but stale: its ResumeSession drops that copy and
+    restores B's snapshot (claiming epoch 3), and now B is the one fenced."""
+    config = config_with(snapshots)
+    async with serving(model, config) as a, serving(model, config) as b:
+        sid, on_a, b_map = await a_then_b(a, b, scan, frames)
+        await on_a.queue.put(None)
+        again = await a.stub.ResumeSession(pb.SessionRef(session_id=sid))
+        assert (again.last_frame_index, again.resumed) == (7, True)
+        for name in ("xyz", "labels", "observations"):
+            np.testing.assert_array_equal((await get_map(a.stub, sid))[name], b_map[name])
+        assert fenced_count(a, "resume") == 1
+        results, error = await stream(b.stub, sid, [request(f, sid) for f in frames[8:10]])
+        assert [r.index for r in results] == [8]  # frame 9 was due: B's write refused
+        assert error.code() == grpc.StatusCode.FAILED_PRECONDITION
+        assert "another replica (epoch 3 > 2)" in error.details()
+        assert decode_snapshot(open_store(snapshots).get(sid), "t").last_index == 7
+
+
+def without_epoch(blob: bytes) -> bytes:
+    """``blob`` as a server before fencing wrote it: the same layout, no ``epoch`` key."""
+    rest = blob[len(MAGIC) + 32:]
+    (size,) = struct.unpack("<I", rest[:4])
+    header = json.loads(rest[4:4 + size])
+    del header["epoch"]
+    packed = json.dumps(header, sort_keys=True).encode()
+    rest = struct.pack("<I", len(packed)) + packed + rest[4 + size:]
+    return MAGIC + hashlib.sha256(rest).digest() + rest
+
+
+async def test_a_snapshot_from_before_fencing_still_resumes(model, scan, frames, snapshots):
+    config = config_with(snapshots)
+    store = open_store(snapshots)
+    async with serving(model, config) as a:
+        sid = await new_session(a.stub, scan)
+        await stream(a.stub, sid, [request(f, sid) for f in frames[:2]])
+        before = await get_map(a.stub, sid)
+    old = without_epoch(store.get(sid))
+    store.delete(sid, store.current(sid))  # no ownership record, as before fencing
+    if isinstance(store, LocalDirStore):
+        store.file(sid).write_bytes(old)
+    else:
+        store._redis.set(store.key(sid), old)
+    assert decode_snapshot(old, "old").epoch == 0 and store.current(sid) == 0
+    async with serving(model, config) as b:
+        with pytest.raises(grpc.aio.AioRpcError) as e:  # a refused resume claims nothing
+            await b.stub.ResumeSession(pb.SessionRef(session_id="e" * 32))
+        assert e.value.code() == grpc.StatusCode.NOT_FOUND and store.current("e" * 32) == 0
+        resumed = await b.stub.ResumeSession(pb.SessionRef(session_id=sid))
+        assert (resumed.last_frame_index, resumed.resumed) == (1, True)
+        np.testing.assert_array_equal((await get_map(b.stub, sid))["xyz"], before["xyz"])
+        results, error = await stream(b.stub, sid, [request(f, sid) for f in frames[2:4]])
+        assert error is None and results[-1].snapshot_index == 3
+    snap = decode_snapshot(store.get(sid), "new")
+    assert (snap.last_index, snap.epoch, store.current(sid)) == (3, 1, 1)
