@@ -173,7 +173,6 @@ class Snapshotter:
         session.fenced = error
         if self.metrics is not None:
             self.metrics.snapshots_fenced.labels(why).inc()
-        self._count(why, "fenced")
         log.warning("snapshot fenced", extra={
             "session": session.id, "why": why, "epoch": refused.epoch,
             "current_epoch": refused.current, "store": self.store.describe(),
@@ -195,6 +194,7 @@ class Snapshotter:
         try:
             await self._run(self.store.put, session.id, data, session.epoch)
         except SnapshotFenced as e:
+            self._count(why, "fenced")
             raise self.fenced(session, e, why) from None
         except (SnapshotStoreError, ValueError) as e:
             self.failed += 1

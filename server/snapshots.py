@@ -15,14 +15,12 @@ Blob layout (every integer little-endian)::
 move bytes: :class:`LocalDirStore` (a folder, one file per session, written atomically)
 and :class:`RedisStore` (one key per session, shared by every replica that reaches it).
 
-**Fencing.** Beside each snapshot a store keeps the session's *ownership epoch*, a
-counter that :meth:`claim` increments atomically: a replica that creates or resumes a
-session claims it and writes (``put``/``delete``) only with the epoch it got. A write
-whose epoch is no longer the stored one is refused with :class:`SnapshotFenced`, so a
-replica that lost the session (it was resumed elsewhere) cannot overwrite the new
-owner's snapshot. A session without an ownership record (a snapshot written before
-fencing existed) has epoch 0: the next claim makes it 1. The header's ``epoch`` (absent
-in older snapshots, read as 0) only records which owner wrote the blob.
+**Fencing.** A store also keeps each session's *ownership epoch*, which ``claim``
+increments atomically; a replica creating or resuming a session claims it, and its
+``put``/``delete`` carry that epoch: once another replica has claimed the session the
+store refuses them (:class:`SnapshotFenced`). Without an ownership record (a snapshot
+from before fencing) the epoch is 0. The header's ``epoch`` (absent in older blobs, read
+as 0) only records which owner wrote the blob.
 """
 
 from __future__ import annotations
@@ -152,14 +150,13 @@ def check_id(session_id: str) -> str:
 
 
 class LocalDirStore:
-    """One folder, per session: ``<id>.snap`` (the blob), ``<id>.owner`` (its epoch) and
-    ``<id>.lock`` (what claims and writes ``flock``; several processes or hosts may share
-    the folder where the file system honours ``flock``, e.g. a local disk or NFSv4).
+    """One folder; per session ``<id>.snap`` (the blob), ``<id>.owner`` (its epoch) and
+    ``<id>.lock`` (``flock``-ed by claims, writes and deletes: processes sharing the folder
+    must see each other's ``flock``, as on one host's disk or volume).
 
-    Files are written through a temporary file, fsync and rename, so a reader sees either
-    the previous version or the new one, never a partial file; a crash mid-write leaves
-    at most a ``.tmp`` file, which is never read. A snapshot's bytes are staged outside
-    the lock; only the epoch check and the rename run under it.
+    Files are written through a temporary file, fsync and rename: a reader sees the old
+    version or the new one, never a partial file (a crash leaves at most a ``.tmp`` file,
+    never read). A blob is staged outside the lock; the epoch check and rename are inside.
     """
 
     def __init__(self, path: str | Path):
@@ -175,13 +172,13 @@ class LocalDirStore:
     def _fail(self, what: str, e: OSError) -> SnapshotStoreError:
         return SnapshotStoreError(f"snapshot store {self.path}: cannot {what}: {e}")
 
+    def describe(self) -> str:
+        return f"dir:{self.path}"
+
     @contextlib.contextmanager
     def _locked(self, session_id: str) -> Iterator[None]:
-        """Hold the session's lock file (exclusive ``flock``).
-
-        ``delete`` unlinks the lock file while holding it; a waiter that then gets the
-        lock on the unlinked file sees another inode (or none) at the path and retries.
-        """
+        """Hold the session's lock file (exclusive ``flock``). ``delete`` unlinks it while
+        holding it: a waiter then locked on the unlinked inode sees that and retries."""
         path = self.path / f"{check_id(session_id)}.lock"
         while True:
             fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
@@ -231,6 +228,8 @@ class LocalDirStore:
         except (ValueError, AttributeError) as e:
             raise SnapshotStoreError(f"snapshot store {self.path}: {path.name} is not an "
                                      f"ownership record: {e}") from None
+        except OSError as e:
+            raise self._fail(f"read {path.name}", e) from None
 
     def claim(self, session_id: str) -> int:
         try:
@@ -256,7 +255,7 @@ class LocalDirStore:
             with self._locked(session_id):
                 current = self._epoch(session_id)
                 if current != epoch:
-                    raise SnapshotFenced(f"dir:{self.path}", session_id, epoch, current)
+                    raise SnapshotFenced(self.describe(), session_id, epoch, current)
                 os.replace(tmp, final)
             self._sync_dir()
         except SnapshotStoreError:
@@ -280,7 +279,7 @@ class LocalDirStore:
             with self._locked(session_id):
                 current = self._epoch(session_id)
                 if current != epoch:
-                    raise SnapshotFenced(f"dir:{self.path}", session_id, epoch, current)
+                    raise SnapshotFenced(self.describe(), session_id, epoch, current)
                 self.file(session_id).unlink(missing_ok=True)
                 self.owner_file(session_id).unlink(missing_ok=True)
                 (self.path / f"{session_id}.lock").unlink(missing_ok=True)
@@ -289,12 +288,9 @@ class LocalDirStore:
         except OSError as e:
             raise self._fail(f"delete {session_id}", e) from None
 
-    def describe(self) -> str:
-        return f"dir:{self.path}"
 
-
-# KEYS[1] snapshot, KEYS[2] owner; ARGV[1] blob, ARGV[2] epoch, ARGV[3] ttl ms (0: none).
-# Returns -1 when written, else the stored epoch (-2: not a number).
+# Redis scripts: KEYS snapshot, owner key (_CLAIM: owner key); ARGV as put/delete pass. _PUT
+# and _DELETE return -1 when done, else the stored epoch (-2: not a number); _CLAIM the new one.
 _PUT = """
 local current = tonumber(redis.call('GET', KEYS[2]) or '0') or -2
 if current ~= tonumber(ARGV[2]) then return current end
@@ -307,14 +303,12 @@ else
 end
 return -1
 """
-# KEYS[1] snapshot, KEYS[2] owner; ARGV[1] epoch. Returns as _PUT.
 _DELETE = """
 local current = tonumber(redis.call('GET', KEYS[2]) or '0') or -2
 if current ~= tonumber(ARGV[1]) then return current end
 redis.call('DEL', KEYS[1], KEYS[2])
 return -1
 """
-# KEYS[1] owner; ARGV[1] ttl ms (0: none). Returns the new epoch.
 _CLAIM = """
 local epoch = redis.call('INCR', KEYS[1])
 local ttl = tonumber(ARGV[1])
@@ -339,6 +333,7 @@ class RedisStore:
         self.url = url
         self.prefix = prefix
         self.ttl_s = ttl_s
+        self._ttl_ms = int(ttl_s * 1000)  # 0: no expiry
         self._redis = redis.Redis.from_url(url, socket_timeout=timeout_s,
                                            socket_connect_timeout=timeout_s)
         self._put = self._redis.register_script(_PUT)
@@ -354,38 +349,36 @@ class RedisStore:
     def _fail(self, what: str, e: Exception) -> SnapshotStoreError:
         return SnapshotStoreError(f"snapshot store {self.describe()}: cannot {what}: {e}")
 
-    def _ttl_ms(self) -> int:
-        return int(self.ttl_s * 1000)
+    def _not_epoch(self, session_id: str) -> SnapshotStoreError:
+        return SnapshotStoreError(f"snapshot store {self.describe()}: "
+                                  f"{self.owner_key(session_id)} is not an epoch")
 
     def _checked(self, session_id: str, epoch: int, answer: int) -> None:
         """Raise unless a _PUT/_DELETE ``answer`` says the write was done."""
         if answer == -2:
-            raise SnapshotStoreError(f"snapshot store {self.describe()}: "
-                                     f"{self.owner_key(session_id)} is not an epoch")
+            raise self._not_epoch(session_id)
         if answer != -1:
             raise SnapshotFenced(self.describe(), session_id, epoch, int(answer))
 
     def claim(self, session_id: str) -> int:
         try:
-            return int(self._claim(keys=[self.owner_key(session_id)], args=[self._ttl_ms()]))
+            return int(self._claim(keys=[self.owner_key(session_id)], args=[self._ttl_ms]))
         except self._errors as e:
             raise self._fail(f"claim {session_id}", e) from None
 
     def current(self, session_id: str) -> int:
         try:
-            value = self._redis.get(self.owner_key(session_id))
+            value = self._redis.get(self.owner_key(session_id)) or b"0"
         except self._errors as e:
             raise self._fail(f"read the epoch of {session_id}", e) from None
-        try:
-            return int(value or 0)
-        except ValueError:
-            raise SnapshotStoreError(f"snapshot store {self.describe()}: "
-                                     f"{self.owner_key(session_id)} is not an epoch") from None
+        if not value.isdigit():
+            raise self._not_epoch(session_id)
+        return int(value)
 
     def put(self, session_id: str, data: bytes, epoch: int) -> None:
         keys = [self.key(session_id), self.owner_key(session_id)]
         try:
-            answer = self._put(keys=keys, args=[data, int(epoch), self._ttl_ms()])
+            answer = self._put(keys=keys, args=[data, int(epoch), self._ttl_ms])
         except self._errors as e:
             raise self._fail(f"write {session_id}", e) from None
         self._checked(session_id, epoch, answer)
