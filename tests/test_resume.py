@@ -28,6 +28,7 @@ from test_snapshots import redis_url  # noqa: F401 (the fixture)
 
 from fapc.client import Client, ReconnectPolicy
 from fapc.data.synthetic import SyntheticScan
+from fapc.server.snapshots import RedisStore, decode_snapshot
 
 FRAMES = 14
 POINTS = 256
@@ -172,8 +173,9 @@ def test_sigterm_mid_scan_continues_on_another_replica_with_the_same_map(
         redis_url, frames, tmp_path):  # noqa: F811
     """Replicas sharing a Redis store: the drained replica snapshots after the frame it
     was working on, the client resumes on the other and re-sends what was not answered."""
+    prefix = f"fapc:test-resume:{os.getpid()}:"
     store = ["--set", "snapshots.store=redis", "--set", f"snapshots.redis_url={redis_url}",
-             "--set", f"snapshots.redis_prefix=fapc:test-resume:{os.getpid()}:"]
+             "--set", f"snapshots.redis_prefix={prefix}"]
     with fleet(["a", "b"], store, tmp_path) as replicas:
         a, b = replicas["a"], replicas["b"]
         seen, recovery, got, info = interrupted_run(a, b, frames, at=4, sig=signal.SIGTERM)
@@ -184,3 +186,7 @@ def test_sigterm_mid_scan_continues_on_another_replica_with_the_same_map(
         assert info.frames_processed == FRAMES and info.last_frame_index == FRAMES - 1
         assert '"msg": "session resumed"' in b.log()
         assert_same_map(got, reference_map(b, frames))
+        # created on a (epoch 1), resumed on b (2): b's snapshots carry b's claim
+        snaps = RedisStore(redis_url, prefix=prefix)
+        assert snaps.current(info.id) == 2
+        assert decode_snapshot(snaps.get(info.id), "t").epoch == 2
