@@ -91,6 +91,9 @@ def main() -> None:
     redis_url, redis_proc = private_redis(folder)
     local = LocalDirStore(folder / "store")
     redis = RedisStore(redis_url) if redis_url else None
+    # writes are fenced by the session's ownership epoch: claim it as CreateSession does
+    epoch = local.claim("bench")
+    redis_epoch = redis.claim("bench") if redis else 0
     print(f"model {name}; {WIDTH}x{HEIGHT}, {POINTS} points/frame; "
           f"{os.cpu_count()} cores, load {os.getloadavg()[0]:.2f}; {platform.platform()}; "
           f"redis: {redis_url or 'none'}")
@@ -108,8 +111,9 @@ def main() -> None:
             step = min(steps[-3:])  # best of the last 3 frames (the first ones compile)
             blob = encode_snapshot(snapshot_of(session))
             take = best_ms(lambda: encode_snapshot(snapshot_of(session)))
-            put = best_ms(lambda b=blob: local.put("bench", b))
-            rput = best_ms(lambda b=blob: redis.put("bench", b)) if redis else float("nan")
+            put = best_ms(lambda b=blob: local.put("bench", b, epoch))
+            rput = (best_ms(lambda b=blob: redis.put("bench", b, redis_epoch)) if redis
+                    else float("nan"))
             resume = best_ms(lambda: restored_session(
                 decode_snapshot(local.get("bench"), "bench"), model, name))
             n = seg.num_points
