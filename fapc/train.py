@@ -160,19 +160,34 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     return config_from_dict(data)
 
 
-def run(args: argparse.Namespace) -> int:
-    from fapc._training import Trainer
+def run_config(args: argparse.Namespace) -> TrainConfig:
+    """The settings of this run; for ``--resume``, the run folder's recorded ones.
 
+    A resumed run keeps what it recorded, except the length of the schedule
+    (``--steps``) and where it runs (``--threads``, ``--device``: execution settings that
+    do not change what is trained).
+    """
     config = config_from_args(args)
     if args.resume:
         saved = Path(config.out) / "config.yaml"
         if not saved.exists():
             raise SystemExit(f"--resume: {saved} does not exist")
-        steps = config.schedule.steps
+        given = config
         config = config_from_dict(yaml.safe_load(saved.read_text()))
         if args.steps is not None:
-            config.schedule.steps = steps
+            config.schedule.steps = given.schedule.steps
+        if args.threads is not None:
+            config.threads = given.threads
+        if args.device is not None:
+            config.device = given.device
     config.validate()
+    return config
+
+
+def run(args: argparse.Namespace) -> int:
+    from fapc._training import Trainer
+
+    config = run_config(args)
     trainer = Trainer(config, resume=args.resume, progress=not args.no_progress)
     result = trainer.fit()
     print(f"trained {result.steps} updates in {result.seconds:.0f} s; "

@@ -10,10 +10,10 @@ import pytest
 import torch
 import yaml
 
-from fapc._training import Trainer
+from fapc._training import Trainer, _plain
 from fapc.data.synthetic import write_dataset
 from fapc.model import load_weights
-from fapc.train import add_arguments, config_from_args, config_from_dict
+from fapc.train import add_arguments, config_from_args, config_from_dict, run_config
 
 TINY_MODEL = {"encoder": {"widths": [8, 8, 16, 16], "out_channels": 8, "input_width": 0,
                           "input_height": 0},
@@ -115,3 +115,21 @@ def test_flags_override_the_yaml_file(tmp_path):
     assert config.data.train == "x"
     with pytest.raises(ValueError, match="bogus"):
         config_from_dict({"schedule": {"bogus": 1}})
+
+
+def test_resume_keeps_the_recorded_settings_but_steps_threads_and_device(tmp_path):
+    recorded = config_from_dict({"data": {"train": "x"}, "out": str(tmp_path),
+                                 "schedule": {"steps": 7, "lr": 0.01}, "threads": 1})
+    (tmp_path / "config.yaml").write_text(yaml.safe_dump(_plain(recorded.to_dict())))
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+
+    def resumed(*flags):
+        return run_config(parser.parse_args(["--out", str(tmp_path), "--resume", *flags]))
+
+    assert resumed() == recorded
+    changed = resumed("--steps", "9", "--threads", "2", "--device", "cpu", "--lr", "0.5")
+    assert (changed.schedule.steps, changed.threads, changed.device) == (9, 2, "cpu")
+    assert changed.schedule.lr == 0.01  # what is trained stays as recorded
+    with pytest.raises(SystemExit, match="does not exist"):
+        run_config(parser.parse_args(["--out", str(tmp_path / "none"), "--resume"]))
