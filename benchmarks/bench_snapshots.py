@@ -36,7 +36,8 @@ from fapc.server.app import load_model
 from fapc.server.config import ModelSettings
 from fapc.server.resume import restored_session, snapshot_of
 from fapc.server.sessions import Session
-from fapc.server.snapshots import LocalDirStore, RedisStore, decode_snapshot, encode_snapshot
+from fapc.server.snapshot_redis import RedisStore
+from fapc.server.snapshots import LocalDirStore, decode_snapshot, encode_snapshot
 from fapc.v1 import service_pb2 as pb
 from fapc.wire import intrinsics_to_pb
 

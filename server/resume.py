@@ -26,9 +26,9 @@ from fapc.pipeline import OnlineSegmenter
 from fapc.server.config import SnapshotConfig
 from fapc.server.metrics import Metrics
 from fapc.server.sessions import ServiceError, Session, SessionFenced, SessionManager
+from fapc.server.snapshot_redis import RedisStore
 from fapc.server.snapshots import (
     LocalDirStore,
-    RedisStore,
     SessionSnapshot,
     SnapshotCorrupt,
     SnapshotFenced,

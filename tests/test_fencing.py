@@ -30,10 +30,10 @@ from test_snapshots import redis_url  # noqa: F401 (the fixture)
 
 from fapc.data.synthetic import SyntheticScan
 from fapc.server.config import SnapshotConfig
+from fapc.server.snapshot_redis import RedisStore
 from fapc.server.snapshots import (
     MAGIC,
     LocalDirStore,
-    RedisStore,
     SnapshotFenced,
     decode_snapshot,
 )

@@ -28,7 +28,8 @@ from test_snapshots import redis_url  # noqa: F401 (the fixture)
 
 from fapc.client import Client, ReconnectPolicy
 from fapc.data.synthetic import SyntheticScan
-from fapc.server.snapshots import RedisStore, decode_snapshot
+from fapc.server.snapshot_redis import RedisStore
+from fapc.server.snapshots import decode_snapshot
 
 FRAMES = 14
 POINTS = 256

@@ -25,9 +25,9 @@ from fapc.server import create_server
 from fapc.server.config import SnapshotConfig
 from fapc.server.resume import Snapshotter, progress, restored_session, snapshot_of
 from fapc.server.sessions import Session
+from fapc.server.snapshot_redis import RedisStore
 from fapc.server.snapshots import (
     LocalDirStore,
-    RedisStore,
     SessionSnapshot,
     SnapshotCorrupt,
     decode_snapshot,

@@ -1,0 +1,127 @@
+"""The Redis snapshot store: one key per session, shared by every replica that reaches it.
+
+Same contract as :class:`fapc.server.snapshots.LocalDirStore` (see that module for the
+blob and the fencing rules); the ownership epoch's check and the write are one Lua script.
+"""
+
+from __future__ import annotations
+
+from fapc.server.snapshots import SnapshotFenced, SnapshotStoreError, check_id
+
+# Redis scripts: KEYS snapshot, owner key (_CLAIM: owner key); ARGV as put/delete pass. _PUT
+# and _DELETE return -1 when done, else the stored epoch (-2: not a number); _CLAIM the new one.
+_PUT = """
+local current = tonumber(redis.call('GET', KEYS[2]) or '0') or -2
+if current ~= tonumber(ARGV[2]) then return current end
+local ttl = tonumber(ARGV[3])
+if ttl > 0 then
+  redis.call('SET', KEYS[1], ARGV[1], 'PX', ttl)
+  redis.call('PEXPIRE', KEYS[2], ttl)
+else
+  redis.call('SET', KEYS[1], ARGV[1])
+end
+return -1
+"""
+_DELETE = """
+local current = tonumber(redis.call('GET', KEYS[2]) or '0') or -2
+if current ~= tonumber(ARGV[1]) then return current end
+redis.call('DEL', KEYS[1], KEYS[2])
+return -1
+"""
+_CLAIM = """
+local epoch = redis.call('INCR', KEYS[1])
+local ttl = tonumber(ARGV[1])
+if ttl > 0 then redis.call('PEXPIRE', KEYS[1], ttl) end
+return epoch
+"""
+
+
+class RedisStore:
+    """One Redis key per session (``prefix + id``) and its epoch (``prefix + "owner:" +
+    id``), both expiring ``ttl_s`` after the last write or claim (0: never).
+
+    The epoch check and the write are one Lua script, so they are atomic on the server
+    (a single Redis, not a cluster: the two keys may hash to different slots).
+    """
+
+    def __init__(self, url: str, *, prefix: str = "fapc:snapshot:", ttl_s: float = 0.0,
+                 timeout_s: float = 5.0):
+        import redis  # only servers that use Redis need the client installed
+
+        self._errors = (redis.RedisError, OSError)
+        self.url = url
+        self.prefix = prefix
+        self.ttl_s = ttl_s
+        self._ttl_ms = int(ttl_s * 1000)  # 0: no expiry
+        self._redis = redis.Redis.from_url(url, socket_timeout=timeout_s,
+                                           socket_connect_timeout=timeout_s)
+        self._put = self._redis.register_script(_PUT)
+        self._delete = self._redis.register_script(_DELETE)
+        self._claim = self._redis.register_script(_CLAIM)
+
+    def key(self, session_id: str) -> str:
+        return self.prefix + check_id(session_id)
+
+    def owner_key(self, session_id: str) -> str:
+        return f"{self.prefix}owner:{check_id(session_id)}"
+
+    def _fail(self, what: str, e: Exception) -> SnapshotStoreError:
+        return SnapshotStoreError(f"snapshot store {self.describe()}: cannot {what}: {e}")
+
+    def _not_epoch(self, session_id: str) -> SnapshotStoreError:
+        return SnapshotStoreError(f"snapshot store {self.describe()}: "
+                                  f"{self.owner_key(session_id)} is not an epoch")
+
+    def _checked(self, session_id: str, epoch: int, answer: int) -> None:
+        """Raise unless a _PUT/_DELETE ``answer`` says the write was done."""
+        if answer == -2:
+            raise self._not_epoch(session_id)
+        if answer != -1:
+            raise SnapshotFenced(self.describe(), session_id, epoch, int(answer))
+
+    def claim(self, session_id: str) -> int:
+        try:
+            return int(self._claim(keys=[self.owner_key(session_id)], args=[self._ttl_ms]))
+        except self._errors as e:
+            raise self._fail(f"claim {session_id}", e) from None
+
+    def current(self, session_id: str) -> int:
+        try:
+            value = self._redis.get(self.owner_key(session_id)) or b"0"
+        except self._errors as e:
+            raise self._fail(f"read the epoch of {session_id}", e) from None
+        if not value.isdigit():
+            raise self._not_epoch(session_id)
+        return int(value)
+
+    def put(self, session_id: str, data: bytes, epoch: int) -> None:
+        keys = [self.key(session_id), self.owner_key(session_id)]
+        try:
+            answer = self._put(keys=keys, args=[data, int(epoch), self._ttl_ms])
+        except self._errors as e:
+            raise self._fail(f"write {session_id}", e) from None
+        self._checked(session_id, epoch, answer)
+
+    def get(self, session_id: str) -> bytes | None:
+        try:
+            return self._redis.get(self.key(session_id))
+        except self._errors as e:
+            raise self._fail(f"read {session_id}", e) from None
+
+    def delete(self, session_id: str, epoch: int) -> None:
+        keys = [self.key(session_id), self.owner_key(session_id)]
+        try:
+            answer = self._delete(keys=keys, args=[int(epoch)])
+        except self._errors as e:
+            raise self._fail(f"delete {session_id}", e) from None
+        self._checked(session_id, epoch, answer)
+
+    def ping(self) -> None:
+        """Raise :class:`SnapshotStoreError` unless the server answers."""
+        try:
+            self._redis.ping()
+        except self._errors as e:
+            raise self._fail("reach the server", e) from None
+
+    def describe(self) -> str:
+        return f"redis:{self.url}"
