@@ -46,8 +46,14 @@ def _iou_figures(conf: Confusion) -> dict[str, Any] | None:
     if int(conf.counts.sum()) + int(conf.missing.sum()) == 0:
         return None
     s = scores(conf)
+    in_gt = (conf.counts.sum(axis=1) + conf.missing) > 0
     return {
         "miou": _nan_none(s.mean_iou),
+        "classes_in_mean": int(s.present.sum()),
+        # the mean over the classes the scan really has (a class only predicted counts 0
+        # in "miou"; in a single scan of a few classes that weighs a lot)
+        "miou_gt_classes": _nan_none(float(s.iou[in_gt].mean())) if in_gt.any() else None,
+        "classes_in_gt": int(in_gt.sum()),
         "pixel_accuracy": _nan_none(s.accuracy),
         "coverage": _nan_none(s.coverage),
         "iou": {CLASS_NAMES[c]: float(s.iou[c]) for c in range(len(s.iou)) if s.present[c]},
@@ -106,7 +112,9 @@ def summary_lines(fig: dict[str, Any]) -> list[str]:
     if iou is None:
         lines.append("2D mIoU  - (the scan has no ground-truth labels)")
     else:
-        lines.append(f"2D mIoU  {fmt(iou['miou'], '.3f')} (pixel accuracy "
+        lines.append(f"2D mIoU  {fmt(iou['miou'], '.3f')} over {iou['classes_in_mean']} "
+                     f"classes ({fmt(iou['miou_gt_classes'], '.3f')} over the "
+                     f"{iou['classes_in_gt']} in the ground truth; pixel accuracy "
                      f"{fmt(iou['pixel_accuracy'], '.3f')}, coverage "
                      f"{fmt(iou['coverage'], '.3f')}, {fig['labelled_frames']} frames)")
         per_class = ", ".join(f"{k} {v:.2f}" for k, v in iou["iou"].items())

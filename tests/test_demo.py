@@ -14,7 +14,7 @@ from fapc.client import read_ply
 from fapc.client._codec import FrameResult, MapData
 from fapc.client._demo_report import StreamStats, figures
 from fapc.client._topview import top_view
-from fapc.data.labels import nyu40_to_class
+from fapc.data.labels import CLASS_NAMES, nyu40_to_class
 from fapc.data.synthetic import SyntheticScan
 
 TUM = Path(__file__).resolve().parents[2] / "shared/data/tum_rgbd_fr1_xyz"
@@ -87,6 +87,13 @@ def test_demo_on_a_tiny_synthetic_scan(tmp_path, capsys) -> None:
     assert printed == pytest.approx(iou["miou"], abs=5e-4)
     assert 0.0 <= iou["miou"] <= 1.0 and 0.0 < iou["coverage"] <= 1.0
     assert iou["miou"] == pytest.approx(np.mean(list(iou["iou"].values())))
+    assert iou["classes_in_mean"] == len(iou["iou"]) >= iou["classes_in_gt"] >= 1
+    # the ground-truth-only mean leaves out the classes that were only predicted
+    gt_classes = set(np.unique(nyu40_to_class(np.concatenate(
+        [f.label.ravel() for f in SyntheticScan(seed=0, num_frames=5, width=80, height=60)]))))
+    in_gt = [v for k, v in iou["iou"].items() if CLASS_NAMES.index(k) in gt_classes]
+    assert iou["classes_in_gt"] == len(in_gt)
+    assert iou["miou_gt_classes"] == pytest.approx(np.mean(in_gt))
     assert record["labelled_frames"] == 5
     lat = record["latency_ms"]
     assert 0 < lat["p50"] <= lat["p90"] <= lat["p99"] <= lat["max"]
