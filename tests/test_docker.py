@@ -20,18 +20,20 @@ from pathlib import Path
 
 import pytest
 import yaml
+from _pki import CA
 
 from fapc.server import MetricsConfig, ServerConfig, WorkersConfig, create_server
+from fapc.server.config import TlsConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCKER = ROOT / "docker"
 PROBE = DOCKER / "healthcheck.py"
 
 
-def _probe(port: int) -> subprocess.CompletedProcess:
+def _probe(port: int, *flags: str, env: dict | None = None) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, str(PROBE), "--target", f"127.0.0.1:{port}", "--timeout", "5"],
-        capture_output=True, text=True, timeout=60,
+        [sys.executable, str(PROBE), "--target", f"127.0.0.1:{port}", "--timeout", "5", *flags],
+        capture_output=True, text=True, timeout=60, env={**os.environ, **(env or {})},
     )
 
 
@@ -50,6 +52,47 @@ async def test_probe_reports_serving_then_fails_once_the_server_is_gone(model):
     gone = _probe(port)
     assert gone.returncode == 1
     assert "unhealthy" in gone.stderr
+
+
+async def test_probe_reaches_a_tls_server_with_the_ca_from_flag_or_environment(model,
+                                                                              tmp_path):
+    ca = CA("probe-ca")
+    pem = ca.issue("fapc-server", server=True, names=("fapc.test",))
+    client = ca.issue("probe")
+    files = {}
+    for name, data in (("ca", ca.pem), ("cert", pem.cert), ("key", pem.key),
+                       ("client_cert", client.cert), ("client_key", client.key)):
+        files[name] = tmp_path / f"{name}.pem"
+        files[name].write_bytes(data)
+    tls = TlsConfig(cert_file=str(files["cert"]), key_file=str(files["key"]),
+                    client_ca_file=str(files["ca"]))  # mTLS: the probe needs a certificate
+    config = ServerConfig(host="127.0.0.1", port=0, grace_s=0.5, metrics=MetricsConfig(port=-1),
+                          workers=WorkersConfig(workers=1, torch_threads=1), tls=tls)
+    server, port = await create_server(config, model=model)
+    mtls = ("--tls-cert", str(files["client_cert"]), "--tls-key", str(files["client_key"]))
+    try:
+        plain = await asyncio.to_thread(_probe, port)
+        no_cert = await asyncio.to_thread(_probe, port, "--tls-ca", str(files["ca"]),
+                                          "--tls-server-name", "fapc.test")
+        by_flags = await asyncio.to_thread(_probe, port, "--tls-ca", str(files["ca"]),
+                                           "--tls-server-name", "fapc.test", *mtls)
+        by_env = await asyncio.to_thread(_probe, port, env={
+            "FAPC_HEALTHCHECK_TLS_CA": str(files["ca"]),
+            "FAPC_HEALTHCHECK_TLS_CERT": str(files["client_cert"]),
+            "FAPC_HEALTHCHECK_TLS_KEY": str(files["client_key"]),
+            "FAPC_HEALTHCHECK_TLS_SERVER_NAME": "fapc.test"})
+        wrong_name = await asyncio.to_thread(_probe, port, "--tls-ca", str(files["ca"]), *mtls)
+        half = await asyncio.to_thread(_probe, port, "--tls-ca", str(files["ca"]),
+                                       "--tls-cert", str(files["client_cert"]))
+    finally:
+        await server.stop()
+    assert plain.returncode == 1 and "unhealthy" in plain.stderr
+    assert no_cert.returncode == 1 and "unhealthy" in no_cert.stderr
+    for ok in (by_flags, by_env):
+        assert ok.returncode == 0, ok.stderr
+        assert ok.stdout.strip() == "SERVING"
+    assert wrong_name.returncode == 1  # the certificate names fapc.test, not 127.0.0.1
+    assert half.returncode == 1 and "--tls-cert and --tls-key" in half.stderr
 
 
 def _k8s_docs() -> list[dict]:
