@@ -46,7 +46,7 @@ def _iou_figures(conf: Confusion) -> dict[str, Any] | None:
     if int(conf.counts.sum()) + int(conf.missing.sum()) == 0:
         return None
     s = scores(conf)
-    in_gt = (conf.counts.sum(axis=1) + conf.missing) > 0
+    in_gt = conf.gt_count > 0
     return {
         "miou": _nan_none(s.mean_iou),
         "classes_in_mean": int(s.present.sum()),

@@ -42,7 +42,7 @@ def _num(value: float) -> float | None:
 
 def scores_dict(conf: Confusion) -> dict[str, Any]:
     s, strict = scores(conf), scores(conf, count_missing=True)
-    gt_pixels = conf.counts.sum(axis=1) + conf.missing
+    gt_pixels = conf.gt_count
     return {
         "accuracy": _num(s.accuracy),
         "mean_iou": _num(s.mean_iou),

@@ -62,6 +62,11 @@ class Confusion:
     def num_classes(self) -> int:
         return int(self.counts.shape[0])
 
+    @property
+    def gt_count(self) -> np.ndarray:
+        """(C,) int64: elements of each true class, predicted or not."""
+        return self.counts.sum(axis=1) + self.missing
+
     def __add__(self, other: Confusion) -> Confusion:
         if other.counts.shape != self.counts.shape:
             raise ValueError(
