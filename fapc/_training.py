@@ -61,8 +61,13 @@ class Trainer:
         torch.manual_seed(config.seed)
         self.model_config = ModelConfig.preset(config.preset, config.model)
         self.model = FAPCNet(self.model_config).to(self.device)
-        self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=config.schedule.lr,
-                                           weight_decay=config.schedule.weight_decay)
+        if config.schedule.freeze_encoder:
+            frozen = [self.model.encoder, self.model.aux_head]
+            for p in (p for m in frozen if m is not None for p in m.parameters()):
+                p.requires_grad_(False)
+        self.optimizer = torch.optim.AdamW(
+            [p for p in self.model.parameters() if p.requires_grad], lr=config.schedule.lr,
+            weight_decay=config.schedule.weight_decay)
         d = config.data
         self.train_bank = ScanBank(d.train, d.frame_step, d.label_map)
         self.val_bank = ScanBank(d.val, config.val.frame_step, d.label_map) if d.val else None
@@ -131,10 +136,10 @@ class Trainer:
         if bar is not None:
             bar.close()
         final = self.out / "final.pt"
-        save_weights(self.model, final, {"train_steps": self.step})
+        save_weights(self.model, final, self._meta())
         best = self.out / "best.pt"
         if not best.exists():
-            save_weights(self.model, best, {"train_steps": self.step})
+            save_weights(self.model, best, self._meta())
         return FitResult(self.step, time.perf_counter() - start, self.last_loss,
                          self.best_miou, best, final)
 
@@ -148,9 +153,11 @@ class Trainer:
         for group in self.optimizer.param_groups:
             group["lr"] = self.lr_at(step)
         self.model.train()
+        if s.freeze_encoder:  # BatchNorm statistics stay as initialised too
+            self.model.encoder.eval()
         self.optimizer.zero_grad(set_to_none=True)
         seg_config = SegmenterConfig(points_per_frame=s.points_per_frame, seed=c.seed + step,
-                                     device="auto")
+                                     neighbourhood=c.neighbourhood, device="auto")
         segs = [OnlineSegmenter(seg_config, model=self.model) for _ in sequences]
         totals = np.zeros(4)
         for t in range(s.frames_per_sequence):
@@ -170,8 +177,10 @@ class Trainer:
         enc = self.model_config.encoder
         inputs = [prepare_inputs(f.color, f.depth, enc, self.device, f.intrinsics, f.pose)
                   for f in frames]
-        fmap = self.model.encode(torch.cat([i[0] for i in inputs]),
-                                 torch.cat([i[1] for i in inputs]))  # (S, C, h, w)
+        frozen = self.config.schedule.freeze_encoder
+        with torch.set_grad_enabled(not frozen):
+            fmap = self.model.encode(torch.cat([i[0] for i in inputs]),
+                                     torch.cat([i[1] for i in inputs]))  # (S, C, h, w)
         point_loss, aux_loss, correct, counted = 0.0, 0.0, 0, 0
         for b, (seg, frame) in enumerate(zip(segs, frames, strict=True)):
             if frame.label is None:
@@ -189,7 +198,7 @@ class Trainer:
                 keep = target != IGNORE
                 correct += int((out.logits.argmax(-1)[keep] == target[keep]).sum())
                 counted += int(keep.sum())
-            if self.config.schedule.aux_weight > 0 and (gt != IGNORE).any():
+            if not frozen and self.config.schedule.aux_weight > 0 and (gt != IGNORE).any():
                 aux = self.model.aux_logits(fmap[b: b + 1])
                 aux = F.interpolate(aux, size=gt.shape, mode="bilinear", align_corners=False)
                 aux_loss = aux_loss + F.cross_entropy(aux, gt[None], weight=self.class_weights,
@@ -210,7 +219,7 @@ class Trainer:
         self.model.eval()
         total, frames = Confusion.empty(NUM_CLASSES), 0
         seg_config = SegmenterConfig(points_per_frame=v.points_per_frame, seed=self.config.seed,
-                                     device="auto")
+                                     neighbourhood=self.config.neighbourhood, device="auto")
         for scan in range(min(v.max_scans, len(self.val_bank))):
             seg = OnlineSegmenter(seg_config, model=self.model)
             for i in range(min(v.max_frames, self.val_bank.length(scan))):
@@ -231,10 +240,13 @@ class Trainer:
                  val.accuracy, val.coverage)
         if not val.miou <= self.best_miou:  # also when best is NaN
             self.best_miou = val.miou
-            save_weights(self.model, self.out / "best.pt",
-                         {"train_steps": self.step, "val_miou": val.miou})
+            save_weights(self.model, self.out / "best.pt", self._meta(val_miou=val.miou))
 
     # ---- files -----------------------------------------------------------------------------
+    def _meta(self, **extra) -> dict:
+        """What a weights file records of its training besides the model config."""
+        return {"train_steps": self.step, "neighbourhood": self.config.neighbourhood, **extra}
+
     def _log(self, record: dict) -> None:
         with (self.out / "log.jsonl").open("a") as f:
             f.write(json.dumps(record) + "\n")
@@ -252,6 +264,10 @@ class Trainer:
         state = blob.get("model", blob.get("state_dict"))
         if state is None:
             raise ValueError(f"{path}: neither a checkpoint nor a weights file")
+        skip = tuple(self.config.init_skip)
+        if skip and not any(k.startswith(skip) for k in state):
+            raise ValueError(f"{path}: init_skip {list(skip)} matches no parameter")
+        state = {k: v for k, v in state.items() if not (skip and k.startswith(skip))}
         missing, unexpected = self.model.load_state_dict(state, strict=False)
         if unexpected:
             raise ValueError(f"{path}: parameters this model does not have: {unexpected}")

@@ -126,15 +126,26 @@ def variant_dict(variant, results: Sequence) -> dict[str, Any]:
     }
 
 
-def build_report(results, variants, config, data: dict, weights: Path | None) -> dict[str, Any]:
-    """Every figure of an evaluation as a JSON-ready dict."""
+def build_report(results, variants, config, data: dict, weights: Path | None,
+                 euclidean_weights: Path | None = None,
+                 trained: dict[str, str | None] | None = None) -> dict[str, Any]:
+    """Every figure of an evaluation as a JSON-ready dict.
+
+    ``euclidean_weights``: the separately trained weights of the Euclidean rows, if any;
+    ``trained``: the neighbourhood each weights file records it was trained with.
+    """
     return {
         "protocol": PROTOCOL,
         "data": data,
         "weights": str(weights) if weights else "shipped default (fapc.model.load_default_model)",
+        "euclidean_weights": str(euclidean_weights) if euclidean_weights else None,
+        "trained_neighbourhood": trained or {},
         "config": asdict(config),
         "classes": list(CLASS_NAMES),
-        "variants": {v.name: variant_dict(v, results[v.name]) for v in variants},
+        "variants": {v.name: {**variant_dict(v, results[v.name]),
+                              "weights": "euclidean_weights" if euclidean_weights
+                              and v.neighbourhood == "euclidean" else "weights"}
+                     for v in variants},
     }
 
 
@@ -232,8 +243,12 @@ def _verdicts(variants: dict[str, Any]) -> list[str]:
 
 
 def _ablation_table(report: dict[str, Any]) -> list[str]:
+    head = ("ablations (same weights; each switch changes at test time; K - = the model's own)"
+            if not report.get("euclidean_weights") else
+            "ablations (fusion switches change at test time; Euclidean rows run weights "
+            f"trained with Euclidean kNN: {report['euclidean_weights']}; K - = the model's own)")
     lines = [
-        "ablations (same weights; each switch changes at test time; K - = the model's own)",
+        head,
         f"{'variant':<26} {'2D3D':>4} {'f2f':>4} {'nbhd':>9} {'K':>3} {'acc':>6} {'mIoU':>6} "
         f"{'final':>6} {'3D':>6} {'ms/fr':>6}",
     ]
@@ -245,7 +260,10 @@ def format_report(report: dict[str, Any]) -> str:
     """The tables a person reads, as one string."""
     names = list(report["variants"])
     full = report["variants"][names[0]]
-    lines = [f"data: {json.dumps(report['data'])}", f"weights: {report['weights']}", ""]
+    lines = [f"data: {json.dumps(report['data'])}", f"weights: {report['weights']}"]
+    if report.get("euclidean_weights"):
+        lines.append(f"euclidean weights: {report['euclidean_weights']}")
+    lines.append("")
     lines += [*_summary(names[0], full), "", *_class_table(full), ""]
     lines += _fusion_table(report)
     if len(names) > 1:

@@ -78,6 +78,13 @@ def neighbourhood_sweep(sizes: Sequence[int]) -> tuple[Variant, ...]:
     return tuple(variants)
 
 
+def variant_model(variant: Variant, model, euclidean_model=None):
+    """The weights a variant runs: ``euclidean_model`` for Euclidean rows when given."""
+    if variant.neighbourhood == "euclidean" and euclidean_model is not None:
+        return euclidean_model
+    return model
+
+
 def with_neighbours(model, k: int | None):
     """The same weights convolving over ``k`` neighbours (``None``: the model itself).
 
@@ -261,10 +268,16 @@ def warm_up(frame: Frame, variants: Sequence[Variant], config: EvalConfig, model
 
 
 def evaluate(
-    scans: Iterable[Scan], variants: Sequence[Variant], config: EvalConfig, model
+    scans: Iterable[Scan], variants: Sequence[Variant], config: EvalConfig, model,
+    euclidean_model=None,
 ) -> dict[str, list[ScanResult]]:
-    """Every variant on every scan; scans are decoded once and shared by the variants."""
-    models = {v.name: with_neighbours(model, v.neighbours) for v in variants}
+    """Every variant on every scan; scans are decoded once and shared by the variants.
+
+    ``euclidean_model``: weights trained with Euclidean kNN neighbourhoods, used by the
+    Euclidean variants (the paper trains each variant); None: ``model`` for every row.
+    """
+    models = {v.name: with_neighbours(variant_model(v, model, euclidean_model), v.neighbours)
+              for v in variants}
     results: dict[str, list[ScanResult]] = {v.name: [] for v in variants}
     for i, scan in enumerate(scans):
         truth = None if scan.scene is None else SceneTruth(scan.scene)
@@ -297,6 +310,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     src.add_argument("--height", type=int, default=240)
     parser.add_argument("--weights", type=Path, default=None,
                         help="weights file (default: the shipped light weights)")
+    parser.add_argument("--euclidean-weights", type=Path, default=None, metavar="PATH",
+                        help="weights trained with Euclidean kNN (fapc train --neighbourhood "
+                        "euclidean) for the Euclidean rows, as the paper trains each variant "
+                        "(default: --weights for every row)")
     parser.add_argument("--points", type=int, default=EvalConfig.points_per_frame,
                         help="points sampled per frame")
     parser.add_argument("--max-fusions", type=int, default=EvalConfig.max_fusions,
@@ -329,6 +346,21 @@ def _load_model(weights: Path | None, device: str, threads: int):
     return load_default_model(device=dev) if weights is None else load_weights(weights, dev)
 
 
+def _trained_neighbourhoods(args: argparse.Namespace) -> dict[str, str | None]:
+    """The neighbourhood each weights file was trained with (None: not recorded);
+    ValueError when --euclidean-weights were trained with octree n-rings."""
+    from fapc.model import DEFAULT_WEIGHTS, weights_meta
+
+    trained = {"weights": weights_meta(args.weights or DEFAULT_WEIGHTS).get("neighbourhood")}
+    if args.euclidean_weights is not None:
+        kind = weights_meta(args.euclidean_weights).get("neighbourhood")
+        if kind is not None and kind != "euclidean":
+            raise ValueError(f"--euclidean-weights {args.euclidean_weights} were trained with "
+                             f"{kind} neighbourhoods")
+        trained["euclidean_weights"] = kind
+    return trained
+
+
 def _scans(args: argparse.Namespace) -> tuple[Iterable[Scan], dict]:
     """The scans to evaluate and a description of them for the report."""
     from fapc import eval_heldout
@@ -357,8 +389,11 @@ def run(args: argparse.Namespace) -> int:
     from fapc import eval_report
 
     try:
-        if args.weights is not None and not args.weights.is_file():
-            raise ValueError(f"--weights {args.weights}: no such file")
+        for flag, path in (("--weights", args.weights),
+                           ("--euclidean-weights", args.euclidean_weights)):
+            if path is not None and not path.is_file():
+                raise ValueError(f"{flag} {path}: no such file")
+        trained = _trained_neighbourhoods(args)
         config = EvalConfig(points_per_frame=args.points, max_fusions=args.max_fusions,
                             cohort_fusions=args.cohort, device=args.device)
         scans, described = _scans(args)
@@ -367,9 +402,13 @@ def run(args: argparse.Namespace) -> int:
         print(f"fapc evaluate: error: {err}", file=sys.stderr)
         return 2
     model = _load_model(args.weights, args.device, args.threads)
+    euclidean_model = None
+    if args.euclidean_weights is not None:
+        euclidean_model = _load_model(args.euclidean_weights, args.device, args.threads)
     variants = (ABLATIONS if args.ablations else (FULL,)) + sweep
-    results = evaluate(scans, variants, config, model)
-    report = eval_report.build_report(results, variants, config, described, args.weights)
+    results = evaluate(scans, variants, config, model, euclidean_model)
+    report = eval_report.build_report(results, variants, config, described, args.weights,
+                                      args.euclidean_weights, trained)
     report["torch_threads"] = torch.get_num_threads()
     print(eval_report.format_report(report))
     if args.json is not None:

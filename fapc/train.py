@@ -18,6 +18,8 @@ from typing import Any
 
 import yaml
 
+NEIGHBOURHOODS = ("octree", "euclidean")  # as fapc.pipeline.types (not imported: no torch)
+
 
 @dataclass
 class DataConfig:
@@ -45,6 +47,9 @@ class ScheduleConfig:
     # label_sample training frames, clipped to [0.1, 10]; 0 = unweighted
     class_balance: float = 0.5
     label_sample: int = 64
+    # keep the 2D encoder (and its aux head) as initialised: only the point convolution
+    # and the classifier train, on the encoder's features in eval mode
+    freeze_encoder: bool = False
 
 
 @dataclass
@@ -83,6 +88,12 @@ class TrainConfig:
     # start from these weights (a weights file or a run's checkpoint.pt); parameters the
     # file lacks (a module added since) keep their initialisation
     init_from: str = ""
+    # parameter-name prefixes that keep their fresh initialisation when loading init_from
+    # (["point_conv", "classifier"]: a new 3D head on a trained encoder)
+    init_skip: list[str] = field(default_factory=list)
+    # neighbourhood of the point convolution while training and validating: "octree"
+    # n-rings (the paper) or "euclidean" kNN (the paper trains that variant on its own)
+    neighbourhood: str = "octree"
 
     def validate(self) -> None:
         s = self.schedule
@@ -94,6 +105,11 @@ class TrainConfig:
             raise ValueError(f"schedule.lr must be > 0, got {s.lr}")
         if not self.data.train:
             raise ValueError("data.train is required (--data)")
+        if self.neighbourhood not in NEIGHBOURHOODS:
+            raise ValueError(f"neighbourhood must be one of {NEIGHBOURHOODS}, "
+                             f"got {self.neighbourhood!r}")
+        if self.init_skip and not self.init_from:
+            raise ValueError("init_skip needs init_from")
         if (self.data.width == 0) != (self.data.height == 0):
             raise ValueError("data.width and data.height must both be 0 or both > 0")
 
@@ -130,7 +146,7 @@ FLAGS: dict[str, tuple[str | None, str, type]] = {
     "aux_weight": ("schedule", "aux_weight", float), "val_every": ("val", "every", int),
     "preset": (None, "preset", str), "out": (None, "out", str), "seed": (None, "seed", int),
     "device": (None, "device", str), "threads": (None, "threads", int),
-    "init_from": (None, "init_from", str),
+    "init_from": (None, "init_from", str), "neighbourhood": (None, "neighbourhood", str),
 }
 
 

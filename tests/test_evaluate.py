@@ -12,7 +12,9 @@ from fapc.eval_scoring import FusionCounter, SceneTruth, frame_confusion, point_
 from fapc.evaluate import (
     ABLATIONS,
     EvalConfig,
+    Scan,
     ScanResult,
+    evaluate,
     evaluate_scan,
     neighbourhood_sweep,
     with_neighbours,
@@ -320,6 +322,53 @@ def test_with_neighbours_shares_the_weights_and_changes_k(random_weights):
     assert a.map_points == b.map_points  # same geometry, a different convolution
     with pytest.raises(ValueError, match="neighbourhood-sizes"):
         neighbourhood_sweep([0])
+
+
+def test_euclidean_weights_run_only_the_euclidean_rows(random_weights, tmp_path):
+    """The paper trains each variant: with a second model, the Euclidean rows run it and
+    every other row runs the first."""
+    model = load_weights(random_weights, "cpu")
+    torch.manual_seed(1)
+    other = FAPCNet(ModelConfig.light()).eval()
+    frames = list(SyntheticScan(20_005, num_frames=2, width=48, height=36))
+    config = EvalConfig(points_per_frame=200, max_fusions=2, device="cpu")
+    euclid = ABLATIONS[-1]
+    assert euclid.neighbourhood == "euclidean"
+    variants = (ABLATIONS[0], euclid, *neighbourhood_sweep([4]))
+    results = evaluate([Scan("s", frames, None)], variants, config, model, other)
+    for variant in variants:
+        runs = other if variant.neighbourhood == "euclidean" else model
+        alone = evaluate_scan("s", frames, variant, config,
+                              with_neighbours(runs, variant.neighbours))
+        got = results[variant.name][0].online
+        assert np.array_equal(got.counts, alone.online.counts), variant.name
+    same = evaluate([Scan("s", frames, None)], (euclid,), config, model)
+    assert not np.array_equal(same[euclid.name][0].online.counts,
+                              results[euclid.name][0].online.counts)
+
+
+def test_fapc_evaluate_with_euclidean_weights(tmp_path, random_weights, capsys):
+    torch.manual_seed(2)
+    euclid, octree = tmp_path / "euc.pt", tmp_path / "oct.pt"
+    save_weights(FAPCNet(ModelConfig.light()), euclid, {"neighbourhood": "euclidean"})
+    save_weights(FAPCNet(ModelConfig.light()), octree, {"neighbourhood": "octree"})
+    base = ["evaluate", "--synthetic", "1", "--seed", "20000", "--frames", "2", "--width", "48",
+            "--height", "36", "--points", "200", "--weights", str(random_weights),
+            "--device", "cpu", "--ablations"]
+    out_json = tmp_path / "eval.json"
+    assert cli.main([*base, "--euclidean-weights", str(euclid), "--json", str(out_json)]) == 0
+    printed = capsys.readouterr().out
+    assert f"euclidean weights: {euclid}" in printed and "trained with Euclidean kNN" in printed
+    report = json.loads(out_json.read_text())
+    assert report["euclidean_weights"] == str(euclid)
+    assert report["trained_neighbourhood"] == {"weights": None, "euclidean_weights": "euclidean"}
+    assert {n: v["weights"] for n, v in report["variants"].items()} == {
+        v.name: "euclidean_weights" if v.neighbourhood == "euclidean" else "weights"
+        for v in ABLATIONS}
+    assert cli.main([*base, "--euclidean-weights", str(octree)]) == 2
+    assert "were trained with octree neighbourhoods" in capsys.readouterr().err
+    assert cli.main([*base, "--euclidean-weights", str(tmp_path / "none.pt")]) == 2
+    assert "no such file" in capsys.readouterr().err
 
 
 def test_training_scenes_are_refused(tmp_path, random_weights, capsys):

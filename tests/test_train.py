@@ -90,6 +90,71 @@ def test_init_from_keeps_loaded_weights_and_fresh_modules(scans, tmp_path):
             torch.testing.assert_close(value, before[name], msg=name)
 
 
+def test_a_fresh_head_on_a_frozen_encoder(scans, tmp_path):
+    """init_skip re-initialises the 3D head, freeze_encoder keeps the encoder bit-exact
+    (BatchNorm statistics included) while the head learns."""
+    source = Trainer(tiny_config(scans, tmp_path / "a", steps=2), progress=False).fit()
+    loaded = load_weights(source.final_path).state_dict()
+    config = tiny_config(scans, tmp_path / "b", steps=3, freeze_encoder=True)
+    config.init_from, config.init_skip = str(source.final_path), ["point_conv", "classifier"]
+    trainer = Trainer(config, progress=False)
+    start = {k: v.clone() for k, v in trainer.model.state_dict().items()}
+    for name, value in start.items():
+        if not name.startswith(("point_conv.", "classifier.")):
+            assert torch.equal(value, loaded[name]), name  # loaded
+    for name in ("classifier.weight", "point_conv.fc.0.weight"):
+        assert not torch.equal(start[name], loaded[name]), name  # fresh
+    trainer.fit()
+    end = trainer.model.state_dict()
+    for name, value in end.items():
+        if name.startswith(("encoder.", "aux_head.")):
+            assert torch.equal(value, loaded[name]), name
+    assert not torch.equal(end["classifier.weight"], start["classifier.weight"])
+    assert not torch.equal(end["point_conv.fc.0.weight"], start["point_conv.fc.0.weight"])
+
+
+def test_init_skip_is_checked(scans, tmp_path):
+    with pytest.raises(ValueError, match="init_skip needs init_from"):
+        config_from_dict({"data": {"train": "x"}, "init_skip": ["classifier"]}).validate()
+    source = Trainer(tiny_config(scans, tmp_path / "a", steps=1), progress=False).fit()
+    config = tiny_config(scans, tmp_path / "b", steps=1)
+    config.init_from, config.init_skip = str(source.final_path), ["no_such_module"]
+    with pytest.raises(ValueError, match="matches no parameter"):
+        Trainer(config, progress=False)
+
+
+def test_the_euclidean_variant_trains_and_is_recorded(scans, tmp_path, monkeypatch):
+    """neighbourhood: euclidean reaches the segmenters of training and validation, and
+    every weights file records the neighbourhood it was trained with."""
+    from fapc.model import weights_meta
+    from fapc.pipeline import OnlineSegmenter
+
+    seen = []
+    real_init = OnlineSegmenter.__init__
+
+    def spy(self, config=None, model=None):
+        seen.append(config.neighbourhood)
+        real_init(self, config, model)
+
+    monkeypatch.setattr(OnlineSegmenter, "__init__", spy)
+    config = tiny_config(scans, tmp_path / "e", steps=2)
+    config.neighbourhood = "euclidean"
+    result = Trainer(config, progress=False).fit()
+    assert seen and set(seen) == {"euclidean"}
+    for path in (result.final_path, result.best_path):
+        assert weights_meta(path)["neighbourhood"] == "euclidean"
+    assert weights_meta(result.final_path)["train_steps"] == 2
+    with pytest.raises(ValueError, match="neighbourhood must be one of"):
+        config_from_dict({"data": {"train": "x"}, "neighbourhood": "geodesic"}).validate()
+
+
+def test_neighbourhood_names_match_the_segmenter():
+    from fapc.pipeline.types import NEIGHBOURHOODS as SEGMENTER
+    from fapc.train import NEIGHBOURHOODS as TRAIN
+
+    assert TRAIN == SEGMENTER
+
+
 def test_paper_config_trains(scans, tmp_path):
     config = config_from_dict({
         "preset": "paper", "out": str(tmp_path / "paper"), "device": "cpu",

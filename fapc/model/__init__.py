@@ -17,6 +17,7 @@ from fapc.model.weights import (
     load_weights,
     resolve_device,
     save_weights,
+    weights_meta,
 )
 
 __all__ = [
@@ -37,4 +38,5 @@ __all__ = [
     "sample_pixel_features",
     "save_weights",
     "uncertainty",
+    "weights_meta",
 ]

@@ -52,6 +52,13 @@ def load_weights(path: str | Path, device: str | torch.device | None = None) -> 
     return model.to(resolve_device(device)).eval()
 
 
+def weights_meta(path: str | Path) -> dict[str, Any]:
+    """What a weights file records besides its config and parameters (``train_steps``,
+    ``neighbourhood`` it was trained with, ``val_miou`` ...); {} for none."""
+    blob = torch.load(path, map_location="cpu", weights_only=True)
+    return {k: v for k, v in blob.items() if k not in ("format", "model_config", "state_dict")}
+
+
 def load_default_model(device: str | torch.device | None = None) -> FAPCNet:
     """The shipped light weights (``fapc/weights/fapc_light.pt``), eval mode.
 
