@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from fapc.data.labels import CLASS_NAMES, PALETTE
-from fapc.metrics import Confusion, FusionCohort, FusionCurve, scores
+from fapc.metrics import Confusion, FusionCohort, FusionCurve, compare_miou, scores
 
 PROTOCOL = {
     "online_2d": "after frame i is fused, the map's labels are z-buffer projected into frame i "
@@ -126,6 +126,33 @@ def variant_dict(variant, results: Sequence) -> dict[str, Any]:
     }
 
 
+def _pairs(variants) -> list[tuple[str, str]]:
+    """(a, b) names to compare: the first variant against every other row with the
+    model's own K, and octree K against Euclidean K of the neighbourhood sweep."""
+    names = {v.name for v in variants}
+    first = variants[0]
+    pairs = [(first.name, v.name) for v in variants[1:]
+             if v.neighbours is None and first.neighbours is None]
+    for v in variants:
+        twin = f"euclidean K={v.neighbours}"
+        if v.neighbours is not None and v.neighbourhood == "octree" and twin in names:
+            pairs.append((v.name, twin))
+    return pairs
+
+
+def comparisons(results, variants, resamples: int = 2000) -> dict[str, dict[str, Any]]:
+    """2D online mIoU differences of :func:`_pairs`, each with a paired bootstrap 95%
+    interval over the scans (:func:`fapc.metrics.compare_miou`)."""
+    out = {}
+    for a, b in _pairs(variants):
+        c = compare_miou([r.online for r in results[a]], [r.online for r in results[b]],
+                         resamples)
+        out[f"{a} vs {b}"] = {"a": a, "b": b, "delta": _num(c.delta), "ci95": [_num(c.low),
+                              _num(c.high)], "scans": c.scans, "resamples": c.resamples,
+                              "verdict": c.verdict}
+    return out
+
+
 def build_report(results, variants, config, data: dict, weights: Path | None,
                  euclidean_weights: Path | None = None,
                  trained: dict[str, str | None] | None = None) -> dict[str, Any]:
@@ -142,6 +169,7 @@ def build_report(results, variants, config, data: dict, weights: Path | None,
         "trained_neighbourhood": trained or {},
         "config": asdict(config),
         "classes": list(CLASS_NAMES),
+        "comparisons": comparisons(results, variants),
         "variants": {v.name: {**variant_dict(v, results[v.name]),
                               "weights": "euclidean_weights" if euclidean_weights
                               and v.neighbourhood == "euclidean" else "weights"}
@@ -221,24 +249,18 @@ def _variant_row(name: str, v: dict[str, Any]) -> str:
     )
 
 
-def _verdicts(variants: dict[str, Any]) -> list[str]:
-    miou = {n: v["online_2d"]["mean_iou"] for n, v in variants.items()}
+def _verdicts(report: dict[str, Any]) -> list[str]:
+    """One line per comparison: the mIoU difference, its 95% interval over scans, and
+    whether the interval clears zero."""
+    words = {"better": "beats", "worse": "is beaten by", "tie": "ties (interval spans 0)"}
     lines = []
-    if "full" in miou and miou["full"] is not None:
-        others = [n for n, v in variants.items() if n != "full" and v["switches"]["neighbours"]
-                  is None]
-        worse = [n for n in others if miou[n] is not None and miou[n] >= miou["full"]]
-        if others:
-            lines.append("full beats every ablation (2D online mIoU)" if not worse
-                         else f"full does NOT beat: {', '.join(worse)}")
-    for n, v in variants.items():
-        k = v["switches"]["neighbours"]
-        twin = f"euclidean K={k}"
-        if k is None or v["switches"]["neighbourhood"] != "octree" or twin not in miou:
+    for c in report.get("comparisons", {}).values():
+        if c["delta"] is None:
             continue
-        if miou[n] is not None and miou[twin] is not None:
-            verdict = "beats" if miou[n] > miou[twin] else "does NOT beat"
-            lines.append(f"K={k}: octree {verdict} euclidean ({miou[n]:.4f} vs {miou[twin]:.4f})")
+        low, high = c["ci95"]
+        interval = "-" if low is None else f"{low:+.4f} .. {high:+.4f}"
+        lines.append(f"{c['a']} {words[c['verdict']]} {c['b']}: {c['delta']:+.4f} 2D mIoU "
+                     f"(95% over {c['scans']} scans: {interval})")
     return lines
 
 
@@ -253,7 +275,7 @@ def _ablation_table(report: dict[str, Any]) -> list[str]:
         f"{'final':>6} {'3D':>6} {'ms/fr':>6}",
     ]
     lines += [_variant_row(n, v) for n, v in report["variants"].items()]
-    return lines + _verdicts(report["variants"])
+    return lines + _verdicts(report)
 
 
 def format_report(report: dict[str, Any]) -> str:

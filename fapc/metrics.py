@@ -1,4 +1,5 @@
-"""Segmentation metrics: confusion matrices, IoU, accuracy, accuracy by number of fusions.
+"""Segmentation metrics: confusion matrices, IoU, accuracy, accuracy by number of fusions,
+and paired comparisons of two variants over the same scans.
 
 Everything here is a pure function of label arrays, so the same code scores projected
 2D label images, 3D map points and per-frame point outputs.
@@ -18,6 +19,7 @@ Conventions:
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -286,3 +288,63 @@ def fusion_cohort(history: np.ndarray) -> FusionCohort:
         raise ValueError(f"history must be (N, m) with m >= 1, got shape {history.shape}")
     full = history[(history >= 0).all(axis=1)]
     return FusionCohort(full.sum(axis=0).astype(np.int64), int(full.shape[0]))
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """Mean-IoU difference of two variants scored on the same scans, with a paired
+    bootstrap interval over the scans.
+
+    Attributes:
+        delta: mIoU(a) - mIoU(b) on all scans pooled.
+        low, high: the 2.5% and 97.5% quantiles of the difference over ``resamples``
+            resamplings of the scans (with replacement, the same scans for a and b).
+        scans: number of scans.
+    """
+
+    delta: float
+    low: float
+    high: float
+    scans: int
+    resamples: int
+
+    @property
+    def verdict(self) -> str:
+        """``better`` when the whole interval is above 0, ``worse`` below it, else ``tie``."""
+        if self.low > 0:
+            return "better"
+        if self.high < 0:
+            return "worse"
+        return "tie"
+
+
+def compare_miou(
+    a: Sequence[Confusion], b: Sequence[Confusion], resamples: int = 2000, seed: int = 0
+) -> Comparison:
+    """Paired bootstrap of mIoU(a) - mIoU(b) over scans (``a[i]``, ``b[i]``: scan i).
+
+    Scans, not pixels, are resampled: pixels of one scan are strongly correlated, so the
+    scan is the unit that another draw of held-out data would change.
+    """
+    if len(a) != len(b) or not a:
+        raise ValueError(f"need the same non-zero number of scans, got {len(a)} and {len(b)}")
+    if resamples < 1:
+        raise ValueError(f"resamples must be >= 1, got {resamples}")
+
+    def stack(parts: Sequence[Confusion]) -> np.ndarray:
+        return np.stack([np.concatenate([c.counts.ravel(), c.missing]) for c in parts])
+
+    c = a[0].num_classes
+    flat_a, flat_b = stack(a), stack(b)  # (S, C*C + C)
+    rng = np.random.default_rng(seed)
+    draws = rng.integers(len(a), size=(resamples, len(a)))
+    weights = np.stack([np.bincount(d, minlength=len(a)) for d in draws])  # (B, S)
+
+    def miou(flat: np.ndarray) -> float:
+        return scores(Confusion(flat[: c * c].reshape(c, c), flat[c * c:])).mean_iou
+
+    deltas = np.array([miou(w @ flat_a) - miou(w @ flat_b) for w in weights])
+    deltas = deltas[~np.isnan(deltas)]
+    delta = miou(flat_a.sum(axis=0)) - miou(flat_b.sum(axis=0))
+    low, high = (np.quantile(deltas, [0.025, 0.975]) if deltas.size else (np.nan, np.nan))
+    return Comparison(float(delta), float(low), float(high), len(a), resamples)

@@ -290,7 +290,15 @@ def test_fapc_evaluate_end_to_end(tmp_path, random_weights, capsys):
     names = [v.name for v in ABLATIONS] + ["octree K=4", "euclidean K=4"]
     assert list(report["variants"]) == names
     assert report["variants"]["octree K=4"]["switches"]["neighbours"] == 4
-    assert "K=4: octree" in printed
+    assert "octree K=4 " in printed and " euclidean K=4: " in printed
+    assert set(report["comparisons"]) == {f"full vs {v.name}" for v in ABLATIONS[1:]} | {
+        "octree K=4 vs euclidean K=4"}
+    for c in report["comparisons"].values():
+        low, high = c["ci95"]
+        assert low <= c["delta"] <= high and c["scans"] == 1
+        assert c["delta"] == pytest.approx(report["variants"][c["a"]]["online_2d"]["mean_iou"]
+                                           - report["variants"][c["b"]]["online_2d"]["mean_iou"],
+                                           abs=1e-5)
     for v in report["variants"].values():
         assert v["frames"] == 3
         for key in ("online_2d", "final_2d", "points_3d"):

@@ -8,6 +8,7 @@ from fapc.metrics import (
     Confusion,
     FusionCurve,
     accuracy_by_fusions,
+    compare_miou,
     confusion_matrix,
     fusion_cohort,
     scores,
@@ -218,3 +219,28 @@ def test_fusion_cohort_matches_brute_force(n):
     rows = [r for r in history.tolist() if min(r) >= 0]
     assert cohort.points == len(rows)
     assert cohort.correct.tolist() == [sum(r[k] for r in rows) for k in range(4)]
+
+
+def _scan(correct: int, wrong: int) -> Confusion:
+    """A two-class scan: class 0 pixels, ``correct`` predicted 0 and ``wrong`` predicted 1."""
+    gt = np.zeros(correct + wrong, np.int64)
+    pred = np.r_[np.zeros(correct, np.int64), np.ones(wrong, np.int64)]
+    return confusion_matrix(gt, pred, 2)
+
+
+def test_compare_miou_is_a_paired_bootstrap_over_scans():
+    good = [_scan(90, 10), _scan(80, 20), _scan(95, 5)]
+    worse = [_scan(85, 15), _scan(70, 30), _scan(90, 10)]
+    c = compare_miou(good, worse, resamples=500)
+    pooled = (scores(sum(good[1:], good[0])).mean_iou
+              - scores(sum(worse[1:], worse[0])).mean_iou)
+    assert c.delta == pytest.approx(pooled) and c.delta > 0
+    assert 0 < c.low <= c.delta <= c.high and c.verdict == "better"
+    assert compare_miou(worse, good, resamples=500).verdict == "worse"
+    same = compare_miou(good, good, resamples=50)
+    assert (same.delta, same.low, same.high, same.verdict) == (0.0, 0.0, 0.0, "tie")
+    # better on one scan, worse on another: the interval spans 0
+    mixed = compare_miou([_scan(99, 1), _scan(60, 40)], [_scan(60, 40), _scan(99, 1)], 500)
+    assert mixed.low < 0 < mixed.high and mixed.verdict == "tie"
+    with pytest.raises(ValueError, match="same non-zero number"):
+        compare_miou(good, worse[:2])
