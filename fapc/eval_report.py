@@ -141,8 +141,9 @@ def _pairs(variants) -> list[tuple[str, str]]:
 
 
 def comparisons(results, variants, resamples: int = 2000) -> dict[str, dict[str, Any]]:
-    """2D online mIoU differences of :func:`_pairs`, each with a paired bootstrap 95%
-    interval over the scans (:func:`fapc.metrics.compare_miou`)."""
+    """2D online mIoU differences of :func:`_pairs` (mean over the ground truth's
+    classes), each with a paired bootstrap 95% interval over the scans
+    (:func:`fapc.metrics.compare_miou`)."""
     out = {}
     for a, b in _pairs(variants):
         c = compare_miou([r.online for r in results[a]], [r.online for r in results[b]],

@@ -296,7 +296,8 @@ class Comparison:
     bootstrap interval over the scans.
 
     Attributes:
-        delta: mIoU(a) - mIoU(b) on all scans pooled.
+        delta: mIoU(a) - mIoU(b) on all scans pooled, the mean over the classes in the
+            ground truth.
         low, high: the 2.5% and 97.5% quantiles of the difference over ``resamples``
             resamplings of the scans (with replacement, the same scans for a and b).
         scans: number of scans.
@@ -323,8 +324,12 @@ def compare_miou(
 ) -> Comparison:
     """Paired bootstrap of mIoU(a) - mIoU(b) over scans (``a[i]``, ``b[i]``: scan i).
 
-    Scans, not pixels, are resampled: pixels of one scan are strongly correlated, so the
-    scan is the unit that another draw of held-out data would change.
+    The mean is over the classes in the ground truth of the (resampled) scans, which a
+    and b share; the class set of the plain ``mean_iou`` also depends on what each
+    variant predicts, and a resample that drops the one scan of a rare class would swing
+    it by whole classes. Where every predicted class is also in the ground truth the two
+    means are equal. Scans, not pixels, are resampled: pixels of one scan are strongly
+    correlated, so the scan is the unit that another draw of held-out data would change.
     """
     if len(a) != len(b) or not a:
         raise ValueError(f"need the same non-zero number of scans, got {len(a)} and {len(b)}")
@@ -341,7 +346,9 @@ def compare_miou(
     weights = np.stack([np.bincount(d, minlength=len(a)) for d in draws])  # (B, S)
 
     def miou(flat: np.ndarray) -> float:
-        return scores(Confusion(flat[: c * c].reshape(c, c), flat[c * c:])).mean_iou
+        conf = Confusion(flat[: c * c].reshape(c, c), flat[c * c:])
+        in_gt = conf.gt_count > 0  # the same classes for a and b: they share the GT
+        return float(scores(conf).iou[in_gt].mean()) if in_gt.any() else float("nan")
 
     deltas = np.array([miou(w @ flat_a) - miou(w @ flat_b) for w in weights])
     deltas = deltas[~np.isnan(deltas)]

@@ -296,9 +296,8 @@ def test_fapc_evaluate_end_to_end(tmp_path, random_weights, capsys):
     for c in report["comparisons"].values():
         low, high = c["ci95"]
         assert low <= c["delta"] <= high and c["scans"] == 1
-        assert c["delta"] == pytest.approx(report["variants"][c["a"]]["online_2d"]["mean_iou"]
-                                           - report["variants"][c["b"]]["online_2d"]["mean_iou"],
-                                           abs=1e-5)
+        a, b = (report["variants"][c[k]]["online_2d"]["mean_iou_gt_classes"] for k in "ab")
+        assert c["delta"] == pytest.approx(a - b, abs=1e-5)
     for v in report["variants"].values():
         assert v["frames"] == 3
         for key in ("online_2d", "final_2d", "points_3d"):

@@ -232,8 +232,8 @@ def test_compare_miou_is_a_paired_bootstrap_over_scans():
     good = [_scan(90, 10), _scan(80, 20), _scan(95, 5)]
     worse = [_scan(85, 15), _scan(70, 30), _scan(90, 10)]
     c = compare_miou(good, worse, resamples=500)
-    pooled = (scores(sum(good[1:], good[0])).mean_iou
-              - scores(sum(worse[1:], worse[0])).mean_iou)
+    # class 1 is only predicted: the comparison's mean is over the GT classes (class 0)
+    pooled = scores(sum(good[1:], good[0])).iou[0] - scores(sum(worse[1:], worse[0])).iou[0]
     assert c.delta == pytest.approx(pooled) and c.delta > 0
     assert 0 < c.low <= c.delta <= c.high and c.verdict == "better"
     assert compare_miou(worse, good, resamples=500).verdict == "worse"
