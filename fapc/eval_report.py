@@ -261,7 +261,7 @@ def _verdicts(report: dict[str, Any]) -> list[str]:
         low, high = c["ci95"]
         interval = "-" if low is None else f"{low:+.4f} .. {high:+.4f}"
         lines.append(f"{c['a']} {words[c['verdict']]} {c['b']}: {c['delta']:+.4f} 2D mIoU "
-                     f"(95% over {c['scans']} scans: {interval})")
+                     f"over the GT classes (95% over {c['scans']} scans: {interval})")
     return lines
 
 
