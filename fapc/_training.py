@@ -264,10 +264,14 @@ class Trainer:
         state = blob.get("model", blob.get("state_dict"))
         if state is None:
             raise ValueError(f"{path}: neither a checkpoint nor a weights file")
-        skip = tuple(self.config.init_skip)
-        if skip and not any(k.startswith(skip) for k in state):
+        skip = self.config.init_skip
+
+        def skipped(name: str) -> bool:  # the module itself or anything inside it
+            return any(name == m or name.startswith(m + ".") for m in skip)
+
+        if skip and not any(skipped(k) for k in state):
             raise ValueError(f"{path}: init_skip {list(skip)} matches no parameter")
-        state = {k: v for k, v in state.items() if not (skip and k.startswith(skip))}
+        state = {k: v for k, v in state.items() if not skipped(k)}
         missing, unexpected = self.model.load_state_dict(state, strict=False)
         if unexpected:
             raise ValueError(f"{path}: parameters this model does not have: {unexpected}")

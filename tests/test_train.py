@@ -118,9 +118,10 @@ def test_init_skip_is_checked(scans, tmp_path):
         config_from_dict({"data": {"train": "x"}, "init_skip": ["classifier"]}).validate()
     source = Trainer(tiny_config(scans, tmp_path / "a", steps=1), progress=False).fit()
     config = tiny_config(scans, tmp_path / "b", steps=1)
-    config.init_from, config.init_skip = str(source.final_path), ["no_such_module"]
-    with pytest.raises(ValueError, match="matches no parameter"):
-        Trainer(config, progress=False)
+    for skip in (["no_such_module"], ["point_co"]):  # a module name, not a text prefix
+        config.init_from, config.init_skip = str(source.final_path), skip
+        with pytest.raises(ValueError, match="matches no parameter"):
+            Trainer(config, progress=False)
 
 
 def test_the_euclidean_variant_trains_and_is_recorded(scans, tmp_path, monkeypatch):
