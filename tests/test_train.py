@@ -176,8 +176,10 @@ def test_flags_override_the_yaml_file(tmp_path):
                                     "data": {"train": "x"}}))
     parser = argparse.ArgumentParser()
     add_arguments(parser)
-    config = config_from_args(parser.parse_args(["--config", str(path), "--steps", "9"]))
+    config = config_from_args(parser.parse_args(["--config", str(path), "--steps", "9",
+                                                 "--neighbourhood", "euclidean"]))
     assert config.schedule.steps == 9 and config.schedule.lr == 0.01
+    assert config.neighbourhood == "euclidean"
     assert config.data.train == "x"
     with pytest.raises(ValueError, match="bogus"):
         config_from_dict({"schedule": {"bogus": 1}})
