@@ -1,13 +1,17 @@
 """Per-frame cost of the online segmenter: stage timings, FPS, flatness, bytes per point.
 
     python benchmarks/bench_pipeline.py [--frames 60] [--width 320 --height 240]
-        [--points 4096] [--paper-frames 3] [--weights PATH] [--threads N]
+        [--points 4096] [--paper-frames 3] [--weights PATH] [--threads N] [--device cuda]
 
 Streams one synthetic scan (``fapc.data.synthetic.SyntheticScan``) through
 ``OnlineSegmenter`` with the light model (shipped weights when present, else random
 init: the cost does not depend on the weights), then with Euclidean kNN instead of the
 octree neighbourhood and with the paper's FuseNet config (a few frames only: it is
 ~100x slower on CPU), all in this run, and prints medians per stage and the ratios.
+
+``--device cuda`` runs every row on the GPU and adds the light octree on the CPU as the
+baseline of the ratios, measured in the same run; stage timings on CUDA wait for the
+stage's kernels (``OnlineSegmenter`` synchronises at the end of each GPU stage).
 """
 
 from __future__ import annotations
@@ -25,12 +29,12 @@ from fapc.model import DEFAULT_WEIGHTS, FAPCNet, ModelConfig, load_weights
 from fapc.pipeline import TIMING_KEYS, OnlineSegmenter, SegmenterConfig
 
 
-def light_model(weights: str | None) -> tuple[FAPCNet, str]:
+def light_model(weights: str | None, device: str = "cpu") -> tuple[FAPCNet, str]:
     path = weights or (str(DEFAULT_WEIGHTS) if DEFAULT_WEIGHTS.exists() else None)
     if path:
-        return load_weights(path, "cpu"), path
+        return load_weights(path, device), path
     torch.manual_seed(0)
-    return FAPCNet(ModelConfig.light()).eval(), "random init"
+    return FAPCNet(ModelConfig.light()).to(device).eval(), "random init"
 
 
 def stream(model: FAPCNet, frames: list, config: SegmenterConfig) -> tuple[list, OnlineSegmenter]:
@@ -73,7 +77,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--weights", default=None, help="light weights (default: shipped)")
     p.add_argument("--seed", type=int, default=9001, help="synthetic scene number")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0 = default)")
+    p.add_argument("--device", default="cpu", choices=("cpu", "cuda"),
+                   help="where the rows run; cuda adds a CPU baseline row")
     args = p.parse_args(argv)
+    if args.device == "cuda" and not torch.cuda.is_available():
+        p.error("--device cuda: CUDA is not available")
     if args.threads > 0:
         torch.set_num_threads(args.threads)
     t = time.perf_counter()
@@ -82,28 +90,38 @@ def main(argv: list[str] | None = None) -> int:
     print(f"scene {scan.name} ({scan.room_type}), {len(frames)} frames {args.width}x"
           f"{args.height}, rendered in {time.perf_counter() - t:.1f} s; torch threads "
           f"{torch.get_num_threads()}")
-    model, source = light_model(args.weights)
-    print(f"light model: {source}; {args.points} points per frame")
-    config = SegmenterConfig(points_per_frame=args.points, device="cpu")
+    dev = args.device
+    model, source = light_model(args.weights, dev)
+    print(f"light model: {source}; {args.points} points per frame; device {dev}"
+          + (f" ({torch.cuda.get_device_name()})" if dev == "cuda" else ""))
+    config = SegmenterConfig(points_per_frame=args.points, device=dev)
     runs: dict[str, dict[str, float]] = {}
+    baseline = "light octree"
+    if dev == "cuda":
+        baseline = "light octree cpu"
+        cpu_model, _ = light_model(args.weights, "cpu")
+        cpu_outs, _ = stream(cpu_model, frames, SegmenterConfig(points_per_frame=args.points,
+                                                                device="cpu"))
+        runs[baseline] = medians(cpu_outs)
+    suffix = " cuda" if dev == "cuda" else ""
     outs, seg = stream(model, frames, config)
-    runs["light octree"] = medians(outs)
+    runs["light octree" + suffix] = medians(outs)
     knn_outs, _ = stream(model, frames, SegmenterConfig(points_per_frame=args.points,
-                                                        device="cpu", neighbourhood="euclidean"))
-    runs["light euclidean"] = medians(knn_outs)
+                                                        device=dev, neighbourhood="euclidean"))
+    runs["light euclidean" + suffix] = medians(knn_outs)
     if args.paper_frames > 0:
         torch.manual_seed(0)
-        paper = FAPCNet(ModelConfig.paper()).eval()
+        paper = FAPCNet(ModelConfig.paper()).to(dev).eval()
         paper_outs, _ = stream(paper, frames[: args.paper_frames], config)
-        runs["paper (FuseNet)"] = medians(paper_outs)
+        runs["paper (FuseNet)" + suffix] = medians(paper_outs)
     print()
     print_table(runs)
-    base = runs["light octree"]["total"]
+    base = runs[baseline]["total"]
     print()
     for name, row in runs.items():
-        print(f"ratio total {name} / light octree: {row['total'] / base:.2f}")
+        print(f"ratio total {name} / {baseline}: {row['total'] / base:.2f}")
     print()
-    print("flatness (light octree): map points at end of quarter -> median total ms")
+    print(f"flatness (light octree{suffix}): map points at end of quarter -> median total ms")
     for points, ms in flatness(outs):
         print(f"  {points:>8d} points  {ms:8.2f} ms")
     q = flatness(outs)

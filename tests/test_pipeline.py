@@ -244,6 +244,28 @@ def test_cuda_device_is_refused_without_cuda():
         OnlineSegmenter(SegmenterConfig(device="cuda"), model=tiny_model())
 
 
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_cuda_gives_the_cpu_map_and_labels():
+    """The same frames on CUDA and CPU: identical geometry (the tree lives on the host),
+    labels equal but for float rounding, every stage timed."""
+    from fapc.data.synthetic import SyntheticScan
+    from fapc.model import load_default_model
+
+    frames = list(SyntheticScan(10_000, num_frames=4, width=160, height=120))
+    outs = {}
+    for device in ("cpu", "cuda"):
+        seg = OnlineSegmenter(SegmenterConfig(points_per_frame=1024, device=device),
+                              model=load_default_model(device))
+        outs[device] = [seg.step(f) for f in frames]
+        assert seg.model.device.type == device
+    for cpu, gpu in zip(outs["cpu"], outs["cuda"], strict=True):
+        np.testing.assert_array_equal(cpu.point_ids, gpu.point_ids)
+        np.testing.assert_array_equal(cpu.xyz, gpu.xyz)
+        assert (cpu.labels == gpu.labels).mean() > 0.99
+        np.testing.assert_allclose(cpu.confidence, gpu.confidence, atol=2e-2)
+        assert set(gpu.timings_ms) == set(TIMING_KEYS)
+
+
 def test_shipped_weights_label_a_held_out_synthetic_scan():
     from fapc.data.labels import nyu40_to_class
     from fapc.data.synthetic import SyntheticScan

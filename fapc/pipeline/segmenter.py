@@ -89,7 +89,7 @@ class OnlineSegmenter:
             t = time.perf_counter()
             fmap = self.model.encode_frame(frame.color, frame.depth, frame.intrinsics,
                                            frame.pose)
-            timings["encoder2d"] = _ms(t)
+            timings["encoder2d"] = _ms(t, fmap.device)
             out = self._point_stage(frame, pix, fmap, timings)
         self._finish(frame)
         image = self.render_labels(frame.intrinsics, frame.pose, frame.depth) \
@@ -143,13 +143,13 @@ class OnlineSegmenter:
         nb = tree.ring_neighbours(ids, k) if c.neighbourhood == "octree" else tree.knn(ids, k)
         gathered = gather_neighbourhood(ids, fused2d, nb.index, nb.valid, tree.xyz,
                                         tree.slot(memory.F2D))
-        timings["neighbours"] = _ms(t)
+        timings["neighbours"] = _ms(t, device)
         t = time.perf_counter()
         conv = self.model.point_features(*gathered)  # (U, D)
         has_best = torch.from_numpy(np.isfinite(tree.slot(memory.BEST_UNC)[ids])).to(device)
         best = memory.read_features(tree, memory.BEST, ids, device)
         logits = self.model.classify(f2f_fuse(conv, best, has_best, c.fusion_f2f))
-        timings["point_conv"] = _ms(t)
+        timings["point_conv"] = _ms(t, device)
         t = time.perf_counter()
         with torch.no_grad():
             unc = uncertainty(logits, self.model.config.uncertainty).cpu().numpy()
@@ -209,5 +209,9 @@ class OnlineSegmenter:
         return load_state(cls, data, model)
 
 
-def _ms(t0: float) -> float:
+def _ms(t0: float, device: torch.device | None = None) -> float:
+    """Milliseconds since ``t0``; on CUDA after the stage's queued kernels have finished,
+    so each stage is charged its own GPU time rather than the next one that waits."""
+    if device is not None and device.type == "cuda":
+        torch.cuda.synchronize(device)
     return (time.perf_counter() - t0) * 1000.0
