@@ -46,14 +46,13 @@ def _iou_figures(conf: Confusion) -> dict[str, Any] | None:
     if int(conf.counts.sum()) + int(conf.missing.sum()) == 0:
         return None
     s = scores(conf)
-    in_gt = conf.gt_count > 0
     return {
         "miou": _nan_none(s.mean_iou),
         "classes_in_mean": int(s.present.sum()),
         # the mean over the classes the scan really has (a class only predicted counts 0
         # in "miou"; in a single scan of a few classes that weighs a lot)
-        "miou_gt_classes": _nan_none(float(s.iou[in_gt].mean())) if in_gt.any() else None,
-        "classes_in_gt": int(in_gt.sum()),
+        "miou_gt_classes": _nan_none(s.mean_iou_gt_classes),
+        "classes_in_gt": int(s.in_gt.sum()),
         "pixel_accuracy": _nan_none(s.accuracy),
         "coverage": _nan_none(s.coverage),
         "iou": {CLASS_NAMES[c]: float(s.iou[c]) for c in range(len(s.iou)) if s.present[c]},

@@ -110,6 +110,7 @@ class Scores:
         iou: (C,) float64 per-class IoU, NaN for classes absent from GT and prediction.
         class_accuracy: (C,) float64 per-class recall, NaN for classes absent from GT.
         present: (C,) bool, classes that count in ``mean_iou``.
+        in_gt: (C,) bool, classes with ground-truth elements (predicted or not).
         coverage: elements with a prediction / elements with a ground truth (NaN if none).
         scored: number of elements in ``accuracy``'s denominator.
         count_missing: whether elements without a prediction counted as wrong.
@@ -120,9 +121,17 @@ class Scores:
     iou: np.ndarray
     class_accuracy: np.ndarray
     present: np.ndarray
+    in_gt: np.ndarray
     coverage: float
     scored: int
     count_missing: bool
+
+    @property
+    def mean_iou_gt_classes(self) -> float:
+        """Mean of ``iou`` over the classes in the ground truth only (NaN if none): unlike
+        ``mean_iou``, a class only predicted does not count, so two predictions scored
+        against the same ground truth are averaged over the same classes."""
+        return float(self.iou[self.in_gt].mean()) if self.in_gt.any() else float("nan")
 
 
 def _ratio(num: np.ndarray, den: np.ndarray) -> np.ndarray:
@@ -158,6 +167,7 @@ def scores(conf: Confusion, *, count_missing: bool = False) -> Scores:
         iou=iou,
         class_accuracy=_ratio(tp, gt_total),
         present=union > 0,
+        in_gt=conf.gt_count > 0,
         coverage=float(_ratio(predicted, with_gt)),
         scored=scored,
         count_missing=count_missing,
@@ -345,10 +355,8 @@ def compare_miou(
     draws = rng.integers(len(a), size=(resamples, len(a)))
     weights = np.stack([np.bincount(d, minlength=len(a)) for d in draws])  # (B, S)
 
-    def miou(flat: np.ndarray) -> float:
-        conf = Confusion(flat[: c * c].reshape(c, c), flat[c * c:])
-        in_gt = conf.gt_count > 0  # the same classes for a and b: they share the GT
-        return float(scores(conf).iou[in_gt].mean()) if in_gt.any() else float("nan")
+    def miou(flat: np.ndarray) -> float:  # the same classes for a and b: they share the GT
+        return scores(Confusion(flat[: c * c].reshape(c, c), flat[c * c:])).mean_iou_gt_classes
 
     deltas = np.array([miou(w @ flat_a) - miou(w @ flat_b) for w in weights])
     deltas = deltas[~np.isnan(deltas)]
