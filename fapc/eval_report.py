@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from fapc.data.labels import CLASS_NAMES, PALETTE
+from fapc.evaluate import variant_model
 from fapc.metrics import Confusion, FusionCohort, FusionCurve, compare_miou, scores
 
 PROTOCOL = {
@@ -47,8 +48,7 @@ def scores_dict(conf: Confusion) -> dict[str, Any]:
         "accuracy": _num(s.accuracy),
         "mean_iou": _num(s.mean_iou),
         "classes_in_mean": int(s.present.sum()),
-        "mean_iou_gt_classes": _num(s.iou[gt_pixels > 0].mean()) if (gt_pixels > 0).any()
-        else None,
+        "mean_iou_gt_classes": _num(s.mean_iou_gt_classes),
         "coverage": _num(s.coverage),
         "scored": s.scored,
         "strict_accuracy": _num(strict.accuracy),
@@ -162,6 +162,7 @@ def build_report(results, variants, config, data: dict, weights: Path | None,
     ``euclidean_weights``: the separately trained weights of the Euclidean rows, if any;
     ``trained``: the neighbourhood each weights file records it was trained with.
     """
+    euclidean_label = "euclidean_weights" if euclidean_weights else None
     return {
         "protocol": PROTOCOL,
         "data": data,
@@ -171,9 +172,9 @@ def build_report(results, variants, config, data: dict, weights: Path | None,
         "config": asdict(config),
         "classes": list(CLASS_NAMES),
         "comparisons": comparisons(results, variants),
+        # which file each row ran, by the rule evaluate() chose its model with
         "variants": {v.name: {**variant_dict(v, results[v.name]),
-                              "weights": "euclidean_weights" if euclidean_weights
-                              and v.neighbourhood == "euclidean" else "weights"}
+                              "weights": variant_model(v, "weights", euclidean_label)}
                      for v in variants},
     }
 
