@@ -2,11 +2,12 @@
 
 Every snapshot write and delete carries the ownership epoch the replica claimed when it
 created or resumed the session (:mod:`fapc.server.resume`). When the store refuses one
-(another replica resumed the session since), or a ResumeSession finds the store's epoch
-moved on, :class:`Fence` drops the session here: its attached stream ends with
-``FAILED_PRECONDITION`` ("session <id> is now served by another replica (epoch N > M)"),
-its memory is released, and later calls for the id get ``NOT_FOUND`` ("session <id> was
-moved to another replica (epoch N > M)"), as for any closed session.
+(another replica resumed the session since), or a ResumeSession, GetSession, GetMap or
+StreamFrames finds the store's epoch moved on, :class:`Fence` drops the session here:
+the call, and its attached stream, end with ``FAILED_PRECONDITION`` ("session <id> is
+now served by another replica (epoch N > M)"), its memory is released, and later calls
+for the id get ``NOT_FOUND`` ("session <id> was moved to another replica (epoch N > M)"),
+as for any closed session.
 """
 
 from __future__ import annotations
@@ -52,10 +53,11 @@ class Fence:
             write = self.snapshots.take(session, "close" if client_close else "idle")
             await self._dropping(write, session)
 
-    async def check(self, session: Session) -> None:
-        """ResumeSession of a session open here: drop it and raise :class:`SessionFenced`
-        when another replica claimed it since (the caller then resumes from the store)."""
-        fenced = await stale(self.snapshots, session)
+    async def check(self, session: Session, why: str) -> None:
+        """A call for a session open here (``why``: resume, read, stream; one store read):
+        drop it and raise :class:`SessionFenced` when another replica claimed it since, so
+        no caller is answered from a stale copy (ResumeSession then restores the store's)."""
+        fenced = await stale(self.snapshots, session, why)
         if fenced is not None:
             async with session.lock:  # after the frame in progress
                 self.drop(session, fenced)

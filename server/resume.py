@@ -253,9 +253,11 @@ async def claim_new(snapshots: Snapshotter | None, manager: SessionManager,
         raise
 
 
-async def stale(snapshots: Snapshotter | None, session: Session) -> SessionFenced | None:
-    """ResumeSession of a session open here: the error to drop it with when another
-    replica claimed it since (an unreachable store: None, this replica keeps it)."""
+async def stale(snapshots: Snapshotter | None, session: Session,
+                why: str) -> SessionFenced | None:
+    """A call for a session open here (``why``: resume, read, stream): the error to drop
+    it with when another replica claimed it since (an unreachable store: None, this
+    replica keeps it)."""
     if snapshots is None or session.epoch == 0:
         return session.fenced
     try:
@@ -266,7 +268,7 @@ async def stale(snapshots: Snapshotter | None, session: Session) -> SessionFence
     if current == session.epoch:
         return session.fenced
     return snapshots.fenced(session, SnapshotFenced(snapshots.store.describe(), session.id,
-                                                    session.epoch, current), "resume")
+                                                    session.epoch, current), why)
 
 
 async def _owned_snapshot(snapshots: Snapshotter, session_id: str, principal: str | None,

@@ -136,7 +136,9 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
     async def GetSession(self, request: pb.SessionRef,
                          context: grpc.aio.ServicerContext) -> pb.SessionInfo:
         try:
-            return self._lookup(request.session_id, touch=False).info()
+            session = self._lookup(request.session_id, touch=False)
+            await self.fence.check(session, "read")  # not a stale copy's counters
+            return session.info()
         except ServiceError as e:
             await self._abort(context, "GetSession", e)
 
@@ -179,7 +181,7 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
         """The session open here (its stream taken over) or restored from the store."""
         try:
             session = self._lookup(session_id)
-            await self.fence.check(session)  # SessionFenced: another replica claimed it since
+            await self.fence.check(session, "resume")  # SessionFenced: claimed elsewhere since
         except ServiceError:  # not open here (or no longer ours): from the store
             principal = current_principal()
             if principal is not None:  # a resumed session counts against the owner's limit
@@ -230,6 +232,7 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
                      context: grpc.aio.ServicerContext) -> AsyncIterator[pb.MapChunk]:
         try:
             session = self._lookup(request.session_id)
+            await self.fence.check(session, "read")  # not a stale copy's map
             async with session.lock:
                 if session.segmenter is None:
                     raise ServiceError(grpc.StatusCode.NOT_FOUND,
@@ -249,7 +252,7 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
                            context: grpc.aio.ServicerContext) -> AsyncIterator[pb.FrameResult]:
         try:
             first = await self._first(request_iterator, context)
-            session = self._attach(first, context)
+            session = await self._attach(first, context)
         except ServiceError as e:
             await self._abort(context, "StreamFrames", e)
             return
@@ -277,8 +280,8 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
         except StopAsyncIteration:
             return None
 
-    def _attach(self, first: pb.FrameRequest | None, context: grpc.aio.ServicerContext
-                ) -> Session:
+    async def _attach(self, first: pb.FrameRequest | None,
+                      context: grpc.aio.ServicerContext) -> Session:
         header = dict(context.invocation_metadata() or ()).get(SESSION_HEADER, "")
         sid = first.session_id if first is not None and first.session_id else header
         if header and first is not None and first.session_id and header != first.session_id:
@@ -289,6 +292,7 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
             raise ServiceError(grpc.StatusCode.UNAVAILABLE,
                                "server is draining: reconnect and resume the session elsewhere")
         session = self._lookup(sid)
+        await self.fence.check(session, "stream")  # frames fused here would be lost
         self._take_over(session)  # a second stream replaces the first (reconnect)
         session.stream = context
         return session

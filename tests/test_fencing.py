@@ -6,7 +6,8 @@ stored bytes as they were. Service level, real grpc.aio servers on free ports sh
 one store: replica A serves a session, replica B resumes it and fuses more frames, then
 A writes (its periodic policy, a drain, idle expiry, a close): A is fenced, its stream
 ends FAILED_PRECONDITION, the store keeps B's snapshot and a third replica resuming it
-gets B's map. A snapshot written before fencing (no epoch, no ownership record) resumes.
+gets B's map. Before any write, A's reads and new streams find the claim too and are
+refused the same way. A snapshot written before fencing (no epoch, no ownership record) resumes.
 """
 
 from __future__ import annotations
@@ -265,10 +266,66 @@ async def test_resuming_on_the_replica_that_lost_the_session_takes_the_stores_st
             np.testing.assert_array_equal((await get_map(a.stub, sid))[name], b_map[name])
         assert fenced_count(a, "resume") == 1
         results, error = await stream(b.stub, sid, [request(f, sid) for f in frames[8:10]])
-        assert [r.index for r in results] == [8]  # frame 9 was due: B's write refused
+        assert results == []  # B's new stream finds the claim before fusing a frame
         assert error.code() == grpc.StatusCode.FAILED_PRECONDITION
         assert "another replica (epoch 3 > 2)" in error.details()
+        assert fenced_count(b, "stream") == 1
         assert decode_snapshot(open_store(snapshots).get(sid), "t").last_index == 7
+
+
+async def a_reads(a, sid: str, frames, call: str) -> None:
+    """One call of ``call`` to A for ``sid`` (raises its AioRpcError)."""
+    if call == "GetSession":
+        await a.stub.GetSession(pb.SessionRef(session_id=sid))
+    elif call == "GetMap":
+        await get_map(a.stub, sid)
+    else:
+        results, error = await stream(a.stub, sid, [request(frames[8], sid)])
+        assert results == []  # no frame was fused on the stale copy
+        raise error
+
+
+@pytest.mark.parametrize(("call", "why"), [("GetSession", "read"), ("GetMap", "read"),
+                                           ("StreamFrames", "stream")])
+async def test_a_replica_that_lost_the_session_answers_no_call_from_its_stale_copy(
+        model, scan, frames, snapshots, call, why):
+    """A has written nothing since B's claim, so no write has fenced it yet: a read or a
+    new stream finds the store's epoch moved on (one store read), is refused and drops
+    A's copy, instead of answering A's stale map or fusing frames that would be lost."""
+    config = config_with(snapshots)
+    async with serving(model, config) as a, serving(model, config) as b:
+        sid, on_a, b_map = await a_then_b(a, b, scan, frames)
+        await on_a.queue.put(None)  # the client left A: the session stays open there
+        assert (await on_a.status())[0] == grpc.StatusCode.OK
+        with pytest.raises(grpc.aio.AioRpcError) as e:
+            await a_reads(a, sid, frames, call)
+        assert e.value.code() == grpc.StatusCode.FAILED_PRECONDITION
+        assert e.value.details() == f"session {sid} is now served by another replica (epoch 2 > 1)"
+        assert fenced_count(a, why) == 1
+        assert a.server.servicer.sessions.sessions() == []  # dropped from A's memory
+        with pytest.raises(grpc.aio.AioRpcError) as e:
+            await a_reads(a, sid, frames, call)
+        assert e.value.code() == grpc.StatusCode.NOT_FOUND
+        assert "moved to another replica (epoch 2 > 1)" in e.value.details()
+        assert decode_snapshot(open_store(snapshots).get(sid), "t").last_index == 7  # B's
+        np.testing.assert_array_equal((await get_map(b.stub, sid))["labels"], b_map["labels"])
+
+
+async def test_reads_of_a_session_nobody_else_claimed_are_answered(model, scan, frames,
+                                                                  snapshots):
+    """The check costs the owner nothing but the store read: its reads and a new stream
+    are served, and nothing is counted as fenced."""
+    config = config_with(snapshots)
+    async with serving(model, config) as a:
+        sid = await new_session(a.stub, scan)
+        results, error = await stream(a.stub, sid, [request(f, sid) for f in frames[:2]])
+        assert error is None and len(results) == 2
+        info = await a.stub.GetSession(pb.SessionRef(session_id=sid))
+        assert info.frames_processed == 2
+        assert len((await get_map(a.stub, sid))["labels"]) == info.map_points > 0
+        results, error = await stream(a.stub, sid, [request(frames[2], sid)])
+        assert error is None and [r.index for r in results] == [2]
+        assert all(fenced_count(a, why) is None for why in ("read", "stream", "resume"))
 
 
 def without_epoch(blob: bytes) -> bytes:
