@@ -175,6 +175,12 @@ class ServerConfig:
             raise ValueError(f"port must be in 0..65535, got {self.port}")
         if self.grace_s < 0:
             raise ValueError(f"grace_s must be >= 0, got {self.grace_s}")
+        snap = self.snapshots
+        if snap.store == "redis" and 0 < snap.ttl_s <= lim.idle_timeout_s:
+            # an idle session writes nothing until it expires: its ownership record would
+            # be gone by then, and its final snapshot refused as if closed elsewhere
+            raise ValueError(f"snapshots.ttl_s ({snap.ttl_s:g}) must be above "
+                             f"limits.idle_timeout_s ({lim.idle_timeout_s:g}), or 0 (never)")
 
     def pool_sizes(self, cores: int | None = None) -> tuple[int, int]:
         """(workers, torch threads per worker), so workers x threads <= cores."""

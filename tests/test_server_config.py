@@ -48,10 +48,21 @@ def test_yaml_then_env_then_overrides(tmp_path):
     ({"limits": "3"}, "limits: expected a mapping"),
     ({"log_format": "xml"}, "log_format must be 'json' or 'text'"),
     ({"port": "70000"}, "port must be in 0..65535"),
+    ({"snapshots.store": "redis", "snapshots.ttl_s": "300"},
+     r"snapshots.ttl_s \(300\) must be above limits.idle_timeout_s \(300\), or 0"),
 ])
 def test_bad_settings_name_the_key(source, match):
     with pytest.raises(ValueError, match=match):
         load_config(env={}, overrides=source)
+
+
+def test_a_redis_ttl_must_outlive_an_idle_session():
+    """Its epoch record would expire before the idle session's final snapshot."""
+    redis = {"snapshots.store": "redis", "limits.idle_timeout_s": "60"}
+    assert load_config(env={}, overrides=redis | {"snapshots.ttl_s": "61"}).snapshots.ttl_s == 61
+    assert load_config(env={}, overrides=redis | {"snapshots.ttl_s": "0"}).snapshots.ttl_s == 0
+    with pytest.raises(ValueError, match=r"must be above limits\.idle_timeout_s \(60\)"):
+        load_config(env={}, overrides=redis | {"snapshots.ttl_s": "60"})
 
 
 def test_env_names_and_override_syntax():
