@@ -4,14 +4,13 @@ override (a server whose certificate names another host than the one dialled).""
 
 from __future__ import annotations
 
-import asyncio
-import threading
 from dataclasses import replace
 
 import grpc
 import numpy as np
 import pytest
 from _pki import CA
+from _servers import ThreadServer
 
 from fapc.client import (
     AsyncClient,
@@ -31,7 +30,7 @@ from fapc.client.replay import Pacer
 from fapc.data import DatasetError
 from fapc.data.scannet import ScanNetWriter
 from fapc.data.synthetic import SyntheticScan
-from fapc.server import LimitsConfig, MetricsConfig, ServerConfig, WorkersConfig, create_server
+from fapc.server import LimitsConfig, MetricsConfig, ServerConfig, WorkersConfig
 from fapc.server.config import TlsConfig
 
 W, H = 80, 60
@@ -40,29 +39,6 @@ W, H = 80, 60
 @pytest.fixture(scope="module")
 def scan():
     return SyntheticScan(5, num_frames=4, width=W, height=H)
-
-
-class ThreadServer:
-    """A server on its own event loop in a daemon thread, for the sync client."""
-
-    def __init__(self, model, config: ServerConfig):
-        self.loop = asyncio.new_event_loop()
-        self._ready = threading.Event()
-        self._thread = threading.Thread(target=self._run, args=(model, config), daemon=True)
-        self._thread.start()
-        assert self._ready.wait(60), "server did not start"
-
-    def _run(self, model, config):
-        asyncio.set_event_loop(self.loop)
-        self.server, self.port = self.loop.run_until_complete(
-            create_server(config, model=model, model_name="untrained"))
-        self._ready.set()
-        self.loop.run_forever()
-
-    def stop(self):
-        asyncio.run_coroutine_threadsafe(self.server.stop(0), self.loop).result(30)
-        self.loop.call_soon_threadsafe(self.loop.stop)
-        self._thread.join(30)
 
 
 @pytest.fixture(scope="module")

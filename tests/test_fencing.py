@@ -26,8 +26,7 @@ from dataclasses import replace
 import grpc
 import numpy as np
 import pytest
-from test_server import HEADER, get_map, make_config, new_session, request, serving, stream
-from test_snapshots import redis_url  # noqa: F401 (the fixture)
+from _servers import HEADER, get_map, make_config, new_session, request, serving, stream
 
 from fapc.data.synthetic import SyntheticScan
 from fapc.server.config import SnapshotConfig
@@ -108,7 +107,7 @@ def test_a_refused_folder_write_leaves_no_temporary_file(tmp_path):
         store.claim(SID)  # a damaged record is an error, never read as "no owner"
 
 
-def test_redis_epochs_expire_with_their_snapshots(redis_url):  # noqa: F811
+def test_redis_epochs_expire_with_their_snapshots(redis_url):
     store = RedisStore(redis_url, prefix=f"fapc:test-fencing:{uuid.uuid4().hex}:", ttl_s=60)
     epoch = store.claim(SID)
     assert 0 < store._redis.pttl(store.owner_key(SID)) <= 60_000

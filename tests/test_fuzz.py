@@ -18,7 +18,7 @@ import cv2
 import grpc
 import numpy as np
 import pytest
-from test_scaleout import serving, start_replica, stop, wait_ready
+from _replicas import is_serving, start_replica, stop, wait_ready
 
 from fapc.client import frame_request, session_config
 from fapc.data.synthetic import SyntheticScan
@@ -234,7 +234,7 @@ def test_fuzzed_frames_get_clear_statuses_and_leave_other_sessions_alone(server)
         assert tally["FRAME_STATUS_REJECTED"] > FIELD_CASES * 0.8, tally
         assert cases >= 10_000
         # the server is alive and the other session is exactly as it was, and streams
-        assert server.process.poll() is None and serving(server.target)
+        assert server.process.poll() is None and is_serving(server.target)
         assert whole_map(stub, victim) == before
         more = list(stub.StreamFrames(iter([frame_request(frames[2])]),
                                       metadata=((HEADER, victim),)))

@@ -8,9 +8,7 @@ import asyncio
 import numpy as np
 import pytest
 import torch
-from test_client import ThreadServer
-from test_server import make_config
-from test_snapshots import snap_config
+from _servers import ThreadServer, make_config, snap_config
 
 from fapc.client import AsyncClient, Client, ReconnectPolicy, ServerUnavailable
 from fapc.data.synthetic import SyntheticScan

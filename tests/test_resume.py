@@ -24,7 +24,6 @@ import grpc
 import numpy as np
 import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
-from test_snapshots import redis_url  # noqa: F401 (the fixture)
 
 from fapc.client import Client, ReconnectPolicy
 from fapc.data.synthetic import SyntheticScan
@@ -171,7 +170,7 @@ def test_sigkill_reports_the_acknowledged_frames_it_no_longer_holds(dir_fleet, f
 
 
 def test_sigterm_mid_scan_continues_on_another_replica_with_the_same_map(
-        redis_url, frames, tmp_path):  # noqa: F811
+        redis_url, frames, tmp_path):
     """Replicas sharing a Redis store: the drained replica snapshots after the frame it
     was working on, the client resumes on the other and re-sends what was not answered."""
     prefix = f"fapc:test-resume:{os.getpid()}:"

@@ -8,24 +8,21 @@ network (real computation; the tests check the service, not accuracy).
 from __future__ import annotations
 
 import asyncio
-import contextlib
 from dataclasses import replace
 
 import grpc
 import numpy as np
 import pytest
+from _servers import HEADER, POINTS, get_map, make_config, new_session, request, serving, stream
 
-from fapc.client import frame_request, session_config
+from fapc.client import session_config
 from fapc.data.synthetic import SyntheticScan
 from fapc.pipeline import OnlineSegmenter, SegmenterConfig
-from fapc.server import LimitsConfig, MetricsConfig, ServerConfig, WorkersConfig, create_server
+from fapc.server import LimitsConfig
 from fapc.v1 import service_pb2 as pb
-from fapc.v1 import service_pb2_grpc as pb_grpc
 from fapc.wire import decode_color, decode_depth
 
 W, H = 80, 60
-POINTS = 256
-HEADER = "x-fapc-session"
 
 
 @pytest.fixture(scope="module")
@@ -36,65 +33,6 @@ def scan():
 @pytest.fixture(scope="module")
 def frames(scan):
     return list(scan)
-
-
-def make_config(**limits) -> ServerConfig:
-    return ServerConfig(
-        host="127.0.0.1", port=0, grace_s=1.0, metrics=MetricsConfig(port=-1),
-        workers=WorkersConfig(workers=2, torch_threads=1), limits=LimitsConfig(**limits),
-    )
-
-
-class Served:
-    def __init__(self, server, port):
-        self.server, self.port = server, port
-        self.channel = grpc.aio.insecure_channel(f"127.0.0.1:{port}")
-        self.stub = pb_grpc.SegmentationServiceStub(self.channel)
-
-
-@contextlib.asynccontextmanager
-async def serving(model, config: ServerConfig | None = None):
-    server, port = await create_server(config or make_config(), model=model,
-                                       model_name="untrained")
-    served = Served(server, port)
-    try:
-        yield served
-    finally:
-        await served.channel.close()
-        await server.stop(0)
-
-
-async def new_session(stub, scan, **kw) -> str:
-    kw.setdefault("points_per_frame", POINTS)
-    return (await stub.CreateSession(session_config(scan.intrinsics, **kw))).session_id
-
-
-def request(frame, sid="", **kw) -> pb.FrameRequest:
-    return frame_request(frame, session_id=sid, **kw)
-
-
-async def stream(stub, sid, requests):
-    """(results, error or None) of one StreamFrames call."""
-    call = stub.StreamFrames(iter(list(requests)), metadata=((HEADER, sid),))
-    results = []
-    try:
-        async for r in call:
-            results.append(r)
-    except grpc.aio.AioRpcError as e:
-        return results, e
-    return results, None
-
-
-async def get_map(stub, sid, per_chunk=0) -> dict[str, np.ndarray]:
-    chunks = [c async for c in stub.GetMap(pb.GetMapRequest(session_id=sid,
-                                                            max_points_per_chunk=per_chunk))]
-    out = {}
-    for name, dtype in (("xyz", "<f4"), ("color", "u1"), ("labels", "u1"),
-                        ("confidence", "<f4"), ("observations", "<i4")):
-        parts = [np.frombuffer(getattr(c, name).data, dtype) for c in chunks]
-        out[name] = np.concatenate(parts) if parts else np.zeros(0, dtype)
-    out["chunks"] = np.array([c.num_points for c in chunks])
-    return out
 
 
 def arrays(result: pb.FrameResult):

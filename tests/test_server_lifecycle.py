@@ -15,9 +15,9 @@ from dataclasses import replace
 
 import grpc
 import pytest
+from _servers import HEADER, make_config, new_session, request, serving, stream
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
-from test_server import HEADER, make_config, new_session, request, serving, stream
 
 from fapc.data.synthetic import SyntheticScan
 from fapc.server import MetricsConfig

@@ -8,16 +8,22 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import os
-import shutil
-import socket
-import subprocess
-import time
 from dataclasses import replace
 
 import grpc
 import numpy as np
 import pytest
-from test_server import HEADER, get_map, make_config, new_session, request, serving, stream
+from _replicas import free_port
+from _servers import (
+    HEADER,
+    get_map,
+    make_config,
+    new_session,
+    request,
+    serving,
+    snap_config,
+    stream,
+)
 
 from fapc.data.synthetic import SyntheticScan
 from fapc.pipeline import OnlineSegmenter, SegmenterConfig
@@ -47,47 +53,6 @@ def scan():
 @pytest.fixture(scope="module")
 def frames(scan):
     return list(scan)
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-@pytest.fixture(scope="session")
-def redis_url(tmp_path_factory):
-    """A real Redis: ``FAPC_TEST_REDIS_URL`` (what .ci/run starts), else a private
-    redis-server on a free port when the binary is installed; skipped only outside CI."""
-    url = os.environ.get("FAPC_TEST_REDIS_URL")
-    if url:
-        yield url
-        return
-    binary = shutil.which("redis-server")
-    if binary is None:
-        if os.environ.get("CI") == "true":
-            pytest.fail("CI=true but no Redis: set FAPC_TEST_REDIS_URL or install redis-server")
-        pytest.skip("no Redis here: set FAPC_TEST_REDIS_URL or install redis-server "
-                    "(apt-get install redis-server); CI runs these")
-    port, folder = _free_port(), tmp_path_factory.mktemp("redis")
-    proc = subprocess.Popen([binary, "--port", str(port), "--bind", "127.0.0.1", "--save", "",
-                             "--appendonly", "no", "--dir", str(folder)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    url = f"redis://127.0.0.1:{port}/0"
-    store = RedisStore(url, timeout_s=1.0)
-    deadline = time.monotonic() + 20
-    while True:
-        try:
-            store.ping()
-            break
-        except OSError:
-            if time.monotonic() > deadline or proc.poll() is not None:
-                proc.kill()
-                pytest.fail(f"redis-server on port {port} did not start")
-            time.sleep(0.1)
-    yield url
-    proc.terminate()
-    proc.wait(10)
 
 
 def decoded(frame):
@@ -194,7 +159,7 @@ def test_redis_store_round_trip_is_exact(redis_url, model, scan, frames):
     store.delete("s" * 24, epoch)
     assert store.get("s" * 24) is None and store.current("s" * 24) == 0
     with pytest.raises(OSError, match="redis"):
-        RedisStore(f"redis://127.0.0.1:{_free_port()}/0", timeout_s=0.5).ping()
+        RedisStore(f"redis://127.0.0.1:{free_port()}/0", timeout_s=0.5).ping()
 
 
 # ------------------------------------------------------------------ the server's policy
@@ -211,11 +176,6 @@ def test_due_after_n_frames_or_t_seconds_since_the_last_snapshot(scan, tmp_path)
     assert not policy.due(s, now=200.0)  # nothing new, however long ago
     s.frames_processed, s.last_index = 3, 3
     assert not policy.due(s, now=105.0) and policy.due(s, now=110.0)
-
-
-def snap_config(tmp_path, **kw):
-    snaps = SnapshotConfig(store="dir", path=str(tmp_path / "snaps"), **kw)
-    return replace(make_config(), snapshots=snaps)
 
 
 async def test_results_carry_the_snapshot_index_every_n_frames(model, scan, frames, tmp_path):
@@ -333,7 +293,7 @@ async def test_a_corrupt_snapshot_is_data_loss_naming_the_checksum(model, scan, 
 
 
 async def test_a_server_whose_redis_store_is_unreachable_does_not_start(model):
-    url = f"redis://127.0.0.1:{_free_port()}/0"
+    url = f"redis://127.0.0.1:{free_port()}/0"
     config = replace(make_config(), snapshots=SnapshotConfig(store="redis", redis_url=url))
     with pytest.raises(OSError, match="cannot reach") as e:
         await create_server(config, model=model, model_name="untrained")
