@@ -156,11 +156,13 @@ def comparisons(results, variants, resamples: int = 2000) -> dict[str, dict[str,
 
 def build_report(results, variants, config, data: dict, weights: Path | None,
                  euclidean_weights: Path | None = None,
-                 trained: dict[str, str | None] | None = None) -> dict[str, Any]:
+                 trained: dict[str, str | None] | None = None,
+                 baseline_weights: Path | None = None) -> dict[str, Any]:
     """Every figure of an evaluation as a JSON-ready dict.
 
     ``euclidean_weights``: the separately trained weights of the Euclidean rows, if any;
-    ``trained``: the neighbourhood each weights file records it was trained with.
+    ``trained``: the neighbourhood each weights file records it was trained with;
+    ``baseline_weights``: the weights of the baseline row, if any.
     """
     euclidean_label = "euclidean_weights" if euclidean_weights else None
     return {
@@ -168,13 +170,15 @@ def build_report(results, variants, config, data: dict, weights: Path | None,
         "data": data,
         "weights": str(weights) if weights else "shipped default (fapc.model.load_default_model)",
         "euclidean_weights": str(euclidean_weights) if euclidean_weights else None,
+        "baseline_weights": str(baseline_weights) if baseline_weights else None,
         "trained_neighbourhood": trained or {},
         "config": asdict(config),
         "classes": list(CLASS_NAMES),
         "comparisons": comparisons(results, variants),
         # which file each row ran, by the rule evaluate() chose its model with
         "variants": {v.name: {**variant_dict(v, results[v.name]),
-                              "weights": variant_model(v, "weights", euclidean_label)}
+                              "weights": variant_model(v, "weights", euclidean_label,
+                                                       "baseline_weights")}
                      for v in variants},
     }
 
@@ -271,6 +275,8 @@ def _ablation_table(report: dict[str, Any]) -> list[str]:
             if not report.get("euclidean_weights") else
             "ablations (fusion switches change at test time; Euclidean rows run weights "
             f"trained with Euclidean kNN: {report['euclidean_weights']}; K - = the model's own)")
+    if report.get("baseline_weights"):
+        head += f"; 'baseline weights' runs {report['baseline_weights']}, every switch on"
     lines = [
         head,
         f"{'variant':<26} {'2D3D':>4} {'f2f':>4} {'nbhd':>9} {'K':>3} {'acc':>6} {'mIoU':>6} "
@@ -287,6 +293,8 @@ def format_report(report: dict[str, Any]) -> str:
     lines = [f"data: {json.dumps(report['data'])}", f"weights: {report['weights']}"]
     if report.get("euclidean_weights"):
         lines.append(f"euclidean weights: {report['euclidean_weights']}")
+    if report.get("baseline_weights"):
+        lines.append(f"baseline weights: {report['baseline_weights']}")
     lines.append("")
     lines += [*_summary(names[0], full), "", *_class_table(full), ""]
     lines += _fusion_table(report)

@@ -13,6 +13,9 @@ What is measured (``docs/evaluation.md`` has the details):
   number of frames that have observed it so far (the paper's temporal study).
 - **ablations**: the same model with 2D-3D fusion, frame-to-frame fusion or both switched
   off, and Euclidean kNN instead of octree neighbourhoods (SegmenterConfig switches).
+- **weights against weights** (``--baseline-weights``): the full model with other weights
+  on the same scans, e.g. a new training run against the shipped one; the difference gets
+  the same paired bootstrap interval over the scans as the ablations.
 """
 
 from __future__ import annotations
@@ -53,6 +56,7 @@ class Variant:
     fusion_f2f: bool = True  # max with the stored lowest-uncertainty feature
     neighbourhood: str = "octree"  # "octree" n-ring or "euclidean" kNN
     neighbours: int | None = None  # K neighbours of the convolution (None: the model's own)
+    baseline: bool = False  # runs the --baseline-weights instead of --weights
 
 
 FULL = Variant("full", "full")
@@ -63,6 +67,7 @@ ABLATIONS: tuple[Variant, ...] = (
     Variant("no fusion (vanilla)", "vanilla", fusion_2d3d=False, fusion_f2f=False),
     Variant("euclidean kNN", "euclidean", neighbourhood="euclidean"),
 )
+BASELINE = Variant("baseline weights", "base", baseline=True)  # full switches, other weights
 
 
 def neighbourhood_sweep(sizes: Sequence[int]) -> tuple[Variant, ...]:
@@ -78,8 +83,13 @@ def neighbourhood_sweep(sizes: Sequence[int]) -> tuple[Variant, ...]:
     return tuple(variants)
 
 
-def variant_model(variant: Variant, model, euclidean_model=None):
-    """The weights a variant runs: ``euclidean_model`` for Euclidean rows when given."""
+def variant_model(variant: Variant, model, euclidean_model=None, baseline_model=None):
+    """The weights a variant runs: ``baseline_model`` for the baseline row,
+    ``euclidean_model`` for Euclidean rows when given, else ``model``."""
+    if variant.baseline:
+        if baseline_model is None:
+            raise ValueError(f"variant {variant.name!r} needs baseline weights")
+        return baseline_model
     if variant.neighbourhood == "euclidean" and euclidean_model is not None:
         return euclidean_model
     return model
@@ -269,14 +279,16 @@ def warm_up(frame: Frame, variants: Sequence[Variant], config: EvalConfig, model
 
 def evaluate(
     scans: Iterable[Scan], variants: Sequence[Variant], config: EvalConfig, model,
-    euclidean_model=None,
+    euclidean_model=None, baseline_model=None,
 ) -> dict[str, list[ScanResult]]:
     """Every variant on every scan; scans are decoded once and shared by the variants.
 
     ``euclidean_model``: weights trained with Euclidean kNN neighbourhoods, used by the
     Euclidean variants (the paper trains each variant); None: ``model`` for every row.
+    ``baseline_model``: the weights of the :data:`BASELINE` row, if it is one.
     """
-    models = {v.name: with_neighbours(variant_model(v, model, euclidean_model), v.neighbours)
+    models = {v.name: with_neighbours(variant_model(v, model, euclidean_model, baseline_model),
+                                      v.neighbours)
               for v in variants}
     results: dict[str, list[ScanResult]] = {v.name: [] for v in variants}
     for i, scan in enumerate(scans):
@@ -314,6 +326,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="weights trained with Euclidean kNN (fapc train --neighbourhood "
                         "euclidean) for the Euclidean rows, as the paper trains each variant "
                         "(default: --weights for every row)")
+    parser.add_argument("--baseline-weights", type=Path, default=None, metavar="PATH",
+                        help="also run the full model with these weights (e.g. the shipped "
+                        "ones against a new run) and compare, with a 95%% interval")
     parser.add_argument("--points", type=int, default=EvalConfig.points_per_frame,
                         help="points sampled per frame")
     parser.add_argument("--max-fusions", type=int, default=EvalConfig.max_fusions,
@@ -372,8 +387,12 @@ def _scans(args: argparse.Namespace) -> tuple[Iterable[Scan], dict]:
 
     weights = args.weights or DEFAULT_WEIGHTS
     known = eval_heldout.check_held_out(args.seed, args.synthetic, weights)
-    if not known:
-        log.warning("no training scenes recorded beside %s: held-out status unverified", weights)
+    # the baseline's training scenes must be held out too, or the comparison favours it
+    baseline_known = (None if args.baseline_weights is None else
+                      eval_heldout.check_held_out(args.seed, args.synthetic, args.baseline_weights))
+    for path, count in ((weights, known), (args.baseline_weights, baseline_known)):
+        if count == 0:
+            log.warning("no training scenes recorded beside %s: held-out status unverified", path)
     described = {
         "synthetic": args.synthetic, "seeds": [args.seed, args.seed + args.synthetic - 1],
         "frames": args.frames, "width": args.width, "height": args.height,
@@ -390,7 +409,8 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         for flag, path in (("--weights", args.weights),
-                           ("--euclidean-weights", args.euclidean_weights)):
+                           ("--euclidean-weights", args.euclidean_weights),
+                           ("--baseline-weights", args.baseline_weights)):
             if path is not None and not path.is_file():
                 raise ValueError(f"{flag} {path}: no such file")
         trained = _trained_neighbourhoods(args)
@@ -405,10 +425,15 @@ def run(args: argparse.Namespace) -> int:
     euclidean_model = None
     if args.euclidean_weights is not None:
         euclidean_model = _load_model(args.euclidean_weights, args.device, args.threads)
-    variants = (ABLATIONS if args.ablations else (FULL,)) + sweep
-    results = evaluate(scans, variants, config, model, euclidean_model)
+    baseline_model, baseline = None, ()
+    if args.baseline_weights is not None:
+        baseline_model = _load_model(args.baseline_weights, args.device, args.threads)
+        baseline = (BASELINE,)
+    ablations = ABLATIONS if args.ablations else (FULL,)
+    variants = ablations[:1] + baseline + ablations[1:] + sweep
+    results = evaluate(scans, variants, config, model, euclidean_model, baseline_model)
     report = eval_report.build_report(results, variants, config, described, args.weights,
-                                      args.euclidean_weights, trained)
+                                      args.euclidean_weights, trained, args.baseline_weights)
     report["torch_threads"] = torch.get_num_threads()
     print(eval_report.format_report(report))
     if args.json is not None:

@@ -11,6 +11,7 @@ from fapc.data.synthetic import SensorConfig, SyntheticScan
 from fapc.eval_scoring import FusionCounter, SceneTruth, frame_confusion, point_ground_truth
 from fapc.evaluate import (
     ABLATIONS,
+    BASELINE,
     EvalConfig,
     Scan,
     ScanResult,
@@ -385,3 +386,53 @@ def test_training_scenes_are_refused(tmp_path, random_weights, capsys):
     argv = ["evaluate", "--synthetic", "2", "--seed", "4", "--weights", str(weights)]
     assert cli.main(argv) == 2
     assert "scenes [5] were used in training" in capsys.readouterr().err
+
+
+def test_baseline_weights_run_only_the_baseline_row(random_weights):
+    """The baseline row is the full model with the other weights; every other row, the
+    Euclidean ones included, keeps its own."""
+    model = load_weights(random_weights, "cpu")
+    torch.manual_seed(3)
+    other = FAPCNet(ModelConfig.light()).eval()
+    frames = list(SyntheticScan(20_006, num_frames=2, width=48, height=36))
+    config = EvalConfig(points_per_frame=200, max_fusions=2, device="cpu")
+    variants = (ABLATIONS[0], BASELINE, ABLATIONS[-1])
+    results = evaluate([Scan("s", frames, None)], variants, config, model, None, other)
+    for variant, runs in ((ABLATIONS[0], model), (BASELINE, other), (ABLATIONS[-1], model)):
+        alone = evaluate_scan("s", frames, variant, config, runs)
+        assert np.array_equal(results[variant.name][0].online.counts, alone.online.counts)
+    assert not np.array_equal(results[BASELINE.name][0].online.counts,
+                              results[ABLATIONS[0].name][0].online.counts)
+    with pytest.raises(ValueError, match="needs baseline weights"):
+        evaluate([Scan("s", frames, None)], (BASELINE,), config, model)
+
+
+def test_fapc_evaluate_against_baseline_weights(tmp_path, random_weights, capsys):
+    """--baseline-weights adds the row right after the full model and compares the two;
+    baseline weights trained on the evaluation's scenes are refused like --weights."""
+    torch.manual_seed(4)
+    baseline = tmp_path / "baseline.pt"
+    save_weights(FAPCNet(ModelConfig.light()), baseline)
+    base = ["evaluate", "--synthetic", "2", "--seed", "20000", "--frames", "2", "--width", "48",
+            "--height", "36", "--points", "200", "--weights", str(random_weights),
+            "--device", "cpu"]
+    out_json = tmp_path / "eval.json"
+    assert cli.main([*base, "--baseline-weights", str(baseline), "--json", str(out_json)]) == 0
+    printed = capsys.readouterr().out
+    assert f"baseline weights: {baseline}" in printed
+    assert "full " in printed and " baseline weights: " in printed.split("ablations")[-1]
+    report = json.loads(out_json.read_text())
+    assert report["baseline_weights"] == str(baseline)
+    assert {n: v["weights"] for n, v in report["variants"].items()} == {
+        "full": "weights", "baseline weights": "baseline_weights"}
+    (c,) = report["comparisons"].values()
+    assert (c["a"], c["b"], c["scans"]) == ("full", "baseline weights", 2)
+    a = report["variants"]["full"]["online_2d"]
+    assert c["delta"] != 0 and a["mean_iou"] is not None
+    trained_on_it = tmp_path / "seen.pt"
+    trained_on_it.write_bytes(baseline.read_bytes())
+    (tmp_path / "seen.json").write_text(json.dumps({"scenes": ["scene20001_00"]}))
+    assert cli.main([*base, "--baseline-weights", str(trained_on_it)]) == 2
+    assert "scenes [20001] were used in training" in capsys.readouterr().err
+    assert cli.main([*base, "--baseline-weights", str(tmp_path / "none.pt")]) == 2
+    assert "no such file" in capsys.readouterr().err
