@@ -3,16 +3,12 @@
 from __future__ import annotations
 
 import os
-import shutil
-import subprocess
-import time
 
 import pytest
-from _replicas import free_port
+from _redis import redis_binary, start_redis
 
 from fapc.server.app import load_model
 from fapc.server.config import ModelSettings
-from fapc.server.snapshot_redis import RedisStore
 
 
 @pytest.fixture(scope="module")
@@ -29,28 +25,11 @@ def redis_url(tmp_path_factory):
     if url:
         yield url
         return
-    binary = shutil.which("redis-server")
+    binary = redis_binary()
     if binary is None:
-        if os.environ.get("CI") == "true":
-            pytest.fail("CI=true but no Redis: set FAPC_TEST_REDIS_URL or install redis-server")
         pytest.skip("no Redis here: set FAPC_TEST_REDIS_URL or install redis-server "
                     "(apt-get install redis-server); CI runs these")
-    port, folder = free_port(), tmp_path_factory.mktemp("redis")
-    proc = subprocess.Popen([binary, "--port", str(port), "--bind", "127.0.0.1", "--save", "",
-                             "--appendonly", "no", "--dir", str(folder)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    url = f"redis://127.0.0.1:{port}/0"
-    store = RedisStore(url, timeout_s=1.0)
-    deadline = time.monotonic() + 20
-    while True:
-        try:
-            store.ping()
-            break
-        except OSError:
-            if time.monotonic() > deadline or proc.poll() is not None:
-                proc.kill()
-                pytest.fail(f"redis-server on port {port} did not start")
-            time.sleep(0.1)
+    proc, url = start_redis(binary, tmp_path_factory.mktemp("redis"))
     yield url
     proc.terminate()
     proc.wait(10)

@@ -7,7 +7,8 @@ one store: replica A serves a session, replica B resumes it and fuses more frame
 A writes (its periodic policy, a drain, idle expiry, a close): A is fenced, its stream
 ends FAILED_PRECONDITION, the store keeps B's snapshot and a third replica resuming it
 gets B's map. Before any write, A's reads and new streams find the claim too and are
-refused the same way. A snapshot written before fencing (no epoch, no ownership record) resumes.
+refused the same way; an unreachable store fences nobody. A snapshot written before
+fencing (no epoch, no ownership record) resumes.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from dataclasses import replace
 import grpc
 import numpy as np
 import pytest
+from _redis import redis_binary, start_redis
 from _servers import HEADER, get_map, make_config, new_session, request, serving, stream
 
 from fapc.data.synthetic import SyntheticScan
@@ -325,6 +327,32 @@ async def test_reads_of_a_session_nobody_else_claimed_are_answered(model, scan, 
         results, error = await stream(a.stub, sid, [request(frames[2], sid)])
         assert error is None and [r.index for r in results] == [2]
         assert all(fenced_count(a, why) is None for why in ("read", "stream", "resume"))
+
+
+async def test_an_unreachable_store_fences_nobody(model, scan, frames, tmp_path):
+    """The epoch check cannot reach the store (its Redis is gone): the replica keeps the
+    session and answers from memory, as it does when a write fails."""
+    binary = redis_binary()
+    if binary is None:
+        pytest.skip("no redis-server here (apt-get install redis-server); CI runs this")
+    proc, url = start_redis(binary, tmp_path)
+    config = config_with(SnapshotConfig(store="redis", redis_url=url, every_frames=100))
+    try:
+        async with serving(model, config) as a:
+            sid = await new_session(a.stub, scan)
+            results, error = await stream(a.stub, sid, [request(f, sid) for f in frames[:2]])
+            assert error is None and len(results) == 2
+            proc.kill()
+            proc.wait(10)
+            info = await a.stub.GetSession(pb.SessionRef(session_id=sid))
+            assert info.frames_processed == 2
+            assert len((await get_map(a.stub, sid))["labels"]) == info.map_points > 0
+            results, error = await stream(a.stub, sid, [request(frames[2], sid)])
+            assert error is None and [r.index for r in results] == [2]
+            assert a.server.servicer.sessions.get(sid).fenced is None
+    finally:
+        proc.kill()
+        proc.wait(10)
 
 
 def without_epoch(blob: bytes) -> bytes:

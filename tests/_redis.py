@@ -1,0 +1,41 @@
+"""A real Redis for the snapshot-store tests: Debian's redis-server on a free port."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import time
+
+import pytest
+from _replicas import free_port
+
+from fapc.server.snapshot_redis import RedisStore
+
+
+def redis_binary() -> str | None:
+    """Debian's redis-server, if installed; None outside CI is a skip, under CI a failure."""
+    binary = shutil.which("redis-server")
+    if binary is None and os.environ.get("CI") == "true":
+        pytest.fail("CI=true but no Redis: set FAPC_TEST_REDIS_URL or install redis-server")
+    return binary
+
+
+def start_redis(binary: str, folder) -> tuple[subprocess.Popen, str]:
+    """A private redis-server on a free port, answering: (its process, its URL)."""
+    port = free_port()
+    proc = subprocess.Popen([binary, "--port", str(port), "--bind", "127.0.0.1", "--save", "",
+                             "--appendonly", "no", "--dir", str(folder)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    url = f"redis://127.0.0.1:{port}/0"
+    store = RedisStore(url, timeout_s=1.0)
+    deadline = time.monotonic() + 20
+    while True:
+        try:
+            store.ping()
+            return proc, url
+        except OSError:
+            if time.monotonic() > deadline or proc.poll() is not None:
+                proc.kill()
+                pytest.fail(f"redis-server on port {port} did not start")
+            time.sleep(0.1)
