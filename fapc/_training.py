@@ -19,6 +19,7 @@ from fapc._train_data import ScanBank, Sequence, augment, frame_at_size
 from fapc.data.labels import IGNORE, NUM_CLASSES, nyu40_to_class
 from fapc.metrics import Confusion, confusion_matrix, scores
 from fapc.model import FAPCNet, ModelConfig, prepare_inputs, resolve_device, save_weights
+from fapc.model.widen import widen_state, widens
 from fapc.pipeline import FrameError, OnlineSegmenter, SegmenterConfig
 from fapc.train import TrainConfig
 
@@ -264,6 +265,11 @@ class Trainer:
         state = blob.get("model", blob.get("state_dict"))
         if state is None:
             raise ValueError(f"{path}: neither a checkpoint nor a weights file")
+        trained = blob.get("model_config")
+        if trained is not None and widens(ModelConfig.from_dict(trained), self.model_config):
+            state = widen_state(state, self.model.state_dict())
+            log.info("%s: widening the encoder %s -> %s (function-preserving start)", path,
+                     list(trained["encoder"]["widths"]), list(self.model_config.encoder.widths))
         skip = self.config.init_skip
 
         def skipped(name: str) -> bool:  # the module itself or anything inside it
