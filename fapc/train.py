@@ -181,7 +181,9 @@ def run_config(args: argparse.Namespace) -> TrainConfig:
 
     A resumed run keeps what it recorded, except the length of the schedule
     (``--steps``) and where it runs (``--threads``, ``--device``: execution settings that
-    do not change what is trained).
+    do not change what is trained). It runs in the folder it was resumed from, whatever
+    that folder's config recorded: a copied run folder continues as the copy, leaving the
+    original's checkpoint and weights alone.
     """
     config = config_from_args(args)
     if args.resume:
@@ -190,6 +192,7 @@ def run_config(args: argparse.Namespace) -> TrainConfig:
             raise SystemExit(f"--resume: {saved} does not exist")
         given = config
         config = config_from_dict(yaml.safe_load(saved.read_text()))
+        config.out = given.out  # the folder holding the checkpoint, not the one recorded
         if args.steps is not None:
             config.schedule.steps = given.schedule.steps
         if args.threads is not None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import copy
 import json
+import shutil
 
 import pytest
 import torch
@@ -201,3 +202,21 @@ def test_resume_keeps_the_recorded_settings_but_steps_threads_and_device(tmp_pat
     assert changed.schedule.lr == 0.01  # what is trained stays as recorded
     with pytest.raises(SystemExit, match="does not exist"):
         run_config(parser.parse_args(["--out", str(tmp_path / "none"), "--resume"]))
+
+
+def test_a_copied_run_folder_resumes_as_the_copy(scans, tmp_path):
+    """Branching a run (copy its folder, resume the copy with a longer schedule) must
+    not write into the original, whose recorded config names the original's folder."""
+    original, copy_ = tmp_path / "original", tmp_path / "branch"
+    Trainer(tiny_config(scans, original, steps=2), progress=False).fit()
+    shutil.copytree(original, copy_)
+    before = {p.name: p.read_bytes() for p in original.iterdir()}
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    config = run_config(parser.parse_args(["--out", str(copy_), "--resume", "--steps", "4"]))
+    assert config.out == str(copy_)
+    Trainer(config, resume=True, progress=False).fit()
+    assert {p.name: p.read_bytes() for p in original.iterdir()} == before
+    blob = torch.load(copy_ / "checkpoint.pt", map_location="cpu", weights_only=True)
+    assert blob["step"] == 4
+    assert yaml.safe_load((copy_ / "config.yaml").read_text())["out"] == str(copy_)
