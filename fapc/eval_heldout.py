@@ -73,7 +73,10 @@ def _synth_command_seeds(text: str) -> set[int]:
 def _folder_seeds(text: str) -> set[int]:
     from fapc.data.source import scan_paths
 
-    if "\n" in text or len(text) > 4096 or not Path(text).is_dir():
+    try:
+        if "\n" in text or len(text) > 4096 or not Path(text).is_dir():
+            return set()
+    except OSError:  # prose, not a path (a name component over the filesystem's limit)
         return set()
     try:
         scans = scan_paths(text)

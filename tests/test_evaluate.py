@@ -216,6 +216,10 @@ def test_held_out_check_reads_training_records(tmp_path):
                "--seed 2 --scenes 2 --out /gone/val && fapc train --data /gone/train --seed 0")
     quoted.with_suffix(".json").write_text(json.dumps({"command": command}))
     assert eval_heldout.training_seeds(quoted) == {1000, 1001, 1002, 2000, 2001}
+    prose = tmp_path / "prose" / "w.pt"  # a long comment is not a folder (no OSError)
+    prose.parent.mkdir()
+    prose.with_suffix(".json").write_text(json.dumps({"commands": ["# " + "x" * 300 + "/y"]}))
+    assert eval_heldout.training_seeds(prose) == set()
 
 
 CLEAN = SensorConfig(depth_noise_a=0, depth_noise_b=0, grazing_deg=90, grazing_ramp_deg=0,
