@@ -31,15 +31,13 @@ import numpy as np
 import torch
 from bench_snapshots import private_redis
 
-from fapc.client import frame_request, session_config
+from fapc.client import SESSION_HEADER, frame_request, session_config
 from fapc.data.synthetic import SyntheticScan
 from fapc.server import MetricsConfig, ServerConfig, WorkersConfig, create_server
 from fapc.server.app import load_model
 from fapc.server.config import ModelSettings, SnapshotConfig
 from fapc.v1 import service_pb2 as pb
 from fapc.v1 import service_pb2_grpc as pb_grpc
-
-HEADER = "x-fapc-session"
 
 
 async def start(model, snapshots: SnapshotConfig, scan: SyntheticScan):
@@ -53,7 +51,7 @@ async def start(model, snapshots: SnapshotConfig, scan: SyntheticScan):
     sid = (await stub.CreateSession(session_config(scan.intrinsics,
                                                    points_per_frame=1024))).session_id
     requests = [frame_request(f, session_id=sid) for f in scan]
-    async for _ in stub.StreamFrames(iter(requests), metadata=((HEADER, sid),)):
+    async for _ in stub.StreamFrames(iter(requests), metadata=((SESSION_HEADER, sid),)):
         pass
     return server, channel, stub, sid
 
