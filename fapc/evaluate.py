@@ -386,13 +386,14 @@ def _scans(args: argparse.Namespace) -> tuple[Iterable[Scan], dict]:
     from fapc.model import DEFAULT_WEIGHTS
 
     weights = args.weights or DEFAULT_WEIGHTS
-    known = eval_heldout.check_held_out(args.seed, args.synthetic, weights)
-    # the baseline's training scenes must be held out too, or the comparison favours it
-    baseline_known = (None if args.baseline_weights is None else
-                      eval_heldout.check_held_out(args.seed, args.synthetic, args.baseline_weights))
-    for path, count in ((weights, known), (args.baseline_weights, baseline_known)):
-        if count == 0:
-            log.warning("no training scenes recorded beside %s: held-out status unverified", path)
+    checked = {}  # the baseline's training scenes must be held out too, or it is favoured
+    for path in (weights, args.baseline_weights):
+        if path is not None:
+            checked[path] = eval_heldout.check_held_out(args.seed, args.synthetic, path)
+            if not checked[path]:
+                log.warning("no training scenes recorded beside %s: held-out status unverified",
+                            path)
+    known = checked[weights]
     described = {
         "synthetic": args.synthetic, "seeds": [args.seed, args.seed + args.synthetic - 1],
         "frames": args.frames, "width": args.width, "height": args.height,
