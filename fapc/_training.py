@@ -265,11 +265,12 @@ class Trainer:
         state = blob.get("model", blob.get("state_dict"))
         if state is None:
             raise ValueError(f"{path}: neither a checkpoint nor a weights file")
-        trained = blob.get("model_config")
-        if trained is not None and widens(ModelConfig.from_dict(trained), self.model_config):
+        recorded = blob.get("model_config")
+        trained = None if recorded is None else ModelConfig.from_dict(recorded)
+        if trained is not None and widens(trained, self.model_config):
             state = widen_state(state, self.model.state_dict())
             log.info("%s: widening the encoder %s -> %s (function-preserving start)", path,
-                     list(trained["encoder"]["widths"]), list(self.model_config.encoder.widths))
+                     list(trained.encoder.widths), list(self.model_config.encoder.widths))
         skip = self.config.init_skip
 
         def skipped(name: str) -> bool:  # the module itself or anything inside it
