@@ -180,6 +180,17 @@ def test_config_round_trip_and_errors():
         ModelConfig(pointconv=PointConvConfig(neighbours=0))
 
 
+def test_f2f_uncertainty_rule_defaults_and_legacy_configs():
+    assert ModelConfig.light().f2f_uncertainty == "conv"  # the paper's U(p, i)
+    assert ModelConfig.paper().f2f_uncertainty == "conv"
+    saved = ModelConfig.light().to_dict()
+    assert ModelConfig.from_dict(saved).f2f_uncertainty == "conv"
+    del saved["f2f_uncertainty"]  # a config saved before the setting existed
+    assert ModelConfig.from_dict(saved).f2f_uncertainty == "fused"
+    with pytest.raises(ValueError, match="f2f_uncertainty"):
+        ModelConfig(f2f_uncertainty="mean")
+
+
 def test_weights_round_trip(tmp_path):
     torch.manual_seed(0)
     model = FAPCNet(ModelConfig.preset("light", {"encoder": {"widths": (8, 8, 16, 16)}})).eval()

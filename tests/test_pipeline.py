@@ -13,6 +13,7 @@ from fapc.data.labels import IGNORE
 from fapc.gltree import GLTree
 from fapc.model import EncoderConfig, FAPCNet, ModelConfig, PointConvConfig
 from fapc.model import sample_pixel_features as sample_feats
+from fapc.model import uncertainty
 from fapc.pipeline import (
     TIMING_KEYS,
     FrameError,
@@ -48,12 +49,13 @@ def room_frame(index: int, shift: float = 0.03, width: int = W, height: int = H)
     return Frame(color=color, depth=depth, intrinsics=intr, pose=pose, index=index, label=label)
 
 
-def tiny_model(seed: int = 0, **pointconv) -> FAPCNet:
+def tiny_model(seed: int = 0, f2f_uncertainty: str = "conv", **pointconv) -> FAPCNet:
     torch.manual_seed(seed)
     config = ModelConfig(
         encoder=EncoderConfig(kind="light", out_channels=8, input_width=0, input_height=0,
                               widths=(8, 8, 16, 16)),
         pointconv=PointConvConfig(weight_out=4, fc=(16, 12), **pointconv),
+        f2f_uncertainty=f2f_uncertainty,
     )
     return FAPCNet(config).eval()
 
@@ -131,8 +133,8 @@ def test_without_2d3d_fusion_the_latest_observation_is_stored():
     assert np.all(f_on >= f_off) and np.any(f_on > f_off)
 
 
-def test_f2f_keeps_the_feature_of_the_lowest_uncertainty():
-    seg = make_seg()
+def test_f2f_fused_rule_keeps_the_feature_of_the_lowest_output_uncertainty():
+    seg = make_seg(tiny_model(f2f_uncertainty="fused"))
     lowest: dict[int, float] = {}
     for out in run(seg, range(6)):
         for pid, u in zip(out.point_ids, out.uncertainty, strict=True):
@@ -140,6 +142,35 @@ def test_f2f_keeps_the_feature_of_the_lowest_uncertainty():
     stored = seg.tree.slot(mem.BEST_UNC)
     for pid, u in lowest.items():
         assert stored[pid] == np.float32(u)
+
+
+def stored_vs_own_uncertainty(rule: str) -> tuple[np.ndarray, np.ndarray]:
+    """After 6 frames: each point's stored best uncertainty, and the uncertainty of the
+    classifier on its stored best feature alone."""
+    model = tiny_model(f2f_uncertainty=rule)
+    seg = make_seg(model)
+    previous = np.zeros(0, np.float32)
+    for i in range(6):
+        seg.step(room_frame(i))
+        stored = seg.tree.slot(mem.BEST_UNC)
+        assert np.all(stored[:previous.size] <= previous)  # only ever replaced by lower
+        previous = stored.copy()
+    best = torch.from_numpy(seg.tree.slot(mem.BEST).astype(np.float32))
+    with torch.no_grad():
+        own = uncertainty(model.classify(best), model.config.uncertainty).numpy()
+    assert np.isfinite(previous).all()
+    return previous, own
+
+
+def test_f2f_conv_rule_keeps_the_conv_feature_whose_own_prediction_was_most_certain():
+    # the paper's U(p, i), "given by the convoluted feature" of frame i: the stored
+    # uncertainty is that of the stored feature classified alone (float16 storage aside)
+    stored, own = stored_vs_own_uncertainty("conv")
+    np.testing.assert_allclose(stored, own, atol=2e-3)
+    # the fused rule scores the output after the max with the stored feature instead,
+    # which differs for points whose feature was replaced after a first observation
+    stored, own = stored_vs_own_uncertainty("fused")
+    assert np.abs(stored - own).max() > 1e-2
 
 
 def test_record_predictions_replaces_only_strictly_lower_uncertainty():

@@ -16,6 +16,7 @@ from fapc.data.labels import NUM_CLASSES
 ENCODER_KINDS = ("fusenet", "light")
 DEPTH_INPUTS = ("depth", "hha")
 UNCERTAINTIES = ("entropy", "top2_ratio")
+F2F_UNCERTAINTIES = ("conv", "fused")
 
 
 @dataclass(frozen=True)
@@ -88,6 +89,11 @@ class ModelConfig:
     num_classes: int = NUM_CLASSES  # classifier outputs (20 ScanNet benchmark classes)
     uncertainty: str = "entropy"  # "entropy" (of the softmax) or "top2_ratio" (public code)
     aux_head: bool = True  # per-pixel 2D classifier on the encoder (training loss only)
+    # which prediction's uncertainty decides whether this frame's conv feature replaces
+    # the stored best one (frame-to-frame fusion): "conv" = the classifier on the conv
+    # feature alone, the paper's U(p, i) "given by the convoluted feature"; "fused" = the
+    # frame's output after the max with the stored feature (weights before stage 4)
+    f2f_uncertainty: str = "conv"
 
     def __post_init__(self) -> None:
         self.encoder.validate()
@@ -98,6 +104,9 @@ class ModelConfig:
             raise ValueError(
                 f"uncertainty must be one of {UNCERTAINTIES}, got {self.uncertainty!r}"
             )
+        if self.f2f_uncertainty not in F2F_UNCERTAINTIES:
+            raise ValueError(f"f2f_uncertainty must be one of {F2F_UNCERTAINTIES}, "
+                             f"got {self.f2f_uncertainty!r}")
 
     @classmethod
     def light(cls) -> ModelConfig:
@@ -128,8 +137,12 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> ModelConfig:
-        """Inverse of :meth:`to_dict`; unknown keys raise ``ValueError`` naming them."""
-        return _from_dict(cls, data, "model")
+        """Inverse of :meth:`to_dict`; unknown keys raise ``ValueError`` naming them.
+
+        A saved config without ``f2f_uncertainty`` predates the setting: its weights
+        were trained with the "fused" rule, so that is what it gets.
+        """
+        return _from_dict(cls, {"f2f_uncertainty": "fused", **data}, "model")
 
 
 def _merge(base: dict[str, Any], overrides: dict[str, Any], where: str) -> dict[str, Any]:

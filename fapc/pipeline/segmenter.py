@@ -151,12 +151,15 @@ class OnlineSegmenter:
         logits = self.model.classify(f2f_fuse(conv, best, has_best, c.fusion_f2f))
         timings["point_conv"] = _ms(t, device)
         t = time.perf_counter()
+        mc = self.model.config
         with torch.no_grad():
-            unc = uncertainty(logits, self.model.config.uncertainty).cpu().numpy()
+            unc = uncertainty(logits, mc.uncertainty).cpu().numpy()
             confidence, labels = torch.softmax(logits.float(), dim=-1).max(dim=-1)
+            own = unc if mc.f2f_uncertainty == "fused" or not c.fusion_f2f else \
+                uncertainty(self.model.classify(conv), mc.uncertainty).cpu().numpy()
         labels = labels.cpu().numpy().astype(np.uint8)
         confidence = confidence.cpu().numpy().astype(np.float32)
-        memory.record_predictions(tree, ids, conv, unc, labels, confidence, c.fusion_f2f)
+        memory.record_predictions(tree, ids, conv, own, labels, confidence, c.fusion_f2f)
         timings["memory_update"] = _ms(t)
         return _Step(ids, inverse.astype(np.int64), kept, logits, labels, confidence,
                      unc.astype(np.float32))
