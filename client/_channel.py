@@ -19,8 +19,8 @@ import grpc
 
 from fapc.client._auth import PemLike, call_metadata, channel_credentials
 from fapc.v1 import service_pb2_grpc as pb_grpc
+from fapc.wire import SESSION_HEADER
 
-SESSION_HEADER = "x-fapc-session"  # request metadata a proxy routes on
 DEFAULT_MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 DEFAULT_TIMEOUT_S = 30.0  # deadline of unary calls
 

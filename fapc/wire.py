@@ -28,6 +28,9 @@ _DTYPES: dict[int, np.dtype] = {
 }
 _CODES = {dt.newbyteorder("=").kind + str(dt.itemsize): code for code, dt in _DTYPES.items()}
 
+# request metadata naming the session a call is for: the server reads it, a proxy routes
+# on it (consistent hashing), the client sends it
+SESSION_HEADER = "x-fapc-session"
 DEFAULT_DEPTH_SCALE = 0.001  # metres per depth unit when a frame and its session say nothing
 _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 

@@ -33,10 +33,10 @@ from fapc.server.resume import Snapshotter, claim_new, resume_from_store
 from fapc.server.sessions import ServiceError, Session, SessionFenced, SessionManager
 from fapc.v1 import service_pb2 as pb
 from fapc.v1 import service_pb2_grpc as pb_grpc
+from fapc.wire import SESSION_HEADER
 
 log = logging.getLogger(__name__)
 
-SESSION_HEADER = "x-fapc-session"
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["SegmentationService"].full_name
 RESUME_TRAILER = (("x-fapc-resume", "1"),)  # a drained stream: resume the session elsewhere
 CLIENT_CLOSE = "closed by the client"
