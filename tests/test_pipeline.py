@@ -11,9 +11,8 @@ import torch
 from fapc.data.frame import Frame, Intrinsics
 from fapc.data.labels import IGNORE
 from fapc.gltree import GLTree
-from fapc.model import EncoderConfig, FAPCNet, ModelConfig, PointConvConfig
+from fapc.model import EncoderConfig, FAPCNet, ModelConfig, PointConvConfig, uncertainty
 from fapc.model import sample_pixel_features as sample_feats
-from fapc.model import uncertainty
 from fapc.pipeline import (
     TIMING_KEYS,
     FrameError,
