@@ -21,6 +21,9 @@ from fapc.metrics import Confusion, FusionCohort, FusionCurve, compare_miou, sco
 PROTOCOL = {
     "online_2d": "after frame i is fused, the map's labels are z-buffer projected into frame i "
     "and compared per pixel with its ground-truth label image (the paper's protocol)",
+    "online_2d_boundary": "online_2d over the pixels within config.boundary_px of another "
+    "ground-truth class only (a trimap band; an edge to unlabelled pixels is no boundary): "
+    "where a neighbourhood can reach across to another object",
     "final_2d": "the finished map's labels projected into every frame of the scan",
     "points_3d": "labels of the finished map's points vs the synthetic scene's surface label",
     "fusion": "each point a frame touches, scored with the number of frames that have "
@@ -104,6 +107,7 @@ def variant_dict(variant, results: Sequence) -> dict[str, Any]:
     return {
         "switches": asdict(variant),
         "online_2d": scores_dict(_total(results, "online")),
+        "online_2d_boundary": scores_dict(_total(results, "boundary")),
         "final_2d": scores_dict(_total(results, "final")),
         "points_3d": None if points is None else scores_dict(points),
         "fusion": curve_dict(curve),
@@ -140,18 +144,20 @@ def _pairs(variants) -> list[tuple[str, str]]:
     return pairs
 
 
+def _comparison(results, a: str, b: str, attr: str, resamples: int) -> dict[str, Any]:
+    c = compare_miou([getattr(r, attr) for r in results[a]],
+                     [getattr(r, attr) for r in results[b]], resamples)
+    return {"delta": _num(c.delta), "ci95": [_num(c.low), _num(c.high)], "scans": c.scans,
+            "resamples": c.resamples, "verdict": c.verdict}
+
+
 def comparisons(results, variants, resamples: int = 2000) -> dict[str, dict[str, Any]]:
     """2D online mIoU differences of :func:`_pairs` (mean over the ground truth's
     classes), each with a paired bootstrap 95% interval over the scans
-    (:func:`fapc.metrics.compare_miou`)."""
-    out = {}
-    for a, b in _pairs(variants):
-        c = compare_miou([r.online for r in results[a]], [r.online for r in results[b]],
-                         resamples)
-        out[f"{a} vs {b}"] = {"a": a, "b": b, "delta": _num(c.delta), "ci95": [_num(c.low),
-                              _num(c.high)], "scans": c.scans, "resamples": c.resamples,
-                              "verdict": c.verdict}
-    return out
+    (:func:`fapc.metrics.compare_miou`); ``boundary``: the same over the boundary band."""
+    return {f"{a} vs {b}": {"a": a, "b": b, **_comparison(results, a, b, "online", resamples),
+                            "boundary": _comparison(results, a, b, "boundary", resamples)}
+            for a, b in _pairs(variants)}
 
 
 def build_report(results, variants, config, data: dict, weights: Path | None,
@@ -216,6 +222,10 @@ def _summary(name: str, v: dict[str, Any]) -> list[str]:
         f"  2D final:  pixel accuracy {_f(fin['accuracy'], 0)}, mIoU {_f(fin['mean_iou'], 0)}, "
         f"coverage {_f(fin['coverage'], 0)}",
     ]
+    b = v.get("online_2d_boundary")
+    if b is not None:
+        lines.append(f"  2D online near class boundaries: pixel accuracy {_f(b['accuracy'], 0)}, "
+                     f"mIoU {_f(b['mean_iou'], 0)}")
     if p3 is not None:
         lines.append(f"  3D points: accuracy {_f(p3['accuracy'], 0)}, mIoU {_f(p3['mean_iou'], 0)}")
     if v["stage_ms_per_frame"]:
@@ -247,10 +257,11 @@ def _fusion_table(report: dict[str, Any]) -> list[str]:
 def _variant_row(name: str, v: dict[str, Any]) -> str:
     sw, o, p3 = v["switches"], v["online_2d"], v["points_3d"]
     k = "-" if sw["neighbours"] is None else str(sw["neighbours"])
+    band = (v.get("online_2d_boundary") or {}).get("mean_iou")
     return (
         f"{name:<26} {'on' if sw['fusion_2d3d'] else 'off':>4} "
         f"{'on' if sw['fusion_f2f'] else 'off':>4} {sw['neighbourhood']:>9} {k:>3} "
-        f"{_f(o['accuracy'])} {_f(o['mean_iou'])} {_f(v['final_2d']['mean_iou'])} "
+        f"{_f(o['accuracy'])} {_f(o['mean_iou'])} {_f(band)} {_f(v['final_2d']['mean_iou'])} "
         f"{_f(None if p3 is None else p3['mean_iou'])} {_f(v['ms_per_frame'], 6)}"
     )
 
@@ -267,6 +278,12 @@ def _verdicts(report: dict[str, Any]) -> list[str]:
         interval = "-" if low is None else f"{low:+.4f} .. {high:+.4f}"
         lines.append(f"{c['a']} {words[c['verdict']]} {c['b']}: {c['delta']:+.4f} 2D mIoU "
                      f"over the GT classes (95% over {c['scans']} scans: {interval})")
+        band = c.get("boundary")
+        if band and band["delta"] is not None:
+            low, high = band["ci95"]
+            interval = "-" if low is None else f"{low:+.4f} .. {high:+.4f}"
+            lines.append(f"  near class boundaries: {words[band['verdict']]}, "
+                         f"{band['delta']:+.4f} ({interval})")
     return lines
 
 
@@ -280,7 +297,7 @@ def _ablation_table(report: dict[str, Any]) -> list[str]:
     lines = [
         head,
         f"{'variant':<26} {'2D3D':>4} {'f2f':>4} {'nbhd':>9} {'K':>3} {'acc':>6} {'mIoU':>6} "
-        f"{'final':>6} {'3D':>6} {'ms/fr':>6}",
+        f"{'bound':>6} {'final':>6} {'3D':>6} {'ms/fr':>6}",
     ]
     lines += [_variant_row(n, v) for n, v in report["variants"].items()]
     return lines + _verdicts(report)

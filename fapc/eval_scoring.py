@@ -7,6 +7,7 @@ measuring loop lives in :mod:`fapc.evaluate`, the metric definitions in :mod:`fa
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from fapc.data.frame import Frame
@@ -30,6 +31,37 @@ def frame_confusion(frame: Frame, predicted: np.ndarray) -> Confusion:
             f"{frame.label.shape}"
         )
     return confusion_matrix(nyu40_to_class(frame.label), predicted)
+
+
+def boundary_mask(classes: np.ndarray, width_px: int) -> np.ndarray:
+    """The band along ground-truth class boundaries (a trimap).
+
+    Args:
+        classes: (H, W) uint8 class indices, IGNORE = no ground truth.
+        width_px: a pixel is in the band when another class lies within this many
+            pixels (Chebyshev distance). Pixels without ground truth are never in it,
+            and an edge between a class and IGNORE is not a boundary.
+    Returns:
+        (H, W) bool.
+    """
+    if width_px < 1:
+        raise ValueError(f"width_px must be >= 1, got {width_px}")
+    valid = classes != IGNORE
+    code = np.where(valid, classes.astype(np.int16) + 1, 0).astype(np.uint8)  # 0 = none
+    kernel = np.ones((2 * width_px + 1, 2 * width_px + 1), np.uint8)
+    highest = cv2.dilate(code, kernel)  # the largest class code nearby (0 never wins)
+    lowest = cv2.erode(np.where(valid, code, 255).astype(np.uint8), kernel)  # the smallest
+    return valid & ((highest > code) | (lowest < code))
+
+
+def boundary_confusion(frame: Frame, predicted: np.ndarray, width_px: int) -> Confusion:
+    """:func:`frame_confusion` over the pixels of :func:`boundary_mask` only."""
+    whole = frame_confusion(frame, predicted)  # checks the frame and the shape
+    classes = nyu40_to_class(frame.label)
+    band = boundary_mask(classes, width_px)
+    if not band.any():
+        return Confusion.empty(whole.num_classes)
+    return confusion_matrix(classes[band], predicted[band])
 
 
 def point_ground_truth(

@@ -32,7 +32,13 @@ from pathlib import Path
 import numpy as np
 
 from fapc.data.frame import Frame
-from fapc.eval_scoring import FusionCounter, SceneTruth, frame_confusion, point_ground_truth
+from fapc.eval_scoring import (
+    FusionCounter,
+    SceneTruth,
+    boundary_confusion,
+    frame_confusion,
+    point_ground_truth,
+)
 from fapc.metrics import (
     Confusion,
     FusionCohort,
@@ -123,6 +129,9 @@ class EvalConfig:
     # has no ground truth in that frame (used when the source has no 3D scene)
     device: str = "auto"  # "auto" | "cpu" | "cuda"
     seed: int = 0  # segmenter sampling seed
+    # the boundary figure: 2D online pixels within this many pixels of another
+    # ground-truth class, where a neighbourhood can straddle two objects
+    boundary_px: int = 4
 
     def __post_init__(self) -> None:
         if self.points_per_frame < 1:
@@ -133,6 +142,8 @@ class EvalConfig:
             raise ValueError(f"cohort_fusions must be >= 1, got {self.cohort_fusions}")
         if self.depth_tolerance <= 0:
             raise ValueError(f"depth_tolerance must be > 0, got {self.depth_tolerance}")
+        if self.boundary_px < 1:
+            raise ValueError(f"boundary_px must be >= 1, got {self.boundary_px}")
 
 
 @dataclass
@@ -150,6 +161,8 @@ class ScanResult:
     stage_ms: dict[str, float] = field(default_factory=dict)  # sums of every timing key
     map_points: int = 0  # map size at the end
     cohort: FusionCohort | None = None  # the same points through their first observations
+    # the online pixels near a ground-truth class boundary (EvalConfig.boundary_px)
+    boundary: Confusion = field(default_factory=Confusion.empty)
 
 
 # --- running the segmenter ---------------------------------------------------------------
@@ -178,6 +191,7 @@ def _online_step(seg, frame: Frame, result: ScanResult, counter: FusionCounter,
         result.stage_ms[stage] = result.stage_ms.get(stage, 0.0) + float(ms)
     predicted = seg.render_labels(frame.intrinsics, frame.pose, frame.depth)
     result.online += frame_confusion(frame, predicted)
+    result.boundary += boundary_confusion(frame, predicted, config.boundary_px)
     fusions = counter.observe(out.point_ids)
     if truth is not None:
         gt = truth.labels(out.point_ids, out.xyz)
@@ -331,6 +345,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "ones against a new run) and compare, with a 95%% interval")
     parser.add_argument("--points", type=int, default=EvalConfig.points_per_frame,
                         help="points sampled per frame")
+    parser.add_argument("--boundary-px", type=int, default=EvalConfig.boundary_px,
+                        help="width of the band along ground-truth class boundaries that "
+                        "the boundary figure scores")
     parser.add_argument("--max-fusions", type=int, default=EvalConfig.max_fusions,
                         help="bins of the accuracy-by-fusions table")
     parser.add_argument("--cohort", type=int, default=EvalConfig.cohort_fusions,
@@ -416,7 +433,8 @@ def run(args: argparse.Namespace) -> int:
                 raise ValueError(f"{flag} {path}: no such file")
         trained = _trained_neighbourhoods(args)
         config = EvalConfig(points_per_frame=args.points, max_fusions=args.max_fusions,
-                            cohort_fusions=args.cohort, device=args.device)
+                            cohort_fusions=args.cohort, device=args.device,
+                            boundary_px=args.boundary_px)
         scans, described = _scans(args)
         sweep = neighbourhood_sweep(args.neighbourhood_sizes)
     except ValueError as err:  # bad settings or a seed range used in training

@@ -8,7 +8,14 @@ from fapc import cli, eval_heldout, eval_report
 from fapc.data.frame import Frame, Intrinsics
 from fapc.data.labels import IGNORE, NUM_CLASSES, NYU40, nyu40_to_class
 from fapc.data.synthetic import SensorConfig, SyntheticScan
-from fapc.eval_scoring import FusionCounter, SceneTruth, frame_confusion, point_ground_truth
+from fapc.eval_scoring import (
+    FusionCounter,
+    SceneTruth,
+    boundary_confusion,
+    boundary_mask,
+    frame_confusion,
+    point_ground_truth,
+)
 from fapc.evaluate import (
     ABLATIONS,
     BASELINE,
@@ -66,6 +73,35 @@ def test_frame_confusion_rejects_bad_shapes_and_missing_labels():
         frame_confusion(frame, np.zeros((3, 3), np.uint8))
     with pytest.raises(ValueError, match="no label image"):
         frame_confusion(Frame(frame.color, frame.depth, frame.intrinsics, frame.pose), frame.label)
+
+
+def test_boundary_band_is_the_pixels_near_another_ground_truth_class():
+    classes = np.full((12, 16), 3, np.uint8)
+    classes[:, 8:] = 0  # class 0 must count: it is a real class (wall)
+    classes[:3, :] = IGNORE  # unlabelled rows: their edge is no boundary
+    band = boundary_mask(classes, 2)
+    cols = np.flatnonzero(band.any(axis=0))
+    assert cols.tolist() == [6, 7, 8, 9]  # 2 px either side of the 8 | 0 edge
+    assert not band[:3].any() and band[3:, 6:10].all()
+    assert boundary_mask(classes, 1)[3:].sum() == 9 * 2
+    assert not boundary_mask(np.full((5, 5), 7, np.uint8), 3).any()
+    with pytest.raises(ValueError, match="width_px"):
+        boundary_mask(classes, 0)
+
+
+def test_boundary_confusion_scores_only_the_band():
+    frame = step_frame()  # table | floor edge between columns 15 and 16, row 0 IGNORE
+    truth = nyu40_to_class(frame.label)
+    wrong = truth.copy()
+    table, floor = truth[1, 0], truth[1, -1]
+    wrong[1:, 0] = floor  # wrong, far from the edge
+    conf = boundary_confusion(frame, wrong, 2)
+    band = boundary_mask(truth, 2)
+    assert conf.counts.sum() + conf.missing.sum() == band.sum() == 23 * 4
+    assert scores(conf).accuracy == 1.0  # the wrong column is outside the band
+    assert scores(frame_confusion(frame, wrong)).accuracy < 1.0
+    wrong[1:, 14:17] = table  # the table spills one column across the edge
+    assert scores(boundary_confusion(frame, wrong, 2)).accuracy == pytest.approx(0.75)
 
 
 def test_point_ground_truth_by_projection_matches_the_pixels_it_came_from():
@@ -137,6 +173,8 @@ def test_eval_config_rejects_bad_fields():
         EvalConfig(points_per_frame=0)
     with pytest.raises(ValueError, match="max_fusions"):
         EvalConfig(max_fusions=0)
+    with pytest.raises(ValueError, match="boundary_px"):
+        EvalConfig(boundary_px=0)
 
 
 def made_up_result(rng, name, quality) -> ScanResult:
@@ -151,7 +189,8 @@ def made_up_result(rng, name, quality) -> ScanResult:
     history = (rng.random((300, 3)) < quality).astype(np.int8)
     return ScanResult(name, conf, conf, conf, curve, frames=10, total_ms=500.0,
                       stage_ms={"encoder2d": 200.0, "total": 500.0}, map_points=99,
-                      cohort=fusion_cohort(history))
+                      cohort=fusion_cohort(history),
+                      boundary=confusion_matrix(gt[:1000], pred[:1000]))
 
 
 def test_report_json_table_and_plot(tmp_path):
@@ -171,8 +210,18 @@ def test_report_json_table_and_plot(tmp_path):
     assert back["variants"]["full"]["cohort"]["points"] == 600
     assert back["variants"]["full"]["ms_per_frame"] == pytest.approx(50.0)
     assert back["variants"]["full"]["stage_ms_per_frame"]["encoder2d"] == pytest.approx(20.0)
+    band = back["variants"]["full"]["online_2d_boundary"]
+    assert band["gt_count"] and sum(band["gt_count"].values()) == 2 * 1000
+    for c in back["comparisons"].values():  # the band is compared too, by its own figures
+        low, high = c["boundary"]["ci95"]
+        assert low <= c["boundary"]["delta"] <= high and c["boundary"]["scans"] == 2
+        a, b = (back["variants"][c[k]]["online_2d_boundary"]["mean_iou_gt_classes"]
+                for k in "ab")
+        assert c["boundary"]["delta"] == pytest.approx(a - b, abs=1e-5)
+        assert c["boundary"]["delta"] != pytest.approx(c["delta"], abs=1e-4)
     table = eval_report.format_report(report)
     assert "ablations" in table and "euclidean kNN" in table and "coverage" in table
+    assert "near class boundaries: " in table and "bound" in table
     png = tmp_path / "curve.png"
     eval_report.plot_fusion_curves(results, ABLATIONS, png)
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
@@ -265,6 +314,9 @@ def test_evaluate_scan_accounts_for_every_labelled_pixel_and_point(random_weight
     for conf in (res.online, res.final):
         assert conf.counts.sum() + conf.missing.sum() == labelled
         assert 0 < conf.counts.sum() < labelled  # some pixels covered, not all
+    band = sum(int(boundary_mask(nyu40_to_class(f.label), config.boundary_px).sum())
+               for f in frames)
+    assert 0 < res.boundary.counts.sum() + res.boundary.missing.sum() == band < labelled
     assert res.frames == 3 and not res.skipped and res.map_points > 300
     assert res.points.counts.sum() + res.points.missing.sum() <= res.map_points
     assert res.fusion.total[0].sum() > 0 and res.fusion.total.sum() <= 3 * 300
@@ -305,7 +357,7 @@ def test_fapc_evaluate_end_to_end(tmp_path, random_weights, capsys):
         assert c["delta"] == pytest.approx(a - b, abs=1e-5)
     for v in report["variants"].values():
         assert v["frames"] == 3
-        for key in ("online_2d", "final_2d", "points_3d"):
+        for key in ("online_2d", "online_2d_boundary", "final_2d", "points_3d"):
             fig = v[key]
             ious = [x for x in fig["iou"].values() if x is not None]
             assert 0.0 <= fig["mean_iou"] <= 1.0 and 0.0 <= fig["accuracy"] <= 1.0
