@@ -312,6 +312,22 @@ async def test_a_replica_that_lost_the_session_answers_no_call_from_its_stale_co
         np.testing.assert_array_equal((await get_map(b.stub, sid))["labels"], b_map["labels"])
 
 
+async def test_a_replica_that_lost_the_session_no_longer_lists_it(model, scan, frames,
+                                                                   snapshots):
+    config = config_with(snapshots)
+    async with serving(model, config) as a, serving(model, config) as b:
+        mine = await new_session(a.stub, scan)  # stays A's
+        sid, on_a, _ = await a_then_b(a, b, scan, frames)
+        await on_a.queue.put(None)
+        assert (await on_a.status())[0] == grpc.StatusCode.OK
+        listed = await a.stub.ListSessions(pb.ListSessionsRequest())
+        assert [s.session_id for s in listed.sessions] == [mine]
+        assert fenced_count(a, "read") == 1
+        assert [s.id for s in a.server.servicer.sessions.sessions()] == [mine]
+        listed = await b.stub.ListSessions(pb.ListSessionsRequest())
+        assert [s.session_id for s in listed.sessions] == [sid]
+
+
 async def test_reads_of_a_session_nobody_else_claimed_are_answered(model, scan, frames,
                                                                   snapshots):
     """The check costs the owner nothing but the store read: its reads and a new stream
@@ -326,6 +342,8 @@ async def test_reads_of_a_session_nobody_else_claimed_are_answered(model, scan, 
         assert len((await get_map(a.stub, sid))["labels"]) == info.map_points > 0
         results, error = await stream(a.stub, sid, [request(frames[2], sid)])
         assert error is None and [r.index for r in results] == [2]
+        listed = await a.stub.ListSessions(pb.ListSessionsRequest())
+        assert [s.session_id for s in listed.sessions] == [sid]
         assert all(fenced_count(a, why) is None for why in ("read", "stream", "resume"))
 
 
