@@ -24,6 +24,9 @@ PROTOCOL = {
     "online_2d_boundary": "online_2d over the pixels within config.boundary_px of another "
     "ground-truth class only (a trimap band; an edge to unlabelled pixels is no boundary): "
     "where a neighbourhood can reach across to another object",
+    "reach_m": "how far the convolution reaches on each finished map (2000 sampled points): "
+    "mean distance to a valid neighbour, and mean distance to the farthest one (radius); "
+    "the mean over scans, metres",
     "final_2d": "the finished map's labels projected into every frame of the scan",
     "points_3d": "labels of the finished map's points vs the synthetic scene's surface label",
     "fusion": "each point a frame touches, scored with the number of frames that have "
@@ -115,6 +118,7 @@ def variant_dict(variant, results: Sequence) -> dict[str, Any]:
         "frames": frames,
         "skipped": [f"{r.name} {s}" for r in results for s in r.skipped],
         "ms_per_frame": _num(total_ms / frames) if frames else None,
+        "reach_m": _reach(results),
         "stage_ms_per_frame": _stages(results, frames),
         "scans": [
             {
@@ -128,6 +132,14 @@ def variant_dict(variant, results: Sequence) -> dict[str, Any]:
             for r in results
         ],
     }
+
+
+def _reach(results: Sequence) -> dict[str, float | None] | None:
+    reaches = [r.reach_m for r in results if r.reach_m is not None]
+    if not reaches:
+        return None
+    mean, radius = np.mean(reaches, axis=0)
+    return {"mean": _num(mean), "radius": _num(radius)}
 
 
 def _pairs(variants) -> list[tuple[str, str]]:
@@ -258,9 +270,11 @@ def _variant_row(name: str, v: dict[str, Any]) -> str:
     sw, o, p3 = v["switches"], v["online_2d"], v["points_3d"]
     k = "-" if sw["neighbours"] is None else str(sw["neighbours"])
     band = (v.get("online_2d_boundary") or {}).get("mean_iou")
+    reach = (v.get("reach_m") or {}).get("radius")
+    cm = f"{'-':>5}" if reach is None else f"{100 * reach:>5.1f}"
     return (
         f"{name:<26} {'on' if sw['fusion_2d3d'] else 'off':>4} "
-        f"{'on' if sw['fusion_f2f'] else 'off':>4} {sw['neighbourhood']:>9} {k:>3} "
+        f"{'on' if sw['fusion_f2f'] else 'off':>4} {sw['neighbourhood']:>9} {k:>3} {cm} "
         f"{_f(o['accuracy'])} {_f(o['mean_iou'])} {_f(band)} {_f(v['final_2d']['mean_iou'])} "
         f"{_f(None if p3 is None else p3['mean_iou'])} {_f(v['ms_per_frame'], 6)}"
     )
@@ -296,8 +310,10 @@ def _ablation_table(report: dict[str, Any]) -> list[str]:
         head += f"; 'baseline weights' runs {report['baseline_weights']}, every switch on"
     lines = [
         head,
-        f"{'variant':<26} {'2D3D':>4} {'f2f':>4} {'nbhd':>9} {'K':>3} {'acc':>6} {'mIoU':>6} "
-        f"{'bound':>6} {'final':>6} {'3D':>6} {'ms/fr':>6}",
+        "(r cm: mean distance to a point's farthest neighbour on the finished maps; "
+        "bound: 2D mIoU near class boundaries)",
+        f"{'variant':<26} {'2D3D':>4} {'f2f':>4} {'nbhd':>9} {'K':>3} {'r cm':>5} {'acc':>6} "
+        f"{'mIoU':>6} {'bound':>6} {'final':>6} {'3D':>6} {'ms/fr':>6}",
     ]
     lines += [_variant_row(n, v) for n, v in report["variants"].items()]
     return lines + _verdicts(report)

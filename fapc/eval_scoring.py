@@ -64,6 +64,33 @@ def boundary_confusion(frame: Frame, predicted: np.ndarray, width_px: int) -> Co
     return confusion_matrix(classes[band], predicted[band])
 
 
+def neighbourhood_extent(seg, sample: int = 2000, seed: int = 0) -> tuple[float, float] | None:
+    """How far the point convolution reaches on a segmenter's map.
+
+    Over up to ``sample`` map points (a seeded draw, the same ids for every variant of a
+    scan, whose maps share their geometry): the mean distance from a point to its valid
+    neighbours, and the mean distance to its farthest one (the receptive radius), metres.
+    None for a map without neighbours. Equal K is not equal reach: the octree's n-rings
+    spread over every direction and reach farther than the K nearest points.
+    """
+    n = seg.num_points
+    if n < 2:
+        return None
+    rng = np.random.default_rng(seed)
+    ids = np.sort(rng.choice(n, min(sample, n), replace=False)).astype(np.int64)
+    nb = seg.neighbourhood(ids)
+    xyz = seg.tree.xyz
+    dist = np.linalg.norm(xyz[nb.index] - xyz[ids][:, None, :], axis=2)  # (U, K + 1)
+    valid = nb.valid.copy()
+    valid[:, 0] = False  # the point itself
+    has = valid.any(axis=1)
+    if not has.any():
+        return None
+    mean = float(dist[valid].mean())
+    radius = float(np.where(valid, dist, 0.0).max(axis=1)[has].mean())
+    return mean, radius
+
+
 def point_ground_truth(
     frame: Frame, xyz: np.ndarray, scene: object | None, depth_tolerance: float = 0.05
 ) -> np.ndarray:

@@ -37,6 +37,7 @@ from fapc.eval_scoring import (
     SceneTruth,
     boundary_confusion,
     frame_confusion,
+    neighbourhood_extent,
     point_ground_truth,
 )
 from fapc.metrics import (
@@ -163,6 +164,8 @@ class ScanResult:
     cohort: FusionCohort | None = None  # the same points through their first observations
     # the online pixels near a ground-truth class boundary (EvalConfig.boundary_px)
     boundary: Confusion = field(default_factory=Confusion.empty)
+    # (mean distance to a neighbour, mean distance to the farthest), metres, finished map
+    reach_m: tuple[float, float] | None = None
 
 
 # --- running the segmenter ---------------------------------------------------------------
@@ -226,6 +229,7 @@ def evaluate_scan(
         except FrameError as err:
             result.skipped.append(f"{frame.index}: {err}")
     _score_finished_map(seg, frames, result, truth)
+    result.reach_m = neighbourhood_extent(seg)
     result.cohort = counter.cohort()
     return result
 

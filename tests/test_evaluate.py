@@ -14,6 +14,7 @@ from fapc.eval_scoring import (
     boundary_confusion,
     boundary_mask,
     frame_confusion,
+    neighbourhood_extent,
     point_ground_truth,
 )
 from fapc.evaluate import (
@@ -37,6 +38,7 @@ from fapc.metrics import (
     scores,
 )
 from fapc.model import FAPCNet, ModelConfig, load_weights, save_weights
+from fapc.pipeline import OnlineSegmenter, SegmenterConfig
 
 
 def step_frame(w=32, h=24, seed=0) -> Frame:
@@ -323,6 +325,35 @@ def test_evaluate_scan_accounts_for_every_labelled_pixel_and_point(random_weight
     assert 0 < res.cohort.points <= res.fusion.total[1:].sum()  # seen >= 2 times
 
 
+def test_neighbourhood_extent_is_how_far_the_convolution_reaches(random_weights):
+    from scipy.spatial import cKDTree
+
+    model = load_weights(random_weights, "cpu")
+    frames = list(SyntheticScan(20_004, num_frames=2, width=64, height=48))
+    segs = {}
+    for kind in ("octree", "euclidean"):
+        config = SegmenterConfig(device="cpu", points_per_frame=300, neighbourhood=kind)
+        segs[kind] = OnlineSegmenter(config, model=model)
+        assert neighbourhood_extent(segs[kind]) is None  # an empty map reaches nothing
+        for frame in frames:
+            segs[kind].step(frame)
+    euclidean = segs["euclidean"]
+    n, k = euclidean.num_points, model.config.pointconv.neighbours
+    assert n == segs["octree"].num_points > 300  # the same geometry for both
+    mean, radius = neighbourhood_extent(euclidean, sample=n)  # every point
+    xyz = euclidean.tree.xyz.astype(np.float64)
+    dist, _ = cKDTree(xyz).query(xyz, k + 1)  # brute force; column 0 is the point itself
+    assert mean == pytest.approx(dist[:, 1:].mean(), rel=1e-4)
+    assert radius == pytest.approx(dist[:, k].mean(), rel=1e-4)
+    octree = segs["octree"]
+    octree_mean, octree_radius = neighbourhood_extent(octree, sample=n)
+    nb = octree.neighbourhood(np.arange(n))
+    valid = nb.valid[:, 1:]
+    far = np.linalg.norm(xyz[nb.index[:, 1:]] - xyz[:, None], axis=2)
+    assert octree_mean == pytest.approx(far[valid].mean(), rel=1e-4)
+    assert octree_radius > radius  # the n-rings spread over every octant: farther out
+
+
 def test_bad_frames_are_skipped_and_reported(random_weights):
     model = load_weights(random_weights, "cpu")
     scan = SyntheticScan(20_003, num_frames=3, width=48, height=36)
@@ -347,7 +378,7 @@ def test_fapc_evaluate_end_to_end(tmp_path, random_weights, capsys):
     names = [v.name for v in ABLATIONS] + ["octree K=4", "euclidean K=4"]
     assert list(report["variants"]) == names
     assert report["variants"]["octree K=4"]["switches"]["neighbours"] == 4
-    assert "octree K=4 " in printed and " euclidean K=4: " in printed
+    assert "octree K=4 " in printed and " euclidean K=4: " in printed and "r cm" in printed
     assert set(report["comparisons"]) == {f"full vs {v.name}" for v in ABLATIONS[1:]} | {
         "octree K=4 vs euclidean K=4"}
     for c in report["comparisons"].values():
@@ -364,6 +395,7 @@ def test_fapc_evaluate_end_to_end(tmp_path, random_weights, capsys):
             assert fig["mean_iou"] == pytest.approx(np.mean(ious), abs=1e-5)
             assert len(ious) == fig["classes_in_mean"]
         assert 0.0 < v["online_2d"]["coverage"] <= 1.0
+        assert 0.0 < v["reach_m"]["mean"] < v["reach_m"]["radius"] < 1.0
         assert sum(v["fusion"]["points"]) > 0 and v["ms_per_frame"] > 0
         assert v["stage_ms_per_frame"]["total"] == pytest.approx(v["ms_per_frame"], rel=1e-4)
     assert out_png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -10,7 +10,7 @@ import torch
 
 from fapc.data.frame import Frame, Intrinsics
 from fapc.geometry import PixelPoints, backproject, valid_pixels
-from fapc.gltree import GLTree, GLTreeConfig
+from fapc.gltree import GLTree, GLTreeConfig, Neighbourhood
 from fapc.model import FAPCNet, load_default_model, resolve_device, sample_pixel_features
 from fapc.model.fapc_net import uncertainty
 from fapc.pipeline import memory
@@ -139,8 +139,7 @@ class OnlineSegmenter:
         fused2d = fuse_2d3d(current, memory.read_features(tree, memory.F2D, ids, device),
                             c.fusion_2d3d)
         memory.write_features(tree, memory.F2D, ids, fused2d)
-        k = self.model.config.pointconv.neighbours + 1  # the point itself + K neighbours
-        nb = tree.ring_neighbours(ids, k) if c.neighbourhood == "octree" else tree.knn(ids, k)
+        nb = self.neighbourhood(ids)
         gathered = gather_neighbourhood(ids, fused2d, nb.index, nb.valid, tree.xyz,
                                         tree.slot(memory.F2D))
         timings["neighbours"] = _ms(t, device)
@@ -163,6 +162,15 @@ class OnlineSegmenter:
         timings["memory_update"] = _ms(t)
         return _Step(ids, inverse.astype(np.int64), kept, logits, labels, confidence,
                      unc.astype(np.float32))
+
+    def neighbourhood(self, ids: np.ndarray) -> Neighbourhood:
+        """The point convolution's neighbourhoods of map points ``ids`` (U,): column 0 the
+        point itself, then the model's K neighbours by ``config.neighbourhood``;
+        ``index`` (U, K + 1) int64, ``valid`` (U, K + 1) bool."""
+        k = self.model.config.pointconv.neighbours + 1
+        if self.config.neighbourhood == "octree":
+            return self.tree.ring_neighbours(ids, k)
+        return self.tree.knn(ids, k)
 
     def _finish(self, frame: Frame) -> None:
         if self.intrinsics is None:
