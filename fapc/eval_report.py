@@ -16,7 +16,14 @@ import numpy as np
 
 from fapc.data.labels import CLASS_NAMES, PALETTE
 from fapc.evaluate import variant_model
-from fapc.metrics import Confusion, FusionCohort, FusionCurve, compare_miou, scores
+from fapc.metrics import (
+    Confusion,
+    FusionCohort,
+    FusionCurve,
+    compare_miou,
+    miou_interval,
+    scores,
+)
 
 PROTOCOL = {
     "online_2d": "after frame i is fused, the map's labels are z-buffer projected into frame i "
@@ -36,6 +43,8 @@ PROTOCOL = {
     "mean_iou": "mean over classes present in the ground truth or the prediction; classes "
     "absent from both are excluded (a class only predicted counts with IoU 0)",
     "mean_iou_gt_classes": "mean over the classes present in the ground truth only",
+    "online_2d_ci95": "2.5% and 97.5% quantiles of online_2d's mean_iou_gt_classes over 2000 "
+    "resamplings of the scans with replacement",
     "missing": "pixels with a ground-truth class but no projected map point are left out of "
     "accuracy/IoU and reported as coverage; 'strict' counts them as errors",
 }
@@ -110,6 +119,9 @@ def variant_dict(variant, results: Sequence) -> dict[str, Any]:
     return {
         "switches": asdict(variant),
         "online_2d": scores_dict(_total(results, "online")),
+        # how far another draw of as many scans could move mean_iou_gt_classes
+        "online_2d_ci95": [_num(x) for x in miou_interval([r.online for r in results])]
+        if results else [None, None],
         "online_2d_boundary": scores_dict(_total(results, "boundary")),
         "final_2d": scores_dict(_total(results, "final")),
         "points_3d": None if points is None else scores_dict(points),
@@ -222,6 +234,11 @@ def _class_table(full: dict[str, Any]) -> list[str]:
     return lines
 
 
+def _interval(v: dict[str, Any], scans: int) -> str:
+    low, high = v.get("online_2d_ci95") or (None, None)
+    return "" if low is None else f"; 95% over {scans} scans {low:.3f} .. {high:.3f}"
+
+
 def _summary(name: str, v: dict[str, Any]) -> list[str]:
     o, fin, p3 = v["online_2d"], v["final_2d"], v["points_3d"]
     lines = [
@@ -229,7 +246,8 @@ def _summary(name: str, v: dict[str, Any]) -> list[str]:
         f"{_f(v['ms_per_frame'], 0)} ms/frame (segmenter total)",
         f"  2D online: pixel accuracy {_f(o['accuracy'], 0)}, mIoU {_f(o['mean_iou'], 0)} over "
         f"{o['classes_in_mean']} classes ({_f(o['mean_iou_gt_classes'], 0)} over the "
-        f"{sum(1 for c in o['gt_count'].values() if c)} in GT), coverage {_f(o['coverage'], 0)} "
+        f"{sum(1 for c in o['gt_count'].values() if c)} in GT{_interval(v, len(v['scans']))}), "
+        f"coverage {_f(o['coverage'], 0)} "
         f"(strict: acc {_f(o['strict_accuracy'], 0)}, mIoU {_f(o['strict_mean_iou'], 0)})",
         f"  2D final:  pixel accuracy {_f(fin['accuracy'], 0)}, mIoU {_f(fin['mean_iou'], 0)}, "
         f"coverage {_f(fin['coverage'], 0)}",

@@ -329,6 +329,44 @@ class Comparison:
         return "tie"
 
 
+def _stacked(parts: Sequence[Confusion]) -> np.ndarray:
+    """(S, C*C + C) int64: each scan's counts and missing, flat."""
+    return np.stack([np.concatenate([c.counts.ravel(), c.missing]) for c in parts])
+
+
+def _resampling(scans: int, resamples: int, seed: int) -> np.ndarray:
+    """(B, S) how often each scan is drawn in each of B resamplings with replacement."""
+    if resamples < 1:
+        raise ValueError(f"resamples must be >= 1, got {resamples}")
+    draws = np.random.default_rng(seed).integers(scans, size=(resamples, scans))
+    return np.stack([np.bincount(d, minlength=scans) for d in draws])
+
+
+def _miou_gt(flat: np.ndarray, c: int) -> float:
+    return scores(Confusion(flat[: c * c].reshape(c, c), flat[c * c:])).mean_iou_gt_classes
+
+
+def _quantiles(values: list[float]) -> tuple[float, float]:
+    kept = np.asarray(values, np.float64)
+    kept = kept[~np.isnan(kept)]
+    if not kept.size:
+        return float("nan"), float("nan")
+    low, high = np.quantile(kept, [0.025, 0.975])
+    return float(low), float(high)
+
+
+def miou_interval(
+    parts: Sequence[Confusion], resamples: int = 2000, seed: int = 0
+) -> tuple[float, float]:
+    """Bootstrap 95% interval over scans of the pooled mIoU over the ground truth's
+    classes (``mean_iou_gt_classes``; ``parts[i]``: scan i): how far another draw of as
+    many held-out scans could move the figure."""
+    if not parts:
+        raise ValueError("need at least one scan")
+    c, flat = parts[0].num_classes, _stacked(parts)
+    return _quantiles([_miou_gt(w @ flat, c) for w in _resampling(len(parts), resamples, seed)])
+
+
 def compare_miou(
     a: Sequence[Confusion], b: Sequence[Confusion], resamples: int = 2000, seed: int = 0
 ) -> Comparison:
@@ -343,23 +381,10 @@ def compare_miou(
     """
     if len(a) != len(b) or not a:
         raise ValueError(f"need the same non-zero number of scans, got {len(a)} and {len(b)}")
-    if resamples < 1:
-        raise ValueError(f"resamples must be >= 1, got {resamples}")
-
-    def stack(parts: Sequence[Confusion]) -> np.ndarray:
-        return np.stack([np.concatenate([c.counts.ravel(), c.missing]) for c in parts])
-
     c = a[0].num_classes
-    flat_a, flat_b = stack(a), stack(b)  # (S, C*C + C)
-    rng = np.random.default_rng(seed)
-    draws = rng.integers(len(a), size=(resamples, len(a)))
-    weights = np.stack([np.bincount(d, minlength=len(a)) for d in draws])  # (B, S)
-
-    def miou(flat: np.ndarray) -> float:  # the same classes for a and b: they share the GT
-        return scores(Confusion(flat[: c * c].reshape(c, c), flat[c * c:])).mean_iou_gt_classes
-
-    deltas = np.array([miou(w @ flat_a) - miou(w @ flat_b) for w in weights])
-    deltas = deltas[~np.isnan(deltas)]
-    delta = miou(flat_a.sum(axis=0)) - miou(flat_b.sum(axis=0))
-    low, high = (np.quantile(deltas, [0.025, 0.975]) if deltas.size else (np.nan, np.nan))
-    return Comparison(float(delta), float(low), float(high), len(a), resamples)
+    flat_a, flat_b = _stacked(a), _stacked(b)  # (S, C*C + C)
+    # the same classes for a and b in each resample: they share the GT
+    low, high = _quantiles([_miou_gt(w @ flat_a, c) - _miou_gt(w @ flat_b, c)
+                            for w in _resampling(len(a), resamples, seed)])
+    delta = _miou_gt(flat_a.sum(axis=0), c) - _miou_gt(flat_b.sum(axis=0), c)
+    return Comparison(float(delta), low, high, len(a), resamples)

@@ -212,6 +212,8 @@ def test_report_json_table_and_plot(tmp_path):
     assert back["variants"]["full"]["cohort"]["points"] == 600
     assert back["variants"]["full"]["ms_per_frame"] == pytest.approx(50.0)
     assert back["variants"]["full"]["stage_ms_per_frame"]["encoder2d"] == pytest.approx(20.0)
+    ci_low, ci_high = back["variants"]["full"]["online_2d_ci95"]
+    assert ci_low < full["mean_iou_gt_classes"] < ci_high  # two scans of different quality
     band = back["variants"]["full"]["online_2d_boundary"]
     assert band["gt_count"] and sum(band["gt_count"].values()) == 2 * 1000
     for c in back["comparisons"].values():  # the band is compared too, by its own figures
@@ -224,6 +226,7 @@ def test_report_json_table_and_plot(tmp_path):
     table = eval_report.format_report(report)
     assert "ablations" in table and "euclidean kNN" in table and "coverage" in table
     assert "near class boundaries: " in table and "bound" in table
+    assert f"95% over 2 scans {ci_low:.3f} .. {ci_high:.3f}" in table
     png = tmp_path / "curve.png"
     eval_report.plot_fusion_curves(results, ABLATIONS, png)
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000

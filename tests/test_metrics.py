@@ -11,6 +11,7 @@ from fapc.metrics import (
     compare_miou,
     confusion_matrix,
     fusion_cohort,
+    miou_interval,
     scores,
 )
 
@@ -244,3 +245,17 @@ def test_compare_miou_is_a_paired_bootstrap_over_scans():
     assert mixed.low < 0 < mixed.high and mixed.verdict == "tie"
     with pytest.raises(ValueError, match="same non-zero number"):
         compare_miou(good, worse[:2])
+
+
+def test_miou_interval_spans_what_another_draw_of_scans_could_score():
+    scans = [_scan(90, 10), _scan(60, 40), _scan(80, 20)]  # IoU of class 0: .9, .6, .8
+    low, high = miou_interval(scans, resamples=2000)
+    pooled = scores(sum(scans[1:], scans[0])).mean_iou_gt_classes
+    assert 0.6 <= low < pooled < high <= 0.9  # within the best and worst scan
+    assert miou_interval([_scan(80, 20)] * 4, resamples=100) == pytest.approx((0.8, 0.8))
+    wider = miou_interval([_scan(99, 1), _scan(50, 50)], resamples=2000)
+    assert wider[1] - wider[0] > high - low  # scans that disagree more: a wider interval
+    with pytest.raises(ValueError, match="at least one scan"):
+        miou_interval([])
+    with pytest.raises(ValueError, match="resamples"):
+        miou_interval(scans, resamples=0)
