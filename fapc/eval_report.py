@@ -1,4 +1,5 @@
-"""Tables, JSON and plots of ``fapc evaluate`` (the figures themselves come from fapc.metrics).
+"""Tables and JSON of ``fapc evaluate`` (the figures themselves come from fapc.metrics;
+the plot is :mod:`fapc.eval_plot`).
 
 Kept apart from :mod:`fapc.evaluate` so that module holds only the measuring loop.
 """
@@ -14,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from fapc.data.labels import CLASS_NAMES, PALETTE
+from fapc.data.labels import CLASS_NAMES
 from fapc.evaluate import variant_model
 from fapc.metrics import (
     Confusion,
@@ -93,7 +94,8 @@ def cohort_dict(cohort: FusionCohort | None) -> dict[str, Any] | None:
             "accuracy": [_num(v) for v in cohort.accuracy]}
 
 
-def _total(results, attr: str):
+def pooled(results, attr: str):
+    """The sum over scans of each ScanResult's ``attr`` (None where no scan has one)."""
     parts = [getattr(r, attr) for r in results if getattr(r, attr) is not None]
     if not parts:
         return None
@@ -114,19 +116,19 @@ def _stages(results: Sequence, frames: int) -> dict[str, float | None]:
 def variant_dict(variant, results: Sequence) -> dict[str, Any]:
     frames = sum(r.frames for r in results)
     total_ms = sum(r.total_ms for r in results)
-    points = _total(results, "points")
-    curve = _total(results, "fusion")
+    points = pooled(results, "points")
+    curve = pooled(results, "fusion")
     return {
         "switches": asdict(variant),
-        "online_2d": scores_dict(_total(results, "online")),
+        "online_2d": scores_dict(pooled(results, "online")),
         # how far another draw of as many scans could move mean_iou_gt_classes
         "online_2d_ci95": [_num(x) for x in miou_interval([r.online for r in results])]
         if results else [None, None],
-        "online_2d_boundary": scores_dict(_total(results, "boundary")),
-        "final_2d": scores_dict(_total(results, "final")),
+        "online_2d_boundary": scores_dict(pooled(results, "boundary")),
+        "final_2d": scores_dict(pooled(results, "final")),
         "points_3d": None if points is None else scores_dict(points),
         "fusion": curve_dict(curve),
-        "cohort": cohort_dict(_total(results, "cohort")),
+        "cohort": cohort_dict(pooled(results, "cohort")),
         "frames": frames,
         "skipped": [f"{r.name} {s}" for r in results for s in r.skipped],
         "ms_per_frame": _num(total_ms / frames) if frames else None,
@@ -147,7 +149,7 @@ def variant_dict(variant, results: Sequence) -> dict[str, Any]:
 
 
 def _reach(results: Sequence) -> dict[str, float | None] | None:
-    reaches = [r.reach_m for r in results if r.reach_m is not None]
+    reaches = [r.reach for r in results if r.reach is not None]
     if not reaches:
         return None
     mean, radius = np.mean(reaches, axis=0)
@@ -354,67 +356,4 @@ def format_report(report: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-# --- plot --------------------------------------------------------------------------------
-
-
-def plot_fusion_curves(results, variants, out: Path, min_points: int = 50) -> None:
-    """PNG: per-class accuracy (first variant) and mean accuracy per variant by fusion
-    count (bins of at least ``min_points`` points); with a neighbourhood sweep, a third
-    panel of 2D mIoU by neighbourhood size."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.ticker import MaxNLocator
-
-    sweep = [v for v in variants if v.neighbours is not None]
-    curves = {v.name: _total(results[v.name], "fusion") for v in variants
-              if v.neighbours is None}
-    first = variants[0] if variants[0].neighbours is None else sweep[0]
-    full = _total(results[first.name], "fusion")
-    fig, axes = plt.subplots(1, 3 if sweep else 2, figsize=(16 if sweep else 11, 4.2))
-    left, right = axes[0], axes[1]
-    x, cohort_size = full.fusions, 0
-    for c, name in enumerate(CLASS_NAMES):
-        ok = full.total[:, c] >= min_points
-        if ok.sum() >= 2:
-            left.plot(x[ok], full.class_accuracy[ok, c], marker=".", label=name,
-                      color=PALETTE[c] / 255.0)
-    left.set(title=f"per class ({first.name})", xlabel="times fused", ylabel="accuracy")
-    if left.get_legend_handles_labels()[0]:
-        left.legend(fontsize=7, ncol=2)
-    for name, curve in curves.items():
-        ok = curve.total.sum(axis=1) >= min_points
-        line, = right.plot(curve.fusions[ok], curve.accuracy[ok], marker="o", label=name)
-        cohort = _total(results[name], "cohort")
-        if cohort is not None and cohort.points:
-            right.plot(np.arange(1, cohort.correct.size + 1), cohort.accuracy, ls="--",
-                       color=line.get_color())
-            cohort_size = cohort.points
-    right.set(title="accuracy by times fused", xlabel="times fused (last point: or more)")
-    if cohort_size:
-        right.plot([], [], ls="--", color="grey", label=f"same {cohort_size} points")
-    if right.get_legend_handles_labels()[0]:
-        right.legend(fontsize=8)
-    if sweep:
-        _plot_sweep(axes[2], results, sweep)
-    for ax in axes:
-        ax.grid(alpha=0.3)
-        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
-    fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-
-
-def _plot_sweep(ax, results, sweep) -> None:
-    for kind in ("octree", "euclidean"):
-        rows = sorted((v.neighbours, scores(_total(results[v.name], "online")).mean_iou)
-                      for v in sweep if v.neighbourhood == kind)
-        if rows:
-            ax.plot([k for k, _ in rows], [m for _, m in rows], marker="o", label=kind)
-    ax.set(title="neighbourhood size", xlabel="K neighbours", ylabel="2D online mIoU")
-    ax.legend(fontsize=8)
-
-
-__all__ = ["build_report", "format_report", "plot_fusion_curves"]
+__all__ = ["build_report", "format_report", "pooled"]

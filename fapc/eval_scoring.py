@@ -7,6 +7,8 @@ measuring loop lives in :mod:`fapc.evaluate`, the metric definitions in :mod:`fa
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import cv2
 import numpy as np
 
@@ -64,13 +66,19 @@ def boundary_confusion(frame: Frame, predicted: np.ndarray, width_px: int) -> Co
     return confusion_matrix(classes[band], predicted[band])
 
 
-def neighbourhood_extent(seg, sample: int = 2000, seed: int = 0) -> tuple[float, float] | None:
+class Reach(NamedTuple):
+    """How far a point convolution's neighbourhoods reach, metres."""
+
+    mean_m: float  # mean distance from a point to its valid neighbours
+    radius_m: float  # mean distance from a point to its farthest valid neighbour
+
+
+def neighbourhood_extent(seg, sample: int = 2000, seed: int = 0) -> Reach | None:
     """How far the point convolution reaches on a segmenter's map.
 
     Over up to ``sample`` map points (a seeded draw, the same ids for every variant of a
-    scan, whose maps share their geometry): the mean distance from a point to its valid
-    neighbours, and the mean distance to its farthest one (the receptive radius), metres.
-    None for a map without neighbours. Equal K is not equal reach: the octree's n-rings
+    scan, whose maps share their geometry): :class:`Reach`, or None for a map without
+    neighbours. Equal K is not equal reach: the octree's n-rings
     spread over every direction and reach farther than the K nearest points.
     """
     n = seg.num_points
@@ -86,9 +94,8 @@ def neighbourhood_extent(seg, sample: int = 2000, seed: int = 0) -> tuple[float,
     has = valid.any(axis=1)
     if not has.any():
         return None
-    mean = float(dist[valid].mean())
-    radius = float(np.where(valid, dist, 0.0).max(axis=1)[has].mean())
-    return mean, radius
+    radius = np.where(valid, dist, 0.0).max(axis=1)[has]  # (U',) farthest neighbour
+    return Reach(float(dist[valid].mean()), float(radius.mean()))
 
 
 def point_ground_truth(

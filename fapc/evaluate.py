@@ -34,6 +34,7 @@ import numpy as np
 from fapc.data.frame import Frame
 from fapc.eval_scoring import (
     FusionCounter,
+    Reach,
     SceneTruth,
     boundary_confusion,
     frame_confusion,
@@ -164,8 +165,7 @@ class ScanResult:
     cohort: FusionCohort | None = None  # the same points through their first observations
     # the online pixels near a ground-truth class boundary (EvalConfig.boundary_px)
     boundary: Confusion = field(default_factory=Confusion.empty)
-    # (mean distance to a neighbour, mean distance to the farthest), metres, finished map
-    reach_m: tuple[float, float] | None = None
+    reach: Reach | None = None  # how far the neighbourhoods reach on the finished map
 
 
 # --- running the segmenter ---------------------------------------------------------------
@@ -229,7 +229,7 @@ def evaluate_scan(
         except FrameError as err:
             result.skipped.append(f"{frame.index}: {err}")
     _score_finished_map(seg, frames, result, truth)
-    result.reach_m = neighbourhood_extent(seg)
+    result.reach = neighbourhood_extent(seg)
     result.cohort = counter.cohort()
     return result
 
@@ -427,7 +427,7 @@ def _scans(args: argparse.Namespace) -> tuple[Iterable[Scan], dict]:
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from fapc import eval_report
+    from fapc import eval_plot, eval_report
 
     try:
         for flag, path in (("--weights", args.weights),
@@ -464,7 +464,7 @@ def run(args: argparse.Namespace) -> int:
         args.json.write_text(json.dumps(report, indent=1, allow_nan=False) + "\n")
         print(f"wrote {args.json}")
     if args.plot is not None:
-        eval_report.plot_fusion_curves(results, variants, args.plot)
+        eval_plot.plot_fusion_curves(results, variants, args.plot)
         print(f"wrote {args.plot}")
     return 0
 

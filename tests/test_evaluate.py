@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from fapc import cli, eval_heldout, eval_report
+from fapc import cli, eval_heldout, eval_plot, eval_report
 from fapc.data.frame import Frame, Intrinsics
 from fapc.data.labels import IGNORE, NUM_CLASSES, NYU40, nyu40_to_class
 from fapc.data.synthetic import SensorConfig, SyntheticScan
@@ -228,7 +228,7 @@ def test_report_json_table_and_plot(tmp_path):
     assert "near class boundaries: " in table and "bound" in table
     assert f"95% over 2 scans {ci_low:.3f} .. {ci_high:.3f}" in table
     png = tmp_path / "curve.png"
-    eval_report.plot_fusion_curves(results, ABLATIONS, png)
+    eval_plot.plot_fusion_curves(results, ABLATIONS, png)
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
 
 
