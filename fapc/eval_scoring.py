@@ -78,8 +78,8 @@ def neighbourhood_extent(seg, sample: int = 2000, seed: int = 0) -> Reach | None
 
     Over up to ``sample`` map points (a seeded draw, the same ids for every variant of a
     scan, whose maps share their geometry): :class:`Reach`, or None for a map without
-    neighbours. Equal K is not equal reach: the octree's n-rings
-    spread over every direction and reach farther than the K nearest points.
+    neighbours. Equal K is not equal reach: the octree's n-rings spread over every
+    direction and reach farther than the K nearest points.
     """
     n = seg.num_points
     if n < 2:

@@ -154,6 +154,7 @@ class OnlineSegmenter:
         with torch.no_grad():
             unc = uncertainty(logits, mc.uncertainty).cpu().numpy()
             confidence, labels = torch.softmax(logits.float(), dim=-1).max(dim=-1)
+            # the uncertainty that decides whether conv replaces the stored best feature
             own = unc if mc.f2f_uncertainty == "fused" or not c.fusion_f2f else \
                 uncertainty(self.model.classify(conv), mc.uncertainty).cpu().numpy()
         labels = labels.cpu().numpy().astype(np.uint8)
