@@ -308,17 +308,18 @@ def _verdicts(report: dict[str, Any]) -> list[str]:
     for c in report.get("comparisons", {}).values():
         if c["delta"] is None:
             continue
-        low, high = c["ci95"]
-        interval = "-" if low is None else f"{low:+.4f} .. {high:+.4f}"
         lines.append(f"{c['a']} {words[c['verdict']]} {c['b']}: {c['delta']:+.4f} 2D mIoU "
-                     f"over the GT classes (95% over {c['scans']} scans: {interval})")
+                     f"over the GT classes (95% over {c['scans']} scans: {_ci(c)})")
         band = c.get("boundary")
         if band and band["delta"] is not None:
-            low, high = band["ci95"]
-            interval = "-" if low is None else f"{low:+.4f} .. {high:+.4f}"
             lines.append(f"  near class boundaries: {words[band['verdict']]}, "
-                         f"{band['delta']:+.4f} ({interval})")
+                         f"{band['delta']:+.4f} ({_ci(band)})")
     return lines
+
+
+def _ci(comparison: dict[str, Any]) -> str:
+    low, high = comparison["ci95"]
+    return "-" if low is None else f"{low:+.4f} .. {high:+.4f}"
 
 
 def _ablation_table(report: dict[str, Any]) -> list[str]:

@@ -25,6 +25,11 @@ def frame_confusion(frame: Frame, predicted: np.ndarray) -> Confusion:
         frame: with ``label`` (H, W) uint16 NYU40 ids.
         predicted: (H, W) uint8 class indices, IGNORE (255) where nothing was predicted.
     """
+    return confusion_matrix(_truth_classes(frame, predicted), predicted)
+
+
+def _truth_classes(frame: Frame, predicted: np.ndarray) -> np.ndarray:
+    """(H, W) uint8 ground-truth classes of ``frame``, once ``predicted`` fits it."""
     if frame.label is None:
         raise ValueError(f"frame {frame.index} has no label image to score against")
     if predicted.shape != frame.label.shape:
@@ -32,7 +37,7 @@ def frame_confusion(frame: Frame, predicted: np.ndarray) -> Confusion:
             f"predicted label image is {predicted.shape}, frame {frame.index} is "
             f"{frame.label.shape}"
         )
-    return confusion_matrix(nyu40_to_class(frame.label), predicted)
+    return nyu40_to_class(frame.label)
 
 
 def boundary_mask(classes: np.ndarray, width_px: int) -> np.ndarray:
@@ -58,11 +63,8 @@ def boundary_mask(classes: np.ndarray, width_px: int) -> np.ndarray:
 
 def boundary_confusion(frame: Frame, predicted: np.ndarray, width_px: int) -> Confusion:
     """:func:`frame_confusion` over the pixels of :func:`boundary_mask` only."""
-    whole = frame_confusion(frame, predicted)  # checks the frame and the shape
-    classes = nyu40_to_class(frame.label)
+    classes = _truth_classes(frame, predicted)
     band = boundary_mask(classes, width_px)
-    if not band.any():
-        return Confusion.empty(whole.num_classes)
     return confusion_matrix(classes[band], predicted[band])
 
 

@@ -92,7 +92,8 @@ class ModelConfig:
     # which prediction's uncertainty decides whether this frame's conv feature replaces
     # the stored best one (frame-to-frame fusion): "conv" = the classifier on the conv
     # feature alone, the paper's U(p, i) "given by the convoluted feature"; "fused" = the
-    # frame's output after the max with the stored feature (weights before stage 4)
+    # frame's output after the max with the stored feature (the rule of every weights
+    # file saved before this setting existed: see from_dict)
     f2f_uncertainty: str = "conv"
 
     def __post_init__(self) -> None:
