@@ -149,8 +149,9 @@ class Trainer:
         """Forward ``scenes_per_batch`` sequences frame by frame, then update the weights."""
         c, s = self.config, self.config.schedule
         rng = np.random.default_rng([c.seed, step])
-        sequences = self.train_bank.sample(rng, s.scenes_per_batch, s.frames_per_sequence,
-                                           s.max_stride)
+        history = int(rng.integers(0, s.history_frames + 1)) if s.history_frames else 0
+        sequences = self.train_bank.sample(rng, s.scenes_per_batch,
+                                           history + s.frames_per_sequence, s.max_stride)
         for group in self.optimizer.param_groups:
             group["lr"] = self.lr_at(step)
         self.model.train()
@@ -160,8 +161,10 @@ class Trainer:
         seg_config = SegmenterConfig(points_per_frame=s.points_per_frame, seed=c.seed + step,
                                      neighbourhood=c.neighbourhood, device="auto")
         segs = [OnlineSegmenter(seg_config, model=self.model) for _ in sequences]
+        for t in range(history):
+            self._fuse_history(segs, [self._frame(seq, t) for seq in sequences])
         totals = np.zeros(4)
-        for t in range(s.frames_per_sequence):
+        for t in range(history, history + s.frames_per_sequence):
             frames = [self._frame(seq, t) for seq in sequences]
             totals += self._frame_losses(segs, frames) / s.frames_per_sequence
         torch.nn.utils.clip_grad_norm_(self.model.parameters(), s.grad_clip)
@@ -172,6 +175,25 @@ class Trainer:
         d = self.config.data
         frame = frame_at_size(self.train_bank.frame(seq.scan, seq.indices[t]), d.width, d.height)
         return augment(frame, seq.augment, self.config.augment)
+
+    @torch.no_grad()
+    def _fuse_history(self, segs: list[OnlineSegmenter], frames: list) -> None:
+        """One time step of every sequence's history: fused into its map, no loss.
+
+        The encoder runs in the mode the loss frames see (training mode), so the stored
+        features come from the same network as theirs; the map holds detached values
+        either way, so this is a loss frame without the loss.
+        """
+        enc = self.model_config.encoder
+        inputs = [prepare_inputs(f.color, f.depth, enc, self.device, f.intrinsics, f.pose)
+                  for f in frames]
+        fmap = self.model.encode(torch.cat([i[0] for i in inputs]),
+                                 torch.cat([i[1] for i in inputs]))
+        for b, (seg, frame) in enumerate(zip(segs, frames, strict=True)):
+            try:
+                seg.train_step(frame, fmap[b])
+            except FrameError as exc:
+                log.debug("skipping a history frame: %s", exc)
 
     def _frame_losses(self, segs: list[OnlineSegmenter], frames: list) -> np.ndarray:
         """Backward of one time step of every sequence; (loss, point, aux, acc) floats."""

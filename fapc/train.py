@@ -37,6 +37,11 @@ class ScheduleConfig:
     scenes_per_batch: int = 4  # scans per update (paper 8)
     frames_per_sequence: int = 8  # consecutive frames per scan per update (paper 8)
     max_stride: int = 3  # frames between sequence frames drawn in 1..max_stride
+    # up to this many earlier frames (drawn in 0..history_frames per update, same stride)
+    # are fused into each scan's map without a loss before the sequence, so the trained
+    # frames meet maps as long-lived as at test time: points seen dozens of times, their
+    # 2D features max-pooled over all those views. 0 = every sequence starts on an empty map
+    history_frames: int = 0
     points_per_frame: int = 2048  # sampled pixels per training frame (paper 4096)
     lr: float = 2e-3  # AdamW peak learning rate (linear warm-up, cosine decay)
     warmup_steps: int = 30
@@ -101,6 +106,8 @@ class TrainConfig:
                      "points_per_frame"):
             if getattr(s, name) < 1:
                 raise ValueError(f"schedule.{name} must be >= 1, got {getattr(s, name)}")
+        if s.history_frames < 0:
+            raise ValueError(f"schedule.history_frames must be >= 0, got {s.history_frames}")
         if s.lr <= 0:
             raise ValueError(f"schedule.lr must be > 0, got {s.lr}")
         if not self.data.train:
@@ -142,6 +149,7 @@ FLAGS: dict[str, tuple[str | None, str, type]] = {
     "width": ("data", "width", int), "height": ("data", "height", int),
     "steps": ("schedule", "steps", int), "scenes": ("schedule", "scenes_per_batch", int),
     "frames": ("schedule", "frames_per_sequence", int),
+    "history": ("schedule", "history_frames", int),
     "points": ("schedule", "points_per_frame", int), "lr": ("schedule", "lr", float),
     "aux_weight": ("schedule", "aux_weight", float), "val_every": ("val", "every", int),
     "preset": (None, "preset", str), "out": (None, "out", str), "seed": (None, "seed", int),

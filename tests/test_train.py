@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import itertools
 import json
 import shutil
 
@@ -220,3 +221,53 @@ def test_a_copied_run_folder_resumes_as_the_copy(scans, tmp_path):
     blob = torch.load(copy_ / "checkpoint.pt", map_location="cpu", weights_only=True)
     assert blob["step"] == 4
     assert yaml.safe_load((copy_ / "config.yaml").read_text())["out"] == str(copy_)
+
+
+def test_history_frames_are_fused_without_a_loss_before_the_sequence(scans, tmp_path,
+                                                                      monkeypatch):
+    """schedule.history_frames: each update first fuses 0..H earlier frames of the same
+    scans (no gradients), then the loss frames continue on those maps."""
+    from fapc.pipeline import OnlineSegmenter
+
+    calls = []
+    real = OnlineSegmenter.train_step
+
+    def spy(self, frame, features):
+        calls.append((id(self), int(frame.index), torch.is_grad_enabled(), self.num_points))
+        return real(self, frame, features)
+
+    monkeypatch.setattr(OnlineSegmenter, "train_step", spy)
+    trainer = Trainer(tiny_config(scans, tmp_path / "h", history_frames=3), progress=False)
+    histories = []
+    for step in range(8):
+        calls.clear()
+        trainer.optimizer.zero_grad(set_to_none=True)
+        trainer.train_step(step)
+        for seg in dict.fromkeys(c[0] for c in calls):
+            mine = [c for c in calls if c[0] == seg]
+            grads = [c[2] for c in mine]
+            h = grads.index(True)
+            assert grads == [False] * h + [True] * 3  # history first, then the sequence
+            steps = {b[1] - a[1] for a, b in itertools.pairwise(mine)}
+            assert len(steps) == 1 and steps.pop() >= 1  # one scan, one stride throughout
+            if h:
+                assert mine[h][3] > 0  # the first loss frame meets a map already built
+            histories.append(h)
+    assert set(histories) <= {0, 1, 2, 3} and max(histories) > 0
+    assert min(histories) < 3  # drawn per update, not always the maximum
+
+
+def test_history_frames_leave_no_gradients(scans, tmp_path):
+    from fapc.pipeline import OnlineSegmenter, SegmenterConfig
+
+    trainer = Trainer(tiny_config(scans, tmp_path / "g"), progress=False)
+    trainer.optimizer.zero_grad(set_to_none=True)
+    seg = OnlineSegmenter(SegmenterConfig(points_per_frame=300, device="cpu"),
+                          model=trainer.model)
+    frame = trainer.train_bank.frame(0, 0)
+    trainer._fuse_history([seg], [frame])
+    assert seg.num_points > 0 and seg.frames_seen == 1
+    assert all(p.grad is None for p in trainer.model.parameters())
+    with pytest.raises(ValueError, match="history_frames must be >= 0"):
+        config_from_dict({"data": {"train": "x"},
+                          "schedule": {"history_frames": -1}}).validate()
