@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from fapc.data.frame import Frame
+from fapc.eval_scans import Scan
 from fapc.eval_scoring import (
     FusionCounter,
     Reach,
@@ -247,41 +248,6 @@ def _score_finished_map(seg, frames: Sequence[Frame], result: ScanResult,
         result.points = confusion_matrix(truth.labels(ids, mp.xyz), mp.labels)
 
 
-@dataclass(frozen=True)
-class Scan:
-    """A scan to evaluate: its name, decoded frames and (synthetic only) its scene."""
-
-    name: str
-    frames: list[Frame]
-    scene: object | None
-
-
-def synthetic_scans(count: int, seed: int, frames: int, width: int, height: int) -> Iterable[Scan]:
-    """Held-out synthetic scans with seeds ``seed .. seed + count - 1`` (lazily rendered)."""
-    from fapc.data.synthetic import SyntheticScan
-
-    for i in range(count):
-        scan = SyntheticScan(seed + i, num_frames=frames, width=width, height=height)
-        yield Scan(scan.name, list(scan), scan.scene)
-
-
-def dataset_scans(paths: Sequence[str], max_frames: int | None) -> Iterable[Scan]:
-    """Scans read from dataset paths; a folder of scans (``sceneXXXX_00/`` ...) is expanded."""
-    from fapc.data import open_source, scan_paths
-
-    for path in paths:
-        for scan_path in scan_paths(path):
-            source = open_source(scan_path)
-            if not source.has_labels:
-                raise ValueError(f"--data {path}: {source.name} has no label images to score")
-            frames = []
-            for frame in source:
-                if max_frames is not None and len(frames) >= max_frames:
-                    break
-                frames.append(frame)
-            yield Scan(source.name, frames, None)
-
-
 def warm_up(frame: Frame, variants: Sequence[Variant], config: EvalConfig, models) -> None:
     """One throwaway step per variant, so compiled kernels and lazy initialisation do not
     land in the first measured variant's timings."""
@@ -397,37 +363,10 @@ def _trained_neighbourhoods(args: argparse.Namespace) -> dict[str, str | None]:
     return trained
 
 
-def _scans(args: argparse.Namespace) -> tuple[Iterable[Scan], dict]:
-    """The scans to evaluate and a description of them for the report."""
-    from fapc import eval_heldout
-
-    if args.data:
-        described = {"data": list(args.data), "max_frames": args.max_frames}
-        return dataset_scans(args.data, args.max_frames), described
-    from fapc.model import DEFAULT_WEIGHTS
-
-    weights = args.weights or DEFAULT_WEIGHTS
-    checked = {}  # the baseline's training scenes must be held out too, or it is favoured
-    for path in (weights, args.baseline_weights):
-        if path is not None:
-            checked[path] = eval_heldout.check_held_out(args.seed, args.synthetic, path)
-            if not checked[path]:
-                log.warning("no training scenes recorded beside %s: held-out status unverified",
-                            path)
-    known = checked[weights]
-    described = {
-        "synthetic": args.synthetic, "seeds": [args.seed, args.seed + args.synthetic - 1],
-        "frames": args.frames, "width": args.width, "height": args.height,
-        "training_scenes_checked": known,
-    }
-    scans = synthetic_scans(args.synthetic, args.seed, args.frames, args.width, args.height)
-    return scans, described
-
-
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from fapc import eval_plot, eval_report
+    from fapc import eval_plot, eval_report, eval_scans
 
     try:
         for flag, path in (("--weights", args.weights),
@@ -439,7 +378,7 @@ def run(args: argparse.Namespace) -> int:
         config = EvalConfig(points_per_frame=args.points, max_fusions=args.max_fusions,
                             cohort_fusions=args.cohort, device=args.device,
                             boundary_px=args.boundary_px)
-        scans, described = _scans(args)
+        scans, described = eval_scans.from_args(args)
         sweep = neighbourhood_sweep(args.neighbourhood_sizes)
     except ValueError as err:  # bad settings or a seed range used in training
         print(f"fapc evaluate: error: {err}", file=sys.stderr)

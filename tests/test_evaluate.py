@@ -8,6 +8,7 @@ from fapc import cli, eval_heldout, eval_plot, eval_report
 from fapc.data.frame import Frame, Intrinsics
 from fapc.data.labels import IGNORE, NUM_CLASSES, NYU40, nyu40_to_class
 from fapc.data.synthetic import SensorConfig, SyntheticScan
+from fapc.eval_scans import Scan
 from fapc.eval_scoring import (
     FusionCounter,
     SceneTruth,
@@ -21,7 +22,6 @@ from fapc.evaluate import (
     ABLATIONS,
     BASELINE,
     EvalConfig,
-    Scan,
     ScanResult,
     evaluate,
     evaluate_scan,
