@@ -1,7 +1,8 @@
-"""What the fencing check costs a read: GetSession and GetMap with and without a store.
+"""What the fencing check costs a read: GetSession, GetMap and ListSessions with and
+without a store.
 
-    python benchmarks/bench_fencing.py            # 300 GetSession, 30 GetMap per store
-    python benchmarks/bench_fencing.py --quick    # 60 and 6
+    python benchmarks/bench_fencing.py            # 300 GetSession, 30 GetMap, 100 List128
+    python benchmarks/bench_fencing.py --quick    # 60, 6 and 20 List16
 
 With a snapshot store configured, GetSession, GetMap, a StreamFrames attach and a
 ResumeSession first read the session's ownership epoch from the store, so that a replica
@@ -9,9 +10,10 @@ that lost the session answers nothing from its stale copy (docs/sessions.md). Th
 in-process servers on free ports, the same untrained light network: no store (the
 baseline, no check), a folder store, a Redis (``FAPC_TEST_REDIS_URL`` or a private
 ``redis-server``, when installed). Each holds one session with the same 5 synthetic
-320x240 frames fused. The calls go round-robin over the servers, one call at a time, so
-the load of other jobs hits all three alike. Medians and p99 of the client's round trip;
-ratios are against the no-store server measured in the same run.
+320x240 frames fused; ListSessions (``ListN``) lists it and N - 1 more sessions without
+frames, each of which it checks too. The calls go round-robin over the servers, one call
+at a time, so the load of other jobs hits all three alike. Medians and p99 of the
+client's round trip; ratios are against the no-store server measured in the same run.
 """
 
 from __future__ import annotations
@@ -33,18 +35,19 @@ from bench_snapshots import private_redis
 
 from fapc.client import SESSION_HEADER, frame_request, session_config
 from fapc.data.synthetic import SyntheticScan
-from fapc.server import MetricsConfig, ServerConfig, WorkersConfig, create_server
+from fapc.server import LimitsConfig, MetricsConfig, ServerConfig, WorkersConfig, create_server
 from fapc.server.app import load_model
 from fapc.server.config import ModelSettings, SnapshotConfig
 from fapc.v1 import service_pb2 as pb
 from fapc.v1 import service_pb2_grpc as pb_grpc
 
 
-async def start(model, snapshots: SnapshotConfig, scan: SyntheticScan):
-    """A server with ``snapshots``, a stub, and a session with the scan's frames fused."""
+async def start(model, snapshots: SnapshotConfig, scan: SyntheticScan, sessions: int):
+    """A server with ``snapshots`` for up to ``sessions``, a stub, and a session with the
+    scan's frames fused."""
     config = ServerConfig(host="127.0.0.1", port=0, metrics=MetricsConfig(port=-1),
                           workers=WorkersConfig(workers=1, torch_threads=1),
-                          snapshots=snapshots)
+                          limits=LimitsConfig(max_sessions=sessions), snapshots=snapshots)
     server, port = await create_server(config, model=model, model_name="untrained")
     channel = grpc.aio.insecure_channel(f"127.0.0.1:{port}")
     stub = pb_grpc.SegmentationServiceStub(channel)
@@ -81,12 +84,19 @@ async def run(args: argparse.Namespace) -> None:
     print(f"{os.cpu_count()} cores, load {os.getloadavg()[0]:.2f}; {platform.platform()}; "
           f"redis: {redis_url or 'none'}")
     servers = {}
+    listed = 16 if args.quick else args.listed
     try:
         for name, snapshots in stores.items():
-            servers[name] = await start(model, replace(snapshots, every_frames=0), scan)
+            servers[name] = await start(model, replace(snapshots, every_frames=0), scan,
+                                        listed)
+        for _, _, stub, _ in servers.values():  # sessions without frames, for ListSessions
+            for _ in range(listed - 1):
+                await stub.CreateSession(session_config(scan.intrinsics, points_per_frame=1024))
         calls = {"GetSession": lambda stub, sid: stub.GetSession(pb.SessionRef(session_id=sid)),
-                 "GetMap": get_map}
-        counts = {"GetSession": 60 if args.quick else 300, "GetMap": 6 if args.quick else 30}
+                 "GetMap": get_map,
+                 f"List{listed}": lambda stub, sid: stub.ListSessions(pb.ListSessionsRequest())}
+        counts = {"GetSession": 60 if args.quick else 300, "GetMap": 6 if args.quick else 30,
+                  f"List{listed}": 20 if args.quick else 100}
         print(f"{'call':<11} {'store':<7} {'n':>4} {'p50 ms':>8} {'p99 ms':>8} "
               f"{'p50 / none':>10}")
         for call_name, call in calls.items():
@@ -112,6 +122,8 @@ async def run(args: argparse.Namespace) -> None:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true", help="fewer calls (a smoke run)")
+    p.add_argument("--listed", type=int, default=128,
+                   help="sessions open on each server for the ListSessions rows")
     asyncio.run(run(p.parse_args()))
 
 

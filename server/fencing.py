@@ -12,11 +12,11 @@ as for any closed session.
 
 from __future__ import annotations
 
-from collections.abc import Awaitable, Callable
+from collections.abc import Awaitable, Callable, Sequence
 
 from fapc.server.backlog import Backlog, Fail
 from fapc.server.metrics import Metrics
-from fapc.server.resume import Snapshotter, stale
+from fapc.server.resume import Snapshotter, stale, stale_many
 from fapc.server.sessions import Session, SessionFenced, SessionManager
 
 
@@ -62,6 +62,16 @@ class Fence:
             async with session.lock:  # after the frame in progress
                 self.drop(session, fenced)
             raise fenced
+
+    async def check_many(self, sessions: Sequence[Session], why: str) -> list[bool]:
+        """:meth:`check` of many sessions with one store read (ListSessions): whether each
+        is still this replica's; the others are dropped."""
+        fenced = await stale_many(self.snapshots, sessions, why)
+        for session, error in zip(sessions, fenced, strict=True):
+            if error is not None:
+                async with session.lock:
+                    self.drop(session, error)
+        return [error is None for error in fenced]
 
     async def _dropping(self, write: Awaitable[object], session: Session) -> None:
         try:

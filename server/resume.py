@@ -17,6 +17,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
+from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 
 import grpc
@@ -163,9 +164,10 @@ class Snapshotter:
         except SnapshotStoreError as e:
             raise ServiceError(grpc.StatusCode.UNAVAILABLE, str(e)) from None
 
-    async def owner_epoch(self, session_id: str) -> int:
-        """The store's epoch of the session now (raises :class:`SnapshotStoreError`)."""
-        return await self._run(self.store.current, session_id)
+    async def owner_epochs(self, session_ids: Sequence[str]) -> list[int | None]:
+        """The store's epochs of the sessions now, in one store request (None: that
+        session's record is damaged; raises :class:`SnapshotStoreError`)."""
+        return await self._run(self.store.currents, list(session_ids))
 
     def fenced(self, session: Session, refused: SnapshotFenced, why: str) -> SessionFenced:
         """Count and log a refused write; the error to end the session's calls with."""
@@ -258,17 +260,38 @@ async def stale(snapshots: Snapshotter | None, session: Session,
     """A call for a session open here (``why``: resume, read, stream): the error to drop
     it with when another replica claimed it since (an unreachable store: None, this
     replica keeps it)."""
-    if snapshots is None or session.epoch == 0:
-        return session.fenced
-    try:
-        current = await snapshots.owner_epoch(session.id)
-    except (SnapshotStoreError, ValueError) as e:
-        log.warning("epoch check failed", extra={"session": session.id, "error": str(e)})
-        return session.fenced
-    if current == session.epoch:
-        return session.fenced
-    return snapshots.fenced(session, SnapshotFenced(snapshots.store.describe(), session.id,
-                                                    session.epoch, current), why)
+    return (await stale_many(snapshots, [session], why))[0]
+
+
+async def stale_many(snapshots: Snapshotter | None, sessions: Sequence[Session],
+                     why: str) -> list[SessionFenced | None]:
+    """:func:`stale` of each session, with one store request for all (ListSessions)."""
+    claimed = [s for s in sessions if s.epoch != 0] if snapshots is not None else []
+    current: dict[str, int | None] = {}
+    if claimed:
+        try:
+            epochs = await snapshots.owner_epochs([s.id for s in claimed])
+        except (SnapshotStoreError, ValueError) as e:
+            log.warning("epoch check failed", extra={
+                "session": claimed[0].id if len(claimed) == 1 else f"{len(claimed)} sessions",
+                "error": str(e)})
+            epochs = [None] * len(claimed)
+        else:
+            for session, epoch in zip(claimed, epochs, strict=True):
+                if epoch is None:
+                    log.warning("epoch check failed", extra={
+                        "session": session.id, "error": "the stored ownership record is "
+                        f"not an epoch ({snapshots.store.describe()})"})
+        current = dict(zip((s.id for s in claimed), epochs, strict=True))
+    out = []
+    for session in sessions:
+        epoch = current.get(session.id)
+        if epoch is None or epoch == session.epoch:  # unknown or still ours
+            out.append(session.fenced)
+        else:
+            out.append(snapshots.fenced(session, SnapshotFenced(
+                snapshots.store.describe(), session.id, session.epoch, epoch), why))
+    return out
 
 
 async def _owned_snapshot(snapshots: Snapshotter, session_id: str, principal: str | None,

@@ -207,18 +207,11 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
         principal = current_principal()  # auth on: only the caller's own sessions
         if principal is not None:
             open_sessions = [s for s in open_sessions if s.principal == principal.name]
-        # one concurrent store read per session: a copy another replica claimed since is
-        # dropped here instead of listed
-        kept = await asyncio.gather(*(self._still_ours(s) for s in open_sessions))
+        # one store read for all: a copy another replica claimed since is dropped here
+        # instead of listed
+        kept = await self.fence.check_many(open_sessions, "read")
         return pb.ListSessionsResponse(
             sessions=[s.info() for s, ours in zip(open_sessions, kept, strict=True) if ours])
-
-    async def _still_ours(self, session: Session) -> bool:
-        try:
-            await self.fence.check(session, "read")
-        except SessionFenced:
-            return False
-        return True
 
     async def GetServerInfo(self, request: pb.GetServerInfoRequest,
                             context: grpc.aio.ServicerContext) -> pb.ServerInfo:

@@ -6,6 +6,8 @@ blob and the fencing rules); the ownership epoch's check and the write are one L
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 from fapc.server.snapshots import SnapshotFenced, SnapshotStoreError, check_id
 
 # Redis scripts: KEYS snapshot, owner key (_CLAIM: owner key); ARGV as put/delete pass. _PUT
@@ -93,6 +95,15 @@ class RedisStore:
         if not value.isdigit():
             raise self._not_epoch(session_id)
         return int(value)
+
+    def currents(self, session_ids: Sequence[str]) -> list[int | None]:
+        if not session_ids:
+            return []
+        try:  # one MGET: one round trip however many sessions
+            values = self._redis.mget([self.owner_key(s) for s in session_ids])
+        except self._errors as e:
+            raise self._fail(f"read the epochs of {len(session_ids)} sessions", e) from None
+        return [int(v or b"0") if (v or b"0").isdigit() else None for v in values]
 
     def put(self, session_id: str, data: bytes, epoch: int) -> None:
         keys = [self.key(session_id), self.owner_key(session_id)]

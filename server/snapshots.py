@@ -35,7 +35,7 @@ import os
 import re
 import struct
 import uuid
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
@@ -134,6 +134,10 @@ class SnapshotStore(Protocol):
 
     def current(self, session_id: str) -> int: ...  # the stored epoch; 0: never claimed
 
+    # current() of each id in one request; None where the stored record is not an epoch
+    # (SnapshotStoreError only when the store cannot be read at all)
+    def currents(self, session_ids: Sequence[str]) -> list[int | None]: ...
+
     def put(self, session_id: str, data: bytes, epoch: int) -> None: ...  # or SnapshotFenced
 
     def get(self, session_id: str) -> bytes | None: ...  # None: no snapshot
@@ -225,6 +229,9 @@ class LocalDirStore:
                 raise ValueError(f"unexpected fields {sorted(record)}")
             return record["epoch"]
         except FileNotFoundError:
+            if not self.path.is_dir():  # an unmounted volume is not "never claimed"
+                raise SnapshotStoreError(f"snapshot store {self.path}: the folder is gone") \
+                    from None
             return 0
         except (ValueError, AttributeError) as e:
             raise SnapshotStoreError(f"snapshot store {self.path}: {path.name} is not an "
@@ -247,6 +254,17 @@ class LocalDirStore:
 
     def current(self, session_id: str) -> int:
         return self._epoch(session_id)
+
+    def currents(self, session_ids: Sequence[str]) -> list[int | None]:
+        if not self.path.is_dir():
+            raise SnapshotStoreError(f"snapshot store {self.path}: the folder is gone")
+        epochs: list[int | None] = []
+        for session_id in session_ids:
+            try:
+                epochs.append(self._epoch(session_id))
+            except SnapshotStoreError:  # a damaged record: that session alone is unknown
+                epochs.append(None)
+        return epochs
 
     def put(self, session_id: str, data: bytes, epoch: int) -> None:
         final = self.file(session_id)

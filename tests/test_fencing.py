@@ -17,6 +17,7 @@ import asyncio
 import contextlib
 import hashlib
 import json
+import shutil
 import struct
 import subprocess
 import sys
@@ -37,6 +38,7 @@ from fapc.server.snapshots import (
     MAGIC,
     LocalDirStore,
     SnapshotFenced,
+    SnapshotStoreError,
     decode_snapshot,
 )
 from fapc.v1 import service_pb2 as pb
@@ -94,6 +96,33 @@ def test_claims_count_up_and_a_stale_write_or_delete_changes_nothing(snapshots):
     assert store.get(SID) == b"second owner"
     store.delete(SID, second)
     assert store.get(SID) is None and store.current(SID) == 0
+
+
+def test_currents_reads_every_epoch_at_once_and_names_a_damaged_one(snapshots):
+    store = open_store(snapshots)
+    a, b, never, damaged = ("a" * 24, "b" * 24, "c" * 24, "d" * 24)
+    for sid in (a, b, b, damaged):
+        store.claim(sid)
+    assert store.currents([]) == []
+    assert store.currents([a, b, never]) == [store.current(a), 2, 0] == [1, 2, 0]
+    if snapshots.store == "dir":
+        store.owner_file(damaged).write_text("not a record")
+    else:
+        store._redis.set(store.owner_key(damaged), b"x")
+    with pytest.raises(SnapshotStoreError):
+        store.current(damaged)
+    assert store.currents([a, damaged, b]) == [1, None, 2]  # only that one unknown
+
+
+def test_a_folder_store_whose_folder_is_gone_reads_as_an_error_not_as_unclaimed(tmp_path):
+    """An unmounted volume must not read as "epoch 0", which would fence every session."""
+    store = LocalDirStore(tmp_path / "store")
+    store.claim(SID)
+    shutil.rmtree(tmp_path / "store")
+    with pytest.raises(SnapshotStoreError, match="folder is gone"):
+        store.current(SID)
+    with pytest.raises(SnapshotStoreError, match="folder is gone"):
+        store.currents([SID])
 
 
 def test_a_refused_folder_write_leaves_no_temporary_file(tmp_path):
@@ -367,6 +396,8 @@ async def test_an_unreachable_store_fences_nobody(model, scan, frames, tmp_path)
             assert len((await get_map(a.stub, sid))["labels"]) == info.map_points > 0
             results, error = await stream(a.stub, sid, [request(frames[2], sid)])
             assert error is None and [r.index for r in results] == [2]
+            listed = await a.stub.ListSessions(pb.ListSessionsRequest())
+            assert [s.session_id for s in listed.sessions] == [sid]
             assert a.server.servicer.sessions.get(sid).fenced is None
     finally:
         proc.kill()
