@@ -96,7 +96,7 @@ class FapcServer:
         self.port = tls.add_port(self.grpc, f"{config.host}:{config.port}", config.tls)
         if self.port == 0:
             raise RuntimeError(f"cannot listen on {config.host}:{config.port}")
-        self._reaper: asyncio.Task | None = None
+        self._tasks: list[asyncio.Task] = []  # the idle reaper, the attached-stream check
 
     async def _set_health(self, status: int) -> None:
         for name in ("", SERVICE_NAME):
@@ -117,7 +117,9 @@ class FapcServer:
             raise
         self.servicer.load(model, model_name or "custom")
         self.servicer.metrics.serve_http(self.config.metrics.host, self.config.metrics.port)
-        self._reaper = asyncio.create_task(self.servicer.reap_forever())
+        self._tasks.append(asyncio.create_task(self.servicer.reap_forever()))
+        if self.servicer.snapshots is not None and self.config.snapshots.fence_check_s > 0:
+            self._tasks.append(asyncio.create_task(self.servicer.check_streams_forever()))
         await self._set_health(health_pb2.HealthCheckResponse.SERVING)
         log.info("server ready", extra={"port": self.port, "model": model_name,
                                         "device": self.servicer.device,
@@ -134,8 +136,8 @@ class FapcServer:
         grace = self.config.grace_s if grace is None else grace
         await self._set_health(health_pb2.HealthCheckResponse.NOT_SERVING)
         await self.servicer.drain()  # streams end, open sessions are snapshotted
-        if self._reaper is not None:
-            self._reaper.cancel()
+        for task in self._tasks:
+            task.cancel()
         await self.grpc.stop(grace)
         self.servicer.shutdown()
         log.info("server stopped", extra={"port": self.port})

@@ -130,11 +130,15 @@ class SnapshotConfig:
     every_s: float = 0.0  # ... or once this many seconds passed since its last; 0 = not by time
     keep_on_close: bool = False  # CloseSession writes a final snapshot (resumable) instead
     # of deleting the session's; idle expiry and drain always write one
+    # check the epochs of the sessions streaming here this often (one store request for
+    # all) and end the streams of those another replica claimed since; 0 = only at the
+    # next write or read
+    fence_check_s: float = 2.0
 
     def __post_init__(self) -> None:
         if self.store not in ("", "dir", "redis"):
             raise ValueError(f"snapshots.store must be '', 'dir' or 'redis', got {self.store!r}")
-        for name in ("every_frames", "every_s", "ttl_s"):
+        for name in ("every_frames", "every_s", "ttl_s", "fence_check_s"):
             if getattr(self, name) < 0:
                 raise ValueError(f"snapshots.{name} must be >= 0, got {getattr(self, name)}")
         if self.store == "dir" and not self.path:

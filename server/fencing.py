@@ -2,8 +2,10 @@
 
 Every snapshot write and delete carries the ownership epoch the replica claimed when it
 created or resumed the session (:mod:`fapc.server.resume`). When the store refuses one
-(another replica resumed the session since), or a ResumeSession, GetSession, GetMap or
-StreamFrames finds the store's epoch moved on, :class:`Fence` drops the session here:
+(another replica resumed the session since), or a ResumeSession, GetSession, GetMap,
+ListSessions or StreamFrames, or the periodic check of attached streams
+(``snapshots.fence_check_s``), finds the store's epoch moved on, :class:`Fence` drops
+the session here:
 the call, and its attached stream, end with ``FAILED_PRECONDITION`` ("session <id> is
 now served by another replica (epoch N > M)"), its memory is released, and later calls
 for the id get ``NOT_FOUND`` ("session <id> was moved to another replica (epoch N > M)"),
@@ -63,10 +65,12 @@ class Fence:
                 self.drop(session, fenced)
             raise fenced
 
-    async def check_many(self, sessions: Sequence[Session], why: str) -> list[bool]:
-        """:meth:`check` of many sessions with one store read (ListSessions): whether each
-        is still this replica's; the others are dropped."""
-        fenced = await stale_many(self.snapshots, sessions, why)
+    async def check_many(self, sessions: Sequence[Session], why: str,
+                         background: bool = False) -> list[bool]:
+        """:meth:`check` of many sessions with one store read (ListSessions, attached
+        streams): whether each is still this replica's; the others are dropped, their
+        streams ended."""
+        fenced = await stale_many(self.snapshots, sessions, why, background)
         for session, error in zip(sessions, fenced, strict=True):
             if error is not None:
                 async with session.lock:

@@ -37,8 +37,9 @@ class Metrics:
                                           "Taking and writing one session snapshot",
                                           buckets=_BUCKETS, registry=r)
         self.snapshots_fenced = Counter(
-            "fapc_snapshots_fenced", "Snapshot writes or deletes refused because another "
-            "replica claimed the session since (the session is dropped here), by why",
+            "fapc_snapshots_fenced", "Sessions dropped here because another replica "
+            "claimed them since (a refused snapshot write or delete, or an epoch check), "
+            "by why",
             ["why"], registry=r)
         self.sessions_resumed = Counter("fapc_sessions_resumed",
                                         "Sessions restored from a snapshot", registry=r)

@@ -164,9 +164,13 @@ class Snapshotter:
         except SnapshotStoreError as e:
             raise ServiceError(grpc.StatusCode.UNAVAILABLE, str(e)) from None
 
-    async def owner_epochs(self, session_ids: Sequence[str]) -> list[int | None]:
+    async def owner_epochs(self, session_ids: Sequence[str],
+                           background: bool = False) -> list[int | None]:
         """The store's epochs of the sessions now, in one store request (None: that
-        session's record is damaged; raises :class:`SnapshotStoreError`)."""
+        session's record is damaged; raises :class:`SnapshotStoreError`). ``background``:
+        on the loop's default threads, so a slow store never holds a frame worker."""
+        if background:
+            return await asyncio.to_thread(self.store.currents, list(session_ids))
         return await self._run(self.store.currents, list(session_ids))
 
     def fenced(self, session: Session, refused: SnapshotFenced, why: str) -> SessionFenced:
@@ -263,14 +267,15 @@ async def stale(snapshots: Snapshotter | None, session: Session,
     return (await stale_many(snapshots, [session], why))[0]
 
 
-async def stale_many(snapshots: Snapshotter | None, sessions: Sequence[Session],
-                     why: str) -> list[SessionFenced | None]:
-    """:func:`stale` of each session, with one store request for all (ListSessions)."""
+async def stale_many(snapshots: Snapshotter | None, sessions: Sequence[Session], why: str,
+                     background: bool = False) -> list[SessionFenced | None]:
+    """:func:`stale` of each session, with one store request for all (ListSessions, the
+    check of attached streams; ``background``: see :meth:`Snapshotter.owner_epochs`)."""
     claimed = [s for s in sessions if s.epoch != 0] if snapshots is not None else []
     current: dict[str, int | None] = {}
     if claimed:
         try:
-            epochs = await snapshots.owner_epochs([s.id for s in claimed])
+            epochs = await snapshots.owner_epochs([s.id for s in claimed], background)
         except (SnapshotStoreError, ValueError) as e:
             log.warning("epoch check failed", extra={
                 "session": claimed[0].id if len(claimed) == 1 else f"{len(claimed)} sessions",

@@ -381,6 +381,26 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
             except Exception:
                 log.exception("idle reaper failed")
 
+    async def check_streams(self) -> int:
+        """End the streams attached here whose sessions another replica claimed since, and
+        drop those sessions (one store request for all); returns how many."""
+        manager = self._sessions
+        streaming = [s for s in manager.sessions() if s.stream is not None] \
+            if manager is not None and self.snapshots is not None else []
+        if not streaming:
+            return 0
+        kept = await self.fence.check_many(streaming, "attached", background=True)
+        return kept.count(False)
+
+    async def check_streams_forever(self) -> None:
+        period = self.config.snapshots.fence_check_s
+        while True:
+            await asyncio.sleep(period)
+            try:
+                await self.check_streams()
+            except Exception:
+                log.exception("attached-stream fence check failed")
+
     async def drain(self) -> None:
         """No new sessions; every stream ends after its frame in progress (UNAVAILABLE with
         ``x-fapc-resume: 1``); with a store, every open session is snapshotted first."""

@@ -59,10 +59,13 @@ def frames(scan):
 @pytest.fixture(params=["dir", "redis"])
 def snapshots(request, tmp_path) -> SnapshotConfig:
     """The shared store's settings: a folder, or a real Redis under a fresh key prefix."""
+    # fence_check_s 0: these tests see what writes and reads find; the periodic check of
+    # attached streams has its own test
     if request.param == "dir":
-        return SnapshotConfig(store="dir", path=str(tmp_path / "store"), every_frames=2)
+        return SnapshotConfig(store="dir", path=str(tmp_path / "store"), every_frames=2,
+                              fence_check_s=0)
     url = request.getfixturevalue("redis_url")
-    return SnapshotConfig(store="redis", redis_url=url, every_frames=2,
+    return SnapshotConfig(store="redis", redis_url=url, every_frames=2, fence_check_s=0,
                           redis_prefix=f"fapc:test-fencing:{uuid.uuid4().hex}:")
 
 
@@ -357,6 +360,35 @@ async def test_a_replica_that_lost_the_session_no_longer_lists_it(model, scan, f
         assert [s.session_id for s in listed.sessions] == [sid]
 
 
+async def test_a_stream_left_attached_to_the_replica_that_lost_the_session_is_ended(
+        model, scan, frames, snapshots):
+    """The client's stream stays open on A, sending nothing, while B resumes the session:
+    A's periodic check of its attached streams (one store request) finds B's claim, ends
+    the stream FAILED_PRECONDITION and drops A's copy, without waiting for a write."""
+    config = config_with(replace(snapshots, fence_check_s=0.2))
+    async with serving(model, config) as a, serving(model, config) as b:
+        mine = await new_session(a.stub, scan)
+        still_mine = OpenStream(a.stub, mine)  # attached to A and still A's: left alone
+        assert (await still_mine.frame(request(frames[0], mine))).index == 0
+        sid, on_a, _ = await a_then_b(a, b, scan, frames)
+        code, details, trailers = await on_a.status(bound_s=30)
+        assert code == grpc.StatusCode.FAILED_PRECONDITION
+        assert details == f"session {sid} is now served by another replica (epoch 2 > 1)"
+        assert ("x-fapc-resume", "1") not in trailers
+        assert fenced_count(a, "attached") == 1
+        assert [s.id for s in a.server.servicer.sessions.sessions()] == [mine]
+        assert (await still_mine.frame(request(frames[1], mine))).index == 1
+        await still_mine.queue.put(None)
+        assert (await still_mine.status())[0] == grpc.StatusCode.OK
+        assert decode_snapshot(open_store(snapshots).get(sid), "t").last_index == 7  # B's
+
+
+def test_the_attached_stream_check_is_configurable_and_checked():
+    assert SnapshotConfig().fence_check_s == 2.0
+    with pytest.raises(ValueError, match="fence_check_s must be >= 0"):
+        SnapshotConfig(store="dir", path="x", fence_check_s=-1)
+
+
 async def test_reads_of_a_session_nobody_else_claimed_are_answered(model, scan, frames,
                                                                   snapshots):
     """The check costs the owner nothing but the store read: its reads and a new stream
@@ -389,15 +421,22 @@ async def test_an_unreachable_store_fences_nobody(model, scan, frames, tmp_path)
             sid = await new_session(a.stub, scan)
             results, error = await stream(a.stub, sid, [request(f, sid) for f in frames[:2]])
             assert error is None and len(results) == 2
+            other = await new_session(a.stub, scan)
+            attached = OpenStream(a.stub, other)
+            assert (await attached.frame(request(frames[0], other))).index == 0
             proc.kill()
             proc.wait(10)
+            assert await a.server.servicer.check_streams() == 0  # attached streams kept too
+            assert (await attached.frame(request(frames[1], other))).index == 1
+            await attached.queue.put(None)
+            assert (await attached.status())[0] == grpc.StatusCode.OK
             info = await a.stub.GetSession(pb.SessionRef(session_id=sid))
             assert info.frames_processed == 2
             assert len((await get_map(a.stub, sid))["labels"]) == info.map_points > 0
             results, error = await stream(a.stub, sid, [request(frames[2], sid)])
             assert error is None and [r.index for r in results] == [2]
             listed = await a.stub.ListSessions(pb.ListSessionsRequest())
-            assert [s.session_id for s in listed.sessions] == [sid]
+            assert sorted(s.session_id for s in listed.sessions) == sorted([sid, other])
             assert a.server.servicer.sessions.get(sid).fenced is None
     finally:
         proc.kill()
