@@ -109,7 +109,7 @@ class OnlineSegmenter:
         """
         check_frame(frame, self.intrinsics, self.config)
         pix = self._sample(frame)
-        out = self._point_stage(frame, pix, features, {})
+        out = self._point_stage(frame, pix, features, None)
         self._finish(frame)
         inv = torch.from_numpy(out.inverse).to(out.logits.device)
         return TrainStep(out.logits[inv], pix.rows[out.kept], pix.cols[out.kept])
@@ -124,9 +124,13 @@ class OnlineSegmenter:
         return backproject(frame.depth, frame.intrinsics, frame.pose, flat)
 
     def _point_stage(
-        self, frame: Frame, pix: PixelPoints, fmap: torch.Tensor, timings: dict[str, float]
+        self, frame: Frame, pix: PixelPoints, fmap: torch.Tensor,
+        timings: dict[str, float] | None,
     ) -> _Step:
         c, tree, device = self.config, self.tree, fmap.device
+        # training (timings None) skips the CUDA synchronisations that time each stage
+        sync = device if timings is not None else None
+        timings = {} if timings is None else timings
         pixel_feats = sample_pixel_features(fmap, pix.rows, pix.cols, frame.height, frame.width)
         t = time.perf_counter()
         res = tree.update(pix.points, int(frame.index))
@@ -142,13 +146,13 @@ class OnlineSegmenter:
         nb = self.neighbourhood(ids)
         gathered = gather_neighbourhood(ids, fused2d, nb.index, nb.valid, tree.xyz,
                                         tree.slot(memory.F2D))
-        timings["neighbours"] = _ms(t, device)
+        timings["neighbours"] = _ms(t, sync)
         t = time.perf_counter()
         conv = self.model.point_features(*gathered)  # (U, D)
         has_best = torch.from_numpy(np.isfinite(tree.slot(memory.BEST_UNC)[ids])).to(device)
         best = memory.read_features(tree, memory.BEST, ids, device)
         logits = self.model.classify(f2f_fuse(conv, best, has_best, c.fusion_f2f))
-        timings["point_conv"] = _ms(t, device)
+        timings["point_conv"] = _ms(t, sync)
         t = time.perf_counter()
         mc = self.model.config
         with torch.no_grad():
