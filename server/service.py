@@ -14,7 +14,7 @@ import asyncio
 import contextlib
 import logging
 import time
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Awaitable, Callable
 from concurrent.futures import ThreadPoolExecutor
 
 import grpc
@@ -373,13 +373,8 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
         return len(idle)
 
     async def reap_forever(self) -> None:
-        period = min(5.0, self.config.limits.idle_timeout_s / 4)
-        while True:
-            await asyncio.sleep(period)
-            try:
-                await self.expire_idle()
-            except Exception:
-                log.exception("idle reaper failed")
+        await _every(min(5.0, self.config.limits.idle_timeout_s / 4), self.expire_idle,
+                     "idle reaper")
 
     async def check_streams(self) -> int:
         """End the streams attached here whose sessions another replica claimed since, and
@@ -393,13 +388,8 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
         return kept.count(False)
 
     async def check_streams_forever(self) -> None:
-        period = self.config.snapshots.fence_check_s
-        while True:
-            await asyncio.sleep(period)
-            try:
-                await self.check_streams()
-            except Exception:
-                log.exception("attached-stream fence check failed")
+        await _every(self.config.snapshots.fence_check_s, self.check_streams,
+                     "attached-stream fence check")
 
     async def drain(self) -> None:
         """No new sessions; every stream ends after its frame in progress (UNAVAILABLE with
@@ -417,3 +407,13 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
         self.pool.shutdown(wait=False, cancel_futures=True)
         self.metrics.stop_http()
         torch.set_num_threads(self._threads_before)
+
+
+async def _every(period_s: float, job: Callable[[], Awaitable[object]], what: str) -> None:
+    """Run ``job`` every ``period_s`` until cancelled; a failure is logged, not fatal."""
+    while True:
+        await asyncio.sleep(period_s)
+        try:
+            await job()
+        except Exception:
+            log.exception("%s failed", what)
