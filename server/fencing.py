@@ -18,7 +18,7 @@ from collections.abc import Awaitable, Callable, Sequence
 
 from fapc.server.backlog import Backlog, Fail
 from fapc.server.metrics import Metrics
-from fapc.server.resume import Snapshotter, stale, stale_many
+from fapc.server.resume import Snapshotter, stale_many
 from fapc.server.sessions import Session, SessionFenced, SessionManager
 
 
@@ -59,10 +59,8 @@ class Fence:
         """A call for a session open here (``why``: resume, read, stream; one store read):
         drop it and raise :class:`SessionFenced` when another replica claimed it since, so
         no caller is answered from a stale copy (ResumeSession then restores the store's)."""
-        fenced = await stale(self.snapshots, session, why)
+        fenced = (await self._drop_stale([session], why))[0]
         if fenced is not None:
-            async with session.lock:  # after the frame in progress
-                self.drop(session, fenced)
             raise fenced
 
     async def check_many(self, sessions: Sequence[Session], why: str,
@@ -70,12 +68,16 @@ class Fence:
         """:meth:`check` of many sessions with one store read (ListSessions, attached
         streams): whether each is still this replica's; the others are dropped, their
         streams ended."""
+        return [e is None for e in await self._drop_stale(sessions, why, background)]
+
+    async def _drop_stale(self, sessions: Sequence[Session], why: str,
+                          background: bool = False) -> list[SessionFenced | None]:
         fenced = await stale_many(self.snapshots, sessions, why, background)
         for session, error in zip(sessions, fenced, strict=True):
             if error is not None:
-                async with session.lock:
+                async with session.lock:  # after the frame in progress
                     self.drop(session, error)
-        return [error is None for error in fenced]
+        return fenced
 
     async def _dropping(self, write: Awaitable[object], session: Session) -> None:
         try:

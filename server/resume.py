@@ -259,18 +259,12 @@ async def claim_new(snapshots: Snapshotter | None, manager: SessionManager,
         raise
 
 
-async def stale(snapshots: Snapshotter | None, session: Session,
-                why: str) -> SessionFenced | None:
-    """A call for a session open here (``why``: resume, read, stream): the error to drop
-    it with when another replica claimed it since (an unreachable store: None, this
-    replica keeps it)."""
-    return (await stale_many(snapshots, [session], why))[0]
-
-
 async def stale_many(snapshots: Snapshotter | None, sessions: Sequence[Session], why: str,
                      background: bool = False) -> list[SessionFenced | None]:
-    """:func:`stale` of each session, with one store request for all (ListSessions, the
-    check of attached streams; ``background``: see :meth:`Snapshotter.owner_epochs`)."""
+    """For calls on sessions open here (``why``: resume, read, stream, attached): the
+    error to drop each with when another replica claimed it since, else None (an
+    unreachable store or a damaged record: None, this replica keeps it). One store request
+    for all; ``background``: see :meth:`Snapshotter.owner_epochs`."""
     claimed = [s for s in sessions if s.epoch != 0] if snapshots is not None else []
     current: dict[str, int | None] = {}
     if claimed:

@@ -89,12 +89,13 @@ class RedisStore:
 
     def current(self, session_id: str) -> int:
         try:
-            value = self._redis.get(self.owner_key(session_id)) or b"0"
+            value = self._redis.get(self.owner_key(session_id))
         except self._errors as e:
             raise self._fail(f"read the epoch of {session_id}", e) from None
-        if not value.isdigit():
+        epoch = _epoch(value)
+        if epoch is None:
             raise self._not_epoch(session_id)
-        return int(value)
+        return epoch
 
     def currents(self, session_ids: Sequence[str]) -> list[int | None]:
         if not session_ids:
@@ -103,7 +104,7 @@ class RedisStore:
             values = self._redis.mget([self.owner_key(s) for s in session_ids])
         except self._errors as e:
             raise self._fail(f"read the epochs of {len(session_ids)} sessions", e) from None
-        return [int(v or b"0") if (v or b"0").isdigit() else None for v in values]
+        return [_epoch(v) for v in values]
 
     def put(self, session_id: str, data: bytes, epoch: int) -> None:
         keys = [self.key(session_id), self.owner_key(session_id)]
@@ -136,3 +137,9 @@ class RedisStore:
 
     def describe(self) -> str:
         return f"redis:{self.url}"
+
+
+def _epoch(value: bytes | None) -> int | None:
+    """A stored owner key's epoch (absent: 0, never claimed); None when it is not one."""
+    value = value or b"0"
+    return int(value) if value.isdigit() else None

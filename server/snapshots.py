@@ -177,6 +177,9 @@ class LocalDirStore:
     def _fail(self, what: str, e: OSError) -> SnapshotStoreError:
         return SnapshotStoreError(f"snapshot store {self.path}: cannot {what}: {e}")
 
+    def _gone(self) -> SnapshotStoreError:
+        return SnapshotStoreError(f"snapshot store {self.path}: the folder is gone")
+
     def describe(self) -> str:
         return f"dir:{self.path}"
 
@@ -230,8 +233,7 @@ class LocalDirStore:
             return record["epoch"]
         except FileNotFoundError:
             if not self.path.is_dir():  # an unmounted volume is not "never claimed"
-                raise SnapshotStoreError(f"snapshot store {self.path}: the folder is gone") \
-                    from None
+                raise self._gone() from None
             return 0
         except (ValueError, AttributeError) as e:
             raise SnapshotStoreError(f"snapshot store {self.path}: {path.name} is not an "
@@ -256,8 +258,8 @@ class LocalDirStore:
         return self._epoch(session_id)
 
     def currents(self, session_ids: Sequence[str]) -> list[int | None]:
-        if not self.path.is_dir():
-            raise SnapshotStoreError(f"snapshot store {self.path}: the folder is gone")
+        if not self.path.is_dir():  # not per session: that would read as damaged records
+            raise self._gone()
         epochs: list[int | None] = []
         for session_id in session_ids:
             try:
