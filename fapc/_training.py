@@ -176,6 +176,14 @@ class Trainer:
         frame = frame_at_size(self.train_bank.frame(seq.scan, seq.indices[t]), d.width, d.height)
         return augment(frame, seq.augment, self.config.augment)
 
+    def _encode(self, frames: list) -> torch.Tensor:
+        """(S, C, h, w) encoder features of one time step's frames, as one batch."""
+        enc = self.model_config.encoder
+        inputs = [prepare_inputs(f.color, f.depth, enc, self.device, f.intrinsics, f.pose)
+                  for f in frames]
+        return self.model.encode(torch.cat([i[0] for i in inputs]),
+                                 torch.cat([i[1] for i in inputs]))
+
     @torch.no_grad()
     def _fuse_history(self, segs: list[OnlineSegmenter], frames: list) -> None:
         """One time step of every sequence's history: fused into its map, no loss.
@@ -184,11 +192,7 @@ class Trainer:
         features come from the same network as theirs; the map holds detached values
         either way, so this is a loss frame without the loss.
         """
-        enc = self.model_config.encoder
-        inputs = [prepare_inputs(f.color, f.depth, enc, self.device, f.intrinsics, f.pose)
-                  for f in frames]
-        fmap = self.model.encode(torch.cat([i[0] for i in inputs]),
-                                 torch.cat([i[1] for i in inputs]))
+        fmap = self._encode(frames)
         for b, (seg, frame) in enumerate(zip(segs, frames, strict=True)):
             try:
                 seg.train_step(frame, fmap[b])
@@ -197,13 +201,9 @@ class Trainer:
 
     def _frame_losses(self, segs: list[OnlineSegmenter], frames: list) -> np.ndarray:
         """Backward of one time step of every sequence; (loss, point, aux, acc) floats."""
-        enc = self.model_config.encoder
-        inputs = [prepare_inputs(f.color, f.depth, enc, self.device, f.intrinsics, f.pose)
-                  for f in frames]
         frozen = self.config.schedule.freeze_encoder
         with torch.set_grad_enabled(not frozen):
-            fmap = self.model.encode(torch.cat([i[0] for i in inputs]),
-                                     torch.cat([i[1] for i in inputs]))  # (S, C, h, w)
+            fmap = self._encode(frames)
         point_loss, aux_loss, correct, counted = 0.0, 0.0, 0, 0
         for b, (seg, frame) in enumerate(zip(segs, frames, strict=True)):
             if frame.label is None:
