@@ -346,3 +346,77 @@ def test_render_labels_keeps_the_nearest_surface():
     image = render_labels(xyz, labels, intr, np.eye(4))
     assert image[16, 16] == 5 and image[16, 1] == 1 and image[1, 16] == 5
     assert (image != IGNORE).all()
+
+
+def edge_scene(fx: float = 200.0):
+    """A board at 1 m (label 5) over the left 16 columns of a wall at 2 m (label 1).
+
+    Map points are the depth image back-projected on every 2nd row, at columns 0, 4, 8,
+    12 and 15 on the board and 21, 25, ... on the wall: the wall pixels at columns 16 and
+    17 are nearer in the image to a board point than to a wall one.
+    """
+    intr = Intrinsics(fx, fx, 31.5, 23.5, 64, 48)
+    depth = np.full((48, 64), 2.0, np.float32)
+    depth[:, :16] = 1.0
+    cols = np.r_[0, 4, 8, 12, 15, np.arange(21, 64, 4)]
+    rr, cc = np.meshgrid(np.arange(0, 48, 2), cols, indexing="ij")
+    z = depth[rr, cc].ravel()
+    xyz = np.c_[(cc.ravel() - intr.cx) / fx * z, (rr.ravel() - intr.cy) / fx * z, z]
+    labels = np.where(cc.ravel() < 16, 5, 1).astype(np.uint8)
+    return xyz.astype(np.float32), labels, intr, depth
+
+
+def test_surface_render_labels_a_pixel_by_its_neighbours_in_3d():
+    xyz, labels, intr, depth = edge_scene()
+    surface = render_labels(xyz, labels, intr, np.eye(4), depth)
+    splat = render_labels(xyz, labels, intr, np.eye(4), depth, method="splat")
+    # beside the board's silhouette the wall pixels are 1 m from every board point
+    assert np.all(surface[:, 16:18] == 1)
+    assert np.all(splat[:, 16:18] == 5)  # the image-space fill bleeds the board onto the wall
+    assert np.all(surface[:, :16] == 5) and np.all(surface[:, 16:] == 1)
+
+
+def test_surface_render_with_one_neighbour_is_the_nearest_point_within_the_radius():
+    xyz, labels, intr, depth = edge_scene()
+    depth[10:20, 30:40] = 0.0  # no reading: never labelled
+    image = render_labels(xyz, labels, intr, np.eye(4), depth, neighbours=1, radius_m=0.03)
+    rows, cols = np.mgrid[0:48, 0:64]
+    lifted = np.stack([(cols - intr.cx) / intr.fx * depth, (rows - intr.cy) / intr.fy * depth,
+                       depth], -1).reshape(-1, 3)
+    dist = np.linalg.norm(lifted[:, None] - xyz[None].astype(np.float64), axis=2)  # brute force
+    want = np.where(dist.min(axis=1) < 0.03, labels[dist.argmin(axis=1)], IGNORE)
+    want[depth.ravel() == 0] = IGNORE
+    assert 0 < (want == IGNORE).sum() < want.size  # the radius leaves gaps on the wall
+    np.testing.assert_array_equal(image.ravel(), want)
+
+
+def test_surface_render_votes_by_inverse_distance():
+    intr = Intrinsics(100.0, 100.0, 10.0, 10.0, 21, 21)
+    depth = np.full((21, 21), 1.0, np.float32)
+    centre = np.array([0.0, 0.0, 1.0])  # pixel (10, 10) lifted to 3D
+    ring = centre + 0.05 * np.c_[np.cos(np.arange(7)), np.sin(np.arange(7)), np.zeros(7)]
+    labels = np.r_[3, np.full(7, 7)].astype(np.uint8)
+
+    def centre_label(offset_m: float) -> int:
+        xyz = np.concatenate([centre[None] + [offset_m, 0, 0], ring]).astype(np.float32)
+        return int(render_labels(xyz, labels, intr, np.eye(4), depth, neighbours=8)[10, 10])
+
+    assert centre_label(0.0) == 3  # one point on the pixel outweighs seven 5 cm away
+    assert centre_label(0.04) == 7  # 4 cm away it does not
+    with pytest.raises(ValueError, match="method"):
+        render_labels(ring.astype(np.float32), labels[1:], intr, np.eye(4), depth,
+                      method="raytrace")
+
+
+def test_segmenter_renders_by_its_config():
+    seg_surface, seg_splat = make_seg(), make_seg(render="splat")
+    for seg in (seg_surface, seg_splat):
+        seg.step(room_frame(0))
+    frame = room_frame(0)
+    a = seg_surface.render_labels(frame.intrinsics, frame.pose, frame.depth)
+    b = seg_splat.render_labels(frame.intrinsics, frame.pose, frame.depth)
+    assert np.array_equal(seg_surface.tree.xyz, seg_splat.tree.xyz)
+    assert not np.array_equal(a, b)
+    for bad in ({"render": "raytrace"}, {"render_neighbours": 0}, {"render_radius_m": 0.0}):
+        with pytest.raises(ValueError):
+            SegmenterConfig(**bad)

@@ -1,21 +1,33 @@
-"""Dense label images from the map: z-buffered projection of point labels.
+"""Dense label images from the map: the labels of the 3D points, projected into a frame.
 
-Each map point is projected into the camera; per pixel the nearest point wins (the
-z-buffer). Points are sparse compared with pixels, so every empty pixel then takes the
-label of the nearest filled pixel when it lies inside that point's footprint
-(``splat_size_m`` seen at its depth). With the frame's depth image, points that are
-far from the observed surface (occluded) are dropped first and only pixels with a
-depth reading are filled.
+Two renderings:
+
+- ``"surface"`` (with the frame's depth): the map points that project onto the observed
+  surface (within ``occlusion_tolerance_m`` of the depth at their pixel) are kept; every
+  pixel with a reading is lifted to 3D and takes the label that its ``neighbours``
+  nearest kept points within ``radius_m`` vote for, each vote weighted by the inverse
+  distance. A pixel beside an object's silhouette is labelled by the points near it in
+  3D, not by whatever lies next to it in the image.
+- ``"splat"`` (and any render without depth): each map point is projected; per pixel
+  the nearest point wins (the z-buffer); an empty pixel then takes the label of the
+  nearest filled pixel when it lies inside that point's footprint (``splat_size_m``
+  seen at its depth). With depth, occluded points are dropped first and only pixels
+  with a reading are filled. About ten times cheaper, but labels bleed across depth
+  edges in the image.
 """
 
 from __future__ import annotations
 
 import numpy as np
 from scipy import ndimage
+from scipy.spatial import cKDTree
 
 from fapc.data.frame import Intrinsics
-from fapc.data.labels import IGNORE
-from fapc.geometry import project
+from fapc.data.labels import IGNORE, NUM_CLASSES
+from fapc.geometry import backproject, project
+from fapc.pipeline.types import RENDERS
+
+VOTE_SOFTENING_M = 0.005  # a vote weighs 1 / (distance + this), finite on the pixel itself
 
 
 def zbuffer(
@@ -52,6 +64,10 @@ def render_labels(
     depth: np.ndarray | None = None,
     splat_size_m: float = 0.04,
     occlusion_tolerance_m: float = 0.1,
+    *,
+    method: str = "surface",
+    neighbours: int = 8,
+    radius_m: float = 0.08,
 ) -> np.ndarray:
     """Project labelled map points into a camera.
 
@@ -59,20 +75,62 @@ def render_labels(
         xyz: (N, 3) float32 world metres.
         labels: (N,) uint8 class indices (IGNORE points are skipped).
         pose: (4, 4) camera-to-world.
-        depth: (H, W) float32 metres of the frame, or None.
+        depth: (H, W) float32 metres of the frame, or None (then always ``"splat"``).
+        method: ``"surface"`` or ``"splat"`` (see the module docstring).
+        neighbours, radius_m: the ``"surface"`` vote.
     Returns:
         (H, W) uint8 class per pixel, IGNORE (255) where nothing projects.
     """
-    h, w = intrinsics.height, intrinsics.width
+    if method not in RENDERS:
+        raise ValueError(f"method must be one of {RENDERS}, got {method!r}")
     keep = labels != IGNORE
-    proj = project(xyz[keep], intrinsics, pose)
-    vis = proj.visible
-    rows, cols, z, lab = proj.rows[vis], proj.cols[vis], proj.depth[vis], labels[keep][vis]
+    xyz, labels = xyz[keep], labels[keep]
+    proj = project(xyz, intrinsics, pose)
+    on = proj.visible
     if depth is not None:
-        d = depth[rows, cols]
-        near = (d > 0) & (np.abs(z - d) < occlusion_tolerance_m)
-        rows, cols, z, lab = rows[near], cols[near], z[near], lab[near]
-    image, zmap = zbuffer(rows, cols, z, lab, h, w)
+        d = np.zeros(len(xyz), np.float32)
+        d[on] = depth[proj.rows[on], proj.cols[on]]
+        on = on & (d > 0) & (np.abs(proj.depth - d) < occlusion_tolerance_m)
+    if depth is not None and method == "surface":
+        return _surface(xyz[on], labels[on], intrinsics, pose, depth, neighbours, radius_m)
+    return _splat(proj.rows[on], proj.cols[on], proj.depth[on], labels[on], intrinsics, depth,
+                  splat_size_m)
+
+
+def _surface(
+    xyz: np.ndarray, labels: np.ndarray, intrinsics: Intrinsics, pose: np.ndarray,
+    depth: np.ndarray, neighbours: int, radius_m: float,
+) -> np.ndarray:
+    """Each pixel with a reading: the inverse-distance vote of the nearest surface points."""
+    image = np.full(intrinsics.height * intrinsics.width, IGNORE, np.uint8)
+    if not len(xyz):
+        return image.reshape(intrinsics.height, intrinsics.width)
+    pix = backproject(depth, intrinsics, pose)
+    dist, index = cKDTree(xyz).query(pix.points, k=neighbours, distance_upper_bound=radius_m)
+    dist, index = dist.reshape(len(pix.points), -1), index.reshape(len(pix.points), -1)
+    found = np.isfinite(dist)  # a missing neighbour has distance inf and index len(xyz)
+    votes = labels[np.where(found, index, 0)]
+    anyone = found[:, 0]  # neighbours come nearest first
+    label = votes[:, 0].copy()
+    split = anyone & ~np.all((votes == label[:, None]) | ~found, axis=1)
+    if split.any():  # pixels whose neighbours disagree: weighted vote
+        rows = np.flatnonzero(split)
+        weight = np.where(found[rows], 1.0 / (dist[rows] + VOTE_SOFTENING_M), 0.0)
+        code = np.arange(rows.size)[:, None] * NUM_CLASSES + votes[rows]
+        tally = np.bincount(code.ravel(), weight.ravel(), minlength=rows.size * NUM_CLASSES)
+        label[rows] = tally.reshape(rows.size, NUM_CLASSES).argmax(axis=1)
+    flat = pix.rows * intrinsics.width + pix.cols
+    image[flat[anyone]] = label[anyone]
+    return image.reshape(intrinsics.height, intrinsics.width)
+
+
+def _splat(
+    rows: np.ndarray, cols: np.ndarray, z: np.ndarray, labels: np.ndarray,
+    intrinsics: Intrinsics, depth: np.ndarray | None, splat_size_m: float,
+) -> np.ndarray:
+    """z-buffer the points, then fill each empty pixel from the nearest filled one within
+    that point's footprint."""
+    image, zmap = zbuffer(rows, cols, z, labels, intrinsics.height, intrinsics.width)
     empty = image == IGNORE
     if not empty.any() or empty.all():
         return image

@@ -194,17 +194,22 @@ class OnlineSegmenter:
         )
 
     def render_labels(
-        self, intrinsics: Intrinsics, pose: np.ndarray, depth: np.ndarray | None = None
+        self, intrinsics: Intrinsics, pose: np.ndarray, depth: np.ndarray | None = None,
+        method: str | None = None,
     ) -> np.ndarray:
-        """(H, W) uint8 z-buffered projection of the map's labels (255 = none).
+        """(H, W) uint8 projection of the map's labels (255 = none).
 
         Args:
             pose: (4, 4) camera-to-world. depth: optional (H, W) float32 metres of the
-                frame, to drop occluded points and fill only pixels with a reading.
+                frame, to drop occluded points and label only pixels with a reading;
+                without it the render is always "splat".
+            method: "surface" or "splat"; None = ``config.render``.
         """
         c = self.config
         return render_labels(self.tree.xyz, self.tree.slot(memory.LABEL), intrinsics, pose,
-                             depth, c.splat_size_m, c.occlusion_tolerance_m)
+                             depth, c.splat_size_m, c.occlusion_tolerance_m,
+                             method=method or c.render, neighbours=c.render_neighbours,
+                             radius_m=c.render_radius_m)
 
     def bytes_per_point(self) -> float:
         """Allocated map bytes per point (tree, reserve and feature memory included)."""

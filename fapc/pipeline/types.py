@@ -12,6 +12,7 @@ from fapc.data.frame import Intrinsics
 NEIGHBOURHOODS = ("octree", "euclidean")
 FEATURE_DTYPES = ("float16", "float32")
 DEVICES = ("auto", "cpu", "cuda")
+RENDERS = ("surface", "splat")  # label images: see fapc.pipeline.render
 TIMING_KEYS = (
     "decode", "encoder2d", "sampling", "tree_update", "neighbours", "point_conv",
     "memory_update", "total",
@@ -41,7 +42,12 @@ class SegmenterConfig:
     interval_half_size: float = 0.035  # metres
     fuse_threshold: float = 0.04  # metres, L1
     octant_threshold: float = 0.15  # metres
-    # label image: a map point covers this many metres when splatted (z-buffer fill)
+    # label image: "surface" (with the frame's depth, each pixel lifted to 3D takes the
+    # vote of its nearest map points) or "splat" (z-buffer and fill in the image; cheaper)
+    render: str = "surface"
+    render_neighbours: int = 8  # "surface": map points voting for a pixel
+    render_radius_m: float = 0.08  # "surface": farthest voting point from the pixel's 3D point
+    # label image ("splat"): a map point covers this many metres when splatted
     splat_size_m: float = 0.04
     # label image: a projected point further than this from the frame's depth is occluded
     occlusion_tolerance_m: float = 0.1
@@ -53,13 +59,18 @@ class SegmenterConfig:
             raise ValueError(f"need 0 <= min_depth < max_depth, got {self.min_depth}, "
                              f"{self.max_depth}")
         for name, allowed in (("neighbourhood", NEIGHBOURHOODS),
-                              ("feature_dtype", FEATURE_DTYPES), ("device", DEVICES)):
+                              ("feature_dtype", FEATURE_DTYPES), ("device", DEVICES),
+                              ("render", RENDERS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
         if self.max_points is not None and self.max_points < 1:
             raise ValueError(f"max_points must be None or >= 1, got {self.max_points}")
         if self.splat_size_m <= 0 or self.occlusion_tolerance_m <= 0:
             raise ValueError("splat_size_m and occlusion_tolerance_m must be > 0")
+        if not isinstance(self.render_neighbours, int) or self.render_neighbours < 1:
+            raise ValueError(f"render_neighbours must be an int >= 1, got {self.render_neighbours}")
+        if self.render_radius_m <= 0:
+            raise ValueError(f"render_radius_m must be > 0, got {self.render_radius_m}")
 
     def to_dict(self) -> dict[str, Any]:
         data = asdict(self)
