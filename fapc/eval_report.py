@@ -27,8 +27,11 @@ from fapc.metrics import (
 )
 
 PROTOCOL = {
-    "online_2d": "after frame i is fused, the map's labels are z-buffer projected into frame i "
-    "and compared per pixel with its ground-truth label image (the paper's protocol)",
+    "online_2d": "after frame i is fused, the map's labels are projected into frame i and "
+    "compared per pixel with its ground-truth label image (the paper's protocol); "
+    "config.render 'surface': each pixel with depth, lifted to 3D, takes the "
+    "inverse-distance vote of its nearest map points on the observed surface; 'splat': "
+    "z-buffer, then fill from the nearest filled pixel",
     "online_2d_boundary": "online_2d over the pixels within config.boundary_px of another "
     "ground-truth class only (a trimap band; an edge to unlabelled pixels is no boundary): "
     "where a neighbourhood can reach across to another object",

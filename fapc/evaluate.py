@@ -3,9 +3,10 @@
 What is measured (``docs/evaluation.md`` has the details):
 
 - **2D, online** (the paper's protocol): after each frame is fused, the labels of the
-  map points are projected into that frame with a z-buffer
-  (:meth:`OnlineSegmenter.render_labels`) and compared per pixel with the frame's
-  ground-truth label image (NYU40 -> 20 classes): pixel accuracy, per-class IoU, mean IoU.
+  map points are projected into that frame (:meth:`OnlineSegmenter.render_labels`: each
+  pixel with depth takes the vote of its nearest map points in 3D) and compared per pixel
+  with the frame's ground-truth label image (NYU40 -> 20 classes): pixel accuracy,
+  per-class IoU, mean IoU.
 - **2D, final**: the same with the finished map projected into every frame of the scan.
 - **3D**: the labels of the finished map's points against the synthetic scene's ground
   truth (``scene.labels_at``); only for sources that carry a scene.
@@ -49,6 +50,7 @@ from fapc.metrics import (
     accuracy_by_fusions,
     confusion_matrix,
 )
+from fapc.pipeline.types import RENDERS
 
 log = logging.getLogger(__name__)
 
@@ -135,6 +137,9 @@ class EvalConfig:
     # the boundary figure: 2D online pixels within this many pixels of another
     # ground-truth class, where a neighbourhood can straddle two objects
     boundary_px: int = 4
+    # how map labels become a label image (SegmenterConfig.render): "surface" lifts each
+    # pixel to 3D and takes its nearest map points' vote; "splat" fills in the image
+    render: str = "surface"
 
     def __post_init__(self) -> None:
         if self.points_per_frame < 1:
@@ -147,6 +152,8 @@ class EvalConfig:
             raise ValueError(f"depth_tolerance must be > 0, got {self.depth_tolerance}")
         if self.boundary_px < 1:
             raise ValueError(f"boundary_px must be >= 1, got {self.boundary_px}")
+        if self.render not in RENDERS:
+            raise ValueError(f"render must be one of {RENDERS}, got {self.render!r}")
 
 
 @dataclass
@@ -183,6 +190,7 @@ def segmenter_config(variant: Variant, config: EvalConfig):
         neighbourhood=variant.neighbourhood,
         device=config.device,
         seed=config.seed,
+        render=config.render,
     )
 
 
@@ -318,6 +326,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--boundary-px", type=int, default=EvalConfig.boundary_px,
                         help="width of the band along ground-truth class boundaries that "
                         "the boundary figure scores")
+    parser.add_argument("--render", choices=RENDERS, default=EvalConfig.render,
+                        help="how the map's labels become a frame's label image: 'surface' "
+                        "(each pixel lifted to 3D takes the vote of its nearest map points) "
+                        "or 'splat' (z-buffer and fill in the image, the renders before "
+                        "2026-12-13)")
     parser.add_argument("--max-fusions", type=int, default=EvalConfig.max_fusions,
                         help="bins of the accuracy-by-fusions table")
     parser.add_argument("--cohort", type=int, default=EvalConfig.cohort_fusions,
@@ -377,7 +390,7 @@ def run(args: argparse.Namespace) -> int:
         trained = _trained_neighbourhoods(args)
         config = EvalConfig(points_per_frame=args.points, max_fusions=args.max_fusions,
                             cohort_fusions=args.cohort, device=args.device,
-                            boundary_px=args.boundary_px)
+                            boundary_px=args.boundary_px, render=args.render)
         scans, described = eval_scans.from_args(args)
         sweep = neighbourhood_sweep(args.neighbourhood_sizes)
     except ValueError as err:  # bad settings or a seed range used in training

@@ -177,6 +177,8 @@ def test_eval_config_rejects_bad_fields():
         EvalConfig(max_fusions=0)
     with pytest.raises(ValueError, match="boundary_px"):
         EvalConfig(boundary_px=0)
+    with pytest.raises(ValueError, match="render"):
+        EvalConfig(render="raytrace")
 
 
 def made_up_result(rng, name, quality) -> ScanResult:
@@ -402,6 +404,22 @@ def test_fapc_evaluate_end_to_end(tmp_path, random_weights, capsys):
         assert sum(v["fusion"]["points"]) > 0 and v["ms_per_frame"] > 0
         assert v["stage_ms_per_frame"]["total"] == pytest.approx(v["ms_per_frame"], rel=1e-4)
     assert out_png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_fapc_evaluate_render_flag_reaches_the_report(tmp_path, random_weights):
+    figures = {}
+    for render in ("surface", "splat"):
+        out_json = tmp_path / f"{render}.json"
+        argv = ["evaluate", "--synthetic", "1", "--seed", "20000", "--frames", "2", "--width",
+                "64", "--height", "48", "--points", "256", "--weights", str(random_weights),
+                "--device", "cpu", "--render", render, "--json", str(out_json)]
+        assert cli.main(argv) == 0
+        report = json.loads(out_json.read_text())
+        assert report["config"]["render"] == render
+        figures[render] = report["variants"]["full"]
+    # the same maps (3D points agree), projected two ways
+    assert figures["surface"]["points_3d"] == figures["splat"]["points_3d"]
+    assert figures["surface"]["online_2d"] != figures["splat"]["online_2d"]
 
 
 def test_with_neighbours_shares_the_weights_and_changes_k(random_weights):
