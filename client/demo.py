@@ -9,7 +9,7 @@ It starts a server on a free local port (the production server, in a thread of t
 process; or uses the running one at ``--target``, credentials: :mod:`fapc.client._cli`),
 streams the scan's frames with a progress bar, and prints FPS, end-to-end
 latency and the 2D mIoU: each frame's label image (the map's labels projected into the
-frame with a z-buffer, after the frame was fused: the paper's online protocol) against
+frame, after the frame was fused: the paper's online protocol) against
 the frame's ground truth, over the 20 ScanNet classes (classes absent from both are left
 out of the mean). Into ``--out`` it writes ``map.ply`` (the labelled map), ``topview.png``
 (the map seen from above, coloured by label, beside the ground truth) and

@@ -18,6 +18,8 @@ from typing import Any
 
 import yaml
 
+from fapc.pipeline.types import FEATURE_DTYPES, NEIGHBOURHOODS, RENDERS
+
 ENV_PREFIX = "FAPC_"
 
 
@@ -59,6 +61,16 @@ class SegmenterDefaults:
     max_depth: float = 10.0  # metres
     neighbourhood: str = "octree"  # "octree" (paper) or "euclidean"
     feature_dtype: str = "float16"  # per-point feature storage
+    # label images: "surface" (each pixel lifted to 3D takes the vote of its nearest map
+    # points; ~10x the cost) or "splat" (z-buffer and fill in the image), docs/model.md
+    label_render: str = "surface"
+
+    def __post_init__(self) -> None:
+        for name, allowed in (("neighbourhood", NEIGHBOURHOODS),
+                              ("feature_dtype", FEATURE_DTYPES), ("label_render", RENDERS)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"segmenter.{name} must be one of {allowed}, got "
+                                 f"{getattr(self, name)!r}")
 
 
 @dataclass(frozen=True)

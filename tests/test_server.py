@@ -20,7 +20,7 @@ from fapc.data.synthetic import SyntheticScan
 from fapc.pipeline import OnlineSegmenter, SegmenterConfig
 from fapc.server import LimitsConfig
 from fapc.v1 import service_pb2 as pb
-from fapc.wire import decode_color, decode_depth
+from fapc.wire import decode_color, decode_depth, decode_label_image
 
 W, H = 80, 60
 
@@ -128,6 +128,27 @@ async def test_label_image_and_invalid_pose(model, scan, frames):
         assert (image.width, image.height) == (W, H) and image.png.startswith(b"\x89PNG")
         assert results[1].status == pb.FRAME_STATUS_SKIPPED and results[1].num_points == 0
         assert results[1].map_points == results[0].map_points
+
+
+@pytest.mark.parametrize("render", ["surface", "splat"])
+async def test_label_image_is_the_segmenters_render_of_the_configured_kind(model, scan, frames,
+                                                                          render):
+    config = make_config()
+    config = replace(config, segmenter=replace(config.segmenter, label_render=render))
+    async with serving(model, config) as s:
+        sid = await new_session(s.stub, scan, label_image=True)
+        req = request(frames[0], sid)
+        results, error = await stream(s.stub, sid, [req])
+        assert error is None
+    seg = OnlineSegmenter(SegmenterConfig(points_per_frame=POINTS, max_points=5_000_000,
+                                          intrinsics=scan.intrinsics, render=render), model=model)
+    decoded = replace(frames[0], color=decode_color(req.color),
+                      depth=decode_depth(req.depth, 0.001))
+    want = seg.step(decoded, label_image=True).label_image
+    np.testing.assert_array_equal(decode_label_image(results[0].label_image), want)
+    other = "splat" if render == "surface" else "surface"
+    assert not np.array_equal(want, seg.render_labels(decoded.intrinsics, decoded.pose,
+                                                      decoded.depth, method=other))
 
 
 # ---------------------------------------------------------------- bad input
