@@ -8,6 +8,9 @@ Streams one synthetic scan (``fapc.data.synthetic.SyntheticScan``) through
 init: the cost does not depend on the weights), then with Euclidean kNN instead of the
 octree neighbourhood and with the paper's FuseNet config (a few frames only: it is
 ~100x slower on CPU), all in this run, and prints medians per stage and the ratios.
+Then the optional label image (``step(frame, label_image=True)``, ``render_labels``) on the
+finished map from each of the scan's last views: the "surface" render (the default) against
+the "splat" one as the baseline, both measured here.
 
 ``--device cuda`` runs every row on the GPU and adds the light octree on the CPU as the
 baseline of the ratios, measured in the same run; stage timings on CUDA wait for the
@@ -27,6 +30,7 @@ import torch
 from fapc.data.synthetic import SyntheticScan
 from fapc.model import DEFAULT_WEIGHTS, FAPCNet, ModelConfig, load_weights
 from fapc.pipeline import TIMING_KEYS, OnlineSegmenter, SegmenterConfig
+from fapc.pipeline.types import RENDERS
 
 
 def light_model(weights: str | None, device: str = "cpu") -> tuple[FAPCNet, str]:
@@ -65,6 +69,19 @@ def flatness(outs: list, parts: int = 4) -> list[tuple[int, float]]:
     return [(outs[min(i + chunk, len(outs)) - 1].map_points,
              statistics.median(o.timings_ms["total"] for o in outs[i:i + chunk]))
             for i in range(0, chunk * parts, chunk)]
+
+
+def render_times(seg: OnlineSegmenter, frames: list, views: int = 10) -> dict[str, float]:
+    """Median ms of each label-image render of the finished map, from the last views."""
+    out = {}
+    for method in RENDERS:
+        times = []
+        for frame in frames[-views:]:
+            t = time.perf_counter()
+            seg.render_labels(frame.intrinsics, frame.pose, frame.depth, method=method)
+            times.append((time.perf_counter() - t) * 1000)
+        out[method] = statistics.median(times)
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -133,6 +150,11 @@ def main(argv: list[str] | None = None) -> int:
     sizes = np.array([seg.tree.slot(s)[0].nbytes for s in seg.tree.slot_names])
     print(f"  of which feature-memory slots: {int(sizes.sum())} bytes per point "
           f"({', '.join(seg.tree.slot_names)})")
+    print()
+    rendered = render_times(seg, frames)
+    print(f"label image of the finished map ({seg.num_points} points), median ms per view:")
+    for method, ms in rendered.items():
+        print(f"  {method:<8} {ms:8.2f} ms   ratio to splat {ms / rendered['splat']:.2f}")
     return 0
 
 
