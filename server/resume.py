@@ -174,7 +174,11 @@ class Snapshotter:
         return await self._run(self.store.currents, list(session_ids))
 
     def fenced(self, session: Session, refused: SnapshotFenced, why: str) -> SessionFenced:
-        """Count and log a refused write; the error to end the session's calls with."""
+        """Count and log a refused write or a failed epoch check; the error to end the
+        session's calls with. A session already found lost is counted once: two detections
+        in flight together (a stream check and a read) return the first one's error."""
+        if session.fenced is not None:
+            return session.fenced
         error = SessionFenced(session.id, refused.epoch, refused.current)
         session.fenced = error
         if self.metrics is not None:

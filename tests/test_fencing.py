@@ -479,3 +479,20 @@ async def test_a_snapshot_from_before_fencing_still_resumes(model, scan, frames,
         assert error is None and results[-1].snapshot_index == 3
     snap = decode_snapshot(store.get(sid), "new")
     assert (snap.last_index, snap.epoch, store.current(sid)) == (3, 1, 1)
+
+
+async def test_two_detections_in_flight_together_count_the_lost_session_once(
+        model, scan, frames, snapshots):
+    """Both epoch reads are in flight before either answer is handled, as when the
+    attached-stream check and a ListSessions find the same session claimed elsewhere."""
+    config = config_with(replace(snapshots, fence_check_s=0))
+    async with serving(model, config) as a, serving(model, config) as b:
+        sid, on_a, _ = await a_then_b(a, b, scan, frames)
+        session = a.server.servicer.sessions.get(sid)
+        fence = a.server.servicer.fence
+        kept = await asyncio.gather(fence.check_many([session], "attached", background=True),
+                                    fence.check_many([session], "read"))
+        assert kept == [[False], [False]]
+        assert (fenced_count(a, "attached") or 0) + (fenced_count(a, "read") or 0) == 1
+        assert (await on_a.status())[0] == grpc.StatusCode.FAILED_PRECONDITION
+        assert a.server.servicer.sessions.sessions() == []
