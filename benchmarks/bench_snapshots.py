@@ -20,8 +20,8 @@ import argparse
 import os
 import platform
 import shutil
-import socket
 import subprocess
+import sys
 import tempfile
 import time
 from collections.abc import Callable
@@ -41,6 +41,9 @@ from fapc.server.snapshots import LocalDirStore, decode_snapshot, encode_snapsho
 from fapc.v1 import service_pb2 as pb
 from fapc.wire import intrinsics_to_pb
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from _redis import spawn_redis
+
 WIDTH, HEIGHT, POINTS = 320, 240, 4096
 
 
@@ -54,24 +57,17 @@ def best_ms(fn: Callable[[], object], repeat: int = 3) -> float:
 
 
 def private_redis(folder: Path) -> tuple[str, subprocess.Popen | None]:
+    """``FAPC_TEST_REDIS_URL``, else a private redis-server (the tests' own), else none:
+    (its URL or "", its process or None)."""
     url = os.environ.get("FAPC_TEST_REDIS_URL")
-    if url or shutil.which("redis-server") is None:
+    binary = shutil.which("redis-server")
+    if url or binary is None:
         return url or "", None
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    proc = subprocess.Popen(["redis-server", "--port", str(port), "--bind", "127.0.0.1",
-                             "--save", "", "--appendonly", "no", "--dir", str(folder)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    url = f"redis://127.0.0.1:{port}/0"
-    for _ in range(100):
-        try:
-            RedisStore(url, timeout_s=1.0).ping()
-            return url, proc
-        except OSError:
-            time.sleep(0.1)
-    proc.kill()
-    return "", None
+    started = spawn_redis(binary, folder, wait_s=10.0)
+    if started is None:
+        return "", None
+    proc, url = started
+    return url, proc
 
 
 def main() -> None:

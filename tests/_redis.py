@@ -1,4 +1,5 @@
-"""A real Redis for the snapshot-store tests: Debian's redis-server on a free port."""
+"""A real Redis for the snapshot-store tests (and the snapshot benchmarks): Debian's
+redis-server on a free port."""
 
 from __future__ import annotations
 
@@ -21,15 +22,16 @@ def redis_binary() -> str | None:
     return binary
 
 
-def start_redis(binary: str, folder) -> tuple[subprocess.Popen, str]:
-    """A private redis-server on a free port, answering: (its process, its URL)."""
+def spawn_redis(binary: str, folder, wait_s: float = 20.0) -> tuple[subprocess.Popen, str] | None:
+    """A private redis-server on a free port, once it answers: (its process, its URL);
+    None (the process killed) when it does not within ``wait_s``."""
     port = free_port()
     proc = subprocess.Popen([binary, "--port", str(port), "--bind", "127.0.0.1", "--save", "",
                              "--appendonly", "no", "--dir", str(folder)],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     url = f"redis://127.0.0.1:{port}/0"
     store = RedisStore(url, timeout_s=1.0)
-    deadline = time.monotonic() + 20
+    deadline = time.monotonic() + wait_s
     while True:
         try:
             store.ping()
@@ -37,5 +39,13 @@ def start_redis(binary: str, folder) -> tuple[subprocess.Popen, str]:
         except OSError:
             if time.monotonic() > deadline or proc.poll() is not None:
                 proc.kill()
-                pytest.fail(f"redis-server on port {port} did not start")
+                return None
             time.sleep(0.1)
+
+
+def start_redis(binary: str, folder) -> tuple[subprocess.Popen, str]:
+    """:func:`spawn_redis`, failing the test when the server does not start."""
+    started = spawn_redis(binary, folder)
+    if started is None:
+        pytest.fail(f"redis-server ({binary}) did not start")
+    return started
