@@ -420,3 +420,38 @@ def test_segmenter_renders_by_its_config():
     for bad in ({"render": "raytrace"}, {"render_neighbours": 0}, {"render_radius_m": 0.0}):
         with pytest.raises(ValueError):
             SegmenterConfig(**bad)
+
+
+def kdtree_vote(points, labels, queries, k, radius, softening):
+    """The surface vote by scipy's k-d tree: the reference of fapc.pipeline.vote."""
+    from scipy.spatial import cKDTree
+
+    dist, index = cKDTree(points).query(queries, k=k, distance_upper_bound=radius)
+    dist, index = dist.reshape(len(queries), k), index.reshape(len(queries), k)
+    found = np.isfinite(dist)
+    votes = np.zeros((len(queries), 20))
+    for j in range(k):
+        rows = np.flatnonzero(found[:, j])
+        np.add.at(votes, (rows, labels[index[rows, j]]), 1.0 / (dist[rows, j] + softening))
+    return np.where(found[:, 0], votes.argmax(axis=1), IGNORE).astype(np.uint8)
+
+
+@pytest.mark.parametrize("k,radius,max_cells", [(8, 0.08, None), (1, 0.05, None), (4, 0.3, None),
+                                                 (8, 0.08, 64)])
+def test_vote_labels_match_a_kdtree(monkeypatch, k, radius, max_cells):
+    from fapc.pipeline import vote
+
+    if max_cells is not None:  # a coarse grid: cells grow past the radius
+        monkeypatch.setattr(vote, "MAX_CELLS", max_cells)
+    rng = np.random.default_rng(k)
+    points = rng.uniform(0, 1, (3000, 3)).astype(np.float32)
+    points[:, 2] *= 0.05  # a slab, as surface points are
+    labels = (rng.integers(0, 3, 3000) + 4 * (points[:, 0] > 0.5)).astype(np.uint8)
+    queries = rng.uniform(-0.5, 1.5, (4000, 3)).astype(np.float32)
+    queries[:, 2] *= 0.1
+    got = vote.vote_labels(points, labels, queries, k, radius, 0.005, 20)
+    want = kdtree_vote(points, labels, queries, k, radius, 0.005)
+    assert 0 < (want == IGNORE).sum() < len(want)  # some queries have no point in reach
+    np.testing.assert_array_equal(got, want)
+    empty = vote.vote_labels(points[:0], labels[:0], queries, k, radius, 0.005, 20)
+    assert np.all(empty == IGNORE)

@@ -20,12 +20,12 @@ from __future__ import annotations
 
 import numpy as np
 from scipy import ndimage
-from scipy.spatial import cKDTree
 
 from fapc.data.frame import Intrinsics
 from fapc.data.labels import IGNORE, NUM_CLASSES
 from fapc.geometry import backproject, project
 from fapc.pipeline.types import RENDERS
+from fapc.pipeline.vote import vote_labels
 
 VOTE_SOFTENING_M = 0.005  # a vote weighs 1 / (distance + this), finite on the pixel itself
 
@@ -103,24 +103,9 @@ def _surface(
 ) -> np.ndarray:
     """Each pixel with a reading: the inverse-distance vote of the nearest surface points."""
     image = np.full(intrinsics.height * intrinsics.width, IGNORE, np.uint8)
-    if not len(xyz):
-        return image.reshape(intrinsics.height, intrinsics.width)
     pix = backproject(depth, intrinsics, pose)
-    dist, index = cKDTree(xyz).query(pix.points, k=neighbours, distance_upper_bound=radius_m)
-    dist, index = dist.reshape(len(pix.points), -1), index.reshape(len(pix.points), -1)
-    found = np.isfinite(dist)  # a missing neighbour has distance inf and index len(xyz)
-    votes = labels[np.where(found, index, 0)]
-    anyone = found[:, 0]  # neighbours come nearest first
-    label = votes[:, 0].copy()
-    split = anyone & ~np.all((votes == label[:, None]) | ~found, axis=1)
-    if split.any():  # pixels whose neighbours disagree: weighted vote
-        rows = np.flatnonzero(split)
-        weight = np.where(found[rows], 1.0 / (dist[rows] + VOTE_SOFTENING_M), 0.0)
-        code = np.arange(rows.size)[:, None] * NUM_CLASSES + votes[rows]
-        tally = np.bincount(code.ravel(), weight.ravel(), minlength=rows.size * NUM_CLASSES)
-        label[rows] = tally.reshape(rows.size, NUM_CLASSES).argmax(axis=1)
-    flat = pix.rows * intrinsics.width + pix.cols
-    image[flat[anyone]] = label[anyone]
+    image[pix.rows * intrinsics.width + pix.cols] = vote_labels(
+        xyz, labels, pix.points, neighbours, radius_m, VOTE_SOFTENING_M, NUM_CLASSES)
     return image.reshape(intrinsics.height, intrinsics.width)
 
 

@@ -1,0 +1,134 @@
+"""The "surface" label vote: each query point takes the inverse-distance vote of its k
+nearest labelled points within a radius (``fapc.pipeline.render``).
+
+The points are binned into a dense grid of cells at least ``radius`` wide, so every point
+within the radius of a query lies in the 3x3x3 cells around the query's own. A numba
+kernel visits the query's own cell first, skips cells farther than the k-th nearest point
+found so far, keeps the k nearest (by distance, then the order they were met) and tallies
+their votes. The result is what a k-d tree query with the same k and radius gives, apart
+from exact distance ties at the k-th neighbour (tested against ``scipy.spatial.cKDTree``),
+in about half the time of the k-d tree's query alone.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from fapc.data.labels import IGNORE
+
+# cells as wide as the radius: a query visits at most the 3x3x3 around its own, its own
+# first (on a 320x240 frame's map, 1 took 45 ms, 2 61 ms and 3 113 ms)
+CELLS_PER_RADIUS = 1
+MAX_CELLS = 1 << 23  # the grid grows its cells rather than hold more (8M cells, 64 MB)
+
+
+def vote_labels(
+    points: np.ndarray, labels: np.ndarray, queries: np.ndarray, k: int, radius: float,
+    softening: float, num_classes: int,
+) -> np.ndarray:
+    """(Q,) uint8: the class each query's k nearest points within ``radius`` vote for,
+    each weighing 1 / (distance + ``softening``); IGNORE where none is within ``radius``.
+
+    Args:
+        points: (P, 3) float32 labelled points; labels: (P,) uint8 in 0..num_classes-1.
+        queries: (Q, 3) float32.
+    """
+    out = np.full(len(queries), IGNORE, np.uint8)
+    if not len(points) or not len(queries):
+        return out
+    pts = np.asarray(points, np.float64)
+    origin = pts.min(axis=0)
+    extent = pts.max(axis=0) - origin
+    cell = float(radius) / CELLS_PER_RADIUS
+    while np.prod(np.floor(extent / cell) + 1) > MAX_CELLS:
+        cell *= 2.0
+    dims = (np.floor(extent / cell) + 1).astype(np.int64)
+    ijk = np.minimum(np.floor((pts - origin) / cell).astype(np.int64), dims - 1)
+    index = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
+    order = np.argsort(index, kind="stable")
+    starts = np.zeros(int(np.prod(dims)) + 1, np.int64)
+    np.cumsum(np.bincount(index, minlength=len(starts) - 1), out=starts[1:])
+    reach = int(np.ceil(radius / cell))
+    offsets = np.array([0] + [s * i for i in range(1, reach + 1) for s in (-1, 1)], np.int64)
+    _vote_kernel(pts[order], labels[order].astype(np.int64), np.asarray(queries, np.float64),
+                 int(k), float(radius), float(softening), int(num_classes), origin, cell, dims,
+                 starts, offsets, out)
+    return out
+
+
+@njit(cache=True)
+def _gap(c: float, i: int, origin: float, cell: float) -> float:
+    """Distance from coordinate c to cell i's interval (0 inside), a hair short so that
+    rounding never prunes a cell that holds a point within reach."""
+    lo = origin + i * cell
+    return max(0.0, lo - c, c - lo - cell) * (1.0 - 1e-9)
+
+
+@njit(cache=True)
+def _vote_kernel(pts, labels, queries, k, radius, softening, num_classes, origin, cell, dims,
+                 starts, offsets, out):
+    r2 = radius * radius
+    best_d = np.empty(k, np.float64)
+    best_l = np.empty(k, np.int64)
+    tally = np.zeros(num_classes, np.float64)
+    for q in range(queries.shape[0]):
+        x, y, z = queries[q, 0], queries[q, 1], queries[q, 2]
+        cx = int(np.floor((x - origin[0]) / cell))
+        cy = int(np.floor((y - origin[1]) / cell))
+        cz = int(np.floor((z - origin[2]) / cell))
+        n = 0
+        bound = r2  # a point must be nearer than this to enter the k nearest
+        for ox in offsets:  # the query's own cell first, then outwards: bound shrinks early
+            ix = cx + ox
+            if ix < 0 or ix >= dims[0]:
+                continue
+            gx = _gap(x, ix, origin[0], cell) ** 2
+            if gx >= bound:
+                continue
+            for oy in offsets:
+                iy = cy + oy
+                if iy < 0 or iy >= dims[1]:
+                    continue
+                gy = gx + _gap(y, iy, origin[1], cell) ** 2
+                if gy >= bound:
+                    continue
+                for oz in offsets:
+                    iz = cz + oz
+                    if iz < 0 or iz >= dims[2]:
+                        continue
+                    if gy + _gap(z, iz, origin[2], cell) ** 2 >= bound:
+                        continue
+                    c = (ix * dims[1] + iy) * dims[2] + iz
+                    for p in range(starts[c], starts[c + 1]):
+                        dx, dy, dz = pts[p, 0] - x, pts[p, 1] - y, pts[p, 2] - z
+                        d2 = dx * dx + dy * dy + dz * dz
+                        if d2 >= bound:
+                            continue
+                        i = n if n < k else k - 1  # insertion: nearest first
+                        while i > 0 and best_d[i - 1] > d2:
+                            best_d[i], best_l[i] = best_d[i - 1], best_l[i - 1]
+                            i -= 1
+                        best_d[i], best_l[i] = d2, labels[p]
+                        if n < k:
+                            n += 1
+                        if n == k:
+                            bound = best_d[k - 1]
+        if n == 0:
+            continue
+        unanimous = True
+        for i in range(1, n):
+            if best_l[i] != best_l[0]:
+                unanimous = False
+                break
+        if unanimous:
+            out[q] = best_l[0]
+            continue
+        tally[:] = 0.0
+        for i in range(n):
+            tally[best_l[i]] += 1.0 / (np.sqrt(best_d[i]) + softening)
+        top = 0
+        for c in range(1, num_classes):
+            if tally[c] > tally[top]:
+                top = c
+        out[q] = top
