@@ -78,7 +78,8 @@ def test_step_outputs_follow_the_contract():
     assert out.labels.dtype == np.uint8 and out.labels.max() < 20
     assert out.confidence.dtype == np.float32
     assert np.all((out.confidence > 0) & (out.confidence <= 1))
-    assert set(out.timings_ms) == set(TIMING_KEYS)
+    assert set(out.timings_ms) == {*TIMING_KEYS, "label_image"}
+    assert out.timings_ms["label_image"] <= out.timings_ms["total"]
     assert out.label_image.shape == (H, W) and out.label_image.dtype == np.uint8
     assert (out.label_image != IGNORE).mean() > 0.9  # the map covers the frame it came from
     assert out.frame_index == 0 and seg.frames_seen == 1
@@ -86,6 +87,7 @@ def test_step_outputs_follow_the_contract():
     points = seg.map_points()
     assert points.xyz.shape == (n, 3) and points.observations.min() >= 1
     assert np.array_equal(points.labels[out.point_ids], out.labels)
+    assert set(seg.step(room_frame(1)).timings_ms) == set(TIMING_KEYS)  # no image, no timing
 
 
 def test_same_seed_same_outputs_and_seed_changes_sampling():

@@ -92,8 +92,11 @@ class OnlineSegmenter:
             timings["encoder2d"] = _ms(t, fmap.device)
             out = self._point_stage(frame, pix, fmap, timings)
         self._finish(frame)
-        image = self.render_labels(frame.intrinsics, frame.pose, frame.depth) \
-            if label_image else None
+        image = None
+        if label_image:
+            t = time.perf_counter()
+            image = self.render_labels(frame.intrinsics, frame.pose, frame.depth)
+            timings["label_image"] = _ms(t)
         timings["total"] = _ms(t0)
         return FrameOutput(
             frame_index=int(frame.index), point_ids=out.ids, xyz=self.tree.xyz[out.ids].copy(),

@@ -98,7 +98,7 @@ class FrameOutput(NamedTuple):
     labels: np.ndarray  # (N,) uint8 class index 0..19
     confidence: np.ndarray  # (N,) float32 in [0, 1], softmax probability of the label
     uncertainty: np.ndarray  # (N,) float32 the model's uncertainty (ModelConfig.uncertainty)
-    timings_ms: dict[str, float]  # TIMING_KEYS -> milliseconds
+    timings_ms: dict[str, float]  # TIMING_KEYS -> ms, and "label_image" when one was made
     map_points: int  # map size after the frame
     label_image: np.ndarray | None  # (H, W) uint8 class per pixel (255 = none) or None
 
