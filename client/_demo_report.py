@@ -71,6 +71,7 @@ def figures(stats: StreamStats, map_data: MapData, truth_3d: np.ndarray | None
     processed = [r for r in stats.results if r.status == "processed"]
     latency = percentiles(r.latency_ms for r in processed)
     pipeline = percentiles(r.timings_ms.get("total") for r in processed)
+    label_image = percentiles(r.timings_ms.get("label_image") for r in processed)
     iou_3d = None
     if truth_3d is not None:
         iou_3d = _iou_figures(confusion_matrix(truth_3d, map_data.labels))
@@ -81,6 +82,8 @@ def figures(stats: StreamStats, map_data: MapData, truth_3d: np.ndarray | None
         "fps": by_status["processed"] / stats.seconds if stats.seconds > 0 else None,
         "latency_ms": {k: _nan_none(v) for k, v in latency._asdict().items() if k != "count"},
         "server_pipeline_ms": _nan_none(pipeline.mean),
+        # of it, the label image the demo asks for each frame (not part of the method's step)
+        "server_label_image_ms": _nan_none(label_image.mean),
         "map_points": len(map_data),
         "labelled_frames": stats.labelled_frames,
         "iou_2d": _iou_figures(stats.confusion) if stats.labelled_frames else None,
@@ -104,7 +107,7 @@ def summary_lines(fig: dict[str, Any]) -> list[str]:
         f"speed    {fmt(fig['fps'])} FPS; end-to-end latency p50 {fmt(lat['p50'], '.0f')} ms, "
         f"p90 {fmt(lat['p90'], '.0f')}, p99 {fmt(lat['p99'], '.0f')}, "
         f"max {fmt(lat['max'], '.0f')}; server pipeline {fmt(fig['server_pipeline_ms'])} "
-        "ms/frame",
+        f"ms/frame ({fmt(fig['server_label_image_ms'])} of it the label image)",
         f"map      {fig['map_points']} points",
     ]
     iou = fig["iou_2d"]

@@ -97,7 +97,8 @@ def test_demo_on_a_tiny_synthetic_scan(tmp_path, capsys) -> None:
     assert record["labelled_frames"] == 5
     lat = record["latency_ms"]
     assert 0 < lat["p50"] <= lat["p90"] <= lat["p99"] <= lat["max"]
-    assert "FPS" in text and "UNTRAINED" in text
+    assert 0 < record["server_label_image_ms"] < record["server_pipeline_ms"]
+    assert "FPS" in text and "UNTRAINED" in text and "of it the label image" in text
 
 
 @pytest.mark.skipif(not TUM.is_dir(), reason=f"TUM sample sequence absent at {TUM}")
