@@ -62,7 +62,7 @@ class SegmenterDefaults:
     neighbourhood: str = "octree"  # "octree" (paper) or "euclidean"
     feature_dtype: str = "float16"  # per-point feature storage
     # label images: "surface" (each pixel lifted to 3D takes the vote of its nearest map
-    # points; ~10x the cost) or "splat" (z-buffer and fill in the image), docs/model.md
+    # points; ~5x the cost) or "splat" (z-buffer and fill in the image), docs/model.md
     label_render: str = "surface"
 
     def __post_init__(self) -> None:
