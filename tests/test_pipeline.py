@@ -457,3 +457,6 @@ def test_vote_labels_match_a_kdtree(monkeypatch, k, radius, max_cells):
     np.testing.assert_array_equal(got, want)
     empty = vote.vote_labels(points[:0], labels[:0], queries, k, radius, 0.005, 20)
     assert np.all(empty == IGNORE)
+    for bad_k, bad_radius in ((0, radius), (k, 0.0), (k, float("nan"))):
+        with pytest.raises(ValueError, match="k >= 1 and radius > 0"):
+            vote.vote_labels(points, labels, queries, bad_k, bad_radius, 0.005, 20)

@@ -34,6 +34,8 @@ def vote_labels(
         points: (P, 3) float32 labelled points; labels: (P,) uint8 in 0..num_classes-1.
         queries: (Q, 3) float32.
     """
+    if k < 1 or not radius > 0:  # the kernel indexes its k slots unchecked
+        raise ValueError(f"need k >= 1 and radius > 0, got k={k}, radius={radius}")
     out = np.full(len(queries), IGNORE, np.uint8)
     if not len(points) or not len(queries):
         return out
