@@ -159,7 +159,8 @@ class Trainer:
             self.model.encoder.eval()
         self.optimizer.zero_grad(set_to_none=True)
         seg_config = SegmenterConfig(points_per_frame=s.points_per_frame, seed=c.seed + step,
-                                     neighbourhood=c.neighbourhood, device="auto")
+                                     neighbourhood=c.neighbourhood, device="auto",
+                                     fusion_2d3d=c.fusion_2d3d, fusion_f2f=c.fusion_f2f)
         segs = [OnlineSegmenter(seg_config, model=self.model) for _ in sequences]
         for t in range(history):
             self._fuse_history(segs, [self._frame(seq, t) for seq in sequences])
@@ -241,8 +242,10 @@ class Trainer:
         v = self.config.val
         self.model.eval()
         total, frames = Confusion.empty(NUM_CLASSES), 0
-        seg_config = SegmenterConfig(points_per_frame=v.points_per_frame, seed=self.config.seed,
-                                     neighbourhood=self.config.neighbourhood, device="auto")
+        c = self.config
+        seg_config = SegmenterConfig(points_per_frame=v.points_per_frame, seed=c.seed,
+                                     neighbourhood=c.neighbourhood, device="auto",
+                                     fusion_2d3d=c.fusion_2d3d, fusion_f2f=c.fusion_f2f)
         for scan in range(min(v.max_scans, len(self.val_bank))):
             seg = OnlineSegmenter(seg_config, model=self.model)
             for i in range(min(v.max_frames, self.val_bank.length(scan))):
@@ -268,7 +271,9 @@ class Trainer:
     # ---- files -----------------------------------------------------------------------------
     def _meta(self, **extra) -> dict:
         """What a weights file records of its training besides the model config."""
-        return {"train_steps": self.step, "neighbourhood": self.config.neighbourhood, **extra}
+        c = self.config
+        return {"train_steps": self.step, "neighbourhood": c.neighbourhood,
+                "fusion_2d3d": c.fusion_2d3d, "fusion_f2f": c.fusion_f2f, **extra}
 
     def _log(self, record: dict) -> None:
         with (self.out / "log.jsonl").open("a") as f:

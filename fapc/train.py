@@ -99,6 +99,10 @@ class TrainConfig:
     # neighbourhood of the point convolution while training and validating: "octree"
     # n-rings (the paper) or "euclidean" kNN (the paper trains that variant on its own)
     neighbourhood: str = "octree"
+    # the two fusions while training and validating (SegmenterConfig switches): false trains
+    # an ablation on its own, as the paper's table 3 compares them
+    fusion_2d3d: bool = True
+    fusion_f2f: bool = True
 
     def validate(self) -> None:
         s = self.schedule
@@ -115,6 +119,9 @@ class TrainConfig:
         if self.neighbourhood not in NEIGHBOURHOODS:
             raise ValueError(f"neighbourhood must be one of {NEIGHBOURHOODS}, "
                              f"got {self.neighbourhood!r}")
+        for name in ("fusion_2d3d", "fusion_f2f"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
         if self.init_skip and not self.init_from:
             raise ValueError("init_skip needs init_from")
         if (self.data.width == 0) != (self.data.height == 0):

@@ -151,6 +151,34 @@ def test_the_euclidean_variant_trains_and_is_recorded(scans, tmp_path, monkeypat
         config_from_dict({"data": {"train": "x"}, "neighbourhood": "geodesic"}).validate()
 
 
+def test_an_ablation_trains_with_its_fusion_off_and_is_recorded(scans, tmp_path, monkeypatch):
+    """fusion_2d3d / fusion_f2f: false reach the segmenters of training and validation,
+    and the weights record them; the default records both on."""
+    from fapc.model import weights_meta
+    from fapc.pipeline import OnlineSegmenter
+
+    seen = []
+    real_init = OnlineSegmenter.__init__
+
+    def spy(self, config=None, model=None):
+        seen.append((config.fusion_2d3d, config.fusion_f2f))
+        real_init(self, config, model)
+
+    monkeypatch.setattr(OnlineSegmenter, "__init__", spy)
+    config = tiny_config(scans, tmp_path / "no2d3d", steps=2)
+    config.fusion_2d3d = False
+    result = Trainer(config, progress=False).fit()
+    assert seen and set(seen) == {(False, True)}
+    for path in (result.final_path, result.best_path):
+        meta = weights_meta(path)
+        assert (meta["fusion_2d3d"], meta["fusion_f2f"]) == (False, True)
+    default = Trainer(tiny_config(scans, tmp_path / "full", steps=1), progress=False).fit()
+    meta = weights_meta(default.final_path)
+    assert (meta["fusion_2d3d"], meta["fusion_f2f"]) == (True, True)
+    with pytest.raises(ValueError, match="fusion_f2f must be true or false"):
+        config_from_dict({"data": {"train": "x"}, "fusion_f2f": "no"}).validate()
+
+
 def test_neighbourhood_names_match_the_segmenter():
     from fapc.pipeline.types import NEIGHBOURHOODS as SEGMENTER
     from fapc.train import NEIGHBOURHOODS as TRAIN
