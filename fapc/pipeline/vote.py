@@ -2,7 +2,9 @@
 nearest labelled points within a radius (``fapc.pipeline.render``).
 
 The points are binned into a dense grid of cells at least ``radius`` wide, so every point
-within the radius of a query lies in the 3x3x3 cells around the query's own. A numba
+within the radius of a query lies in the 3x3x3 cells around the query's own (cells of
+half or a third of the radius, searched 5x5x5 or 7x7x7, were slower: 61 and 113 ms
+against 45 on one 320x240 frame's map). A numba
 kernel visits the query's own cell first, skips cells farther than the k-th nearest point
 found so far, keeps the k nearest (by distance, then the order they were met) and tallies
 their votes. The result is what a k-d tree query with the same k and radius gives, apart
@@ -17,9 +19,7 @@ from numba import njit
 
 from fapc.data.labels import IGNORE
 
-# cells as wide as the radius: a query visits at most the 3x3x3 around its own, its own
-# first (on a 320x240 frame's map, 1 took 45 ms, 2 61 ms and 3 113 ms)
-CELLS_PER_RADIUS = 1
+OFFSETS = np.array([0, -1, 1], np.int64)  # a query's own cell first, then its neighbours
 MAX_CELLS = 1 << 23  # the grid grows its cells rather than hold more (8M cells, 64 MB)
 
 
@@ -42,7 +42,7 @@ def vote_labels(
     pts = np.asarray(points, np.float64)
     origin = pts.min(axis=0)
     extent = pts.max(axis=0) - origin
-    cell = float(radius) / CELLS_PER_RADIUS
+    cell = float(radius)
     while np.prod(np.floor(extent / cell) + 1) > MAX_CELLS:
         cell *= 2.0
     dims = (np.floor(extent / cell) + 1).astype(np.int64)
@@ -51,11 +51,9 @@ def vote_labels(
     order = np.argsort(index, kind="stable")
     starts = np.zeros(int(np.prod(dims)) + 1, np.int64)
     np.cumsum(np.bincount(index, minlength=len(starts) - 1), out=starts[1:])
-    reach = int(np.ceil(radius / cell))
-    offsets = np.array([0] + [s * i for i in range(1, reach + 1) for s in (-1, 1)], np.int64)
     _vote_kernel(pts[order], labels[order].astype(np.int64), np.asarray(queries, np.float64),
                  int(k), float(radius), float(softening), int(num_classes), origin, cell, dims,
-                 starts, offsets, out)
+                 starts, OFFSETS, out)
     return out
 
 
@@ -117,14 +115,6 @@ def _vote_kernel(pts, labels, queries, k, radius, softening, num_classes, origin
                         if n == k:
                             bound = best_d[k - 1]
         if n == 0:
-            continue
-        unanimous = True
-        for i in range(1, n):
-            if best_l[i] != best_l[0]:
-                unanimous = False
-                break
-        if unanimous:
-            out[q] = best_l[0]
             continue
         tally[:] = 0.0
         for i in range(n):
