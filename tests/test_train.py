@@ -126,24 +126,31 @@ def test_init_skip_is_checked(scans, tmp_path):
             Trainer(config, progress=False)
 
 
-def test_the_euclidean_variant_trains_and_is_recorded(scans, tmp_path, monkeypatch):
-    """neighbourhood: euclidean reaches the segmenters of training and validation, and
-    every weights file records the neighbourhood it was trained with."""
-    from fapc.model import weights_meta
+def segmenter_configs(monkeypatch) -> list:
+    """The SegmenterConfig of every OnlineSegmenter made from now on, in order."""
     from fapc.pipeline import OnlineSegmenter
 
     seen = []
     real_init = OnlineSegmenter.__init__
 
     def spy(self, config=None, model=None):
-        seen.append(config.neighbourhood)
+        seen.append(config)
         real_init(self, config, model)
 
     monkeypatch.setattr(OnlineSegmenter, "__init__", spy)
+    return seen
+
+
+def test_the_euclidean_variant_trains_and_is_recorded(scans, tmp_path, monkeypatch):
+    """neighbourhood: euclidean reaches the segmenters of training and validation, and
+    every weights file records the neighbourhood it was trained with."""
+    from fapc.model import weights_meta
+
+    seen = segmenter_configs(monkeypatch)
     config = tiny_config(scans, tmp_path / "e", steps=2)
     config.neighbourhood = "euclidean"
     result = Trainer(config, progress=False).fit()
-    assert seen and set(seen) == {"euclidean"}
+    assert seen and {c.neighbourhood for c in seen} == {"euclidean"}
     for path in (result.final_path, result.best_path):
         assert weights_meta(path)["neighbourhood"] == "euclidean"
     assert weights_meta(result.final_path)["train_steps"] == 2
@@ -155,20 +162,12 @@ def test_an_ablation_trains_with_its_fusion_off_and_is_recorded(scans, tmp_path,
     """fusion_2d3d / fusion_f2f: false reach the segmenters of training and validation,
     and the weights record them; the default records both on."""
     from fapc.model import weights_meta
-    from fapc.pipeline import OnlineSegmenter
 
-    seen = []
-    real_init = OnlineSegmenter.__init__
-
-    def spy(self, config=None, model=None):
-        seen.append((config.fusion_2d3d, config.fusion_f2f))
-        real_init(self, config, model)
-
-    monkeypatch.setattr(OnlineSegmenter, "__init__", spy)
+    seen = segmenter_configs(monkeypatch)
     config = tiny_config(scans, tmp_path / "no2d3d", steps=2)
     config.fusion_2d3d = False
     result = Trainer(config, progress=False).fit()
-    assert seen and set(seen) == {(False, True)}
+    assert seen and {(c.fusion_2d3d, c.fusion_f2f) for c in seen} == {(False, True)}
     for path in (result.final_path, result.best_path):
         meta = weights_meta(path)
         assert (meta["fusion_2d3d"], meta["fusion_f2f"]) == (False, True)
