@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -190,29 +190,35 @@ def comparisons(results, variants, resamples: int = 2000) -> dict[str, dict[str,
 
 
 def build_report(results, variants, config, data: dict, weights: Path | None,
-                 euclidean_weights: Path | None = None,
-                 trained: dict[str, str | None] | None = None,
+                 ablation_weights: Mapping[str, Path] | None = None,
+                 trained: dict[str, dict[str, Any]] | None = None,
                  baseline_weights: Path | None = None) -> dict[str, Any]:
     """Every figure of an evaluation as a JSON-ready dict.
 
-    ``euclidean_weights``: the separately trained weights of the Euclidean rows, if any;
-    ``trained``: the neighbourhood each weights file records it was trained with;
+    ``ablation_weights``: separately trained weights of ablation rows, by
+    :data:`fapc.evaluate.TRAINED_ABLATIONS` key; ``trained``: the switches each weights
+    file records it was trained with (by label: "weights", "<key>_weights");
     ``baseline_weights``: the weights of the baseline row, if any.
     """
-    euclidean_label = "euclidean_weights" if euclidean_weights else None
+    ablation_weights = dict(ablation_weights or {})
+    labels = {key: f"{key}_weights" for key in ablation_weights}
+    trained = trained or {}
+    euclidean = ablation_weights.get("euclidean")
     return {
         "protocol": PROTOCOL,
         "data": data,
         "weights": str(weights) if weights else "shipped default (fapc.model.load_default_model)",
-        "euclidean_weights": str(euclidean_weights) if euclidean_weights else None,
+        "ablation_weights": {key: str(path) for key, path in ablation_weights.items()},
+        "euclidean_weights": str(euclidean) if euclidean else None,  # as before 2026-12-13
         "baseline_weights": str(baseline_weights) if baseline_weights else None,
-        "trained_neighbourhood": trained or {},
+        "trained": trained,
+        "trained_neighbourhood": {label: t.get("neighbourhood") for label, t in trained.items()},
         "config": asdict(config),
         "classes": list(CLASS_NAMES),
         "comparisons": comparisons(results, variants),
         # which file each row ran, by the rule evaluate() chose its model with
         "variants": {v.name: {**variant_dict(v, results[v.name]),
-                              "weights": variant_model(v, "weights", euclidean_label,
+                              "weights": variant_model(v, "weights", labels,
                                                        "baseline_weights")}
                      for v in variants},
     }
@@ -325,11 +331,28 @@ def _ci(comparison: dict[str, Any]) -> str:
     return "-" if low is None else f"{low:+.4f} .. {high:+.4f}"
 
 
+def _ablation_weights(report: dict[str, Any]) -> dict[str, str]:
+    """The separately trained ablation weights a report names, by key; a report written
+    before 2026-12-13 names only ``euclidean_weights``."""
+    own = report.get("ablation_weights") or {}
+    if not own and report.get("euclidean_weights"):
+        own = {"euclidean": report["euclidean_weights"]}
+    return dict(own)
+
+
+def _trained_rows(own: Mapping[str, str]) -> str:
+    """"no 2D-3D fusion rows: PATH; Euclidean kNN rows: PATH" for the table's head."""
+    names = {"no-2d3d": "no 2D-3D fusion", "no-f2f": "no frame-to-frame fusion",
+             "vanilla": "no fusion", "euclidean": "Euclidean kNN"}
+    return "; ".join(f"{names.get(key, key)} rows: {path}" for key, path in own.items())
+
+
 def _ablation_table(report: dict[str, Any]) -> list[str]:
+    own = _ablation_weights(report)
     head = ("ablations (same weights; each switch changes at test time; K - = the model's own)"
-            if not report.get("euclidean_weights") else
-            "ablations (fusion switches change at test time; Euclidean rows run weights "
-            f"trained with Euclidean kNN: {report['euclidean_weights']}; K - = the model's own)")
+            if not own else
+            "ablations (switches change at test time, except rows run on weights trained "
+            f"with their switches: {_trained_rows(own)}; K - = the model's own)")
     if report.get("baseline_weights"):
         head += f"; 'baseline weights' runs {report['baseline_weights']}, every switch on"
     lines = [
@@ -348,8 +371,8 @@ def format_report(report: dict[str, Any]) -> str:
     names = list(report["variants"])
     full = report["variants"][names[0]]
     lines = [f"data: {json.dumps(report['data'])}", f"weights: {report['weights']}"]
-    if report.get("euclidean_weights"):
-        lines.append(f"euclidean weights: {report['euclidean_weights']}")
+    own = _ablation_weights(report)
+    lines += [f"{key} weights: {path}" for key, path in own.items()]
     if report.get("baseline_weights"):
         lines.append(f"baseline weights: {report['baseline_weights']}")
     lines.append("")

@@ -9,6 +9,7 @@ import argparse
 import logging
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 from fapc.data.frame import Frame
 
@@ -50,9 +51,11 @@ def dataset_scans(paths: Sequence[str], max_frames: int | None) -> Iterable[Scan
             yield Scan(source.name, frames, None)
 
 
-def from_args(args: argparse.Namespace) -> tuple[Iterable[Scan], dict]:
+def from_args(args: argparse.Namespace,
+              extra_weights: Iterable[Path] = ()) -> tuple[Iterable[Scan], dict]:
     """The scans ``fapc evaluate``'s flags name and a description of them for the report;
-    for synthetic scans, first checks they are held out from every weights file's training."""
+    for synthetic scans, first checks they are held out from every weights file's training
+    (``--weights``, ``--baseline-weights`` and ``extra_weights``, e.g. the ablation rows')."""
     from fapc import eval_heldout
 
     if args.data:
@@ -61,8 +64,8 @@ def from_args(args: argparse.Namespace) -> tuple[Iterable[Scan], dict]:
     from fapc.model import DEFAULT_WEIGHTS
 
     weights = args.weights or DEFAULT_WEIGHTS
-    checked = {}  # the baseline's training scenes must be held out too, or it is favoured
-    for path in (weights, args.baseline_weights):
+    checked = {}  # every row's training scenes must be held out, or that row is favoured
+    for path in (weights, args.baseline_weights, *extra_weights):
         if path is not None:
             checked[path] = eval_heldout.check_held_out(args.seed, args.synthetic, path)
             if not checked[path]:

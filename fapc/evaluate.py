@@ -26,9 +26,10 @@ import json
 import logging
 import sys
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -94,15 +95,40 @@ def neighbourhood_sweep(sizes: Sequence[int]) -> tuple[Variant, ...]:
     return tuple(variants)
 
 
-def variant_model(variant: Variant, model, euclidean_model=None, baseline_model=None):
-    """The weights a variant runs: ``baseline_model`` for the baseline row,
-    ``euclidean_model`` for Euclidean rows when given, else ``model``."""
+# Separately trained weights for the ablation rows (the paper trains each variant): the
+# key of ``--ablation-weights KEY=PATH`` and the training switches such a file must record,
+# (fusion_2d3d, fusion_f2f, neighbourhood).
+TRAINED_ABLATIONS: dict[str, tuple[bool, bool, str]] = {
+    "no-2d3d": (False, True, "octree"),
+    "no-f2f": (True, False, "octree"),
+    "vanilla": (False, False, "octree"),
+    "euclidean": (True, True, "euclidean"),
+}
+
+
+def ablation_key(variant: Variant) -> str | None:
+    """The :data:`TRAINED_ABLATIONS` key whose weights ``variant`` runs when given
+    (every Euclidean row, the sweep's included); None for the full model's switches."""
+    if variant.baseline:
+        return None
+    switches = (variant.fusion_2d3d, variant.fusion_f2f, variant.neighbourhood)
+    for key, trained in TRAINED_ABLATIONS.items():
+        if switches == trained:
+            return key
+    return None
+
+
+def variant_model(variant: Variant, model, ablation_models: Mapping[str, Any] | None = None,
+                  baseline_model=None):
+    """The weights a variant runs: ``baseline_model`` for the baseline row, the
+    ``ablation_models`` entry of its :func:`ablation_key` when there is one, else ``model``."""
     if variant.baseline:
         if baseline_model is None:
             raise ValueError(f"variant {variant.name!r} needs baseline weights")
         return baseline_model
-    if variant.neighbourhood == "euclidean" and euclidean_model is not None:
-        return euclidean_model
+    key = ablation_key(variant)
+    if ablation_models and key in ablation_models:
+        return ablation_models[key]
     return model
 
 
@@ -271,15 +297,16 @@ def warm_up(frame: Frame, variants: Sequence[Variant], config: EvalConfig, model
 
 def evaluate(
     scans: Iterable[Scan], variants: Sequence[Variant], config: EvalConfig, model,
-    euclidean_model=None, baseline_model=None,
+    ablation_models: Mapping[str, Any] | None = None, baseline_model=None,
 ) -> dict[str, list[ScanResult]]:
     """Every variant on every scan; scans are decoded once and shared by the variants.
 
-    ``euclidean_model``: weights trained with Euclidean kNN neighbourhoods, used by the
-    Euclidean variants (the paper trains each variant); None: ``model`` for every row.
+    ``ablation_models``: separately trained weights by :data:`TRAINED_ABLATIONS` key (e.g.
+    ``{"euclidean": ...}`` runs every Euclidean row on weights trained with Euclidean kNN,
+    as the paper trains each variant); a row without an entry runs ``model``.
     ``baseline_model``: the weights of the :data:`BASELINE` row, if it is one.
     """
-    models = {v.name: with_neighbours(variant_model(v, model, euclidean_model, baseline_model),
+    models = {v.name: with_neighbours(variant_model(v, model, ablation_models, baseline_model),
                                       v.neighbours)
               for v in variants}
     results: dict[str, list[ScanResult]] = {v.name: [] for v in variants}
@@ -314,10 +341,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     src.add_argument("--height", type=int, default=240)
     parser.add_argument("--weights", type=Path, default=None,
                         help="weights file (default: the shipped light weights)")
+    parser.add_argument("--ablation-weights", nargs="+", default=[], metavar="KEY=PATH",
+                        help="separately trained weights for ablation rows, as the paper "
+                        f"trains each variant; KEY one of {', '.join(TRAINED_ABLATIONS)}: "
+                        "weights trained with that row's switches (fapc train "
+                        "fusion_2d3d/fusion_f2f/neighbourhood); rows without run --weights")
     parser.add_argument("--euclidean-weights", type=Path, default=None, metavar="PATH",
-                        help="weights trained with Euclidean kNN (fapc train --neighbourhood "
-                        "euclidean) for the Euclidean rows, as the paper trains each variant "
-                        "(default: --weights for every row)")
+                        help="the same as --ablation-weights euclidean=PATH: weights "
+                        "trained with Euclidean kNN for every Euclidean row")
     parser.add_argument("--baseline-weights", type=Path, default=None, metavar="PATH",
                         help="also run the full model with these weights (e.g. the shipped "
                         "ones against a new run) and compare, with a 95%% interval")
@@ -361,54 +392,95 @@ def _load_model(weights: Path | None, device: str, threads: int):
     return load_default_model(device=dev) if weights is None else load_weights(weights, dev)
 
 
-def _trained_neighbourhoods(args: argparse.Namespace) -> dict[str, str | None]:
-    """The neighbourhood each weights file was trained with (None: not recorded);
-    ValueError when --euclidean-weights were trained with octree n-rings."""
-    from fapc.model import DEFAULT_WEIGHTS, weights_meta
-
-    trained = {"weights": weights_meta(args.weights or DEFAULT_WEIGHTS).get("neighbourhood")}
+def ablation_weights(args: argparse.Namespace) -> dict[str, Path]:
+    """``--ablation-weights KEY=PATH ...`` and ``--euclidean-weights`` as {key: path};
+    ValueError for an unknown key, a key given twice or a missing file."""
+    pairs = list(args.ablation_weights)
     if args.euclidean_weights is not None:
-        kind = weights_meta(args.euclidean_weights).get("neighbourhood")
-        if kind is not None and kind != "euclidean":
-            raise ValueError(f"--euclidean-weights {args.euclidean_weights} were trained with "
-                             f"{kind} neighbourhoods")
-        trained["euclidean_weights"] = kind
-    return trained
+        pairs.append(f"euclidean={args.euclidean_weights}")
+    paths: dict[str, Path] = {}
+    for pair in pairs:
+        key, sep, path = pair.partition("=")
+        if not sep or not path:
+            raise ValueError(f"--ablation-weights {pair!r}: expected KEY=PATH")
+        if key not in TRAINED_ABLATIONS:
+            raise ValueError(f"--ablation-weights {pair!r}: KEY must be one of "
+                             f"{', '.join(TRAINED_ABLATIONS)}")
+        if key in paths:
+            raise ValueError(f"--ablation-weights: {key} given twice")
+        paths[key] = Path(path)
+        if not paths[key].is_file():
+            raise ValueError(f"--ablation-weights {key}={path}: no such file")
+    return paths
+
+
+def trained_switches(path: Path) -> dict[str, Any]:
+    """The switches a weights file records it was trained with. Files written before the
+    fusion switches existed were trained with both fusions on; the neighbourhood stays
+    None when not recorded."""
+    from fapc.model import weights_meta
+
+    meta = weights_meta(path)
+    return {"neighbourhood": meta.get("neighbourhood"),
+            "fusion_2d3d": bool(meta.get("fusion_2d3d", True)),
+            "fusion_f2f": bool(meta.get("fusion_f2f", True))}
+
+
+def check_trained(key: str, path: Path, trained: Mapping[str, Any]) -> None:
+    """ValueError when weights given for ablation ``key`` record other training switches."""
+    want_2d3d, want_f2f, want_nb = TRAINED_ABLATIONS[key]
+    words = {True: "on", False: "off"}
+    if trained["fusion_2d3d"] != want_2d3d:
+        raise ValueError(f"{key} weights {path} were trained with 2D-3D fusion "
+                         f"{words[trained['fusion_2d3d']]}")
+    if trained["fusion_f2f"] != want_f2f:
+        raise ValueError(f"{key} weights {path} were trained with frame-to-frame fusion "
+                         f"{words[trained['fusion_f2f']]}")
+    if trained["neighbourhood"] not in (None, want_nb):
+        raise ValueError(f"{key} weights {path} were trained with "
+                         f"{trained['neighbourhood']} neighbourhoods")
 
 
 def run(args: argparse.Namespace) -> int:
     import torch
 
     from fapc import eval_plot, eval_report, eval_scans
+    from fapc.model import DEFAULT_WEIGHTS
 
     try:
         for flag, path in (("--weights", args.weights),
-                           ("--euclidean-weights", args.euclidean_weights),
                            ("--baseline-weights", args.baseline_weights)):
             if path is not None and not path.is_file():
                 raise ValueError(f"{flag} {path}: no such file")
-        trained = _trained_neighbourhoods(args)
+        own = ablation_weights(args)
+        trained = {"weights": trained_switches(args.weights or DEFAULT_WEIGHTS)}
+        for key, path in own.items():
+            trained[f"{key}_weights"] = trained_switches(path)
+            check_trained(key, path, trained[f"{key}_weights"])
         config = EvalConfig(points_per_frame=args.points, max_fusions=args.max_fusions,
                             cohort_fusions=args.cohort, device=args.device,
                             boundary_px=args.boundary_px, render=args.render)
-        scans, described = eval_scans.from_args(args)
         sweep = neighbourhood_sweep(args.neighbourhood_sizes)
+        baseline = (BASELINE,) if args.baseline_weights is not None else ()
+        ablations = ABLATIONS if args.ablations else (FULL,)
+        variants = ablations[:1] + baseline + ablations[1:] + sweep
+        unused = set(own) - {ablation_key(v) for v in variants}
+        if unused:
+            raise ValueError(f"--ablation-weights {', '.join(sorted(unused))}: no row runs "
+                             "them (add --ablations, or --neighbourhood-sizes for euclidean)")
+        scans, described = eval_scans.from_args(args, extra_weights=own.values())
     except ValueError as err:  # bad settings or a seed range used in training
         print(f"fapc evaluate: error: {err}", file=sys.stderr)
         return 2
     model = _load_model(args.weights, args.device, args.threads)
-    euclidean_model = None
-    if args.euclidean_weights is not None:
-        euclidean_model = _load_model(args.euclidean_weights, args.device, args.threads)
-    baseline_model, baseline = None, ()
+    ablation_models = {key: _load_model(path, args.device, args.threads)
+                       for key, path in own.items()}
+    baseline_model = None
     if args.baseline_weights is not None:
         baseline_model = _load_model(args.baseline_weights, args.device, args.threads)
-        baseline = (BASELINE,)
-    ablations = ABLATIONS if args.ablations else (FULL,)
-    variants = ablations[:1] + baseline + ablations[1:] + sweep
-    results = evaluate(scans, variants, config, model, euclidean_model, baseline_model)
+    results = evaluate(scans, variants, config, model, ablation_models, baseline_model)
     report = eval_report.build_report(results, variants, config, described, args.weights,
-                                      args.euclidean_weights, trained, args.baseline_weights)
+                                      own, trained, args.baseline_weights)
     report["torch_threads"] = torch.get_num_threads()
     print(eval_report.format_report(report))
     if args.json is not None:

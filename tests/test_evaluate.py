@@ -23,6 +23,7 @@ from fapc.evaluate import (
     BASELINE,
     EvalConfig,
     ScanResult,
+    ablation_key,
     evaluate,
     evaluate_scan,
     neighbourhood_sweep,
@@ -441,27 +442,29 @@ def test_with_neighbours_shares_the_weights_and_changes_k(random_weights):
         neighbourhood_sweep([0])
 
 
-def test_euclidean_weights_run_only_the_euclidean_rows(random_weights, tmp_path):
-    """The paper trains each variant: with a second model, the Euclidean rows run it and
-    every other row runs the first."""
+def test_ablation_weights_run_only_their_rows(random_weights):
+    """The paper trains each variant: weights given for an ablation key run exactly the
+    rows with that key's switches (every Euclidean row, the sweep's included); every other
+    row runs the main weights."""
     model = load_weights(random_weights, "cpu")
     torch.manual_seed(1)
-    other = FAPCNet(ModelConfig.light()).eval()
+    euclid_model, no2d3d_model = (FAPCNet(ModelConfig.light()).eval() for _ in range(2))
     frames = list(SyntheticScan(20_005, num_frames=2, width=48, height=36))
     config = EvalConfig(points_per_frame=200, max_fusions=2, device="cpu")
-    euclid = ABLATIONS[-1]
-    assert euclid.neighbourhood == "euclidean"
-    variants = (ABLATIONS[0], euclid, *neighbourhood_sweep([4]))
-    results = evaluate([Scan("s", frames, None)], variants, config, model, other)
+    assert [ablation_key(v) for v in ABLATIONS] == [None, "no-2d3d", "no-f2f", "vanilla",
+                                                    "euclidean"]
+    variants = (*ABLATIONS, *neighbourhood_sweep([4]))
+    own = {"euclidean": euclid_model, "no-2d3d": no2d3d_model}
+    results = evaluate([Scan("s", frames, None)], variants, config, model, own)
     for variant in variants:
-        runs = other if variant.neighbourhood == "euclidean" else model
+        runs = own.get(ablation_key(variant), model)
         alone = evaluate_scan("s", frames, variant, config,
                               with_neighbours(runs, variant.neighbours))
         got = results[variant.name][0].online
         assert np.array_equal(got.counts, alone.online.counts), variant.name
-    same = evaluate([Scan("s", frames, None)], (euclid,), config, model)
-    assert not np.array_equal(same[euclid.name][0].online.counts,
-                              results[euclid.name][0].online.counts)
+    same = evaluate([Scan("s", frames, None)], ABLATIONS[1:2], config, model)
+    assert not np.array_equal(same[ABLATIONS[1].name][0].online.counts,
+                              results[ABLATIONS[1].name][0].online.counts)
 
 
 def test_fapc_evaluate_with_euclidean_weights(tmp_path, random_weights, capsys):
@@ -475,9 +478,10 @@ def test_fapc_evaluate_with_euclidean_weights(tmp_path, random_weights, capsys):
     out_json = tmp_path / "eval.json"
     assert cli.main([*base, "--euclidean-weights", str(euclid), "--json", str(out_json)]) == 0
     printed = capsys.readouterr().out
-    assert f"euclidean weights: {euclid}" in printed and "trained with Euclidean kNN" in printed
+    assert f"euclidean weights: {euclid}" in printed and f"Euclidean kNN rows: {euclid}" in printed
     report = json.loads(out_json.read_text())
     assert report["euclidean_weights"] == str(euclid)
+    assert report["ablation_weights"] == {"euclidean": str(euclid)}
     assert report["trained_neighbourhood"] == {"weights": None, "euclidean_weights": "euclidean"}
     assert {n: v["weights"] for n, v in report["variants"].items()} == {
         v.name: "euclidean_weights" if v.neighbourhood == "euclidean" else "weights"
@@ -488,11 +492,75 @@ def test_fapc_evaluate_with_euclidean_weights(tmp_path, random_weights, capsys):
     assert "no such file" in capsys.readouterr().err
 
 
+def test_fapc_evaluate_with_separately_trained_fusion_ablations(tmp_path, random_weights,
+                                                                capsys):
+    """--ablation-weights no-2d3d=... no-f2f=...: each row runs the file trained with its
+    switches, the report says which file each row ran and what it was trained with, and
+    files trained with other switches, unknown keys and rows that do not run are refused."""
+    torch.manual_seed(4)
+    files = {}
+    for name, f2d, f2f in (("no2d3d", False, True), ("nof2f", True, False),
+                           ("full", True, True)):
+        files[name] = tmp_path / f"{name}.pt"
+        save_weights(FAPCNet(ModelConfig.light()), files[name],
+                     {"neighbourhood": "octree", "fusion_2d3d": f2d, "fusion_f2f": f2f})
+    base = ["evaluate", "--synthetic", "1", "--seed", "20000", "--frames", "2", "--width", "48",
+            "--height", "36", "--points", "200", "--weights", str(random_weights),
+            "--device", "cpu"]
+    out_json = tmp_path / "eval.json"
+    own = [f"no-2d3d={files['no2d3d']}", f"no-f2f={files['nof2f']}"]
+    assert cli.main([*base, "--ablations", "--ablation-weights", *own,
+                     "--json", str(out_json)]) == 0
+    printed = capsys.readouterr().out
+    assert f"no 2D-3D fusion rows: {files['no2d3d']}" in printed
+    assert f"no-f2f weights: {files['nof2f']}" in printed
+    report = json.loads(out_json.read_text())
+    assert report["ablation_weights"] == {"no-2d3d": str(files["no2d3d"]),
+                                          "no-f2f": str(files["nof2f"])}
+    assert report["euclidean_weights"] is None
+    assert report["trained"]["no-2d3d_weights"] == {
+        "neighbourhood": "octree", "fusion_2d3d": False, "fusion_f2f": True}
+    assert report["trained"]["weights"]["fusion_2d3d"] is True  # not recorded: both were on
+    assert {n: v["weights"] for n, v in report["variants"].items()} == {
+        "full": "weights", "no 2D-3D fusion": "no-2d3d_weights",
+        "no frame-to-frame fusion": "no-f2f_weights", "no fusion (vanilla)": "weights",
+        "euclidean kNN": "weights"}
+    refused = (
+        (["--ablations", "--ablation-weights", f"no-2d3d={files['full']}"],
+         "were trained with 2D-3D fusion on"),
+        (["--ablations", "--ablation-weights", f"vanilla={files['no2d3d']}"],
+         "were trained with frame-to-frame fusion on"),
+        (["--ablations", "--ablation-weights", f"no-f2f={files['no2d3d']}"],
+         "were trained with 2D-3D fusion off"),
+        (["--ablations", "--ablation-weights", f"2d3d={files['no2d3d']}"], "KEY must be one of"),
+        (["--ablations", "--ablation-weights", str(files["no2d3d"])], "expected KEY=PATH"),
+        (["--ablations", "--ablation-weights", f"no-f2f={files['nof2f']}",
+          f"no-f2f={files['nof2f']}"], "no-f2f given twice"),
+        (["--ablation-weights", f"no-2d3d={files['no2d3d']}"], "no row runs them"),
+    )
+    for extra, message in refused:
+        assert cli.main([*base, *extra]) == 2, extra
+        assert message in capsys.readouterr().err, extra
+
+
 def test_training_scenes_are_refused(tmp_path, random_weights, capsys):
     weights = tmp_path / "w.pt"
     weights.write_bytes(random_weights.read_bytes())
     (tmp_path / "w.json").write_text(json.dumps({"scenes": ["scene0005_00"]}))
     argv = ["evaluate", "--synthetic", "2", "--seed", "4", "--weights", str(weights)]
+    assert cli.main(argv) == 2
+    assert "scenes [5] were used in training" in capsys.readouterr().err
+
+
+def test_training_scenes_of_ablation_weights_are_refused(tmp_path, random_weights, capsys):
+    """A row on separately trained weights must not be scored on its own training scenes
+    either, or that row is favoured."""
+    ablation = tmp_path / "own" / "no2d3d.pt"
+    ablation.parent.mkdir()
+    save_weights(FAPCNet(ModelConfig.light()), ablation, {"fusion_2d3d": False})
+    (tmp_path / "own" / "no2d3d.json").write_text(json.dumps({"scenes": ["scene0005_00"]}))
+    argv = ["evaluate", "--synthetic", "2", "--seed", "4", "--weights", str(random_weights),
+            "--ablations", "--ablation-weights", f"no-2d3d={ablation}"]
     assert cli.main(argv) == 2
     assert "scenes [5] were used in training" in capsys.readouterr().err
 
