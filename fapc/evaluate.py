@@ -457,6 +457,11 @@ def run(args: argparse.Namespace) -> int:
         for key, path in own.items():
             trained[f"{key}_weights"] = trained_switches(path)
             check_trained(key, path, trained[f"{key}_weights"])
+        main = trained["weights"]
+        if not (main["fusion_2d3d"] and main["fusion_f2f"]):
+            log.warning("--weights were trained with 2D-3D fusion %s and frame-to-frame "
+                        "fusion %s; the full row runs them with both on",
+                        *("on" if main[k] else "off" for k in ("fusion_2d3d", "fusion_f2f")))
         config = EvalConfig(points_per_frame=args.points, max_fusions=args.max_fusions,
                             cohort_fusions=args.cohort, device=args.device,
                             boundary_px=args.boundary_px, render=args.render)

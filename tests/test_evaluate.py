@@ -1,4 +1,5 @@
 import json
+import logging
 
 import numpy as np
 import pytest
@@ -541,6 +542,19 @@ def test_fapc_evaluate_with_separately_trained_fusion_ablations(tmp_path, random
     for extra, message in refused:
         assert cli.main([*base, *extra]) == 2, extra
         assert message in capsys.readouterr().err, extra
+
+
+def test_weights_trained_with_a_fusion_off_are_flagged(tmp_path, caplog):
+    """The full row of weights trained without a fusion is not the full model as trained:
+    the run says so."""
+    weights = tmp_path / "no2d3d.pt"
+    save_weights(FAPCNet(ModelConfig.light()), weights, {"fusion_2d3d": False})
+    argv = ["evaluate", "--synthetic", "1", "--seed", "20000", "--frames", "1", "--width",
+            "48", "--height", "36", "--points", "100", "--weights", str(weights),
+            "--device", "cpu"]
+    with caplog.at_level(logging.WARNING, logger="fapc.evaluate"):
+        assert cli.main(argv) == 0
+    assert "trained with 2D-3D fusion off and frame-to-frame fusion on" in caplog.text
 
 
 def test_training_scenes_are_refused(tmp_path, random_weights, capsys):
