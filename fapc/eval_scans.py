@@ -25,34 +25,79 @@ class Scan:
     scene: object | None
 
 
-def synthetic_scans(count: int, seed: int, frames: int, width: int, height: int) -> Iterable[Scan]:
-    """Held-out synthetic scans with seeds ``seed .. seed + count - 1`` (lazily rendered)."""
-    from fapc.data.synthetic import SyntheticScan
+@dataclass(frozen=True)
+class SyntheticSpec:
+    """A held-out synthetic scan by its seed: small to send to a worker process, which
+    renders it (:meth:`load`) exactly as the parent would."""
 
-    for i in range(count):
-        scan = SyntheticScan(seed + i, num_frames=frames, width=width, height=height)
-        yield Scan(scan.name, list(scan), scan.scene)
+    seed: int
+    frames: int
+    width: int
+    height: int
+
+    def load(self) -> Scan:
+        from fapc.data.synthetic import SyntheticScan
+
+        scan = SyntheticScan(self.seed, num_frames=self.frames, width=self.width,
+                             height=self.height)
+        return Scan(scan.name, list(scan), scan.scene)
 
 
-def dataset_scans(paths: Sequence[str], max_frames: int | None) -> Iterable[Scan]:
-    """Scans read from dataset paths; a folder of scans (``sceneXXXX_00/`` ...) is expanded."""
+@dataclass(frozen=True)
+class DatasetSpec:
+    """One recorded scan with label images, by its path."""
+
+    path: str
+    max_frames: int | None
+
+    def load(self) -> Scan:
+        from fapc.data import open_source
+
+        source = open_source(self.path)
+        frames = []
+        for frame in source:
+            if self.max_frames is not None and len(frames) >= self.max_frames:
+                break
+            frames.append(frame)
+        return Scan(source.name, frames, None)
+
+
+ScanSpec = SyntheticSpec | DatasetSpec
+
+
+def synthetic_specs(count: int, seed: int, frames: int, width: int,
+                    height: int) -> list[SyntheticSpec]:
+    """Held-out synthetic scans with seeds ``seed .. seed + count - 1``."""
+    return [SyntheticSpec(seed + i, frames, width, height) for i in range(count)]
+
+
+def dataset_specs(paths: Sequence[str], max_frames: int | None) -> list[DatasetSpec]:
+    """Scans at dataset paths; a folder of scans (``sceneXXXX_00/`` ...) is expanded.
+    ValueError for a scan without label images, before any scan is scored."""
     from fapc.data import open_source, scan_paths
 
+    specs = []
     for path in paths:
         for scan_path in scan_paths(path):
             source = open_source(scan_path)
             if not source.has_labels:
                 raise ValueError(f"--data {path}: {source.name} has no label images to score")
-            frames = []
-            for frame in source:
-                if max_frames is not None and len(frames) >= max_frames:
-                    break
-                frames.append(frame)
-            yield Scan(source.name, frames, None)
+            specs.append(DatasetSpec(str(scan_path), max_frames))
+    return specs
+
+
+def load_scans(specs: Iterable[ScanSpec]) -> Iterable[Scan]:
+    """The scans, each decoded when it is reached."""
+    return (spec.load() for spec in specs)
+
+
+def dataset_scans(paths: Sequence[str], max_frames: int | None) -> Iterable[Scan]:
+    """Scans read from dataset paths (lazily; see :func:`dataset_specs`)."""
+    return load_scans(dataset_specs(paths, max_frames))
 
 
 def from_args(args: argparse.Namespace,
-              extra_weights: Iterable[Path] = ()) -> tuple[Iterable[Scan], dict]:
+              extra_weights: Iterable[Path] = ()) -> tuple[list[ScanSpec], dict]:
     """The scans ``fapc evaluate``'s flags name and a description of them for the report;
     for synthetic scans, first checks they are held out from every weights file's training
     (``--weights``, ``--baseline-weights`` and ``extra_weights``, e.g. the ablation rows')."""
@@ -60,7 +105,7 @@ def from_args(args: argparse.Namespace,
 
     if args.data:
         described = {"data": list(args.data), "max_frames": args.max_frames}
-        return dataset_scans(args.data, args.max_frames), described
+        return dataset_specs(args.data, args.max_frames), described
     from fapc.model import DEFAULT_WEIGHTS
 
     weights = args.weights or DEFAULT_WEIGHTS
@@ -77,5 +122,5 @@ def from_args(args: argparse.Namespace,
         "frames": args.frames, "width": args.width, "height": args.height,
         "training_scenes_checked": known,
     }
-    scans = synthetic_scans(args.synthetic, args.seed, args.frames, args.width, args.height)
-    return scans, described
+    return synthetic_specs(args.synthetic, args.seed, args.frames, args.width,
+                           args.height), described

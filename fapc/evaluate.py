@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 import time
 from collections.abc import Iterable, Mapping, Sequence
@@ -295,6 +296,32 @@ def warm_up(frame: Frame, variants: Sequence[Variant], config: EvalConfig, model
             return
 
 
+def variant_models(variants: Sequence[Variant], model,
+                   ablation_models: Mapping[str, Any] | None = None,
+                   baseline_model=None) -> dict[str, Any]:
+    """The model each variant runs, by variant name (:func:`variant_model`, at its K)."""
+    return {v.name: with_neighbours(variant_model(v, model, ablation_models, baseline_model),
+                                    v.neighbours)
+            for v in variants}
+
+
+def score_scan(scan: Scan, variants: Sequence[Variant], config: EvalConfig,
+               models: Mapping[str, Any], warm: bool = False) -> dict[str, ScanResult]:
+    """Every variant on one scan, by variant name; ``warm``: first a throwaway step per
+    variant (:func:`warm_up`), for the first scan a process scores."""
+    truth = None if scan.scene is None else SceneTruth(scan.scene)
+    if warm and scan.frames:
+        warm_up(scan.frames[0], variants, config, models)
+    out = {}
+    for variant in variants:
+        t0 = time.perf_counter()
+        out[variant.name] = res = evaluate_scan(scan.name, scan.frames, variant, config,
+                                                models[variant.name], truth)
+        log.info("%s / %s: %d frames in %.1f s", scan.name, variant.name, res.frames,
+                 time.perf_counter() - t0)
+    return out
+
+
 def evaluate(
     scans: Iterable[Scan], variants: Sequence[Variant], config: EvalConfig, model,
     ablation_models: Mapping[str, Any] | None = None, baseline_model=None,
@@ -306,22 +333,40 @@ def evaluate(
     as the paper trains each variant); a row without an entry runs ``model``.
     ``baseline_model``: the weights of the :data:`BASELINE` row, if it is one.
     """
-    models = {v.name: with_neighbours(variant_model(v, model, ablation_models, baseline_model),
-                                      v.neighbours)
-              for v in variants}
+    models = variant_models(variants, model, ablation_models, baseline_model)
+    return evaluate_models(scans, variants, config, models)
+
+
+def evaluate_models(scans: Iterable[Scan], variants: Sequence[Variant], config: EvalConfig,
+                    models: Mapping[str, Any]) -> dict[str, list[ScanResult]]:
+    """:func:`evaluate` with each variant's model given, by variant name."""
     results: dict[str, list[ScanResult]] = {v.name: [] for v in variants}
     for i, scan in enumerate(scans):
-        truth = None if scan.scene is None else SceneTruth(scan.scene)
-        if i == 0 and scan.frames:
-            warm_up(scan.frames[0], variants, config, models)
-        for variant in variants:
-            t0 = time.perf_counter()
-            res = evaluate_scan(scan.name, scan.frames, variant, config, models[variant.name],
-                                truth)
-            results[variant.name].append(res)
-            log.info("%s / %s: %d frames in %.1f s", scan.name, variant.name, res.frames,
-                     time.perf_counter() - t0)
+        for name, res in score_scan(scan, variants, config, models, warm=i == 0).items():
+            results[name].append(res)
     return results
+
+
+@dataclass(frozen=True)
+class WeightFiles:
+    """Every weights file an evaluation runs and where: enough for a worker process to
+    load the same models (``weights`` None: the shipped weights)."""
+
+    weights: Path | None = None
+    ablations: Mapping[str, Path] = field(default_factory=dict)  # TRAINED_ABLATIONS keys
+    baseline: Path | None = None
+    device: str = "auto"
+    threads: int = 0  # torch CPU threads; 0: torch's default
+
+    def models(self, variants: Sequence[Variant]) -> dict[str, Any]:
+        """The model each variant runs, by variant name, loaded from the files."""
+        model = load_model(self.weights, self.device, self.threads)
+        ablation = {key: load_model(path, self.device, self.threads)
+                    for key, path in self.ablations.items()}
+        baseline = None
+        if self.baseline is not None:
+            baseline = load_model(self.baseline, self.device, self.threads)
+        return variant_models(variants, model, ablation, baseline)
 
 
 # --- CLI ---------------------------------------------------------------------------------
@@ -370,6 +415,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=0,
                         help="torch CPU threads (0 = torch's default; on a busy machine 1 "
                         "avoids oversubscription, which slowed the encoder 20x on 2 cores)")
+    parser.add_argument("--jobs", type=int, default=1, metavar="N",
+                        help="score the scans in N worker processes (the figures are the "
+                        "same; ms per frame is not, as the workers share the cores). "
+                        "--threads then sets each worker's torch threads (0: cores / N)")
     parser.add_argument("--ablations", action="store_true",
                         help="also run the ablations and print full vs each")
     parser.add_argument("--neighbourhood-sizes", type=int, nargs="+", default=(), metavar="K",
@@ -380,7 +429,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="PNG plot of accuracy by number of fusions")
 
 
-def _load_model(weights: Path | None, device: str, threads: int):
+def load_model(weights: Path | None, device: str, threads: int):
     import torch
 
     from fapc.model import load_default_model, load_weights
@@ -444,7 +493,7 @@ def check_trained(key: str, path: Path, trained: Mapping[str, Any]) -> None:
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from fapc import eval_plot, eval_report, eval_scans
+    from fapc import eval_parallel, eval_plot, eval_report, eval_scans
     from fapc.model import DEFAULT_WEIGHTS
 
     try:
@@ -473,20 +522,25 @@ def run(args: argparse.Namespace) -> int:
         if unused:
             raise ValueError(f"--ablation-weights {', '.join(sorted(unused))}: no row runs "
                              "them (add --ablations, or --neighbourhood-sizes for euclidean)")
-        scans, described = eval_scans.from_args(args, extra_weights=own.values())
+        if args.jobs < 1:
+            raise ValueError(f"--jobs must be >= 1, got {args.jobs}")
+        specs, described = eval_scans.from_args(args, extra_weights=own.values())
     except ValueError as err:  # bad settings or a seed range used in training
         print(f"fapc evaluate: error: {err}", file=sys.stderr)
         return 2
-    model = _load_model(args.weights, args.device, args.threads)
-    ablation_models = {key: _load_model(path, args.device, args.threads)
-                       for key, path in own.items()}
-    baseline_model = None
-    if args.baseline_weights is not None:
-        baseline_model = _load_model(args.baseline_weights, args.device, args.threads)
-    results = evaluate(scans, variants, config, model, ablation_models, baseline_model)
+    threads = args.threads
+    if args.jobs > 1 and threads == 0:  # the workers share the cores
+        threads = max(1, (os.cpu_count() or 1) // args.jobs)
+    files = WeightFiles(args.weights, own, args.baseline_weights, args.device, threads)
+    if args.jobs > 1:
+        results = eval_parallel.evaluate_parallel(specs, variants, config, files, args.jobs)
+    else:
+        results = evaluate_models(eval_scans.load_scans(specs), variants, config,
+                                  files.models(variants))
     report = eval_report.build_report(results, variants, config, described, args.weights,
                                       own, trained, args.baseline_weights)
-    report["torch_threads"] = torch.get_num_threads()
+    report["torch_threads"] = threads if args.jobs > 1 else torch.get_num_threads()
+    report["jobs"] = args.jobs
     print(eval_report.format_report(report))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)

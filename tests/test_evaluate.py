@@ -1,5 +1,6 @@
 import json
 import logging
+import os
 
 import numpy as np
 import pytest
@@ -542,6 +543,75 @@ def test_fapc_evaluate_with_separately_trained_fusion_ablations(tmp_path, random
     for extra, message in refused:
         assert cli.main([*base, *extra]) == 2, extra
         assert message in capsys.readouterr().err, extra
+
+
+def test_jobs_give_the_serial_figures(tmp_path, random_weights, capsys):
+    """--jobs 2 scores the scans in two worker processes: every figure but the timings is
+    the serial run's, scan by scan in the same order, separately trained rows included."""
+    torch.manual_seed(5)
+    euclid = tmp_path / "euc.pt"
+    save_weights(FAPCNet(ModelConfig.light()), euclid, {"neighbourhood": "euclidean"})
+    base = ["evaluate", "--synthetic", "3", "--seed", "20000", "--frames", "2", "--width",
+            "48", "--height", "36", "--points", "200", "--weights", str(random_weights),
+            "--device", "cpu", "--ablations", "--euclidean-weights", str(euclid)]
+    serial, parallel = tmp_path / "serial.json", tmp_path / "parallel.json"
+    assert cli.main([*base, "--json", str(serial)]) == 0
+    assert cli.main([*base, "--jobs", "2", "--threads", "1", "--json", str(parallel)]) == 0
+    a, b = json.loads(serial.read_text()), json.loads(parallel.read_text())
+    assert (a["jobs"], b["jobs"], b["torch_threads"]) == (1, 2, 1)
+    timings = {"ms_per_frame", "stage_ms_per_frame"}
+    assert list(a["variants"]) == list(b["variants"])
+    for name, row in a["variants"].items():
+        assert [s["name"] for s in row["scans"]] == ["scene20000_00", "scene20001_00",
+                                                     "scene20002_00"]
+        for key, value in row.items():
+            if key not in timings:
+                assert b["variants"][name][key] == value, (name, key)
+    assert a["comparisons"] == b["comparisons"]
+    capsys.readouterr()
+    assert cli.main([*base, "--jobs", "0"]) == 2
+    assert "--jobs must be >= 1" in capsys.readouterr().err
+
+
+def test_workers_get_their_thread_pools_from_the_environment(monkeypatch):
+    """Spawned workers size their BLAS/OpenMP pools from the environment before our code
+    runs: the pool sets it for them, keeps what the caller set, and restores the rest."""
+    from fapc import eval_parallel
+
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "3")
+    with eval_parallel._thread_pools(1):
+        assert os.environ["OMP_NUM_THREADS"] == "1"
+        assert os.environ["OPENBLAS_NUM_THREADS"] == "3"
+    assert "OMP_NUM_THREADS" not in os.environ
+    assert os.environ["OPENBLAS_NUM_THREADS"] == "3"
+    with eval_parallel._thread_pools(0):  # 0: the libraries' own defaults
+        assert "OMP_NUM_THREADS" not in os.environ
+
+
+def test_fapc_evaluate_on_a_dataset_folder(tmp_path, random_weights, capsys):
+    """--data on a folder of ScanNet-layout scans (as fapc data synth writes them) scores
+    each scan, in workers too; a scan without label images is refused before any runs."""
+    data = tmp_path / "data"
+    assert cli.main(["data", "synth", "--scenes", "2", "--frames", "2", "--width", "48",
+                     "--height", "36", "--seed", "7", "--out", str(data), "--no-progress"]) == 0
+    base = ["evaluate", "--data", str(data), "--points", "200", "--weights",
+            str(random_weights), "--device", "cpu"]
+    serial, parallel = tmp_path / "serial.json", tmp_path / "parallel.json"
+    assert cli.main([*base, "--json", str(serial)]) == 0
+    assert cli.main([*base, "--jobs", "2", "--threads", "1", "--json", str(parallel)]) == 0
+    a, b = json.loads(serial.read_text()), json.loads(parallel.read_text())
+    assert a["data"]["data"] == [str(data)]
+    assert [s["name"] for s in a["variants"]["full"]["scans"]] == ["scene7000_00",
+                                                                   "scene7001_00"]
+    assert a["variants"]["full"]["online_2d"] == b["variants"]["full"]["online_2d"]
+    assert a["variants"]["full"]["frames"] == 4
+    for label in (data / "scene7001_00" / "label-filt").iterdir():
+        label.unlink()
+    (data / "scene7001_00" / "label-filt").rmdir()
+    capsys.readouterr()
+    assert cli.main(base) == 2
+    assert "scene7001_00 has no label images to score" in capsys.readouterr().err
 
 
 def test_weights_trained_with_a_fusion_off_are_flagged(tmp_path, caplog):
