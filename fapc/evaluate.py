@@ -52,7 +52,7 @@ from fapc.metrics import (
     accuracy_by_fusions,
     confusion_matrix,
 )
-from fapc.pipeline.types import RENDERS
+from fapc.pipeline.types import PIXEL_SAMPLINGS, RENDERS
 
 log = logging.getLogger(__name__)
 
@@ -167,6 +167,8 @@ class EvalConfig:
     # how map labels become a label image (SegmenterConfig.render): "surface" lifts each
     # pixel to 3D and takes its nearest map points' vote; "splat" fills in the image
     render: str = "surface"
+    # a sampled pixel's 2D feature (SegmenterConfig.pixel_sampling): "bilinear" or "depth"
+    pixel_sampling: str = "bilinear"
 
     def __post_init__(self) -> None:
         if self.points_per_frame < 1:
@@ -181,6 +183,9 @@ class EvalConfig:
             raise ValueError(f"boundary_px must be >= 1, got {self.boundary_px}")
         if self.render not in RENDERS:
             raise ValueError(f"render must be one of {RENDERS}, got {self.render!r}")
+        if self.pixel_sampling not in PIXEL_SAMPLINGS:
+            raise ValueError(f"pixel_sampling must be one of {PIXEL_SAMPLINGS}, "
+                             f"got {self.pixel_sampling!r}")
 
 
 @dataclass
@@ -218,6 +223,7 @@ def segmenter_config(variant: Variant, config: EvalConfig):
         device=config.device,
         seed=config.seed,
         render=config.render,
+        pixel_sampling=config.pixel_sampling,
     )
 
 
@@ -407,6 +413,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "(each pixel lifted to 3D takes the vote of its nearest map points) "
                         "or 'splat' (z-buffer and fill in the image, the renders before "
                         "2026-12-13)")
+    parser.add_argument("--pixel-sampling", choices=PIXEL_SAMPLINGS,
+                        default=EvalConfig.pixel_sampling,
+                        help="how a sampled pixel's 2D feature is read from the encoder's "
+                        "lower-resolution map: 'bilinear' (as the weights were trained) or "
+                        "'depth' (bilinear weighted by depth agreement)")
     parser.add_argument("--max-fusions", type=int, default=EvalConfig.max_fusions,
                         help="bins of the accuracy-by-fusions table")
     parser.add_argument("--cohort", type=int, default=EvalConfig.cohort_fusions,
@@ -513,7 +524,8 @@ def run(args: argparse.Namespace) -> int:
                         *("on" if main[k] else "off" for k in ("fusion_2d3d", "fusion_f2f")))
         config = EvalConfig(points_per_frame=args.points, max_fusions=args.max_fusions,
                             cohort_fusions=args.cohort, device=args.device,
-                            boundary_px=args.boundary_px, render=args.render)
+                            boundary_px=args.boundary_px, render=args.render,
+                            pixel_sampling=args.pixel_sampling)
         sweep = neighbourhood_sweep(args.neighbourhood_sizes)
         baseline = (BASELINE,) if args.baseline_weights is not None else ()
         ablations = ABLATIONS if args.ablations else (FULL,)

@@ -182,6 +182,8 @@ def test_eval_config_rejects_bad_fields():
         EvalConfig(boundary_px=0)
     with pytest.raises(ValueError, match="render"):
         EvalConfig(render="raytrace")
+    with pytest.raises(ValueError, match="pixel_sampling"):
+        EvalConfig(pixel_sampling="nearest")
 
 
 def made_up_result(rng, name, quality) -> ScanResult:

@@ -21,6 +21,7 @@ from fapc.model import (
     load_weights,
     prepare_inputs,
     sample_pixel_features,
+    sample_pixel_features_by_depth,
     save_weights,
     uncertainty,
 )
@@ -79,6 +80,37 @@ def test_sample_pixel_features_matches_bilinear_reference(scale):
         want = ((1 - ty) * (1 - tx) * fmap[:, y0, x0] + (1 - ty) * tx * fmap[:, y0, x1]
                 + ty * (1 - tx) * fmap[:, y1, x0] + ty * tx * fmap[:, y1, x1])
         torch.testing.assert_close(got[i], want, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("size", [(12, 16), (20, 30)])  # 2x and a non-integer ratio
+def test_depth_guided_sampling_is_bilinear_on_a_flat_depth(size):
+    torch.manual_seed(1)
+    fmap = torch.randn(5, 6, 8)
+    height, width = size
+    rng = np.random.default_rng(0)
+    rows, cols = rng.integers(0, height, 40), rng.integers(0, width, 40)
+    depth = np.full(size, 2.0, np.float32)
+    depth[0, 0] = 0.0  # a missing reading moves no cell's mean depth
+    keep = (rows + cols) > 0
+    rows, cols = rows[keep], cols[keep]
+    got = sample_pixel_features_by_depth(fmap, rows, cols, depth)
+    want = sample_pixel_features(fmap, rows, cols, height, width)
+    torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+
+
+def test_depth_guided_sampling_keeps_each_side_of_a_depth_edge():
+    """A chair edge 1 m away in front of a wall 3 m away: the pixels either side of the
+    edge take their own side's features, where the bilinear sample mixes the two."""
+    fmap = torch.zeros(2, 4, 8)
+    fmap[0, :, :4], fmap[1, :, 4:] = 1.0, 1.0  # channel 0: chair, channel 1: wall
+    depth = np.full((8, 16), 3.0, np.float32)
+    depth[:, :8] = 1.0
+    rows, cols = np.array([3, 3]), np.array([7, 8])  # the last chair and first wall pixel
+    bilinear = sample_pixel_features(fmap, rows, cols, 8, 16)
+    guided = sample_pixel_features_by_depth(fmap, rows, cols, depth)
+    assert float(bilinear[0, 1]) > 0.2 and float(bilinear[1, 0]) > 0.2  # mixed
+    torch.testing.assert_close(guided, torch.tensor([[1.0, 0.0], [0.0, 1.0]]),
+                               atol=1e-4, rtol=0)
 
 
 def test_hha_of_a_floor_seen_from_above():

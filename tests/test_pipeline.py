@@ -424,6 +424,25 @@ def test_segmenter_renders_by_its_config():
             SegmenterConfig(**bad)
 
 
+def test_segmenter_samples_pixel_features_by_its_config():
+    """pixel_sampling="depth" changes the features of points beside depth edges, not the
+    map's geometry; an unknown value is refused."""
+    frame = room_frame(0)
+    depth = frame.depth.copy()
+    depth[8:20, 10:26] = 1.0  # a box 1 m in front of the wall
+    frame = dataclasses.replace(frame, depth=depth)
+    plain, guided = make_seg(), make_seg(pixel_sampling="depth")
+    a, b = plain.step(frame), guided.step(frame)
+    assert np.array_equal(plain.tree.xyz, guided.tree.xyz)
+    assert np.array_equal(a.point_ids, b.point_ids)
+    fa = plain.tree.slot(mem.F2D)[a.point_ids].astype(np.float32)
+    fb = guided.tree.slot(mem.F2D)[b.point_ids].astype(np.float32)
+    same = np.all(np.isclose(fa, fb, atol=1e-3), axis=1)
+    assert 0.5 < same.mean() < 1.0  # most points lie away from a depth edge
+    with pytest.raises(ValueError, match="pixel_sampling"):
+        SegmenterConfig(pixel_sampling="nearest")
+
+
 def kdtree_vote(points, labels, queries, k, radius, softening):
     """The surface vote by scipy's k-d tree: the reference of fapc.pipeline.vote."""
     from scipy.spatial import cKDTree

@@ -8,6 +8,7 @@ from fapc.model.encoder2d import (
     init_weights,
     prepare_inputs,
     sample_pixel_features,
+    sample_pixel_features_by_depth,
 )
 from fapc.model.fapc_net import FAPCNet, uncertainty
 from fapc.model.pointconv import FusionAwarePointConv
@@ -36,6 +37,7 @@ __all__ = [
     "prepare_inputs",
     "resolve_device",
     "sample_pixel_features",
+    "sample_pixel_features_by_depth",
     "save_weights",
     "uncertainty",
     "weights_meta",

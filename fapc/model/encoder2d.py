@@ -214,3 +214,53 @@ def sample_pixel_features(
     out = F.grid_sample(features.unsqueeze(0), grid, mode="bilinear", align_corners=False,
                         padding_mode="border")  # (1, C, 1, P)
     return out[0, :, 0].t()  # (P, C)
+
+
+def sample_pixel_features_by_depth(
+    features: torch.Tensor, rows: np.ndarray, cols: np.ndarray, depth: np.ndarray,
+    sigma: float = 0.02,
+) -> torch.Tensor:
+    """:func:`sample_pixel_features` guided by depth (joint bilateral upsampling): each of
+    the four feature cells a pixel interpolates between also weighs
+    exp(-((d_cell - d) / (sigma d))^2 / 2), d the pixel's depth and d_cell the mean valid
+    depth of the cell's pixels, so a pixel beside a depth edge takes the features of its
+    own side rather than a mix of both. With equal depths it is the bilinear sample.
+
+    Args:
+        features: (C, h, w) float32 feature map covering the frame.
+        rows, cols: (P,) int64 pixel positions with a valid reading in ``depth``.
+        depth: (H, W) float32 metres of the frame (0 or NaN: no reading).
+        sigma: the depth tolerance, a fraction of the pixel's depth.
+    Returns:
+        (P, C) float32 on the device of ``features``.
+    """
+    device = features.device
+    c, h, w = features.shape
+    height, width = depth.shape
+    d = torch.nan_to_num(torch.from_numpy(np.ascontiguousarray(depth, np.float32)).to(device))
+    valid = (d > 0).float()
+    total = F.adaptive_avg_pool2d((d * valid).view(1, 1, height, width), (h, w))
+    count = F.adaptive_avg_pool2d(valid.view(1, 1, height, width), (h, w))
+    cell_depth = (total / count.clamp_min(1e-12)).view(-1)
+    cell_valid = (count > 0).view(-1)
+    r = torch.from_numpy(rows).to(device)
+    q = torch.from_numpy(cols).to(device)
+    pixel_depth = d[r, q]
+    y = (r.float() + 0.5) * (h / height) - 0.5  # align_corners=False, as grid_sample
+    x = (q.float() + 0.5) * (w / width) - 0.5
+    y0, x0 = y.floor(), x.floor()
+    fy, fx = y - y0, x - x0
+    weights, cells = [], []
+    for dy, wy in ((0, 1 - fy), (1, fy)):
+        for dx, wx in ((0, 1 - fx), (1, fx)):
+            cell = ((y0.long() + dy).clamp(0, h - 1) * w
+                    + (x0.long() + dx).clamp(0, w - 1))  # border padding, as grid_sample
+            gap = (cell_depth[cell] - pixel_depth) / (sigma * pixel_depth)
+            near = torch.where(cell_valid[cell], torch.exp(-0.5 * gap * gap),
+                               torch.full_like(gap, 1e-3))
+            weights.append(wy * wx * near)
+            cells.append(cell)
+    weight = torch.stack(weights, 1)  # (P, 4)
+    weight = weight / weight.sum(1, keepdim=True).clamp_min(1e-12)
+    corner = features.reshape(c, h * w)[:, torch.stack(cells, 1)]  # (C, P, 4)
+    return (corner * weight.unsqueeze(0)).sum(-1).t()

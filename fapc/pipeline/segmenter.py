@@ -11,7 +11,13 @@ import torch
 from fapc.data.frame import Frame, Intrinsics
 from fapc.geometry import PixelPoints, backproject, valid_pixels
 from fapc.gltree import GLTree, GLTreeConfig, Neighbourhood
-from fapc.model import FAPCNet, load_default_model, resolve_device, sample_pixel_features
+from fapc.model import (
+    FAPCNet,
+    load_default_model,
+    resolve_device,
+    sample_pixel_features,
+    sample_pixel_features_by_depth,
+)
 from fapc.model.fapc_net import uncertainty
 from fapc.pipeline import memory
 from fapc.pipeline.checks import check_frame
@@ -134,7 +140,11 @@ class OnlineSegmenter:
         # training (timings None) skips the CUDA synchronisations that time each stage
         sync = device if timings is not None else None
         timings = {} if timings is None else timings
-        pixel_feats = sample_pixel_features(fmap, pix.rows, pix.cols, frame.height, frame.width)
+        if c.pixel_sampling == "depth":
+            pixel_feats = sample_pixel_features_by_depth(fmap, pix.rows, pix.cols, frame.depth)
+        else:
+            pixel_feats = sample_pixel_features(fmap, pix.rows, pix.cols, frame.height,
+                                                frame.width)
         t = time.perf_counter()
         res = tree.update(pix.points, int(frame.index))
         kept = np.flatnonzero(res.ids >= 0)

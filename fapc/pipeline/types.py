@@ -13,6 +13,7 @@ NEIGHBOURHOODS = ("octree", "euclidean")
 FEATURE_DTYPES = ("float16", "float32")
 DEVICES = ("auto", "cpu", "cuda")
 RENDERS = ("surface", "splat")  # label images: see fapc.pipeline.render
+PIXEL_SAMPLINGS = ("bilinear", "depth")  # 2D features at the sampled pixels
 TIMING_KEYS = (
     "decode", "encoder2d", "sampling", "tree_update", "neighbours", "point_conv",
     "memory_update", "total",
@@ -42,6 +43,9 @@ class SegmenterConfig:
     interval_half_size: float = 0.035  # metres
     fuse_threshold: float = 0.04  # metres, L1
     octant_threshold: float = 0.15  # metres
+    # a sampled pixel's 2D feature: "bilinear" (as trained) or "depth" (bilinear weighted
+    # by depth agreement, so pixels beside a depth edge keep their side's features)
+    pixel_sampling: str = "bilinear"
     # label image: "surface" (with the frame's depth, each pixel lifted to 3D takes the
     # vote of its nearest map points) or "splat" (z-buffer and fill in the image; cheaper)
     render: str = "surface"
@@ -60,7 +64,7 @@ class SegmenterConfig:
                              f"{self.max_depth}")
         for name, allowed in (("neighbourhood", NEIGHBOURHOODS),
                               ("feature_dtype", FEATURE_DTYPES), ("device", DEVICES),
-                              ("render", RENDERS)):
+                              ("render", RENDERS), ("pixel_sampling", PIXEL_SAMPLINGS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
         if self.max_points is not None and self.max_points < 1:
