@@ -18,7 +18,7 @@ from typing import Any
 
 import yaml
 
-from fapc.pipeline.types import FEATURE_DTYPES, NEIGHBOURHOODS, RENDERS
+from fapc.pipeline.types import FEATURE_DTYPES, NEIGHBOURHOODS, PIXEL_SAMPLINGS, RENDERS
 
 ENV_PREFIX = "FAPC_"
 
@@ -64,10 +64,14 @@ class SegmenterDefaults:
     # label images: "surface" (each pixel lifted to 3D takes the vote of its nearest map
     # points; ~5x the cost) or "splat" (z-buffer and fill in the image), docs/model.md
     label_render: str = "surface"
+    # a sampled pixel's 2D feature: "bilinear" (as the weights were trained) or "depth"
+    # (weighted by depth agreement; +0.003 2D mIoU on the selection set), docs/model.md
+    pixel_sampling: str = "bilinear"
 
     def __post_init__(self) -> None:
         for name, allowed in (("neighbourhood", NEIGHBOURHOODS),
-                              ("feature_dtype", FEATURE_DTYPES), ("label_render", RENDERS)):
+                              ("feature_dtype", FEATURE_DTYPES), ("label_render", RENDERS),
+                              ("pixel_sampling", PIXEL_SAMPLINGS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"segmenter.{name} must be one of {allowed}, got "
                                  f"{getattr(self, name)!r}")

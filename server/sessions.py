@@ -169,7 +169,7 @@ def segmenter_config(cfg: pb.SessionConfig, k: Intrinsics, config: ServerConfig
         points_per_frame=int(cfg.points_per_frame), min_depth=cfg.min_depth,
         max_depth=cfg.max_depth, neighbourhood=seg.neighbourhood,
         feature_dtype=seg.feature_dtype, device="auto", max_points=int(cfg.max_points),
-        intrinsics=k, render=seg.label_render,
+        intrinsics=k, render=seg.label_render, pixel_sampling=seg.pixel_sampling,
     )
 
 

@@ -151,6 +151,29 @@ async def test_label_image_is_the_segmenters_render_of_the_configured_kind(model
                                                       decoded.depth, method=other))
 
 
+async def test_sessions_sample_pixel_features_as_configured(model, scan, frames):
+    """segmenter.pixel_sampling reaches every session's segmenter: the answers are those
+    of an in-process segmenter with the same setting, not the bilinear default's."""
+    config = make_config()
+    config = replace(config, segmenter=replace(config.segmenter, pixel_sampling="depth"))
+    async with serving(model, config) as s:  # the references run with the server's threads
+        sid = await new_session(s.stub, scan)
+        req = request(frames[0], sid)
+        results, error = await stream(s.stub, sid, [req])
+        assert error is None
+        decoded = replace(frames[0], color=decode_color(req.color),
+                          depth=decode_depth(req.depth, 0.001))
+        answers = {}
+        for sampling in ("depth", "bilinear"):
+            seg = OnlineSegmenter(SegmenterConfig(points_per_frame=POINTS,
+                                                  max_points=5_000_000,
+                                                  intrinsics=scan.intrinsics,
+                                                  pixel_sampling=sampling), model=model)
+            answers[sampling] = seg.step(decoded).confidence
+    np.testing.assert_array_equal(arrays(results[0])[3], answers["depth"])
+    assert not np.array_equal(answers["depth"], answers["bilinear"])
+
+
 # ---------------------------------------------------------------- bad input
 
 

@@ -49,6 +49,7 @@ def test_yaml_then_env_then_overrides(tmp_path):
     ({"log_format": "xml"}, "log_format must be 'json' or 'text'"),
     ({"port": "70000"}, "port must be in 0..65535"),
     ({"segmenter.label_render": "raytrace"}, "segmenter.label_render must be one of"),
+    ({"segmenter.pixel_sampling": "nearest"}, "segmenter.pixel_sampling must be one of"),
     ({"segmenter.neighbourhood": "knn"}, "segmenter.neighbourhood must be one of"),
     ({"snapshots.store": "redis", "snapshots.ttl_s": "300"},
      r"snapshots.ttl_s \(300\) must be above limits.idle_timeout_s \(300\), or 0"),
