@@ -160,7 +160,8 @@ class Trainer:
         self.optimizer.zero_grad(set_to_none=True)
         seg_config = SegmenterConfig(points_per_frame=s.points_per_frame, seed=c.seed + step,
                                      neighbourhood=c.neighbourhood, device="auto",
-                                     fusion_2d3d=c.fusion_2d3d, fusion_f2f=c.fusion_f2f)
+                                     fusion_2d3d=c.fusion_2d3d, fusion_f2f=c.fusion_f2f,
+                                     pixel_sampling=c.pixel_sampling)
         segs = [OnlineSegmenter(seg_config, model=self.model) for _ in sequences]
         for t in range(history):
             self._fuse_history(segs, [self._frame(seq, t) for seq in sequences])
@@ -245,7 +246,8 @@ class Trainer:
         c = self.config
         seg_config = SegmenterConfig(points_per_frame=v.points_per_frame, seed=c.seed,
                                      neighbourhood=c.neighbourhood, device="auto",
-                                     fusion_2d3d=c.fusion_2d3d, fusion_f2f=c.fusion_f2f)
+                                     fusion_2d3d=c.fusion_2d3d, fusion_f2f=c.fusion_f2f,
+                                     pixel_sampling=c.pixel_sampling)
         for scan in range(min(v.max_scans, len(self.val_bank))):
             seg = OnlineSegmenter(seg_config, model=self.model)
             for i in range(min(v.max_frames, self.val_bank.length(scan))):
@@ -273,7 +275,8 @@ class Trainer:
         """What a weights file records of its training besides the model config."""
         c = self.config
         return {"train_steps": self.step, "neighbourhood": c.neighbourhood,
-                "fusion_2d3d": c.fusion_2d3d, "fusion_f2f": c.fusion_f2f, **extra}
+                "fusion_2d3d": c.fusion_2d3d, "fusion_f2f": c.fusion_f2f,
+                "pixel_sampling": c.pixel_sampling, **extra}
 
     def _log(self, record: dict) -> None:
         with (self.out / "log.jsonl").open("a") as f:

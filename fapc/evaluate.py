@@ -167,8 +167,8 @@ class EvalConfig:
     # how map labels become a label image (SegmenterConfig.render): "surface" lifts each
     # pixel to 3D and takes its nearest map points' vote; "splat" fills in the image
     render: str = "surface"
-    # a sampled pixel's 2D feature (SegmenterConfig.pixel_sampling): "bilinear" or "depth"
-    pixel_sampling: str = "bilinear"
+    # a sampled pixel's 2D feature (SegmenterConfig.pixel_sampling): "depth" or "bilinear"
+    pixel_sampling: str = "depth"
 
     def __post_init__(self) -> None:
         if self.points_per_frame < 1:

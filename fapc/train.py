@@ -18,7 +18,9 @@ from typing import Any
 
 import yaml
 
-NEIGHBOURHOODS = ("octree", "euclidean")  # as fapc.pipeline.types (not imported: no torch)
+# as fapc.pipeline.types (not imported: no torch)
+NEIGHBOURHOODS = ("octree", "euclidean")
+PIXEL_SAMPLINGS = ("bilinear", "depth")
 
 
 @dataclass
@@ -103,6 +105,9 @@ class TrainConfig:
     # an ablation on its own, as the paper's table 3 compares them
     fusion_2d3d: bool = True
     fusion_f2f: bool = True
+    # a sampled pixel's 2D feature while training and validating (SegmenterConfig's):
+    # "depth" or "bilinear" (the shipped weights, trained before "depth" existed)
+    pixel_sampling: str = "depth"
 
     def validate(self) -> None:
         s = self.schedule
@@ -119,6 +124,9 @@ class TrainConfig:
         if self.neighbourhood not in NEIGHBOURHOODS:
             raise ValueError(f"neighbourhood must be one of {NEIGHBOURHOODS}, "
                              f"got {self.neighbourhood!r}")
+        if self.pixel_sampling not in PIXEL_SAMPLINGS:
+            raise ValueError(f"pixel_sampling must be one of {PIXEL_SAMPLINGS}, "
+                             f"got {self.pixel_sampling!r}")
         for name in ("fusion_2d3d", "fusion_f2f"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
@@ -162,6 +170,7 @@ FLAGS: dict[str, tuple[str | None, str, type]] = {
     "preset": (None, "preset", str), "out": (None, "out", str), "seed": (None, "seed", int),
     "device": (None, "device", str), "threads": (None, "threads", int),
     "init_from": (None, "init_from", str), "neighbourhood": (None, "neighbourhood", str),
+    "pixel_sampling": (None, "pixel_sampling", str),
 }
 
 

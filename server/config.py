@@ -64,9 +64,9 @@ class SegmenterDefaults:
     # label images: "surface" (each pixel lifted to 3D takes the vote of its nearest map
     # points; ~5x the cost) or "splat" (z-buffer and fill in the image), docs/model.md
     label_render: str = "surface"
-    # a sampled pixel's 2D feature: "bilinear" (as the weights were trained) or "depth"
-    # (weighted by depth agreement; +0.003 2D mIoU on the selection set), docs/model.md
-    pixel_sampling: str = "bilinear"
+    # a sampled pixel's 2D feature: "depth" (bilinear weighted by depth agreement; +0.003
+    # 2D mIoU on the selection set) or "bilinear", docs/model.md
+    pixel_sampling: str = "depth"
 
     def __post_init__(self) -> None:
         for name, allowed in (("neighbourhood", NEIGHBOURHOODS),

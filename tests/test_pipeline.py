@@ -11,8 +11,14 @@ import torch
 from fapc.data.frame import Frame, Intrinsics
 from fapc.data.labels import IGNORE
 from fapc.gltree import GLTree
-from fapc.model import EncoderConfig, FAPCNet, ModelConfig, PointConvConfig, uncertainty
-from fapc.model import sample_pixel_features as sample_feats
+from fapc.model import (
+    EncoderConfig,
+    FAPCNet,
+    ModelConfig,
+    PointConvConfig,
+    sample_pixel_features_by_depth,
+    uncertainty,
+)
 from fapc.pipeline import (
     TIMING_KEYS,
     FrameError,
@@ -111,7 +117,9 @@ def test_2d3d_fusion_is_the_max_over_every_observation():
         pix = seg._sample(frame)  # the pixels step() is about to sample
         with torch.inference_mode():
             fmap = model.encode_frame(frame.color, frame.depth, frame.intrinsics, frame.pose)
-            feats = sample_feats(fmap, pix.rows, pix.cols, H, W).numpy()
+            # the default sampling (SegmenterConfig.pixel_sampling)
+            feats = sample_pixel_features_by_depth(fmap, pix.rows, pix.cols,
+                                                   frame.depth).numpy()
         ids = shadow.update(pix.points, i).ids
         for pid, f in zip(ids, feats, strict=True):  # brute force, one observation at a time
             best[pid] = np.maximum(best.get(pid, np.full_like(f, -np.inf)), f)
@@ -425,13 +433,14 @@ def test_segmenter_renders_by_its_config():
 
 
 def test_segmenter_samples_pixel_features_by_its_config():
-    """pixel_sampling="depth" changes the features of points beside depth edges, not the
-    map's geometry; an unknown value is refused."""
+    """pixel_sampling="depth" (the default) changes the features of points beside depth
+    edges against "bilinear", not the map's geometry; an unknown value is refused."""
     frame = room_frame(0)
     depth = frame.depth.copy()
     depth[8:20, 10:26] = 1.0  # a box 1 m in front of the wall
     frame = dataclasses.replace(frame, depth=depth)
-    plain, guided = make_seg(), make_seg(pixel_sampling="depth")
+    plain, guided = make_seg(pixel_sampling="bilinear"), make_seg()
+    assert guided.config.pixel_sampling == "depth"
     a, b = plain.step(frame), guided.step(frame)
     assert np.array_equal(plain.tree.xyz, guided.tree.xyz)
     assert np.array_equal(a.point_ids, b.point_ids)

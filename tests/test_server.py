@@ -153,9 +153,10 @@ async def test_label_image_is_the_segmenters_render_of_the_configured_kind(model
 
 async def test_sessions_sample_pixel_features_as_configured(model, scan, frames):
     """segmenter.pixel_sampling reaches every session's segmenter: the answers are those
-    of an in-process segmenter with the same setting, not the bilinear default's."""
+    of an in-process segmenter with the same setting, not the depth-guided default's."""
     config = make_config()
-    config = replace(config, segmenter=replace(config.segmenter, pixel_sampling="depth"))
+    assert config.segmenter.pixel_sampling == "depth"
+    config = replace(config, segmenter=replace(config.segmenter, pixel_sampling="bilinear"))
     async with serving(model, config) as s:  # the references run with the server's threads
         sid = await new_session(s.stub, scan)
         req = request(frames[0], sid)
@@ -170,7 +171,7 @@ async def test_sessions_sample_pixel_features_as_configured(model, scan, frames)
                                                   intrinsics=scan.intrinsics,
                                                   pixel_sampling=sampling), model=model)
             answers[sampling] = seg.step(decoded).confidence
-    np.testing.assert_array_equal(arrays(results[0])[3], answers["depth"])
+    np.testing.assert_array_equal(arrays(results[0])[3], answers["bilinear"])
     assert not np.array_equal(answers["depth"], answers["bilinear"])
 
 

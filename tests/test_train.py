@@ -178,11 +178,33 @@ def test_an_ablation_trains_with_its_fusion_off_and_is_recorded(scans, tmp_path,
         config_from_dict({"data": {"train": "x"}, "fusion_f2f": "no"}).validate()
 
 
-def test_neighbourhood_names_match_the_segmenter():
-    from fapc.pipeline.types import NEIGHBOURHOODS as SEGMENTER
-    from fapc.train import NEIGHBOURHOODS as TRAIN
+def test_setting_names_match_the_segmenter():
+    from fapc import train
+    from fapc.pipeline import types
 
-    assert TRAIN == SEGMENTER
+    assert train.NEIGHBOURHOODS == types.NEIGHBOURHOODS
+    assert train.PIXEL_SAMPLINGS == types.PIXEL_SAMPLINGS
+
+
+def test_pixel_sampling_reaches_the_segmenters_and_is_recorded(scans, tmp_path, monkeypatch):
+    """pixel_sampling reaches the segmenters of training and validation and every weights
+    file records it; the default is the segmenter's; an unknown value is refused."""
+    from fapc.model import weights_meta
+    from fapc.pipeline import SegmenterConfig
+
+    seen = segmenter_configs(monkeypatch)
+    config = tiny_config(scans, tmp_path / "bilinear", steps=2)
+    config.pixel_sampling = "bilinear"
+    result = Trainer(config, progress=False).fit()
+    assert seen and {c.pixel_sampling for c in seen} == {"bilinear"}
+    for path in (result.final_path, result.best_path):
+        assert weights_meta(path)["pixel_sampling"] == "bilinear"
+    seen.clear()
+    default = Trainer(tiny_config(scans, tmp_path / "default", steps=1), progress=False).fit()
+    assert {c.pixel_sampling for c in seen} == {SegmenterConfig.pixel_sampling} == {"depth"}
+    assert weights_meta(default.final_path)["pixel_sampling"] == "depth"
+    with pytest.raises(ValueError, match="pixel_sampling must be one of"):
+        config_from_dict({"data": {"train": "x"}, "pixel_sampling": "nearest"}).validate()
 
 
 def test_paper_config_trains(scans, tmp_path):

@@ -43,9 +43,9 @@ class SegmenterConfig:
     interval_half_size: float = 0.035  # metres
     fuse_threshold: float = 0.04  # metres, L1
     octant_threshold: float = 0.15  # metres
-    # a sampled pixel's 2D feature: "bilinear" (as trained) or "depth" (bilinear weighted
-    # by depth agreement, so pixels beside a depth edge keep their side's features)
-    pixel_sampling: str = "bilinear"
+    # a sampled pixel's 2D feature: "depth" (bilinear weighted by depth agreement, so
+    # pixels beside a depth edge keep their side's features) or "bilinear"
+    pixel_sampling: str = "depth"
     # label image: "surface" (with the frame's depth, each pixel lifted to 3D takes the
     # vote of its nearest map points) or "splat" (z-buffer and fill in the image; cheaper)
     render: str = "surface"
