@@ -207,7 +207,8 @@ def run_config(args: argparse.Namespace) -> TrainConfig:
     (``--steps``) and where it runs (``--threads``, ``--device``: execution settings that
     do not change what is trained). It runs in the folder it was resumed from, whatever
     that folder's config recorded: a copied run folder continues as the copy, leaving the
-    original's checkpoint and weights alone.
+    original's checkpoint and weights alone. A recorded config without ``pixel_sampling``
+    is from before that setting, when every run sampled bilinearly, and resumes so.
     """
     config = config_from_args(args)
     if args.resume:
@@ -215,7 +216,10 @@ def run_config(args: argparse.Namespace) -> TrainConfig:
         if not saved.exists():
             raise SystemExit(f"--resume: {saved} does not exist")
         given = config
-        config = config_from_dict(yaml.safe_load(saved.read_text()))
+        recorded = yaml.safe_load(saved.read_text()) or {}
+        # a run recorded before the setting existed sampled its pixels bilinearly
+        recorded.setdefault("pixel_sampling", "bilinear")
+        config = config_from_dict(recorded)
         config.out = given.out  # the folder holding the checkpoint, not the one recorded
         if args.steps is not None:
             config.schedule.steps = given.schedule.steps

@@ -254,6 +254,19 @@ def test_resume_keeps_the_recorded_settings_but_steps_threads_and_device(tmp_pat
         run_config(parser.parse_args(["--out", str(tmp_path / "none"), "--resume"]))
 
 
+def test_a_run_recorded_before_pixel_sampling_resumes_bilinear(tmp_path):
+    """Runs recorded before the setting existed sampled bilinearly; resuming one must not
+    switch it to the new default halfway through its schedule."""
+    old = _plain(config_from_dict({"data": {"train": "x"}, "out": str(tmp_path)}).to_dict())
+    del old["pixel_sampling"]
+    (tmp_path / "config.yaml").write_text(yaml.safe_dump(old))
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    args = parser.parse_args(["--out", str(tmp_path), "--resume"])
+    assert run_config(args).pixel_sampling == "bilinear"
+    assert config_from_dict(old).pixel_sampling == "depth"  # a new run takes the default
+
+
 def test_a_copied_run_folder_resumes_as_the_copy(scans, tmp_path):
     """Branching a run (copy its folder, resume the copy with a longer schedule) must
     not write into the original, whose recorded config names the original's folder."""
