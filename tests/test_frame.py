@@ -64,3 +64,15 @@ def test_backproject_then_project_returns_the_pixels():
     assert seen.visible.all()
     assert np.array_equal(seen.rows, lifted.rows) and np.array_equal(seen.cols, lifted.cols)
     np.testing.assert_allclose(seen.depth, depth.reshape(-1), rtol=1e-5)
+
+
+def test_rotate_is_the_matrix_product():
+    from fapc.geometry.backproject import rotate
+
+    rng = np.random.default_rng(1)
+    points = rng.normal(size=(1000, 3)).astype(np.float32)
+    rot = rng.normal(size=(3, 3))
+    got = rotate(points, rot)
+    assert got.shape == (1000, 3) and got.dtype == np.float64
+    np.testing.assert_allclose(got, points.astype(np.float64) @ rot.T, rtol=1e-12, atol=1e-12)
+    assert rotate(points[:0], rot).shape == (0, 3)

@@ -466,6 +466,25 @@ def kdtree_vote(points, labels, queries, k, radius, softening):
     return np.where(found[:, 0], votes.argmax(axis=1), IGNORE).astype(np.uint8)
 
 
+@pytest.mark.parametrize("k,radius", [(8, 0.08), (1, 0.05), (3, 0.3)])
+def test_vote_labels_match_a_kdtree_on_objects(k, radius):
+    """Labels in blocks, as a map's objects are: most queries have one class in reach
+    (the kernel's shortcut), those along a block's edge several; both match the k-d tree."""
+    from fapc.pipeline import vote
+
+    rng = np.random.default_rng(k)
+    points = rng.uniform(0, 1, (6000, 3)).astype(np.float32)
+    points[:, 2] *= 0.05
+    labels = (np.floor(points[:, 0] * 3) * 3 + np.floor(points[:, 1] * 3)).astype(np.uint8)
+    queries = rng.uniform(-0.4, 1.4, (5000, 3)).astype(np.float32)
+    queries[:, 2] *= 0.1
+    got = vote.vote_labels(points, labels, queries, k, radius, 0.005, 20)
+    want = kdtree_vote(points, labels, queries, k, radius, 0.005)
+    assert 0 < (want == IGNORE).sum() < len(want)
+    assert len(np.unique(want[want != IGNORE])) == 9
+    np.testing.assert_array_equal(got, want)
+
+
 @pytest.mark.parametrize("k,radius,max_cells", [(8, 0.08, None), (1, 0.05, None), (4, 0.3, None),
                                                  (8, 0.08, 64)])
 def test_vote_labels_match_a_kdtree(monkeypatch, k, radius, max_cells):

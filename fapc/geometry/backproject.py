@@ -29,6 +29,20 @@ def valid_pixels(depth: np.ndarray, min_depth: float = 0.1, max_depth: float = 1
     return np.flatnonzero((d > min_depth) & (d < max_depth))
 
 
+def rotate(points: np.ndarray, rot: np.ndarray) -> np.ndarray:
+    """(P, 3) float64 ``points @ rot.T``, one column at a time.
+
+    A (P, 3) x (3, 3) product is too small to be worth BLAS: numpy's BLAS runs it on
+    its own thread pool, whose threads spin against torch's (and other processes') on a
+    busy CPU. Measured in a process that had run the segmenter, with two evaluations on
+    the other cores: 18 ms per 320x240 back-projection against 1.3 ms this way.
+    """
+    p = np.asarray(points, dtype=np.float64)
+    r = np.asarray(rot, dtype=np.float64)
+    x, y, z = p[:, 0], p[:, 1], p[:, 2]
+    return np.stack([r[i, 0] * x + r[i, 1] * y + r[i, 2] * z for i in range(3)], axis=1)
+
+
 def backproject(
     depth: np.ndarray,
     intrinsics: Intrinsics,
@@ -57,7 +71,7 @@ def backproject(
     cam = np.stack([x, y, z], axis=1)  # (P, 3)
     if pose is not None:
         pose = np.asarray(pose, dtype=np.float64)
-        cam = cam @ pose[:3, :3].T + pose[:3, 3]
+        cam = rotate(cam, pose[:3, :3]) + pose[:3, 3]
     return PixelPoints(rows, cols, cam.astype(np.float32))
 
 
@@ -79,7 +93,7 @@ def project(points: np.ndarray, intrinsics: Intrinsics, pose: np.ndarray) -> Pro
     """
     pose = np.asarray(pose, dtype=np.float64)
     rot, t = pose[:3, :3], pose[:3, 3]
-    cam = (np.asarray(points, dtype=np.float64) - t) @ rot  # (P, 3) camera frame
+    cam = rotate(np.asarray(points, dtype=np.float64) - t, rot.T)  # (P, 3) camera frame
     z = cam[:, 2]
     safe = np.where(z > 1e-6, z, 1.0)
     u = np.rint(cam[:, 0] / safe * intrinsics.fx + intrinsics.cx).astype(np.int64)

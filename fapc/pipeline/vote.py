@@ -10,6 +10,12 @@ found so far, keeps the k nearest (by distance, then the order they were met) an
 their votes. The result is what a k-d tree query with the same k and radius gives, apart
 from exact distance ties at the k-th neighbour (tested against ``scipy.spatial.cKDTree``),
 in about half the time of the k-d tree's query alone.
+
+Most pixels lie inside one object, where every point in reach has the same label and the
+vote cannot come out otherwise. Each cell records whether its points share one label, so
+a query whose cells within reach all hold that one label (or nothing) only looks for a
+single point within the radius and takes that label: the same answer without the k
+nearest.
 """
 
 from __future__ import annotations
@@ -51,9 +57,28 @@ def vote_labels(
     order = np.argsort(index, kind="stable")
     starts = np.zeros(int(np.prod(dims)) + 1, np.int64)
     np.cumsum(np.bincount(index, minlength=len(starts) - 1), out=starts[1:])
-    _vote_kernel(pts[order], labels[order].astype(np.int64), np.asarray(queries, np.float64),
-                 int(k), float(radius), float(softening), int(num_classes), origin, cell, dims,
-                 starts, OFFSETS, out)
+    sorted_labels = labels[order].astype(np.int64)
+    _vote_kernel(pts[order], sorted_labels, np.asarray(queries, np.float64), int(k),
+                 float(radius), float(softening), int(num_classes), origin, cell, dims, starts,
+                 _cell_labels(sorted_labels, starts), OFFSETS, out)
+    return out
+
+
+EMPTY, MIXED = -1, -2  # cell labels besides a class: no points, points of several classes
+
+
+@njit(cache=True)
+def _cell_labels(labels, starts):
+    """Per cell: the one class of all its points, EMPTY or MIXED."""
+    out = np.full(starts.shape[0] - 1, EMPTY, np.int64)
+    for c in range(out.shape[0]):
+        if starts[c] == starts[c + 1]:
+            continue
+        out[c] = labels[starts[c]]
+        for p in range(starts[c] + 1, starts[c + 1]):
+            if labels[p] != out[c]:
+                out[c] = MIXED
+                break
     return out
 
 
@@ -66,17 +91,115 @@ def _gap(c: float, i: int, origin: float, cell: float) -> float:
 
 
 @njit(cache=True)
+def _merge(label, here):
+    """The class of two sets of points, each EMPTY, MIXED or one class."""
+    if here == EMPTY or label == here:
+        return label
+    if label == EMPTY:
+        return here
+    return MIXED
+
+
+@njit(cache=True)
+def _cells_label(cx, cy, cz, dims, cell_labels, offsets):
+    """The class of all points in the 3x3x3 cells around cell (cx, cy, cz)."""
+    label = EMPTY
+    for ox in offsets:
+        ix = cx + ox
+        if ix < 0 or ix >= dims[0]:
+            continue
+        for oy in offsets:
+            iy = cy + oy
+            if iy < 0 or iy >= dims[1]:
+                continue
+            for oz in offsets:
+                iz = cz + oz
+                if iz < 0 or iz >= dims[2]:
+                    continue
+                label = _merge(label, cell_labels[(ix * dims[1] + iy) * dims[2] + iz])
+                if label == MIXED:
+                    return MIXED
+    return label
+
+
+@njit(cache=True)
+def _reach_label(x, y, z, cx, cy, cz, r2, origin, cell, dims, cell_labels, offsets):
+    """The class of all points in the cells that reach within the radius of (x, y, z)."""
+    label = EMPTY
+    for ox in offsets:
+        ix = cx + ox
+        if ix < 0 or ix >= dims[0]:
+            continue
+        gx = _gap(x, ix, origin[0], cell) ** 2
+        if gx >= r2:
+            continue
+        for oy in offsets:
+            iy = cy + oy
+            if iy < 0 or iy >= dims[1]:
+                continue
+            gy = gx + _gap(y, iy, origin[1], cell) ** 2
+            if gy >= r2:
+                continue
+            for oz in offsets:
+                iz = cz + oz
+                if iz < 0 or iz >= dims[2] or gy + _gap(z, iz, origin[2], cell) ** 2 >= r2:
+                    continue
+                label = _merge(label, cell_labels[(ix * dims[1] + iy) * dims[2] + iz])
+                if label == MIXED:
+                    return MIXED
+    return label
+
+
+@njit(cache=True)
+def _any_within(pts, x, y, z, cx, cy, cz, r2, dims, starts, offsets):
+    """Whether a point lies within the radius of (x, y, z); the query's own cell first."""
+    for ox in offsets:
+        ix = cx + ox
+        if ix < 0 or ix >= dims[0]:
+            continue
+        for oy in offsets:
+            iy = cy + oy
+            if iy < 0 or iy >= dims[1]:
+                continue
+            for oz in offsets:
+                iz = cz + oz
+                if iz < 0 or iz >= dims[2]:
+                    continue
+                c = (ix * dims[1] + iy) * dims[2] + iz
+                for p in range(starts[c], starts[c + 1]):
+                    dx, dy, dz = pts[p, 0] - x, pts[p, 1] - y, pts[p, 2] - z
+                    if dx * dx + dy * dy + dz * dz < r2:
+                        return True
+    return False
+
+
+@njit(cache=True)
 def _vote_kernel(pts, labels, queries, k, radius, softening, num_classes, origin, cell, dims,
-                 starts, offsets, out):
+                 starts, cell_labels, offsets, out):
     r2 = radius * radius
     best_d = np.empty(k, np.float64)
     best_l = np.empty(k, np.int64)
     tally = np.zeros(num_classes, np.float64)
+    last_cell, last_label = -1, EMPTY
     for q in range(queries.shape[0]):
         x, y, z = queries[q, 0], queries[q, 1], queries[q, 2]
         cx = int(np.floor((x - origin[0]) / cell))
         cy = int(np.floor((y - origin[1]) / cell))
         cz = int(np.floor((z - origin[2]) / cell))
+        inside = 0 <= cx < dims[0] and 0 <= cy < dims[1] and 0 <= cz < dims[2]
+        c = (cx * dims[1] + cy) * dims[2] + cz if inside else -1
+        if c != last_cell or c < 0:  # neighbouring pixels mostly share a cell
+            last_cell = c
+            last_label = _cells_label(cx, cy, cz, dims, cell_labels, offsets)
+        only = last_label
+        if only == MIXED:  # several classes around: are several within reach of this query?
+            only = _reach_label(x, y, z, cx, cy, cz, r2, origin, cell, dims, cell_labels,
+                                offsets)
+        if only != MIXED:  # one class in reach decides the vote, or nothing is in reach
+            if only != EMPTY and _any_within(pts, x, y, z, cx, cy, cz, r2, dims, starts,
+                                             offsets):
+                out[q] = only
+            continue
         n = 0
         bound = r2  # a point must be nearer than this to enter the k nearest
         for ox in offsets:  # the query's own cell first, then outwards: bound shrinks early
