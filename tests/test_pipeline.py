@@ -483,6 +483,11 @@ def test_vote_labels_match_a_kdtree_on_objects(k, radius):
     assert 0 < (want == IGNORE).sum() < len(want)
     assert len(np.unique(want[want != IGNORE])) == 9
     np.testing.assert_array_equal(got, want)
+    one = np.full_like(labels, 7)  # one class everywhere: every query takes the shortcut
+    want_one = kdtree_vote(points, one, queries, k, radius, 0.005)
+    np.testing.assert_array_equal(vote.vote_labels(points, one, queries, k, radius, 0.005, 20),
+                                  want_one)
+    assert set(np.unique(want_one)) == {7, IGNORE}
 
 
 @pytest.mark.parametrize("k,radius,max_cells", [(8, 0.08, None), (1, 0.05, None), (4, 0.3, None),
