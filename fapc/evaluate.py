@@ -430,8 +430,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="score the scans in N worker processes (the figures are the "
                         "same; ms per frame is not, as the workers share the cores). "
                         "--threads then sets each worker's torch threads (0: cores / N)")
-    parser.add_argument("--ablations", action="store_true",
-                        help="also run the ablations and print full vs each")
+    parser.add_argument("--ablations", nargs="*", default=None, metavar="KEY",
+                        choices=tuple(TRAINED_ABLATIONS),
+                        help="also run the ablations and print full vs each: all of them, "
+                        f"or the rows named ({', '.join(TRAINED_ABLATIONS)})")
     parser.add_argument("--neighbourhood-sizes", type=int, nargs="+", default=(), metavar="K",
                         help="also compare octree and Euclidean neighbourhoods of these sizes")
     parser.add_argument("--json", type=Path, default=None, metavar="OUT",
@@ -501,6 +503,14 @@ def check_trained(key: str, path: Path, trained: Mapping[str, Any]) -> None:
                          f"{trained['neighbourhood']} neighbourhoods")
 
 
+def chosen_ablations(keys: Sequence[str] | None) -> tuple[Variant, ...]:
+    """The ablation rows ``--ablations`` asks for: none (None), every one ([]), or those of
+    the :data:`TRAINED_ABLATIONS` keys named, in the table's order."""
+    if keys is None:
+        return ()
+    return tuple(v for v in ABLATIONS[1:] if not keys or ablation_key(v) in keys)
+
+
 def run(args: argparse.Namespace) -> int:
     import torch
 
@@ -528,12 +538,12 @@ def run(args: argparse.Namespace) -> int:
                             pixel_sampling=args.pixel_sampling)
         sweep = neighbourhood_sweep(args.neighbourhood_sizes)
         baseline = (BASELINE,) if args.baseline_weights is not None else ()
-        ablations = ABLATIONS if args.ablations else (FULL,)
-        variants = ablations[:1] + baseline + ablations[1:] + sweep
+        variants = (FULL, *baseline, *chosen_ablations(args.ablations), *sweep)
         unused = set(own) - {ablation_key(v) for v in variants}
         if unused:
             raise ValueError(f"--ablation-weights {', '.join(sorted(unused))}: no row runs "
-                             "them (add --ablations, or --neighbourhood-sizes for euclidean)")
+                             "them (add --ablations, naming their rows if it names any, or "
+                             "--neighbourhood-sizes for euclidean)")
         if args.jobs < 1:
             raise ValueError(f"--jobs must be >= 1, got {args.jobs}")
         specs, described = eval_scans.from_args(args, extra_weights=own.values())

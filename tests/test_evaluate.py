@@ -446,6 +446,24 @@ def test_with_neighbours_shares_the_weights_and_changes_k(random_weights):
         neighbourhood_sweep([0])
 
 
+def test_ablations_can_be_named(tmp_path, random_weights, capsys):
+    """--ablations KEY ... runs the full row and the rows named, in the table's order, and
+    compares full with each of them only; an unknown name is refused by the parser (a
+    file for a row not named: test_fapc_evaluate_with_separately_trained_...)."""
+    out_json = tmp_path / "eval.json"
+    base = ["evaluate", "--synthetic", "1", "--seed", "20000", "--frames", "2", "--width", "64",
+            "--height", "48", "--points", "128", "--weights", str(random_weights), "--device",
+            "cpu"]
+    assert cli.main([*base, "--ablations", "euclidean", "no-2d3d", "--json", str(out_json)]) == 0
+    report = json.loads(out_json.read_text())
+    assert list(report["variants"]) == ["full", "no 2D-3D fusion", "euclidean kNN"]
+    assert set(report["comparisons"]) == {"full vs no 2D-3D fusion", "full vs euclidean kNN"}
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exit_:
+        cli.main([*base, "--ablations", "no-2d3d", "2d3d"])
+    assert exit_.value.code == 2 and "invalid choice: '2d3d'" in capsys.readouterr().err
+
+
 def test_ablation_weights_run_only_their_rows(random_weights):
     """The paper trains each variant: weights given for an ablation key run exactly the
     rows with that key's switches (every Euclidean row, the sweep's included); every other
@@ -541,6 +559,8 @@ def test_fapc_evaluate_with_separately_trained_fusion_ablations(tmp_path, random
         (["--ablations", "--ablation-weights", f"no-f2f={files['nof2f']}",
           f"no-f2f={files['nof2f']}"], "no-f2f given twice"),
         (["--ablation-weights", f"no-2d3d={files['no2d3d']}"], "no row runs them"),
+        (["--ablations", "no-f2f", "--ablation-weights", f"no-2d3d={files['no2d3d']}"],
+         "no-2d3d: no row runs them"),
     )
     for extra, message in refused:
         assert cli.main([*base, *extra]) == 2, extra
