@@ -101,9 +101,11 @@ def _merge(label, here):
 
 
 @njit(cache=True)
-def _cells_label(cx, cy, cz, dims, cell_labels, offsets):
-    """The class of all points in the 3x3x3 cells around cell (cx, cy, cz)."""
-    label = EMPTY
+def _neighbour_cells(cx, cy, cz, dims, offsets, cells, coords):
+    """The cells of the 3x3x3 block around cell (cx, cy, cz) inside the grid, the centre
+    first: their flat indices into ``cells`` (27,) and coordinates into ``coords`` (27, 3).
+    Returns how many."""
+    n = 0
     for ox in offsets:
         ix = cx + ox
         if ix < 0 or ix >= dims[0]:
@@ -116,60 +118,41 @@ def _cells_label(cx, cy, cz, dims, cell_labels, offsets):
                 iz = cz + oz
                 if iz < 0 or iz >= dims[2]:
                     continue
-                label = _merge(label, cell_labels[(ix * dims[1] + iy) * dims[2] + iz])
-                if label == MIXED:
-                    return MIXED
-    return label
+                cells[n] = (ix * dims[1] + iy) * dims[2] + iz
+                coords[n, 0], coords[n, 1], coords[n, 2] = ix, iy, iz
+                n += 1
+    return n
 
 
 @njit(cache=True)
-def _reach_label(x, y, z, cx, cy, cz, r2, origin, cell, dims, cell_labels, offsets):
-    """The class of all points in the cells that reach within the radius of (x, y, z)."""
+def _squared_gaps(x, y, z, coords, n, origin, cell, gaps):
+    """Into ``gaps`` (27,): the squared distance from (x, y, z) to each listed cell."""
+    for i in range(n):
+        gaps[i] = (_gap(x, coords[i, 0], origin[0], cell) ** 2
+                   + _gap(y, coords[i, 1], origin[1], cell) ** 2
+                   + _gap(z, coords[i, 2], origin[2], cell) ** 2)
+
+
+@njit(cache=True)
+def _block_label(cells, n, cell_labels, gaps, r2):
+    """The class of all points in the listed cells nearer than r2 (squared gap)."""
     label = EMPTY
-    for ox in offsets:
-        ix = cx + ox
-        if ix < 0 or ix >= dims[0]:
-            continue
-        gx = _gap(x, ix, origin[0], cell) ** 2
-        if gx >= r2:
-            continue
-        for oy in offsets:
-            iy = cy + oy
-            if iy < 0 or iy >= dims[1]:
-                continue
-            gy = gx + _gap(y, iy, origin[1], cell) ** 2
-            if gy >= r2:
-                continue
-            for oz in offsets:
-                iz = cz + oz
-                if iz < 0 or iz >= dims[2] or gy + _gap(z, iz, origin[2], cell) ** 2 >= r2:
-                    continue
-                label = _merge(label, cell_labels[(ix * dims[1] + iy) * dims[2] + iz])
-                if label == MIXED:
-                    return MIXED
+    for i in range(n):
+        if gaps[i] < r2:
+            label = _merge(label, cell_labels[cells[i]])
+            if label == MIXED:
+                break
     return label
 
 
 @njit(cache=True)
-def _any_within(pts, x, y, z, cx, cy, cz, r2, dims, starts, offsets):
-    """Whether a point lies within the radius of (x, y, z); the query's own cell first."""
-    for ox in offsets:
-        ix = cx + ox
-        if ix < 0 or ix >= dims[0]:
-            continue
-        for oy in offsets:
-            iy = cy + oy
-            if iy < 0 or iy >= dims[1]:
-                continue
-            for oz in offsets:
-                iz = cz + oz
-                if iz < 0 or iz >= dims[2]:
-                    continue
-                c = (ix * dims[1] + iy) * dims[2] + iz
-                for p in range(starts[c], starts[c + 1]):
-                    dx, dy, dz = pts[p, 0] - x, pts[p, 1] - y, pts[p, 2] - z
-                    if dx * dx + dy * dy + dz * dz < r2:
-                        return True
+def _any_within(pts, x, y, z, cells, n, starts, r2):
+    """Whether a point of the listed cells lies within sqrt(r2) of (x, y, z)."""
+    for i in range(n):
+        for p in range(starts[cells[i]], starts[cells[i] + 1]):
+            dx, dy, dz = pts[p, 0] - x, pts[p, 1] - y, pts[p, 2] - z
+            if dx * dx + dy * dy + dz * dz < r2:
+                return True
     return False
 
 
@@ -180,7 +163,11 @@ def _vote_kernel(pts, labels, queries, k, radius, softening, num_classes, origin
     best_d = np.empty(k, np.float64)
     best_l = np.empty(k, np.int64)
     tally = np.zeros(num_classes, np.float64)
-    last_cell, last_label = -1, EMPTY
+    cells = np.empty(27, np.int64)  # the 3x3x3 block around the query's cell
+    coords = np.empty((27, 3), np.int64)
+    gaps = np.zeros(27, np.float64)  # squared distance from the query to each cell
+    block = np.zeros(27, np.float64)  # zeros: every cell of the block counts
+    n_cells, last_cell, last_label = 0, -2, EMPTY
     for q in range(queries.shape[0]):
         x, y, z = queries[q, 0], queries[q, 1], queries[q, 2]
         cx = int(np.floor((x - origin[0]) / cell))
@@ -190,53 +177,35 @@ def _vote_kernel(pts, labels, queries, k, radius, softening, num_classes, origin
         c = (cx * dims[1] + cy) * dims[2] + cz if inside else -1
         if c != last_cell or c < 0:  # neighbouring pixels mostly share a cell
             last_cell = c
-            last_label = _cells_label(cx, cy, cz, dims, cell_labels, offsets)
+            n_cells = _neighbour_cells(cx, cy, cz, dims, offsets, cells, coords)
+            last_label = _block_label(cells, n_cells, cell_labels, block, 1.0)
         only = last_label
         if only == MIXED:  # several classes around: are several within reach of this query?
-            only = _reach_label(x, y, z, cx, cy, cz, r2, origin, cell, dims, cell_labels,
-                                offsets)
+            _squared_gaps(x, y, z, coords, n_cells, origin, cell, gaps)
+            only = _block_label(cells, n_cells, cell_labels, gaps, r2)
         if only != MIXED:  # one class in reach decides the vote, or nothing is in reach
-            if only != EMPTY and _any_within(pts, x, y, z, cx, cy, cz, r2, dims, starts,
-                                             offsets):
+            if only != EMPTY and _any_within(pts, x, y, z, cells, n_cells, starts, r2):
                 out[q] = only
             continue
         n = 0
         bound = r2  # a point must be nearer than this to enter the k nearest
-        for ox in offsets:  # the query's own cell first, then outwards: bound shrinks early
-            ix = cx + ox
-            if ix < 0 or ix >= dims[0]:
+        for i in range(n_cells):  # the query's own cell first, then outwards: bound shrinks
+            if gaps[i] >= bound:
                 continue
-            gx = _gap(x, ix, origin[0], cell) ** 2
-            if gx >= bound:
-                continue
-            for oy in offsets:
-                iy = cy + oy
-                if iy < 0 or iy >= dims[1]:
+            for p in range(starts[cells[i]], starts[cells[i] + 1]):
+                dx, dy, dz = pts[p, 0] - x, pts[p, 1] - y, pts[p, 2] - z
+                d2 = dx * dx + dy * dy + dz * dz
+                if d2 >= bound:
                     continue
-                gy = gx + _gap(y, iy, origin[1], cell) ** 2
-                if gy >= bound:
-                    continue
-                for oz in offsets:
-                    iz = cz + oz
-                    if iz < 0 or iz >= dims[2]:
-                        continue
-                    if gy + _gap(z, iz, origin[2], cell) ** 2 >= bound:
-                        continue
-                    c = (ix * dims[1] + iy) * dims[2] + iz
-                    for p in range(starts[c], starts[c + 1]):
-                        dx, dy, dz = pts[p, 0] - x, pts[p, 1] - y, pts[p, 2] - z
-                        d2 = dx * dx + dy * dy + dz * dz
-                        if d2 >= bound:
-                            continue
-                        i = n if n < k else k - 1  # insertion: nearest first
-                        while i > 0 and best_d[i - 1] > d2:
-                            best_d[i], best_l[i] = best_d[i - 1], best_l[i - 1]
-                            i -= 1
-                        best_d[i], best_l[i] = d2, labels[p]
-                        if n < k:
-                            n += 1
-                        if n == k:
-                            bound = best_d[k - 1]
+                j = n if n < k else k - 1  # insertion: nearest first
+                while j > 0 and best_d[j - 1] > d2:
+                    best_d[j], best_l[j] = best_d[j - 1], best_l[j - 1]
+                    j -= 1
+                best_d[j], best_l[j] = d2, labels[p]
+                if n < k:
+                    n += 1
+                if n == k:
+                    bound = best_d[k - 1]
         if n == 0:
             continue
         tally[:] = 0.0
