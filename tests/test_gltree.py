@@ -293,3 +293,19 @@ def test_budget_decisions_match_brute_force():
     assert tree.refused_total == sum((r.ids < 0).sum() for r in results) > 0
     want = reference_children(tree.xyz, cfg.octant_threshold)
     np.testing.assert_array_equal(tree.children(np.arange(tree.num_points)), want)
+
+
+def test_every_numba_kernel_releases_the_gil():
+    """The server steps sessions in worker threads: a kernel that held the GIL would make
+    the other workers wait (benchmarks/bench_threads.py: 1.4x on 2 threads, against 1.9x)."""
+    import importlib
+
+    from numba.core.registry import CPUDispatcher
+
+    modules = ("fapc.gltree.hashgrid", "fapc.gltree.intervals", "fapc.gltree.kernels",
+               "fapc.gltree.neighbours", "fapc.pipeline.vote")
+    kernels = {f"{m}.{name}": obj for m in modules
+               for name, obj in vars(importlib.import_module(m)).items()
+               if isinstance(obj, CPUDispatcher)}
+    assert len(kernels) >= 30
+    assert [k for k, d in kernels.items() if not d.targetoptions.get("nogil")] == []

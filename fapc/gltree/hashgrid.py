@@ -25,14 +25,14 @@ _MASK = (1 << KEY_BITS) - 1
 _BIAS = MAX_OFFSET + 1
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def pack_key(kx: int, ky: int, kz: int) -> int:
     """One non-negative int64 key from three relative interval indices |k| <= MAX_OFFSET."""
     return (np.int64(kx + _BIAS) | (np.int64(ky + _BIAS) << KEY_BITS)
             | (np.int64(kz + _BIAS) << (2 * KEY_BITS)))
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _slot_of(key: int, mask: int) -> int:
     ux = key & _MASK
     uy = (key >> KEY_BITS) & _MASK
@@ -45,7 +45,7 @@ def _slot_of(key: int, mask: int) -> int:
     return ((b << 6) | local) & mask
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def find_slot(keys: np.ndarray, key: int) -> int:
     """Slot holding ``key``, or -1 if the cell has no point."""
     mask = keys.shape[0] - 1
@@ -59,7 +59,7 @@ def find_slot(keys: np.ndarray, key: int) -> int:
         s = (s + 1) & mask
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def insert_slot(keys: np.ndarray, heads: np.ndarray, key: int) -> tuple[int, bool]:
     """Slot of ``key``, creating an empty bucket if missing; returns (slot, created)."""
     mask = keys.shape[0] - 1
@@ -75,7 +75,7 @@ def insert_slot(keys: np.ndarray, heads: np.ndarray, key: int) -> tuple[int, boo
         s = (s + 1) & mask
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def rehash(keys: np.ndarray, heads: np.ndarray, new_size: int) -> tuple[np.ndarray, np.ndarray]:
     """The same buckets in a table of ``new_size`` slots (a power of two)."""
     new_keys = np.full(new_size, EMPTY, dtype=np.int64)

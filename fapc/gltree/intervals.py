@@ -30,13 +30,13 @@ KEY_BITS = 21  # bits per axis of a packed cell key
 MAX_OFFSET = (1 << (KEY_BITS - 1)) - 1  # |k| limit: about 73 km from the first point at h=3.5cm
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def lattice_index(x: float, step: float, origin: int) -> int:
     """Relative index k of the lattice interval containing coordinate x."""
     return np.int64(math.floor(x / step + 0.5)) - origin
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def lower_rank(ks: np.ndarray, axis: int, n: int, k: int) -> int:
     """Smallest rank r with ks[axis, r] >= k, or n."""
     a, b = 0, n
@@ -49,7 +49,7 @@ def lower_rank(ks: np.ndarray, axis: int, n: int, k: int) -> int:
     return a
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def insert_interval(ks: np.ndarray, count: np.ndarray, axis: int, k: int) -> None:
     """Ensure interval k exists on ``axis``; the caller guarantees capacity for one more."""
     n = count[axis]
@@ -62,7 +62,7 @@ def insert_interval(ks: np.ndarray, count: np.ndarray, axis: int, k: int) -> Non
     count[axis] = n + 1
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def overlap_ranks(ks: np.ndarray, count: np.ndarray, axis: int, ka: int, kb: int
                   ) -> tuple[int, int]:
     """Rank range [r0, r1) of the existing intervals with ka <= k <= kb."""

@@ -18,7 +18,7 @@ from .intervals import insert_interval, lattice_index, overlap_ranks
 SEARCH_SLACK = 1e-6  # search balls are widened by this fraction so rounding never drops a point
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _gap(c: float, k: int, origin: int, step: float) -> float:
     """Distance from coordinate c to lattice interval k (0 inside)."""
     lo = (k + origin - 0.5) * step
@@ -26,7 +26,7 @@ def _gap(c: float, k: int, origin: int, step: float) -> float:
     return max(0.0, lo - c, c - hi)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def box_heads(ks, count, origin, step, keys, heads, x, y, z, r, l1, buf):
     """First point ids of the non-empty cells within distance r of (x, y, z).
 
@@ -67,13 +67,13 @@ def box_heads(ks, count, origin, step, keys, heads, x, y, z, r, l1, buf):
     return buf, n
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def octant(dx: float, dy: float, dz: float) -> int:
     """Octant index of offset (dx, dy, dz) = neighbour - point."""
     return (dx >= 0.0) + 2 * (dy >= 0.0) + 4 * (dz >= 0.0)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def dist2(xyz, p: int, q: int) -> float:
     """Squared Euclidean distance of points p and q, float64."""
     dx = np.float64(xyz[q, 0]) - np.float64(xyz[p, 0])
@@ -82,7 +82,7 @@ def dist2(xyz, p: int, q: int) -> float:
     return dx * dx + dy * dy + dz * dz
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _scan_l1(xyz, nxt, q, x, y, z, tau, best, best_d):
     """Fold the bucket starting at q into (best, best_d): L1 < tau, nearest, smaller id."""
     while q >= 0:
@@ -95,7 +95,7 @@ def _scan_l1(xyz, nxt, q, x, y, z, tau, best, best_d):
     return best, best_d
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _nearest_l1(x, y, z, own_slot, xyz, nxt, ks, count, origin, step, keys, heads, tau, buf):
     """Map point L1-nearest to (x, y, z) with L1 < tau (ties: smaller id), or -1.
 
@@ -113,7 +113,7 @@ def _nearest_l1(x, y, z, own_slot, xyz, nxt, ks, count, origin, step, keys, head
     return best, buf
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def fuse_points(pts, order, frame, xyz, obs, last, child, nxt, n_points, max_points,
                 ks, count, origin, step, keys, heads, tau):
     """Fuse each frame point, in ``order``, with its L1-nearest map point or insert it.
@@ -168,7 +168,7 @@ def fuse_points(pts, order, frame, xyz, obs, last, child, nxt, n_points, max_poi
     return ids, is_new, n_points, cells, refused
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _offer(child, xyz, q: int, o: int, p: int, d2: float) -> None:
     """Make p the octant-o child of q if it is nearer than the current one (ties: smaller id)."""
     c = child[q, o]
@@ -180,7 +180,7 @@ def _offer(child, xyz, q: int, o: int, p: int, d2: float) -> None:
         child[q, o] = p
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def link_octants(xyz, child, nxt, first_new, n_points, ks, count, origin, step, keys, heads,
                  threshold):
     """Octant children of the new points [first_new, n_points) and the reverse update.

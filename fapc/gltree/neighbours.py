@@ -26,7 +26,7 @@ RULE_DIRECTION = 0
 RULE_BREADTH = 1
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _listed(row, n: int, c: int) -> bool:
     for j in range(n):  # noqa: SIM110 (numba: no generator expressions)
         if row[j] == c:
@@ -34,7 +34,7 @@ def _listed(row, n: int, c: int) -> bool:
     return False
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _ring_direction(child, p: int, row, cur) -> int:
     k = row.shape[0]
     row[0] = p
@@ -62,7 +62,7 @@ def _ring_direction(child, p: int, row, cur) -> int:
     return n
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _ring_breadth(child, p: int, row) -> int:
     k = row.shape[0]
     row[0] = p
@@ -83,7 +83,7 @@ def _ring_breadth(child, p: int, row) -> int:
     return n
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def ring_kernel(child, ids, k: int, rule: int):
     """n-ring neighbourhoods of ``ids`` (Q,) int64 -> (index (Q, K) int64, valid (Q, K) bool)."""
     q_count = ids.shape[0]
@@ -102,7 +102,7 @@ def ring_kernel(child, ids, k: int, rule: int):
     return index, valid
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _insert_sorted(best_d, best_i, n: int, d: float, q: int) -> int:
     """Insert (d, q) into the (d, id)-sorted arrays of length n (capacity fixed)."""
     k = best_d.shape[0]
@@ -118,7 +118,7 @@ def _insert_sorted(best_d, best_i, n: int, d: float, q: int) -> int:
     return n + 1 if n < k else n
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _knn_one(xyz, nxt, p, ks, count, origin, step, keys, heads, radius, best_d, best_i, buf):
     """K nearest of point p into best_d/best_i; grows the search cube until exact."""
     x = np.float64(xyz[p, 0])
@@ -152,7 +152,7 @@ def _knn_one(xyz, nxt, p, ks, count, origin, step, keys, heads, radius, best_d, 
         radius *= 1.5
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def knn_kernel(xyz, nxt, ids, k, ks, count, origin, step, keys, heads, radius):
     """Euclidean kNN of ``ids`` (Q,) -> (index (Q, K) int64, valid (Q, K) bool).
 

@@ -67,7 +67,7 @@ def vote_labels(
 EMPTY, MIXED = -1, -2  # cell labels besides a class: no points, points of several classes
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _cell_labels(labels, starts):
     """Per cell: the one class of all its points, EMPTY or MIXED."""
     out = np.full(starts.shape[0] - 1, EMPTY, np.int64)
@@ -82,7 +82,7 @@ def _cell_labels(labels, starts):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _gap(c: float, i: int, origin: float, cell: float) -> float:
     """Distance from coordinate c to cell i's interval (0 inside), a hair short so that
     rounding never prunes a cell that holds a point within reach."""
@@ -90,7 +90,7 @@ def _gap(c: float, i: int, origin: float, cell: float) -> float:
     return max(0.0, lo - c, c - lo - cell) * (1.0 - 1e-9)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _merge(label, here):
     """The class of two sets of points, each EMPTY, MIXED or one class."""
     if here == EMPTY or label == here:
@@ -100,7 +100,7 @@ def _merge(label, here):
     return MIXED
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _neighbour_cells(cx, cy, cz, dims, offsets, cells, coords):
     """The cells of the 3x3x3 block around cell (cx, cy, cz) inside the grid, the centre
     first: their flat indices into ``cells`` (27,) and coordinates into ``coords`` (27, 3).
@@ -124,7 +124,7 @@ def _neighbour_cells(cx, cy, cz, dims, offsets, cells, coords):
     return n
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _squared_gaps(x, y, z, coords, n, origin, cell, gaps):
     """Into ``gaps`` (27,): the squared distance from (x, y, z) to each listed cell."""
     for i in range(n):
@@ -133,7 +133,7 @@ def _squared_gaps(x, y, z, coords, n, origin, cell, gaps):
                    + _gap(z, coords[i, 2], origin[2], cell) ** 2)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _block_label(cells, n, cell_labels, gaps, r2):
     """The class of all points in the listed cells nearer than r2 (squared gap)."""
     label = EMPTY
@@ -145,7 +145,7 @@ def _block_label(cells, n, cell_labels, gaps, r2):
     return label
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _any_within(pts, x, y, z, cells, n, starts, r2):
     """Whether a point of the listed cells lies within sqrt(r2) of (x, y, z)."""
     for i in range(n):
@@ -156,7 +156,7 @@ def _any_within(pts, x, y, z, cells, n, starts, r2):
     return False
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _vote_kernel(pts, labels, queries, k, radius, softening, num_classes, origin, cell, dims,
                  starts, cell_labels, offsets, out):
     r2 = radius * radius
