@@ -478,14 +478,15 @@ def ablation_weights(args: argparse.Namespace) -> dict[str, Path]:
 
 def trained_switches(path: Path) -> dict[str, Any]:
     """The switches a weights file records it was trained with. Files written before the
-    fusion switches existed were trained with both fusions on; the neighbourhood stays
-    None when not recorded."""
+    fusion switches existed were trained with both fusions on, and those written before
+    ``pixel_sampling`` sampled bilinearly; the neighbourhood stays None when not recorded."""
     from fapc.model import weights_meta
 
     meta = weights_meta(path)
     return {"neighbourhood": meta.get("neighbourhood"),
             "fusion_2d3d": bool(meta.get("fusion_2d3d", True)),
-            "fusion_f2f": bool(meta.get("fusion_f2f", True))}
+            "fusion_f2f": bool(meta.get("fusion_f2f", True)),
+            "pixel_sampling": meta.get("pixel_sampling", "bilinear")}
 
 
 def check_trained(key: str, path: Path, trained: Mapping[str, Any]) -> None:

@@ -524,8 +524,10 @@ def test_fapc_evaluate_with_separately_trained_fusion_ablations(tmp_path, random
     for name, f2d, f2f in (("no2d3d", False, True), ("nof2f", True, False),
                            ("full", True, True)):
         files[name] = tmp_path / f"{name}.pt"
-        save_weights(FAPCNet(ModelConfig.light()), files[name],
-                     {"neighbourhood": "octree", "fusion_2d3d": f2d, "fusion_f2f": f2f})
+        meta = {"neighbourhood": "octree", "fusion_2d3d": f2d, "fusion_f2f": f2f}
+        if name == "nof2f":
+            meta["pixel_sampling"] = "depth"
+        save_weights(FAPCNet(ModelConfig.light()), files[name], meta)
     base = ["evaluate", "--synthetic", "1", "--seed", "20000", "--frames", "2", "--width", "48",
             "--height", "36", "--points", "200", "--weights", str(random_weights),
             "--device", "cpu"]
@@ -541,7 +543,9 @@ def test_fapc_evaluate_with_separately_trained_fusion_ablations(tmp_path, random
                                           "no-f2f": str(files["nof2f"])}
     assert report["euclidean_weights"] is None
     assert report["trained"]["no-2d3d_weights"] == {
-        "neighbourhood": "octree", "fusion_2d3d": False, "fusion_f2f": True}
+        "neighbourhood": "octree", "fusion_2d3d": False, "fusion_f2f": True,
+        "pixel_sampling": "bilinear"}  # not recorded: trained before the setting
+    assert report["trained"]["no-f2f_weights"]["pixel_sampling"] == "depth"
     assert report["trained"]["weights"]["fusion_2d3d"] is True  # not recorded: both were on
     assert {n: v["weights"] for n, v in report["variants"].items()} == {
         "full": "weights", "no 2D-3D fusion": "no-2d3d_weights",
