@@ -4,7 +4,7 @@ nearest labelled points within a radius (``fapc.pipeline.render``).
 The points are binned into a dense grid of cells at least ``radius`` wide, so every point
 within the radius of a query lies in the 3x3x3 cells around the query's own (cells of
 half or a third of the radius, searched 5x5x5 or 7x7x7, were slower: 61 and 113 ms
-against 45 on one 320x240 frame's map). A numba
+against 45 on one 320x240 frame's map, before the shortcut below). A numba
 kernel visits the query's own cell first, skips cells farther than the k-th nearest point
 found so far, keeps the k nearest (by distance, then the order they were met) and tallies
 their votes. The result is what a k-d tree query with the same k and radius gives, apart
@@ -15,7 +15,7 @@ Most pixels lie inside one object, where every point in reach has the same label
 vote cannot come out otherwise. Each cell records whether its points share one label, so
 a query whose cells within reach all hold that one label (or nothing) only looks for a
 single point within the radius and takes that label: the same answer without the k
-nearest.
+nearest. The kernels release the GIL: sessions render in the server's worker threads.
 """
 
 from __future__ import annotations
