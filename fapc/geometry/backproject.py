@@ -36,6 +36,10 @@ def rotate(points: np.ndarray, rot: np.ndarray) -> np.ndarray:
     its own thread pool, whose threads spin against torch's (and other processes') on a
     busy CPU. Measured in a process that had run the segmenter, with two evaluations on
     the other cores: 18 ms per 320x240 back-projection against 1.3 ms this way.
+
+    Args:
+        points: (P, 3) float32/float64.
+        rot: (3, 3) rotation (any matrix).
     """
     p = np.asarray(points, dtype=np.float64)
     r = np.asarray(rot, dtype=np.float64)
