@@ -30,7 +30,7 @@ from fapc.client.replay import (
     SourceFailure,
     arequests,
     open_frames,
-    source_intrinsics,
+    with_camera,
 )
 from fapc.data.frame import Frame, Intrinsics
 from fapc.v1 import service_pb2 as pb
@@ -182,12 +182,7 @@ class AsyncClient(Connection):
         """
         frames = open_frames(source)
         if session is None:
-            intrinsics = source_intrinsics(frames)
-            if intrinsics is None:
-                frames = list(frames)
-                if not frames:
-                    raise ValueError("source has no frames")
-                intrinsics = frames[0].intrinsics
+            frames, intrinsics = with_camera(frames)
             session = await self.create_session(intrinsics, **config)
         results = self.stream(session, frames, fps=fps, encoding=encoding,
                               depth_encoding=depth_encoding, reconnect=reconnect)

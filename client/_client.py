@@ -25,7 +25,7 @@ from fapc.client.replay import (
     SourceFailure,
     open_frames,
     requests,
-    source_intrinsics,
+    with_camera,
 )
 from fapc.data.frame import Frame, Intrinsics
 from fapc.v1 import service_pb2 as pb
@@ -246,12 +246,7 @@ class Client(Connection):
         """
         frames = open_frames(source)
         if session is None:
-            intrinsics = source_intrinsics(frames)
-            if intrinsics is None:
-                frames = list(frames)
-                if not frames:
-                    raise ValueError("source has no frames")
-                intrinsics = frames[0].intrinsics
+            frames, intrinsics = with_camera(frames)
             session = self.create_session(intrinsics, **config)
         results = self.stream(session, frames, fps=fps, encoding=encoding,
                               depth_encoding=depth_encoding, reconnect=reconnect)

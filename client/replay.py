@@ -35,6 +35,18 @@ def source_intrinsics(source: Any) -> Intrinsics | None:
     return k if isinstance(k, Intrinsics) else None
 
 
+def with_camera(frames: Iterable[Frame]) -> tuple[Iterable[Frame], Intrinsics]:
+    """The frames and their camera: the source's own, else the first frame's (the frames
+    are then read into a list). ValueError for a source without frames."""
+    k = source_intrinsics(frames)
+    if k is not None:
+        return frames, k
+    frames = list(frames)
+    if not frames:
+        raise ValueError("source has no frames")
+    return frames, frames[0].intrinsics
+
+
 @dataclass
 class Pacer:
     """Spaces frames 1/fps apart on a fixed schedule (late frames do not shift the rest)."""

@@ -94,6 +94,18 @@ def test_replay_of_a_scannet_folder_on_disk(client, scan, tmp_path):
     assert [r.status for r in results] == ["processed"] * len(scan)
 
 
+def test_replay_of_bare_frames_takes_the_first_frames_camera(client, scan):
+    """A source that declares no camera (a generator of frames) gets a session with the
+    first frame's; an empty one is refused before a session is made."""
+    sessions = len(client.list_sessions())
+    replay = client.replay((f for f in scan), points_per_frame=200)
+    assert [r.status for r in replay] == ["processed"] * len(scan)
+    assert replay.session.intrinsics == scan.intrinsics  # the effective config, as echoed
+    with pytest.raises(ValueError, match="source has no frames"):
+        client.replay(iter(()))
+    assert len(client.list_sessions()) == sessions + 1
+
+
 def test_session_calls_and_errors_are_the_librarys_own(client, scan):
     session = client.create_session(scan.intrinsics, points_per_frame=200)
     assert session.intrinsics == scan.intrinsics and session.limits.max_sessions == 4
