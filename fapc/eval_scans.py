@@ -91,11 +91,6 @@ def load_scans(specs: Iterable[ScanSpec]) -> Iterable[Scan]:
     return (spec.load() for spec in specs)
 
 
-def dataset_scans(paths: Sequence[str], max_frames: int | None) -> Iterable[Scan]:
-    """Scans read from dataset paths (lazily; see :func:`dataset_specs`)."""
-    return load_scans(dataset_specs(paths, max_frames))
-
-
 def from_args(args: argparse.Namespace,
               extra_weights: Iterable[Path] = ()) -> tuple[list[ScanSpec], dict]:
     """The scans ``fapc evaluate``'s flags name and a description of them for the report;

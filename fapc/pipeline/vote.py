@@ -166,7 +166,6 @@ def _vote_kernel(pts, labels, queries, k, radius, softening, num_classes, origin
     cells = np.empty(27, np.int64)  # the 3x3x3 block around the query's cell
     coords = np.empty((27, 3), np.int64)
     gaps = np.zeros(27, np.float64)  # squared distance from the query to each cell
-    block = np.zeros(27, np.float64)  # zeros: every cell of the block counts
     n_cells, last_cell, last_label = 0, -2, EMPTY
     for q in range(queries.shape[0]):
         x, y, z = queries[q, 0], queries[q, 1], queries[q, 2]
@@ -178,7 +177,7 @@ def _vote_kernel(pts, labels, queries, k, radius, softening, num_classes, origin
         if c != last_cell or c < 0:  # neighbouring pixels mostly share a cell
             last_cell = c
             n_cells = _neighbour_cells(cx, cy, cz, dims, offsets, cells, coords)
-            last_label = _block_label(cells, n_cells, cell_labels, block, 1.0)
+            last_label = _block_label(cells, n_cells, cell_labels, gaps, np.inf)  # every cell
         only = last_label
         if only == MIXED:  # several classes around: are several within reach of this query?
             _squared_gaps(x, y, z, coords, n_cells, origin, cell, gaps)
