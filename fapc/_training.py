@@ -158,10 +158,7 @@ class Trainer:
         if s.freeze_encoder:  # BatchNorm statistics stay as initialised too
             self.model.encoder.eval()
         self.optimizer.zero_grad(set_to_none=True)
-        seg_config = SegmenterConfig(points_per_frame=s.points_per_frame, seed=c.seed + step,
-                                     neighbourhood=c.neighbourhood, device="auto",
-                                     fusion_2d3d=c.fusion_2d3d, fusion_f2f=c.fusion_f2f,
-                                     pixel_sampling=c.pixel_sampling)
+        seg_config = self._segmenter_config(s.points_per_frame, c.seed + step)
         segs = [OnlineSegmenter(seg_config, model=self.model) for _ in sequences]
         for t in range(history):
             self._fuse_history(segs, [self._frame(seq, t) for seq in sequences])
@@ -243,11 +240,7 @@ class Trainer:
         v = self.config.val
         self.model.eval()
         total, frames = Confusion.empty(NUM_CLASSES), 0
-        c = self.config
-        seg_config = SegmenterConfig(points_per_frame=v.points_per_frame, seed=c.seed,
-                                     neighbourhood=c.neighbourhood, device="auto",
-                                     fusion_2d3d=c.fusion_2d3d, fusion_f2f=c.fusion_f2f,
-                                     pixel_sampling=c.pixel_sampling)
+        seg_config = self._segmenter_config(v.points_per_frame, self.config.seed)
         for scan in range(min(v.max_scans, len(self.val_bank))):
             seg = OnlineSegmenter(seg_config, model=self.model)
             for i in range(min(v.max_frames, self.val_bank.length(scan))):
@@ -269,6 +262,14 @@ class Trainer:
         if not val.miou <= self.best_miou:  # also when best is NaN
             self.best_miou = val.miou
             save_weights(self.model, self.out / "best.pt", self._meta(val_miou=val.miou))
+
+    def _segmenter_config(self, points_per_frame: int, seed: int) -> SegmenterConfig:
+        """The segmenter of training and validation, with the run's switches."""
+        c = self.config
+        return SegmenterConfig(points_per_frame=points_per_frame, seed=seed,
+                               neighbourhood=c.neighbourhood, device="auto",
+                               fusion_2d3d=c.fusion_2d3d, fusion_f2f=c.fusion_f2f,
+                               pixel_sampling=c.pixel_sampling)
 
     # ---- files -----------------------------------------------------------------------------
     def _meta(self, **extra) -> dict:
