@@ -24,12 +24,20 @@ COMMANDS: tuple[tuple[str, str, str], ...] = (
 )
 
 
-def _usage() -> str:
-    width = max(len(name) for name, _, _ in COMMANDS)
-    lines = ["usage: fapc [-v] COMMAND [ARGS]", "", "commands:"]
-    lines += [f"  {name:<{width}}  {help_text}" for name, _, help_text in COMMANDS]
+def _usage(group: list[str]) -> str:
+    """The commands whose first words are ``group`` ([] = all), with their help."""
+    shown = [(name, text) for name, _, text in COMMANDS if name.split()[:len(group)] == group]
+    width = max(len(name) for name, _ in shown)
+    lines = [f"usage: {' '.join(['fapc', '[-v]', *group])} COMMAND [ARGS]", "", "commands:"]
+    lines += [f"  {name:<{width}}  {text}" for name, text in shown]
     lines += ["", "fapc COMMAND --help shows a command's arguments."]
     return "\n".join(lines)
+
+
+def _group(argv: list[str]) -> list[str]:
+    """``argv``'s first word when it names a group of commands ("data"), else []."""
+    groups = {name.split()[0] for name, _, _ in COMMANDS if " " in name}
+    return argv[:1] if argv[:1] and argv[0] in groups else []
 
 
 def _match(argv: list[str]) -> tuple[str, str, str, list[str]] | None:
@@ -46,9 +54,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     while argv and argv[0] in ("-v", "--verbose"):
         verbose, argv = True, argv[1:]
     found = _match(argv)
-    if found is None:
-        print(_usage())
-        return 0 if argv[:1] in (["-h"], ["--help"]) else 2
+    if found is None:  # no command, or a group of them ("fapc data --help")
+        group = _group(argv)
+        print(_usage(group))
+        return 0 if argv[len(group):][:1] in (["-h"], ["--help"]) else 2
     name, module_name, help_text, rest = found
     parser = argparse.ArgumentParser(prog=f"fapc {name}", description=help_text)
     module = importlib.import_module(module_name)

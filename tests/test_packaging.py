@@ -48,3 +48,18 @@ def test_cli_lists_commands():
         [sys.executable, "-m", "fapc.cli", "--help"], capture_output=True, text=True, check=True
     ).stdout
     assert "data synth" in out and "demo" in out
+
+
+def test_a_group_of_commands_has_its_own_help():
+    """``fapc data --help`` printed the top-level usage and exited 2."""
+    def fapc(*argv: str) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-m", "fapc.cli", *argv], capture_output=True,
+                              text=True)
+
+    shown = fapc("data", "--help")
+    assert shown.returncode == 0, shown.stdout
+    assert shown.stdout.startswith("usage: fapc [-v] data COMMAND")
+    assert "data info" in shown.stdout and "data synth" in shown.stdout
+    assert "train" not in shown.stdout and "demo" not in shown.stdout
+    missing = fapc("data")  # a group alone is not a command
+    assert missing.returncode == 2 and missing.stdout == shown.stdout
