@@ -1,10 +1,7 @@
-"""``fapc-server``: run the FAPC gRPC service.
+"""``fapc-server``: run the FAPC gRPC service (examples: :data:`EXAMPLES`).
 
-Examples::
-
-    fapc-server --port 50051 --metrics-port 9464
-    fapc-server --config server.yaml --set limits.max_sessions=8
-    FAPC_LIMITS_IDLE_TIMEOUT_S=60 fapc-server
+The settings and the server are imported after the flags are parsed: ``--help`` is
+plain text and fast (no torch).
 """
 
 from __future__ import annotations
@@ -17,10 +14,13 @@ import os
 import sys
 from collections.abc import Sequence
 
-from fapc.server.config_load import load_config, parse_overrides, unknown_env
-from fapc.server.logs import setup_logging
-
 log = logging.getLogger("fapc.server")
+
+EXAMPLES = """examples:
+  fapc-server --port 50051 --metrics-port 9464
+  fapc-server --config server.yaml --set limits.max_sessions=8
+  FAPC_LIMITS_IDLE_TIMEOUT_S=60 fapc-server
+"""
 
 # named flags -> dotted settings (the rest through --set)
 _FLAGS = {
@@ -33,8 +33,10 @@ _FLAGS = {
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="fapc-server", description=__doc__.split("\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="fapc-server", description="Run the FAPC gRPC service (docs/service.md).",
+        epilog=EXAMPLES,
+        formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", help="YAML file of settings (sections as in ServerConfig)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="any setting, e.g. limits.max_message_bytes=8388608 (repeatable)")
@@ -58,6 +60,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     1 when the start failed on what they point at (files, ports, store, weights, device).
     Either failure is one line on stderr naming the setting."""
     args = build_parser().parse_args(argv)
+    from fapc.server.config_load import load_config, parse_overrides, unknown_env
+    from fapc.server.logs import setup_logging
+
     try:
         overrides = parse_overrides(args.set)
         overrides.update({key: getattr(args, flag) for flag, key in _FLAGS.items()

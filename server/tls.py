@@ -21,6 +21,7 @@ import errno
 import logging
 import os
 import re
+import socket
 import ssl
 import sys
 import tempfile
@@ -389,7 +390,8 @@ def add_port(server: grpc.aio.Server, address: str,
              credentials: grpc.ServerCredentials | None) -> int:
     """Listen on ``address`` (TLS with ``credentials``, else plaintext); the bound port.
 
-    ``OSError`` when gRPC cannot bind it (in use, or not an address of this host).
+    ``OSError`` when gRPC cannot bind it, with the reason a plain socket gets (gRPC only
+    logs it): in use, no privilege for a port below 1024, not an address of this host.
     """
     try:
         if credentials is None:
@@ -399,6 +401,23 @@ def add_port(server: grpc.aio.Server, address: str,
     except RuntimeError:  # "Failed to bind to address ..." (gRPC logged why on stderr)
         port = 0
     if port == 0:
-        raise OSError(f"cannot listen on {address}: the port is in use, or the host is "
-                      "not an address of this machine")
+        raise OSError(f"cannot listen on {address}: {_bind_error(address)}")
     return port
+
+
+def _bind_error(address: str) -> str:
+    """Why a plain TCP socket cannot bind ``address`` ("HOST:PORT", "[::]:PORT")."""
+    host, _, port = address.rpartition(":")
+    try:
+        family, kind, proto, _, where = socket.getaddrinfo(
+            host.strip("[]") or None, int(port), type=socket.SOCK_STREAM,
+            flags=socket.AI_PASSIVE)[0]
+        with socket.socket(family, kind, proto) as probe:
+            probe.bind(where)
+    except OSError as e:  # gaierror too: a host name that does not resolve
+        if e.errno == errno.EACCES and int(port) < 1024:
+            return "permission denied: ports below 1024 need privileges"
+        reasons = {errno.EADDRINUSE: "the port is in use",
+                   errno.EADDRNOTAVAIL: "the host is not an address of this machine"}
+        return reasons.get(e.errno, e.strerror or str(e))
+    return "the port is in use, or the host is not an address of this machine"  # freed since

@@ -16,6 +16,7 @@ import subprocess
 import sys
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 import torch
@@ -37,10 +38,11 @@ BASE = ["--host", "127.0.0.1", "--port", "0", "--weights", "untrained", "--worke
         "--torch-threads", "1", "--metrics-port", "-1", "--log-format", "text"]
 
 
-def fapc_server(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
+def fapc_server(*args: str, env: dict[str, str] | None = None, **run: Any
+                ) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "fapc.server", *BASE, *args],
                           capture_output=True, text=True, timeout=120,
-                          env={**os.environ, "OMP_NUM_THREADS": "1", **(env or {})})
+                          env={**os.environ, "OMP_NUM_THREADS": "1", **(env or {})}, **run)
 
 
 def last_line(proc: subprocess.CompletedProcess, rc: int) -> str:
@@ -144,6 +146,40 @@ def test_ports_in_use_name_the_setting():
         line = last_line(fapc_server("--port", str(port)), 1)
         assert line.startswith(f"fapc-server: cannot start: port: cannot listen on "
                                f"127.0.0.1:{port}: the port is in use")
+
+
+def _without_low_ports() -> None:
+    """In the child before exec: root loses the capability to bind ports below 1024."""
+    import ctypes
+
+    pr_capbset_drop, cap_net_bind_service = 24, 10
+    if ctypes.CDLL(None, use_errno=True).prctl(pr_capbset_drop, cap_net_bind_service,
+                                               0, 0, 0) != 0:
+        raise OSError(ctypes.get_errno(), "prctl(PR_CAPBSET_DROP, CAP_NET_BIND_SERVICE)")
+
+
+def test_a_port_without_the_privilege_says_so():
+    """It was reported as "the port is in use, or the host is not an address of this
+    machine"; the reason is that ports below 1024 need privileges."""
+    low = int(Path("/proc/sys/net/ipv4/ip_unprivileged_port_start").read_text())
+    if os.geteuid() != 0 and low <= 1023:
+        pytest.skip("this machine lets anyone bind ports below 1024")
+    preexec = _without_low_ports if os.geteuid() == 0 else None
+    line = last_line(fapc_server("--port", "1023", preexec_fn=preexec), 1)
+    assert line == ("fapc-server: cannot start: port: cannot listen on 127.0.0.1:1023: "
+                    "permission denied: ports below 1024 need privileges")
+
+
+def test_help_is_plain_text_and_loads_no_torch():
+    """--help showed the docstring's reST ("``fapc-server``") and imported torch and the
+    server first (about 4 s)."""
+    code = ("import sys\nfrom fapc.server.__main__ import main\ntry:\n    main(['--help'])\n"
+            "except SystemExit as e:\n    print('exit', e.code, 'torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout
+    assert out.startswith("usage: fapc-server") and "``" not in out
+    assert "--port PORT" in out and "fapc-server --config server.yaml" in out  # examples
+    assert out.splitlines()[-1] == "exit 0 False"
 
 
 def test_bad_tls_files_name_the_setting_not_the_weights(pem, tmp_path):
