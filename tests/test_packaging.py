@@ -63,3 +63,21 @@ def test_a_group_of_commands_has_its_own_help():
     assert "train" not in shown.stdout and "demo" not in shown.stdout
     missing = fapc("data")  # a group alone is not a command
     assert missing.returncode == 2 and missing.stdout == shown.stdout
+
+
+def test_the_readme_library_snippet_runs_and_names_real_fields(tmp_path):
+    """It named ``ids`` and ``timings``; the fields are ``point_ids`` and ``timings_ms``."""
+    import re
+
+    from fapc.data.synthetic import write_dataset
+
+    text = (ROOT / "README.md").read_text()
+    snippet = next(block for block in re.findall(r"```python\n(.*?)```", text, re.S)
+                   if "OnlineSegmenter" in block)
+    scene = write_dataset(tmp_path, scenes=1, frames=2, width=80, height=60, seed=3)[0]
+    assert '"scans/scene0000_00"' in snippet
+    scope: dict = {}
+    exec(snippet.replace('"scans/scene0000_00"', repr(str(scene))), scope)
+    comment = next(line for line in snippet.splitlines() if "seg.step(" in line).split("#")[1]
+    names = re.findall(r"\b[a-z_]+\b", comment)
+    assert names and all(hasattr(scope["out"], name) for name in names), names
