@@ -200,7 +200,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="points sampled per frame (0 = the server's default)")
     parser.add_argument("--weights", default=None,
                         help="weights file or 'untrained' (default: the shipped weights)")
-    parser.add_argument("--out", default=DEFAULT_OUT, help="output folder (default ./fapc-demo)")
+    parser.add_argument("--out", default=None, help="output folder; an earlier demo's files "
+                        "in it are replaced (default: ./fapc-demo, or the first free of "
+                        "./fapc-demo-2, -3, ...: a run never replaces an earlier one)")
     parser.add_argument("--cut-height", type=float, default=1.8,
                         help="top view: leave out points this far above the floor (0 = none)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -217,7 +219,8 @@ def config_from_args(args: argparse.Namespace) -> DemoConfig:
         data=args.data, label_map=args.label_map, frames=args.frames, stride=args.stride,
         width=width, height=height, resize=resize, seed=args.seed, fps=args.fps,
         in_flight=args.in_flight, encoding=args.encoding,
-        points_per_frame=args.points_per_frame, weights=args.weights, out=args.out,
+        points_per_frame=args.points_per_frame, weights=args.weights,
+        out=args.out or unused_folder(DEFAULT_OUT),
         cut_height=args.cut_height, progress=not args.no_progress, target=args.target,
     )
 
@@ -309,6 +312,15 @@ def run_demo(config: DemoConfig, source: Any = None, frames: Sequence[Frame] | N
     return record
 
 
+def unused_folder(base: str) -> str:
+    """``base``, or the first of ``base-2``, ``base-3``, ... that does not exist."""
+    name, n = base, 1
+    while Path(name).exists():
+        n += 1
+        name = f"{base}-{n}"
+    return name
+
+
 def check_output_folder(out: Path) -> None:
     """Make ``out`` (parents included) and write a probe file in it; ``OSError`` when it
     is a file, or cannot be made or written in."""
@@ -330,6 +342,8 @@ def run(args: argparse.Namespace) -> int:
     except OSError as e:  # found out before the scan streams, not after
         print(f"fapc demo: --out {config.out}: {e.strerror or e}")
         return 2
+    if (Path(config.out) / "demo.json").exists():  # only a folder --out named
+        print(f"out      {config.out}: replacing the demo written there before")
     t_start = time.perf_counter()
     try:
         source = open_demo_source(config)

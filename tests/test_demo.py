@@ -206,3 +206,21 @@ def test_demo_scores_scannet_ids_only_through_a_label_map(tmp_path, capsys) -> N
     record = json.loads((tmp_path / "b" / "demo.json").read_text())
     assert record["labelled_frames"] == 2 and record["config"]["label_map"] == str(tsv)
     assert f"labels   yes: ScanNet ids, mapped to NYU40 by {tsv}" in text
+
+
+def test_a_second_demo_does_not_silently_replace_the_first(tmp_path, monkeypatch,
+                                                           capsys) -> None:
+    """Every run wrote into ./fapc-demo, the last one's files over the earlier ones'."""
+    monkeypatch.chdir(tmp_path)
+    tiny = ["demo", "--frames", "2", "--size", "80x60", "--weights", "untrained",
+            "--no-progress"]
+    assert fapc_main(tiny) == 0 and fapc_main(tiny) == 0
+    first, second = (json.loads((tmp_path / name / "demo.json").read_text())
+                     for name in ("fapc-demo", "fapc-demo-2"))
+    assert first["config"]["out"] == "fapc-demo" and second["config"]["out"] == "fapc-demo-2"
+    assert "replacing" not in capsys.readouterr().out
+    # a folder named with --out is the one written, and the demo says what it replaces
+    assert fapc_main([*tiny, "--out", "fapc-demo"]) == 0
+    assert "out      fapc-demo: replacing the demo written there before" in \
+        capsys.readouterr().out
+    assert not (tmp_path / "fapc-demo-3").exists()
