@@ -16,6 +16,7 @@ from fapc.data.frame import Frame
 POLICIES = ("all", "latest")
 UINT32_MAX = 2**32 - 1  # SessionConfig.points_per_frame is a uint32
 DEFAULT_TIMEOUT_S = 60.0  # --timeout: a stalled server ends a session's stream after this
+DEFAULT_IN_FLIGHT = 2  # unpaced runs: a closed loop, as a live client keeps it
 
 
 @dataclass(frozen=True)
@@ -30,8 +31,10 @@ class LoadConfig:
     policy: str = "all"  # the sessions' backlog policy: "all" or "latest"
     encoding: str = "jpeg"  # colour on the wire: jpeg, png, raw
     depth_encoding: str = "png"  # depth on the wire: png (16-bit), raw
-    in_flight: int = 0  # frames sent but unanswered at most per session (closed loop);
-    #                     0 = no client limit (gRPC flow control and the server's queue only)
+    in_flight: int | None = None  # frames sent but unanswered at most per session; 0 = no
+    #   client limit (gRPC flow control and the server's queue only); None = the default:
+    #   DEFAULT_IN_FLIGHT unpaced (a closed loop), 0 with fps (an open loop: the server
+    #   gets the offered rate, its backlog policy decides what waits)
     points_per_frame: int = 0  # SessionConfig.points_per_frame; 0 = the server's default
     timeout: float = DEFAULT_TIMEOUT_S  # seconds a session waits at most for its next result
     #                                     (and for each unary call); then DEADLINE_EXCEEDED
@@ -48,6 +51,8 @@ class LoadConfig:
             raise ValueError(f"frames must be >= 1, got {self.frames}")
         if not 0 <= self.warmup < self.frames:
             raise ValueError(f"warmup must be in 0..frames-1, got {self.warmup}")
+        if self.in_flight is None:
+            object.__setattr__(self, "in_flight", DEFAULT_IN_FLIGHT if self.fps is None else 0)
         if self.in_flight < 0:
             raise ValueError(f"in_flight must be >= 0, got {self.in_flight}")
         if self.fps is not None and not (self.fps > 0 and math.isfinite(self.fps)):

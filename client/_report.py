@@ -1,4 +1,5 @@
-"""What a load test measured: per-frame samples -> statistics, a JSON report, a PNG plot.
+"""What a load test measured: per-frame samples -> statistics and a JSON report (its text:
+:mod:`fapc.client._report_text`, its picture: :mod:`fapc.client._report_plot`).
 
 Definitions used throughout (docs/loadtest.md repeats them):
 
@@ -109,6 +110,7 @@ class SessionLog:
 
     number: int  # 0..N-1
     fps: float | None = None  # the offered rate, frames per second (paced); None = unpaced
+    in_flight: int = 0  # frames sent but unanswered at most (the client's limit); 0 = none
     session_id: str = ""
     started_s: float = math.nan  # when its stream started, seconds since the run started
     frames_planned: int = 0  # frames it was to stream
@@ -224,6 +226,7 @@ def session_stats(log: SessionLog) -> dict[str, Any]:
         "window_s": None if window is None else [window[0], window[1]],
         "fps": _fps(counts["processed"], window),
         "offered_fps": log.fps,
+        "in_flight_limit": log.in_flight or None,
         "send_fps": _send_fps(log),
         **_latency(measured, log.fps is not None),
         "errors": _errors(log.samples, log.stream_errors),
@@ -263,6 +266,7 @@ def aggregate_stats(logs: Sequence[SessionLog]) -> dict[str, Any]:
         "fps_sum": _finite_sum(s["fps"] for s in per_session),
         "drop_fraction": counts["dropped"] / len(measured) if measured else 0.0,
         "offered_fps": sum(log.fps or 0.0 for log in logs) if paced else None,
+        "in_flight_limit": max((log.in_flight for log in logs), default=0) or None,
         "send_fps": _finite_sum(s["send_fps"] for s in per_session) if paced else None,
         **_latency(measured, paced),
         "errors": dict(sorted(errors.items())),
@@ -363,50 +367,3 @@ def _missing(section: Any, keys: dict[str, tuple[str, ...]], name: str) -> list[
         elif subkeys:
             out += _missing(section[key], dict.fromkeys(subkeys, ()), f"{name}.{key}")
     return out
-
-
-# ---------------------------------------------------------------- plot
-
-def plot_report(report: dict[str, Any], path: str | Path) -> Path:
-    """PNG: latency over time per session (left), FPS per session (right)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    cols = report["samples"]
-    session = np.asarray(cols["session"], np.int64)
-    t = np.asarray(cols["t_s"], np.float64)
-    latency = np.array([np.nan if v is None else v for v in cols["latency_ms"]], np.float64)
-    status = np.asarray(cols["status"], dtype=object)
-    warm = np.asarray(cols["warmup"], bool)
-    fig, (ax_lat, ax_fps) = plt.subplots(1, 2, figsize=(12, 4.5),
-                                         gridspec_kw={"width_ratios": [2.2, 1]})
-    for n in range(report["aggregate"]["sessions"]):
-        ok = (session == n) & (status == "processed")
-        line, = ax_lat.plot(t[ok & ~warm], latency[ok & ~warm], ".-", ms=3, lw=0.6,
-                            label=f"session {n}")
-        ax_lat.plot(t[ok & warm], latency[ok & warm], ".", ms=3, color=line.get_color(),
-                    alpha=0.3)
-        dropped = (session == n) & (status == "dropped")
-        if dropped.any():
-            ax_lat.plot(t[dropped], np.zeros(int(dropped.sum())), "x", ms=4,
-                        color=line.get_color())
-    ax_lat.set_xlabel("time since start (s)")
-    origin = report["aggregate"]["latency_origin"]
-    ax_lat.set_ylabel(f"end-to-end latency from {origin} send (ms)")
-    ax_lat.set_title("latency over time (faint: warm-up, x: dropped)")
-    if report["aggregate"]["sessions"] <= 10:
-        ax_lat.legend(fontsize=7, loc="upper right")
-    fps = [s["fps"] or 0.0 for s in report["sessions"]]
-    ax_fps.bar([str(s["number"]) for s in report["sessions"]], fps, color="tab:blue")
-    agg_fps = report["aggregate"]["fps"] or 0.0
-    ax_fps.set_title(f"FPS per session (aggregate {agg_fps:.1f})")
-    ax_fps.set_xlabel("session")
-    ax_fps.set_ylabel("processed frames / s")
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path

@@ -32,13 +32,31 @@ def _pcts(p: dict[str, Any], keys: Sequence[str] = ("p50", "p90", "p99", "max"))
     return "  ".join(f"{k} {_num(p[k])}" for k in keys)
 
 
-def _latency_lines(agg: dict[str, Any]) -> list[str]:
-    """Latency from its origin; in a paced run also from the hand-off, and the send lag."""
+def offered_text(agg: dict[str, Any]) -> str:
+    """What the run offered the server: a rate per session, a bound on frames in flight."""
+    limit = agg.get("in_flight_limit")
+    bound = f"at most {limit} frames in flight per session" if limit else "no in-flight limit"
+    if agg["latency_origin"] == "scheduled":
+        per_session = agg["offered_fps"] / max(agg["sessions"], 1)
+        return (f"open loop, {_num(per_session)} FPS per session ({_num(agg['offered_fps'])} "
+                f"in all), {bound}")
+    if limit:
+        return f"closed loop, {bound}"
+    return f"unpaced, {bound}: every frame sent at once, latency is the queue's"
+
+
+def _load_lines(agg: dict[str, Any]) -> list[str]:
+    """Offered and achieved; latency from its origin, in a paced run also from the
+    hand-off, and the send lag."""
+    sent = (f"sent at {_num(agg['send_fps'])} FPS, " if agg["latency_origin"] == "scheduled"
+            else "")
+    lines = [f"offered: {offered_text(agg)}",
+             f"achieved: {sent}aggregate FPS {_num(agg['fps'])} (sum of sessions "
+             f"{_num(agg['fps_sum'])})"]
     if agg["latency_origin"] != "scheduled":
-        return [f"latency ms from actual send (unpaced)  {_pcts(agg['latency_ms'])}"]
+        return [*lines, f"latency ms from actual send  {_pcts(agg['latency_ms'])}"]
     return [
-        f"paced: offered {_num(agg['offered_fps'])} FPS, sent at {_num(agg['send_fps'])} "
-        f"FPS (sums over sessions)",
+        *lines,
         f"latency ms from scheduled send  {_pcts(agg['latency_ms'])}",
         f"latency ms from actual send     {_pcts(agg['latency_from_send_ms'])}",
         f"send lag ms (behind schedule)   {_pcts(agg['send_lag_ms'], ('p50', 'p99', 'max'))}",
@@ -80,8 +98,7 @@ def summary_text(report: dict[str, Any]) -> str:
         f"rejected {agg['rejected']})",
         f"frames planned {agg['frames_planned']}: answered {agg['results']}, sent but "
         f"unanswered {agg['unanswered']}, not sent {agg['not_sent']}",
-        f"aggregate FPS {_num(agg['fps'])} (sum of sessions {_num(agg['fps_sum'])})",
-        *_latency_lines(agg),
+        *_load_lines(agg),
         f"errors: {_errors_text(agg['errors'])}",
         *_messages_lines(agg.get("error_messages") or []),
         "",
@@ -103,6 +120,7 @@ def _compare_rows(report: dict[str, Any]) -> dict[str, Any]:
         "policy": cfg.get("policy"),
         "encoding": cfg.get("encoding"),
         "target fps / session": cfg.get("fps"),
+        "in flight / session (limit)": cfg.get("in_flight"),
         "frames processed": agg["processed"],
         "frames dropped": agg["dropped"],
         "frames rejected": agg["rejected"],

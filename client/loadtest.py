@@ -36,6 +36,7 @@ from fapc.client._aio import AsyncClient
 from fapc.client._codec import COLOR_ENCODINGS, DEPTH_ENCODINGS, FrameResult
 from fapc.client._errors import DeadlineExceeded, FapcError
 from fapc.client._loadconfig import (  # noqa: F401 (the load tester's API: re-exported)
+    DEFAULT_IN_FLIGHT,
     DEFAULT_TIMEOUT_S,
     POLICIES,
     UINT32_MAX,
@@ -190,8 +191,8 @@ async def run_load(target: str, config: LoadConfig, frames: Sequence[Frame] | No
         raise ValueError(f"frames: expected {config.frames}, got {len(frames)}")
     options = dict(client_options or {})
     server = await _server_info(target, options, config.timeout)
-    logs = [SessionLog(number=n, fps=config.fps, frames_planned=config.frames)
-            for n in range(config.sessions)]
+    logs = [SessionLog(number=n, fps=config.fps, in_flight=config.in_flight,
+                       frames_planned=config.frames) for n in range(config.sessions)]
     progress = _Progress(config.sessions * config.frames, config.progress)
     t0 = time.perf_counter()
     try:
@@ -253,11 +254,22 @@ def _size_arg(value: str) -> tuple[int, int]:
         raise argparse.ArgumentTypeError(str(e)) from None
 
 
+class _Defaults(argparse.ArgumentDefaultsHelpFormatter):
+    """Each option's default after its help, unless the help states it or there is none."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        if action.default is None or action.default is False or "default" in action.help:
+            return action.help
+        return super()._get_help_string(action)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="fapc-loadtest",
+        prog="fapc-loadtest", formatter_class=_Defaults,
         description="Concurrent sessions replaying a scan against a FAPC server: FPS, "
-                    "latency percentiles, server stage timings, drops and errors.")
+                    "latency percentiles, server stage timings, drops and errors. By "
+                    f"default each session is a closed loop: at most {DEFAULT_IN_FLIGHT} "
+                    "frames in flight, the next sent when a result comes back.")
     where = p.add_mutually_exclusive_group()
     where.add_argument("--target", metavar="HOST:PORT", help="the server to load")
     where.add_argument("--embedded", action="store_true",
@@ -269,21 +281,27 @@ def build_parser() -> argparse.ArgumentParser:
                       help="render a synthetic scan (the default when --data is not given)")
     p.add_argument("--seed", type=int, default=0, help="synthetic scan seed")
     p.add_argument("--size", type=_size_arg, default=None, metavar="WxH",
-                   help="resize frames (synthetic: render size; default 320x240)")
+                   help="resize frames to WxH (default: the scan's own size; a synthetic "
+                        "scan is rendered at 320x240)")
     p.add_argument("--sessions", type=int, default=1, help="concurrent sessions")
     p.add_argument("--fps", type=_fps_arg, default=None, metavar="F|max",
-                   help="send F frames per second per session on a fixed schedule (open "
-                        "loop: latency is measured from each frame's scheduled send time, "
-                        "and how far sends fell behind is reported); default: max")
+                   help="send F frames per second per session on a fixed schedule: an open "
+                        "loop, latency measured from each frame's scheduled send time, how "
+                        "far sends fell behind reported (default: max, as fast as "
+                        "--in-flight lets)")
     p.add_argument("--frames", type=int, default=50, help="frames per session, warm-up included")
     p.add_argument("--warmup", type=int, default=5, help="first results per session not counted")
     p.add_argument("--policy", choices=POLICIES, default="all", help="backlog policy")
     p.add_argument("--encoding", choices=COLOR_ENCODINGS, default="jpeg", help="colour encoding")
-    p.add_argument("--depth-encoding", choices=DEPTH_ENCODINGS, default="png")
+    p.add_argument("--depth-encoding", choices=DEPTH_ENCODINGS, default="png",
+                   help="depth encoding")
     p.add_argument("--points-per-frame", type=_count_arg("--points-per-frame"), default=0,
-                   help="points sampled per frame (0 = the server's default)")
-    p.add_argument("--in-flight", type=int, default=0, metavar="K",
-                   help="at most K unanswered frames per session (0 = no client limit)")
+                   help="points sampled per frame; 0 = the server's default (default: 0)")
+    p.add_argument("--in-flight", type=int, default=None, metavar="K",
+                   help="at most K unanswered frames per session; 0 = no client limit, "
+                        "every frame sent at once, so latency measures the queue in gRPC "
+                        f"and the server (default: {DEFAULT_IN_FLIGHT}, a closed loop; 0 "
+                        "when --fps is given, an open loop)")
     p.add_argument("--timeout", type=_timeout_arg, default=DEFAULT_TIMEOUT_S,
                    metavar="SECONDS",
                    help="per frame: the longest a session waits for its next result (and "
@@ -368,7 +386,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.json:
         print(f"report: {report_mod.write_json(report, args.json)}")
     if args.plot:
-        print(f"plot: {report_mod.plot_report(report, args.plot)}")
+        from fapc.client._report_plot import plot_report
+
+        print(f"plot: {plot_report(report, args.plot)}")
     agg = report["aggregate"]
     return 0 if agg["processed"] > 0 and not agg["errors"] else 1
 

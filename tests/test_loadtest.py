@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import json
 import math
+import re
 import threading
 from collections import Counter
 from concurrent import futures
@@ -22,12 +23,22 @@ from fapc.client._report import (
     Sample,
     SessionLog,
     aggregate_stats,
+    build_report,
     percentiles,
     read_json,
     session_stats,
     summary_text,
 )
-from fapc.client.loadtest import LoadConfig, load_frames, main, resize_frame, run_load
+from fapc.client._report_plot import report_figure
+from fapc.client.loadtest import (
+    LoadConfig,
+    build_parser,
+    config_from_args,
+    load_frames,
+    main,
+    resize_frame,
+    run_load,
+)
 from fapc.data import open_source
 from fapc.data.synthetic import SyntheticScan
 from fapc.server.config import physical_memory_bytes
@@ -280,6 +291,9 @@ def test_cli_two_sessions_json_and_plot(server, tmp_path, capsys) -> None:
     report = read_json(out)
     _consistent(report, sessions=2, frames=5, warmup=1)
     assert report["aggregate"]["errors"] == {} and report["aggregate"]["processed"] == 8
+    # the defaults: a closed loop of 2 frames in flight, said in the JSON and the text
+    assert report["config"]["in_flight"] == 2 and report["config"]["fps"] is None
+    assert report["aggregate"]["in_flight_limit"] == 2
     assert report["config"]["width"] == 80 and report["server"]["model"] == "untrained"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     import matplotlib.image
@@ -287,6 +301,8 @@ def test_cli_two_sessions_json_and_plot(server, tmp_path, capsys) -> None:
     assert matplotlib.image.imread(png).shape[1] > 600
     text = capsys.readouterr().out
     assert "aggregate FPS" in text and "server_total" in text
+    assert "offered: closed loop, at most 2 frames in flight per session\n" in text
+    assert f"achieved: aggregate FPS {report['aggregate']['fps']:.1f}" in text
 
 
 async def test_rejected_frames_are_counted_by_status_code(server) -> None:
@@ -409,7 +425,7 @@ async def test_latest_policy_drops_are_counted_as_the_server_counts_them(server)
     # every frame sent at once: the server drops the ones not yet started (how many
     # depends on timing; the counts must agree whatever it is)
     config = LoadConfig(sessions=2, frames=8, warmup=2, policy="latest", seed=2, width=80,
-                        height=60, progress=False)
+                        height=60, in_flight=0, progress=False)
     report = await run_load(server.target, config)
     _consistent(report, sessions=2, frames=8, warmup=2)  # the last frame is always processed
     cols = report["samples"]
@@ -475,7 +491,7 @@ async def test_a_server_that_never_answers_ends_the_run_as_deadline_exceeded(sil
     report = await asyncio.wait_for(run_load(silent_server, config), 30)
     agg = report["aggregate"]
     assert agg["errors"] == {"DEADLINE_EXCEEDED": 2} and agg["results"] == 0
-    assert agg["frames_sent"] == 6
+    assert agg["frames_sent"] == 4  # 2 in flight each (the default); the third waits
     assert agg["error_messages"] == [{"code": "DEADLINE_EXCEEDED", "count": 2,
                                       "message": "no result for 0.5 s (--timeout)"}]
 
@@ -539,3 +555,59 @@ def test_the_embedded_servers_maps_fit_in_half_the_machines_memory(caplog) -> No
     with EmbeddedServer(config, mode="thread"):
         pass
     assert not [r for r in caplog.records if "outgrow" in r.getMessage()]
+
+
+def test_the_default_load_is_a_closed_loop_and_every_default_is_in_the_help() -> None:
+    """With no flags every frame was sent at once (no in-flight bound): latency grew
+    with the queue, and --help did not say so."""
+    def parsed(*argv: str) -> LoadConfig:
+        return config_from_args(build_parser().parse_args(["--embedded", *argv]))
+
+    assert parsed().in_flight == 2 and parsed().fps is None
+    assert parsed("--fps", "10").in_flight == 0  # a rate: open loop, the server sees it
+    assert parsed("--fps", "10", "--in-flight", "3").in_flight == 3
+    assert parsed("--in-flight", "0").in_flight == 0
+    assert LoadConfig().in_flight == 2 and LoadConfig(fps=5.0).in_flight == 0
+    parser = build_parser()
+    text = parser.format_help()
+    blocks = re.split(r"\n(?=  -)", text.split("options:", 1)[1])
+    for action in parser._actions:
+        if action.default is None or action.default is False or not action.help:
+            continue
+        if action.dest == "help":
+            continue
+        block = next(b for b in blocks if b.lstrip().startswith(action.option_strings[0]))
+        assert "default" in block, block
+
+
+def _report(fps: float | None, sessions: int) -> dict:
+    logs = []
+    for n in range(sessions):
+        log = _log(n, 0.0, [0.5, 1.0, 1.5, 2.0], warmup=1)
+        log.fps, log.in_flight = fps, 0 if fps else 2
+        logs.append(log)
+    return build_report(logs, config={}, server={}, machine={}, duration_s=2.0)
+
+
+@pytest.mark.parametrize(("fps", "origin"), [(None, "actual"), (4.0, "scheduled")])
+def test_the_plot_names_its_latency_origin_and_keeps_the_legend_off_the_data(fps, origin
+                                                                              ) -> None:
+    """The axis read "latency from sent send", and the legend sat on the points."""
+    import matplotlib.pyplot as plt
+
+    report = _report(fps, sessions=3)
+    fig = report_figure(report)
+    try:
+        fig.canvas.draw()
+        ax = fig.axes[0]
+        assert ax.get_ylabel() == f"end-to-end latency from {origin} send (ms)"
+        legend = ax.get_legend()
+        assert [t.get_text() for t in legend.get_texts()] == ["session 0", "session 1",
+                                                              "session 2"]
+        assert not legend.get_window_extent().overlaps(ax.get_window_extent())
+        offered = ("open loop, 4.0 FPS per session (12.0 in all), no in-flight limit" if fps
+                   else "closed loop, at most 2 frames in flight per session")
+        assert fig.get_suptitle() == f"offered: {offered}"
+        assert f"offered: {offered}\n" in summary_text(report)
+    finally:
+        plt.close(fig)
