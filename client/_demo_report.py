@@ -47,12 +47,14 @@ def _iou_figures(conf: Confusion) -> dict[str, Any] | None:
         return None
     s = scores(conf)
     return {
-        "miou": _nan_none(s.mean_iou),
-        "classes_in_mean": int(s.present.sum()),
-        # the mean over the classes the scan really has (a class only predicted counts 0
-        # in "miou"; in a single scan of a few classes that weighs a lot)
+        # the headline: the mean over the classes the scan really has (a pixel given a
+        # class it lacks still counts, as a miss of its true class)
         "miou_gt_classes": _nan_none(s.mean_iou_gt_classes),
         "classes_in_gt": int(s.in_gt.sum()),
+        # fapc evaluate's mean: also each class only predicted, at IoU 0 (over many scans
+        # nearly every class is in the ground truth; in one scan of a few it weighs a lot)
+        "miou": _nan_none(s.mean_iou),
+        "classes_in_mean": int(s.present.sum()),
         "pixel_accuracy": _nan_none(s.accuracy),
         "coverage": _nan_none(s.coverage),
         "iou": {CLASS_NAMES[c]: float(s.iou[c]) for c in range(len(s.iou)) if s.present[c]},
@@ -98,6 +100,21 @@ def fmt(value: float | None, spec: str = ".1f") -> str:
     return "-" if value is None else format(value, spec)
 
 
+def miou_lines(iou: dict[str, Any] | None) -> list[str]:
+    """The 2D score: the mean over the classes in the ground truth first, then (when
+    classes the scan lacks were predicted) the mean that counts them too."""
+    if iou is None:
+        return ["no ground truth labels, so no 2D mIoU"]
+    lines = [f"{fmt(iou['miou_gt_classes'], '.3f')} over the {iou['classes_in_gt']} classes "
+             "in the ground truth"]
+    extra = iou["classes_in_mean"] - iou["classes_in_gt"]
+    if extra:
+        lines.append(f"{fmt(iou['miou'], '.3f')} counting also the {extra} classes predicted "
+                     "but not in the scan, at IoU 0 each (fapc evaluate's mean over many "
+                     "scans)")
+    return lines
+
+
 def summary_lines(fig: dict[str, Any]) -> list[str]:
     """What the demo prints of :func:`figures`, one line each."""
     lat = fig["latency_ms"]
@@ -111,14 +128,14 @@ def summary_lines(fig: dict[str, Any]) -> list[str]:
         f"map      {fig['map_points']} points",
     ]
     iou = fig["iou_2d"]
+    head, *rest = miou_lines(iou)
     if iou is None:
         lines.append("2D mIoU  - (the scan has no ground-truth labels)")
     else:
-        lines.append(f"2D mIoU  {fmt(iou['miou'], '.3f')} over {iou['classes_in_mean']} "
-                     f"classes ({fmt(iou['miou_gt_classes'], '.3f')} over the "
-                     f"{iou['classes_in_gt']} in the ground truth; pixel accuracy "
-                     f"{fmt(iou['pixel_accuracy'], '.3f')}, coverage "
-                     f"{fmt(iou['coverage'], '.3f')}, {fig['labelled_frames']} frames)")
+        lines.append(f"2D mIoU  {head} (pixel accuracy {fmt(iou['pixel_accuracy'], '.3f')}, "
+                     f"coverage {fmt(iou['coverage'], '.3f')}, {fig['labelled_frames']} "
+                     "frames)")
+        lines += [f"         {line}" for line in rest]
         per_class = ", ".join(f"{k} {v:.2f}" for k, v in iou["iou"].items())
         lines.append(f"         per class: {per_class}")
     if fig["iou_3d"] is not None:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -100,8 +99,8 @@ def _panels(map_data: MapData, truth: GroundTruth | None, cut_height: float
     return panels
 
 
-def _legend(fig: Any, classes: set[int]) -> int:
-    """Class colour patches under the pictures; returns the number of legend rows."""
+def _legend(fig: Any, classes: set[int]) -> None:
+    """Class colour patches under the pictures."""
     from matplotlib.patches import Patch
 
     from fapc.data.labels import colorize
@@ -110,13 +109,26 @@ def _legend(fig: Any, classes: set[int]) -> int:
     handles = [Patch(color=colorize(np.array([c]))[0] / 255.0, label=CLASS_NAMES[c])
                for c in shown]
     if handles:
-        fig.legend(handles=handles, loc="lower center", ncol=min(len(handles), 7), fontsize=8)
-    return math.ceil(len(handles) / 7)
+        fig.legend(handles=handles, loc="outside lower center", ncol=min(len(handles), 7),
+                   fontsize=8)
 
 
 def write_picture(path: Path, map_data: MapData, truth: GroundTruth | None,
                   cut_height: float, title: str) -> Path:
-    """PNG: the map from above coloured by label, beside the ground truth (or the colour)."""
+    """PNG: :func:`picture`, ``title`` also in its metadata ("Title")."""
+    import matplotlib.pyplot as plt
+
+    fig = picture(map_data, truth, cut_height, title)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100, metadata={"Title": title})
+    plt.close(fig)
+    return path
+
+
+def picture(map_data: MapData, truth: GroundTruth | None, cut_height: float, title: str
+            ) -> Any:
+    """The figure: the map from above coloured by label, beside the ground truth (or the
+    colour), under ``title`` (any lines); the caller closes it."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -126,7 +138,7 @@ def write_picture(path: Path, map_data: MapData, truth: GroundTruth | None,
     every = np.concatenate([p[1][:, :2] for p in panels if len(p[1])] or [np.zeros((1, 2))])
     bounds = np.stack([every.min(axis=0) - 0.05, every.max(axis=0) + 0.05])
     cell = max(float((bounds[1] - bounds[0]).max()) / 220.0, 0.02)
-    fig, axes = plt.subplots(1, 2, figsize=(12, 6.2))
+    fig, axes = plt.subplots(1, 2, figsize=(12, 6.6), layout="constrained")
     extent = (bounds[0, 0], bounds[1, 0], bounds[0, 1], bounds[1, 1])
     for ax, (name, pts, rgb) in zip(axes, panels, strict=True):
         ax.imshow(top_view(pts, rgb, bounds, cell), extent=extent, interpolation="nearest")
@@ -136,10 +148,6 @@ def write_picture(path: Path, map_data: MapData, truth: GroundTruth | None,
     classes = set(np.unique(map_data.labels).tolist())
     if truth is not None:
         classes |= set(np.unique(truth.classes).tolist())
-    rows = _legend(fig, classes)
+    _legend(fig, classes)
     fig.suptitle(title)
-    fig.tight_layout(rect=(0, 0.015 + 0.04 * rows if rows else 0, 1, 1))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return fig

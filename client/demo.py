@@ -11,9 +11,11 @@ process; or uses the running one at ``--target``, credentials: :mod:`fapc.client
 streams the scan's frames with a progress bar, and prints FPS, end-to-end
 latency and the 2D mIoU: each frame's label image (the map's labels projected into the
 frame, after the frame was fused: the paper's online protocol) against
-the frame's ground truth, over the 20 ScanNet classes (classes absent from both are left
-out of the mean). Into ``--out`` it writes ``map.ply`` (the labelled map), ``topview.png``
-(the map seen from above, coloured by label, beside the ground truth) and
+the frame's ground truth, over the 20 ScanNet classes: first the mean over the classes
+in the scan's ground truth, then the one that also counts the classes only predicted
+(:func:`fapc.client._demo_report.miou_lines`). Into ``--out`` it writes ``map.ply`` (the
+labelled map), ``topview.png`` (the map seen from above, coloured by label, beside the
+ground truth) and
 ``demo.json`` (every printed figure; they are made in :mod:`fapc.client._demo_report`).
 """
 
@@ -33,7 +35,7 @@ from typing import Any
 from fapc.client import _cli
 from fapc.client._client import Client
 from fapc.client._codec import COLOR_ENCODINGS, MapData, Session
-from fapc.client._demo_report import StreamStats, figures, fmt, summary_lines
+from fapc.client._demo_report import StreamStats, figures, miou_lines, summary_lines
 from fapc.client._errors import FapcError
 from fapc.client._topview import ground_truth_points, write_picture
 from fapc.data.frame import Frame
@@ -302,9 +304,9 @@ def run_demo(config: DemoConfig, source: Any = None, frames: Sequence[Frame] | N
     for line in summary_lines(fig):
         print(line)
     ply = served.map_data.write_ply(out / "map.ply")
-    miou = fig["iou_2d"]["miou"] if fig["iou_2d"] else None
-    png = write_picture(out / "topview.png", served.map_data, truth, config.cut_height,
-                        f"{scan}: 2D mIoU {fmt(miou, '.3f')}")
+    score = miou_lines(fig["iou_2d"])  # the picture says what the summary says
+    title = f"{scan}\n" + ("2D mIoU " + "\n".join(score) if fig["iou_2d"] else score[0])
+    png = write_picture(out / "topview.png", served.map_data, truth, config.cut_height, title)
     record = {"scan": scan, "config": asdict(config), "server": served.server, **fig,
               "total_s": time.perf_counter() - t_start}
     (out / "demo.json").write_text(json.dumps(record, indent=1) + "\n")

@@ -8,12 +8,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from PIL import Image
 
 from fapc.cli import main as fapc_main
 from fapc.client import read_ply
 from fapc.client._codec import FrameResult, MapData
 from fapc.client._demo_report import StreamStats, figures
-from fapc.client._topview import top_view
+from fapc.client._topview import picture, top_view
 from fapc.data.labels import CLASS_NAMES, nyu40_to_class
 from fapc.data.synthetic import SyntheticScan
 
@@ -81,10 +82,19 @@ def test_demo_on_a_tiny_synthetic_scan(tmp_path, capsys) -> None:
     assert len(ply) == record["map_points"] > 0
     assert set(np.unique(ply["label"])) <= set(range(20))
     assert (out / "topview.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    # the printed mIoU is the recorded one, and the mean of the per-class IoUs
+    # the printed mIoU leads with the mean over the classes in the ground truth, then
+    # the mean that also counts the classes only predicted; the picture says the same
     iou = record["iou_2d"]
-    printed = float(re.search(r"2D mIoU\s+([0-9.]+)", text).group(1))
-    assert printed == pytest.approx(iou["miou"], abs=5e-4)
+    lead = re.search(r"2D mIoU\s+([0-9.]+) over the (\d+) classes in the ground truth", text)
+    assert float(lead.group(1)) == pytest.approx(iou["miou_gt_classes"], abs=5e-4)
+    assert int(lead.group(2)) == iou["classes_in_gt"]
+    extra = iou["classes_in_mean"] - iou["classes_in_gt"]
+    other = f"{iou['miou']:.3f} counting also the {extra} classes predicted but not in the scan"
+    assert (other in text) == (extra > 0)
+    title = Image.open(out / "topview.png").text["Title"]
+    assert title.splitlines()[1] == f"2D mIoU {lead.group(1)} over the {lead.group(2)} " \
+        "classes in the ground truth"
+    assert (other in title) == (extra > 0)
     assert 0.0 <= iou["miou"] <= 1.0 and 0.0 < iou["coverage"] <= 1.0
     assert iou["miou"] == pytest.approx(np.mean(list(iou["iou"].values())))
     assert iou["classes_in_mean"] == len(iou["iou"]) >= iou["classes_in_gt"] >= 1
@@ -112,8 +122,9 @@ def test_demo_on_tum_has_a_map_and_picture_but_no_miou(tmp_path, capsys) -> None
     assert record["iou_2d"] is None and record["labelled_frames"] == 0
     assert record["processed"] + record["skipped"] == 3
     assert len(read_ply(out / "map.ply")) == record["map_points"] > 0
-    assert (out / "topview.png").stat().st_size > 0
     assert "no ground-truth labels" in text
+    title = Image.open(out / "topview.png").text["Title"]  # it ended "2D mIoU -"
+    assert title.splitlines()[1] == "no ground truth labels, so no 2D mIoU"
 
 
 def test_demo_rejects_a_bad_size_and_a_missing_scan(tmp_path, capsys) -> None:
@@ -224,3 +235,27 @@ def test_a_second_demo_does_not_silently_replace_the_first(tmp_path, monkeypatch
     assert "out      fapc-demo: replacing the demo written there before" in \
         capsys.readouterr().out
     assert not (tmp_path / "fapc-demo-3").exists()
+
+
+def test_the_picture_title_clears_the_panel_titles_and_the_legend_the_pictures() -> None:
+    """A TUM-shaped map (taller than wide per panel) put the two-line title over the
+    panel titles."""
+    import matplotlib.pyplot as plt
+
+    rng = np.random.default_rng(0)
+    xyz = np.column_stack([rng.uniform(-2.6, 0.9, 4000), rng.uniform(-1.4, 2.2, 4000),
+                           rng.uniform(0, 1, 4000)]).astype(np.float32)
+    labels = rng.integers(0, 20, 4000).astype(np.uint8)
+    map_data = MapData(xyz, np.zeros((4000, 3), np.uint8), labels, np.ones(4000, np.float32),
+                       np.ones(4000, np.int32))
+    title = f"tum_rgbd_fr1_xyz ({TUM}), 20 frames 640x480\nno ground truth labels, so no 2D mIoU"
+    fig = picture(map_data, None, 0.0, title)
+    try:
+        fig.canvas.draw()
+        top = fig.get_suptitle() and fig._suptitle.get_window_extent()
+        legend = fig.legends[0].get_window_extent()
+        for ax in fig.axes:
+            assert not top.overlaps(ax.title.get_window_extent())
+            assert not legend.overlaps(ax.get_tightbbox())
+    finally:
+        plt.close(fig)
