@@ -25,6 +25,7 @@ import argparse
 import json
 import math
 import os
+import sys
 import threading
 import time
 from collections.abc import Iterator, Sequence
@@ -239,25 +240,70 @@ class Served:
 
     stats: StreamStats
     map_data: MapData
-    server: dict[str, Any]  # model, device, workers, torch threads, start time
+    server: dict[str, Any]  # model, device, workers, torch threads, start-up times
+
+
+WARMUP_FRAMES = 2  # streamed on a session of their own before the scan is timed
+
+
+def warm_up(client: Client, frames: Sequence[Frame], config: DemoConfig) -> float:
+    """Seconds to stream the scan's first frames with a pose (and their label images) on a
+    session of their own. A fresh server's one-time costs (numba kernels compiled, or read
+    from numba's cache; torch's first calls) land here, not in the scan's figures."""
+    t0 = time.perf_counter()
+    posed = [f for f in frames if f.pose is not None][:WARMUP_FRAMES]
+    session = client.create_session(frames[0].intrinsics, frame_errors="report",
+                                    points_per_frame=config.points_per_frame,
+                                    name="fapc-demo-warm-up")
+    try:
+        list(client.stream(session, posed, encoding=config.encoding, want_label_image=True,
+                           reconnect=None))
+    finally:
+        client.close_session(session)
+    return time.perf_counter() - t0
+
+
+def kernels_compiled() -> int:
+    """Numba kernels of fapc this process compiled (not read from numba's cache)."""
+    from numba.core.registry import CPUDispatcher
+
+    return sum(sum(obj.stats.cache_misses.values())
+               for name, module in list(sys.modules.items()) if name.startswith("fapc.")
+               for obj in vars(module).values() if isinstance(obj, CPUDispatcher))
+
+
+def _startup(start_s: float | None, warm_s: float, compiled: int | None) -> str:
+    """The start-up line: server start (embedded) and warm-up, and why they took long."""
+    server = "" if start_s is None else f"server {start_s:.1f} s, "
+    why = ("" if compiled is None else f"; first run: {compiled} numba kernels compiled and "
+           "cached" if compiled else "; no numba kernel to compile: cached")
+    return (f"start-up {(start_s or 0.0) + warm_s:.1f} s ({server}{WARMUP_FRAMES} warm-up "
+            f"frames {warm_s:.1f} s{why}), not in the figures below")
 
 
 def _stream_on(client: Client, frames: Sequence[Frame], config: DemoConfig,
-               start_s: float | None) -> Served:
-    """Create a session, stream the scan, fetch the map, close the session."""
+               start_s: float | None = None, kernels_before: int = 0) -> Served:
+    """Warm the server up, create a session, stream the scan, fetch the map, close.
+
+    ``start_s``: the embedded server's start, None for a target; ``kernels_before``:
+    :func:`kernels_compiled` before it started (it runs in this process).
+    """
+    warm_s = warm_up(client, frames, config)
+    compiled = None if start_s is None else kernels_compiled() - kernels_before
+    print(_startup(start_s, warm_s, compiled))
     session = client.create_session(frames[0].intrinsics, frame_errors="report",
                                     points_per_frame=config.points_per_frame, name="fapc-demo")
     info = client.server_info()
     model = session.config.model  # the effective config names the server's model
     warning = " (UNTRAINED: labels are meaningless)" if model == "untrained" else ""
-    ready = "" if start_s is None else f" ready in {start_s:.1f} s"
-    print(f"server   {client.target}{ready}: model {model}{warning} on {info.device}, "
+    print(f"server   {client.target}: model {model}{warning} on {info.device}, "
           f"{info.workers} workers x {info.torch_threads} torch threads")
     stats = stream_scan(client, session, frames, config)
     map_data = client.get_map(session)
     client.close_session(session)
     return Served(stats, map_data, {"model": model, "device": info.device, "workers": info.workers,
-                                    "torch_threads": info.torch_threads, "start_s": start_s})
+                                    "torch_threads": info.torch_threads, "start_s": start_s,
+                                    "warmup_s": warm_s, "kernels_compiled": compiled})
 
 
 def serve_and_stream(frames: Sequence[Frame], config: DemoConfig,
@@ -266,15 +312,20 @@ def serve_and_stream(frames: Sequence[Frame], config: DemoConfig,
     Client's credentials) or on an embedded server started and stopped here."""
     options = client_options or {}
     if config.target is not None:
+        print(f"start-up {WARMUP_FRAMES} warm-up frames on a session of their own ...",
+              flush=True)
         with Client(config.target, **options) as client:
-            served = _stream_on(client, frames, config, None)
+            served = _stream_on(client, frames, config)
         served.server.update(target=config.target, **_cli.describe(options))
         return served
     from fapc.client._embedded import EmbeddedServer, embedded_config
 
+    print(f"start-up starting the server, then {WARMUP_FRAMES} warm-up frames (a first run "
+          "compiles the numba kernels here, ~15-30 s, once: they are cached) ...", flush=True)
     server_config = embedded_config(weights=config.weights, max_sessions=4)
+    before = kernels_compiled()
     with EmbeddedServer(server_config, mode="thread") as server, Client(server.target) as client:
-        return _stream_on(client, frames, config, server.start_s)
+        return _stream_on(client, frames, config, server.start_s, before)
 
 
 def run_demo(config: DemoConfig, source: Any = None, frames: Sequence[Frame] | None = None,

@@ -259,3 +259,26 @@ def test_the_picture_title_clears_the_panel_titles_and_the_legend_the_pictures()
             assert not legend.overlaps(ax.get_tightbbox())
     finally:
         plt.close(fig)
+
+
+def test_start_up_is_announced_before_it_happens_and_kept_out_of_the_figures(tmp_path, capsys
+                                                                              ) -> None:
+    """A fresh install's first frame stalled for many seconds with no word (numba kernels
+    compiling), and that frame's latency was in the headline FPS and p99."""
+    out = tmp_path / "demo"
+    assert fapc_main(["demo", *TINY, "--out", str(out)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    record = json.loads((out / "demo.json").read_text())
+    server = record["server"]
+    assert server["warmup_s"] > 0 and server["start_s"] > 0
+    assert isinstance(server["kernels_compiled"], int) and server["kernels_compiled"] >= 0
+    assert record["results"] == record["processed"] == 5  # the warm-up frames are not here
+
+    def first(prefix: str) -> int:
+        return next(i for i, line in enumerate(lines) if line.startswith(prefix))
+
+    announced = first("start-up starting the server, then 2 warm-up frames")
+    done = first(f"start-up {server['start_s'] + server['warmup_s']:.1f} s (server ")
+    assert announced < done < first("server   ") < first("frames   ")
+    assert lines[done].endswith("), not in the figures below")
+    assert "numba kernel" in lines[done]
