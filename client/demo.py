@@ -11,9 +11,11 @@ process; or uses the running one at ``--target``, credentials: :mod:`fapc.client
 streams the scan's frames with a progress bar, and prints FPS, end-to-end
 latency and the 2D mIoU: each frame's label image (the map's labels projected into the
 frame, after the frame was fused: the paper's online protocol) against
-the frame's ground truth, over the 20 ScanNet classes (classes absent from both are left
-out of the mean). Into ``--out`` it writes ``map.ply`` (the labelled map), ``topview.png``
-(the map seen from above, coloured by label, beside the ground truth) and
+the frame's ground truth, over the 20 ScanNet classes: first the mean over the classes
+in the scan's ground truth, then the one that also counts the classes only predicted
+(:func:`fapc.client._demo_report.miou_lines`). Into ``--out`` it writes ``map.ply`` (the
+labelled map), ``topview.png`` (the map seen from above, coloured by label, beside the
+ground truth) and
 ``demo.json`` (every printed figure; they are made in :mod:`fapc.client._demo_report`).
 """
 
@@ -23,6 +25,7 @@ import argparse
 import json
 import math
 import os
+import sys
 import threading
 import time
 from collections.abc import Iterator, Sequence
@@ -33,7 +36,7 @@ from typing import Any
 from fapc.client import _cli
 from fapc.client._client import Client
 from fapc.client._codec import COLOR_ENCODINGS, MapData, Session
-from fapc.client._demo_report import StreamStats, figures, fmt, summary_lines
+from fapc.client._demo_report import StreamStats, figures, miou_lines, summary_lines
 from fapc.client._errors import FapcError
 from fapc.client._topview import ground_truth_points, write_picture
 from fapc.data.frame import Frame
@@ -200,7 +203,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="points sampled per frame (0 = the server's default)")
     parser.add_argument("--weights", default=None,
                         help="weights file or 'untrained' (default: the shipped weights)")
-    parser.add_argument("--out", default=DEFAULT_OUT, help="output folder (default ./fapc-demo)")
+    parser.add_argument("--out", default=None, help="output folder; an earlier demo's files "
+                        "in it are replaced (default: ./fapc-demo, or the first free of "
+                        "./fapc-demo-2, -3, ...: a run never replaces an earlier one)")
     parser.add_argument("--cut-height", type=float, default=1.8,
                         help="top view: leave out points this far above the floor (0 = none)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -217,7 +222,8 @@ def config_from_args(args: argparse.Namespace) -> DemoConfig:
         data=args.data, label_map=args.label_map, frames=args.frames, stride=args.stride,
         width=width, height=height, resize=resize, seed=args.seed, fps=args.fps,
         in_flight=args.in_flight, encoding=args.encoding,
-        points_per_frame=args.points_per_frame, weights=args.weights, out=args.out,
+        points_per_frame=args.points_per_frame, weights=args.weights,
+        out=args.out or unused_folder(DEFAULT_OUT),
         cut_height=args.cut_height, progress=not args.no_progress, target=args.target,
     )
 
@@ -234,25 +240,70 @@ class Served:
 
     stats: StreamStats
     map_data: MapData
-    server: dict[str, Any]  # model, device, workers, torch threads, start time
+    server: dict[str, Any]  # model, device, workers, torch threads, start-up times
+
+
+WARMUP_FRAMES = 2  # streamed on a session of their own before the scan is timed
+
+
+def warm_up(client: Client, frames: Sequence[Frame], config: DemoConfig) -> float:
+    """Seconds to stream the scan's first frames with a pose (and their label images) on a
+    session of their own. A fresh server's one-time costs (numba kernels compiled, or read
+    from numba's cache; torch's first calls) land here, not in the scan's figures."""
+    t0 = time.perf_counter()
+    posed = [f for f in frames if f.pose is not None][:WARMUP_FRAMES]
+    session = client.create_session(frames[0].intrinsics, frame_errors="report",
+                                    points_per_frame=config.points_per_frame,
+                                    name="fapc-demo-warm-up")
+    try:
+        list(client.stream(session, posed, encoding=config.encoding, want_label_image=True,
+                           reconnect=None))
+    finally:
+        client.close_session(session)
+    return time.perf_counter() - t0
+
+
+def kernels_compiled() -> int:
+    """Numba kernels of fapc this process compiled (not read from numba's cache)."""
+    from numba.core.registry import CPUDispatcher
+
+    return sum(sum(obj.stats.cache_misses.values())
+               for name, module in list(sys.modules.items()) if name.startswith("fapc.")
+               for obj in vars(module).values() if isinstance(obj, CPUDispatcher))
+
+
+def _startup(start_s: float | None, warm_s: float, compiled: int | None) -> str:
+    """The start-up line: server start (embedded) and warm-up, and why they took long."""
+    server = "" if start_s is None else f"server {start_s:.1f} s, "
+    why = ("" if compiled is None else f"; first run: {compiled} numba kernels compiled and "
+           "cached" if compiled else "; no numba kernel to compile: cached")
+    return (f"start-up {(start_s or 0.0) + warm_s:.1f} s ({server}{WARMUP_FRAMES} warm-up "
+            f"frames {warm_s:.1f} s{why}), not in the figures below")
 
 
 def _stream_on(client: Client, frames: Sequence[Frame], config: DemoConfig,
-               start_s: float | None) -> Served:
-    """Create a session, stream the scan, fetch the map, close the session."""
+               start_s: float | None = None, kernels_before: int = 0) -> Served:
+    """Warm the server up, create a session, stream the scan, fetch the map, close.
+
+    ``start_s``: the embedded server's start, None for a target; ``kernels_before``:
+    :func:`kernels_compiled` before it started (it runs in this process).
+    """
+    warm_s = warm_up(client, frames, config)
+    compiled = None if start_s is None else kernels_compiled() - kernels_before
+    print(_startup(start_s, warm_s, compiled))
     session = client.create_session(frames[0].intrinsics, frame_errors="report",
                                     points_per_frame=config.points_per_frame, name="fapc-demo")
     info = client.server_info()
     model = session.config.model  # the effective config names the server's model
     warning = " (UNTRAINED: labels are meaningless)" if model == "untrained" else ""
-    ready = "" if start_s is None else f" ready in {start_s:.1f} s"
-    print(f"server   {client.target}{ready}: model {model}{warning} on {info.device}, "
+    print(f"server   {client.target}: model {model}{warning} on {info.device}, "
           f"{info.workers} workers x {info.torch_threads} torch threads")
     stats = stream_scan(client, session, frames, config)
     map_data = client.get_map(session)
     client.close_session(session)
     return Served(stats, map_data, {"model": model, "device": info.device, "workers": info.workers,
-                                    "torch_threads": info.torch_threads, "start_s": start_s})
+                                    "torch_threads": info.torch_threads, "start_s": start_s,
+                                    "warmup_s": warm_s, "kernels_compiled": compiled})
 
 
 def serve_and_stream(frames: Sequence[Frame], config: DemoConfig,
@@ -261,15 +312,20 @@ def serve_and_stream(frames: Sequence[Frame], config: DemoConfig,
     Client's credentials) or on an embedded server started and stopped here."""
     options = client_options or {}
     if config.target is not None:
+        print(f"start-up {WARMUP_FRAMES} warm-up frames on a session of their own ...",
+              flush=True)
         with Client(config.target, **options) as client:
-            served = _stream_on(client, frames, config, None)
+            served = _stream_on(client, frames, config)
         served.server.update(target=config.target, **_cli.describe(options))
         return served
     from fapc.client._embedded import EmbeddedServer, embedded_config
 
+    print(f"start-up starting the server, then {WARMUP_FRAMES} warm-up frames (a first run "
+          "compiles the numba kernels here, ~15-30 s, once: they are cached) ...", flush=True)
     server_config = embedded_config(weights=config.weights, max_sessions=4)
+    before = kernels_compiled()
     with EmbeddedServer(server_config, mode="thread") as server, Client(server.target) as client:
-        return _stream_on(client, frames, config, server.start_s)
+        return _stream_on(client, frames, config, server.start_s, before)
 
 
 def run_demo(config: DemoConfig, source: Any = None, frames: Sequence[Frame] | None = None,
@@ -299,14 +355,23 @@ def run_demo(config: DemoConfig, source: Any = None, frames: Sequence[Frame] | N
     for line in summary_lines(fig):
         print(line)
     ply = served.map_data.write_ply(out / "map.ply")
-    miou = fig["iou_2d"]["miou"] if fig["iou_2d"] else None
-    png = write_picture(out / "topview.png", served.map_data, truth, config.cut_height,
-                        f"{scan}: 2D mIoU {fmt(miou, '.3f')}")
+    score = miou_lines(fig["iou_2d"])  # the picture says what the summary says
+    title = f"{scan}\n" + ("2D mIoU " + "\n".join(score) if fig["iou_2d"] else score[0])
+    png = write_picture(out / "topview.png", served.map_data, truth, config.cut_height, title)
     record = {"scan": scan, "config": asdict(config), "server": served.server, **fig,
               "total_s": time.perf_counter() - t_start}
     (out / "demo.json").write_text(json.dumps(record, indent=1) + "\n")
     print(f"wrote    {ply}, {png}, {out / 'demo.json'} ({record['total_s']:.0f} s in all)")
     return record
+
+
+def unused_folder(base: str) -> str:
+    """``base``, or the first of ``base-2``, ``base-3``, ... that does not exist."""
+    name, n = base, 1
+    while Path(name).exists():
+        n += 1
+        name = f"{base}-{n}"
+    return name
 
 
 def check_output_folder(out: Path) -> None:
@@ -330,6 +395,8 @@ def run(args: argparse.Namespace) -> int:
     except OSError as e:  # found out before the scan streams, not after
         print(f"fapc demo: --out {config.out}: {e.strerror or e}")
         return 2
+    if (Path(config.out) / "demo.json").exists():  # only a folder --out named
+        print(f"out      {config.out}: replacing the demo written there before")
     t_start = time.perf_counter()
     try:
         source = open_demo_source(config)
