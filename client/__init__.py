@@ -11,9 +11,11 @@ Public API::
         client.get_map(replay.session_id).write_ply("map.ply")
         client.close_session(replay.session_id)
 
-Errors are :class:`FapcError` subclasses (never ``grpc.RpcError``).
+Errors are :class:`FapcError` subclasses (never ``grpc.RpcError``). Poses of AR,
+Unity and ROS sources: :mod:`fapc.client.poses` (docs/frames.md).
 """
 
+from fapc.client import poses
 from fapc.client._aio import AsyncClient
 from fapc.client._aresume import AsyncResilientStream
 from fapc.client._client import SESSION_HEADER, Client, Replay, channel_options
@@ -69,6 +71,7 @@ __all__ = [
     "SnapshotCorrupt",
     "channel_options",
     "frame_request",
+    "poses",
     "read_ply",
     "session_config",
     "write_ply",

@@ -163,14 +163,16 @@ def prepare_inputs(
     device: torch.device,
     intrinsics: Intrinsics | None = None,
     pose: np.ndarray | None = None,
+    floor: float = 0.0,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Resize and normalise one frame for the encoder.
 
     Args:
         color: (H, W, 3) uint8 RGB.
         depth: (H, W) float32 metres, 0 = none.
-        intrinsics, pose: the frame's camera and (4, 4) camera-to-world pose; required
-            when ``config.depth_input == "hha"``.
+        intrinsics, pose: the frame's camera and (4, 4) camera-to-world pose, world +z
+            up; required when ``config.depth_input == "hha"``.
+        floor: the floor's world z, metres (HHA heights are measured from it).
     Returns:
         rgb (1, 3, h, w) float32 normalised and depth (1, D, h, w) float32, on ``device``;
         (h, w) = the encoder's input size (or (H, W) when that is 0).
@@ -191,7 +193,7 @@ def prepare_inputs(
     if config.depth_input == "hha":
         if intrinsics is None:
             raise ValueError("depth_input 'hha' needs the frame's intrinsics (and pose)")
-        geo = hha(np.asarray(depth, np.float32), intrinsics, pose) - HHA_SHIFT  # (3, h, w)
+        geo = hha(np.asarray(depth, np.float32), intrinsics, pose, floor) - HHA_SHIFT  # (3, h, w)
         return rgb, torch.from_numpy(geo).to(device).unsqueeze(0)
     d = torch.from_numpy(np.ascontiguousarray(depth, dtype=np.float32)).to(device)
     d = d.view(1, 1, *d.shape) / config.depth_scale_m  # (1, 1, h, w)

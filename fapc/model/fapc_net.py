@@ -61,17 +61,17 @@ class FAPCNet(nn.Module):
 
     def encode_frame(
         self, color: np.ndarray, depth: np.ndarray, intrinsics: Intrinsics | None = None,
-        pose: np.ndarray | None = None,
+        pose: np.ndarray | None = None, floor: float = 0.0,
     ) -> torch.Tensor:
         """One frame -> (C2d, h', w') feature map on the model's device.
 
         Args:
             color: (H, W, 3) uint8 RGB; depth: (H, W) float32 metres.
-            intrinsics, pose: the frame's camera and (4, 4) camera-to-world pose (needed
-                by the HHA depth input).
+            intrinsics, pose: the frame's camera and (4, 4) camera-to-world pose, world +z
+                up (needed by the HHA depth input); floor: the floor's world z, metres.
         """
         rgb, d = prepare_inputs(color, depth, self.config.encoder, self.device, intrinsics,
-                                pose)
+                                pose, floor)
         return self.encode(rgb, d)[0]
 
     def aux_logits(self, features: torch.Tensor) -> torch.Tensor:
