@@ -212,6 +212,37 @@ def test_children_exact_with_points_on_interval_boundaries():
     np.testing.assert_array_equal(tree.children(np.arange(tree.num_points)), want)
 
 
+@pytest.mark.parametrize("scene", sorted(SCENES))
+def test_a_moved_tree_keeps_ids_and_matches_brute_force(scene):
+    """``transformed``: the same points moved rigidly keep their ids, counters and slots;
+    octant children and kNN are those of brute force over the moved points, and an update
+    after the move fuses as a tree built on the moved points would."""
+    tree, _ = build(SCENES[scene](), GLTreeConfig(initial_capacity=64))
+    tree.add_slot("f", (2,), np.float32, -1.0)
+    tree.slot("f")[:] = np.random.default_rng(0).normal(size=(tree.num_points, 2))
+    a = np.radians(33.0)
+    rot = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    t = np.array([4.0, -2.0, 0.5]) - rot @ tree.xyz.mean(axis=0)  # near the origin
+    moved = tree.transformed(rot, t)
+    want_xyz = (tree.xyz.astype(np.float64) @ rot.T + t).astype(np.float32)
+    np.testing.assert_array_equal(moved.xyz, want_xyz)
+    np.testing.assert_array_equal(moved.observations, tree.observations)
+    np.testing.assert_array_equal(moved.last_seen, tree.last_seen)
+    np.testing.assert_array_equal(moved.slot("f"), tree.slot("f"))
+    want = reference_children(moved.xyz, moved.config.octant_threshold)
+    np.testing.assert_array_equal(moved.children(np.arange(moved.num_points)), want)
+    ids = np.arange(0, moved.num_points, 7)
+    for p in ids[:20]:
+        np.testing.assert_array_equal(moved.knn(np.array([p]), 6).index[0],
+                                      reference_knn(moved.xyz, int(p), 6))
+    extra = moved.xyz[:50] + np.float32(0.01)  # within the fuse threshold of their points
+    res = moved.update(extra, 99)
+    assert res.num_new == 0 and (res.ids >= 0).all()
+    assert tree.num_points == moved.num_points - res.num_new  # the original is untouched
+    with pytest.raises(ValueError, match="32768 m"):  # out of reach: refused, nothing made
+        tree.transformed(rot, np.array([4e4, 0.0, 0.0]))
+
+
 # ---- n-rings and kNN -----------------------------------------------------------------
 
 

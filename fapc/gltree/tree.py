@@ -155,6 +155,40 @@ class GLTree:
         return UpdateResult(ids, is_new, num_new, pts.shape[0] - num_new - int(refused),
                             int(refused))
 
+    def transformed(self, rotation: np.ndarray, translation: np.ndarray) -> GLTree:
+        """A new tree of the same points moved rigidly: ``rotation`` (3, 3) @ xyz +
+        ``translation`` (3,), metres. Every point keeps its id, observations, last frame
+        and slot rows; the intervals, cells and octant links are built anew for the new
+        positions (none fuse, even where the move brings two within the fuse threshold:
+        L1 distances are not invariant under rotation). ``ValueError`` (this tree
+        unchanged) when the moved points are out of reach."""
+        from fapc.geometry.backproject import rotate
+
+        pts = _validate_points(rotate(self.xyz, rotation) + np.asarray(translation))
+        out = GLTree(self.config)
+        n = self._n
+        if n:
+            order = np.arange(n, dtype=np.int64)
+            out._check_extent(pts)
+            out._reserve(n)
+            p = out._points
+            _, _, count, cells, _ = kernels.fuse_points(
+                pts, order, 0, p["xyz"], p["observations"], p["last_seen"], p["children"],
+                p["next_id"], 0, n, out._ks, out._count, out._origin, out._step, out._keys,
+                out._heads, 0.0)
+            out._n, out._cells = int(count), int(cells)
+            kernels.link_octants(p["xyz"], p["children"], p["next_id"], 0, n, out._ks,
+                                 out._count, out._origin, out._step, out._keys, out._heads,
+                                 self.config.octant_threshold)
+            p["observations"][:n] = self.observations
+            p["last_seen"][:n] = self.last_seen
+        out._slots = ColumnStore(out._points.capacity)
+        for name, column in self._slots.columns.items():
+            out._slots.add(name, column.shape, column.data.dtype, column.fill)[:n] = \
+                self._slots[name][:n]
+        out.refused_total, out.frames = self.refused_total, self.frames
+        return out
+
     def check_points(self, points: np.ndarray) -> None:
         """``ValueError`` naming the problem when :meth:`update` would refuse ``points``
         (wrong shape, NaN or inf, farther from the map than the interval keys reach);
