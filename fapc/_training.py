@@ -208,11 +208,13 @@ class Trainer:
         frame = frame_at_size(self.train_bank.frame(seq.scan, seq.indices[t]), d.width, d.height)
         return augment(frame, seq.augment, self.config.augment)
 
-    def _encode(self, frames: list) -> torch.Tensor:
-        """(S, C, h, w) encoder features of one time step's frames, as one batch."""
+    def _encode(self, segs: list[OnlineSegmenter], frames: list) -> torch.Tensor:
+        """(S, C, h, w) encoder features of one time step's frames, as one batch, each
+        seen in its scan's internal frame as the segmenter will step it."""
         enc = self.model_config.encoder
-        inputs = [prepare_inputs(f.color, f.depth, enc, self.device, f.intrinsics, f.pose)
-                  for f in frames]
+        inputs = [prepare_inputs(f.color, f.depth, enc, self.device, f.intrinsics,
+                                 *_encoder_view(seg, f))
+                  for seg, f in zip(segs, frames, strict=True)]
         return self.model.encode(torch.cat([i[0] for i in inputs]),
                                  torch.cat([i[1] for i in inputs]))
 
@@ -224,7 +226,7 @@ class Trainer:
         features come from the same network as theirs; the map holds detached values
         either way, so this is a loss frame without the loss.
         """
-        fmap = self._encode(frames)
+        fmap = self._encode(segs, frames)
         for b, (seg, frame) in enumerate(zip(segs, frames, strict=True)):
             try:
                 seg.train_step(frame, fmap[b])
@@ -235,7 +237,7 @@ class Trainer:
         """Backward of one time step of every sequence; (loss, point, aux, acc) floats."""
         frozen = self.config.schedule.freeze_encoder
         with torch.set_grad_enabled(not frozen):
-            fmap = self._encode(frames)
+            fmap = self._encode(segs, frames)
         point_loss, aux_loss, correct, counted = 0.0, 0.0, 0, 0
         for b, (seg, frame) in enumerate(zip(segs, frames, strict=True)):
             if frame.label is None:
@@ -369,6 +371,15 @@ class Trainer:
             raise ValueError(f"--resume: {path} does not fit this run's model and settings "
                              f"({first_line(err)})") from None
         log.info("resumed %s at step %d", path, self.step)
+
+
+def _encoder_view(seg: OnlineSegmenter, frame) -> tuple[np.ndarray | None, float]:
+    """The frame's internal pose and floor (``OnlineSegmenter.encoder_view``); a frame the
+    segmenter will refuse (skipped by the caller) is encoded as it is."""
+    try:
+        return seg.encoder_view(frame)
+    except FrameError:
+        return frame.pose, 0.0
 
 
 def _label_at(frame) -> np.ndarray:

@@ -49,7 +49,7 @@ def test_step_outputs_follow_the_contract():
     assert out.label_image.shape == (H, W) and out.label_image.dtype == np.uint8
     assert (out.label_image != IGNORE).mean() > 0.9  # the map covers the frame it came from
     assert out.frame_index == 0 and seg.frames_seen == 1
-    assert np.allclose(out.xyz, seg.tree.xyz[out.point_ids])
+    assert np.allclose(out.xyz, seg.map_points().xyz[out.point_ids])
     points = seg.map_points()
     assert points.xyz.shape == (n, 3) and points.observations.min() >= 1
     assert np.array_equal(points.labels[out.point_ids], out.labels)
@@ -74,9 +74,11 @@ def test_2d3d_fusion_is_the_max_over_every_observation():
     best: dict[int, np.ndarray] = {}
     for i in range(6):
         frame = room_frame(i)
-        pix = seg._sample(frame)  # the pixels step() is about to sample
+        plan = seg.world.plan(frame, seg.config.min_depth, seg.config.max_depth)
+        _, pix = seg._sample(frame, plan)  # the pixels step() is about to sample
         with torch.inference_mode():
-            fmap = model.encode_frame(frame.color, frame.depth, frame.intrinsics, frame.pose)
+            fmap = model.encode_frame(frame.color, frame.depth, frame.intrinsics, plan.pose,
+                                      plan.floor)
             # the default sampling (SegmenterConfig.pixel_sampling)
             feats = sample_pixel_features_by_depth(fmap, pix.rows, pix.cols,
                                                    frame.depth).numpy()

@@ -105,8 +105,9 @@ def test_segmenter_label_images_are_those_of_the_pass(monkeypatch, path):
         labels = s.tree.slot("label")
         for i in (0, 3, 9):
             frame = room_frame(i)
+            inner = s.world.alignment.pose(frame.pose)  # the map's frame
             for method in ("surface", "splat"):
-                want = render_labels(s.tree.xyz, labels, frame.intrinsics, frame.pose,
+                want = render_labels(s.tree.xyz, labels, frame.intrinsics, inner,
                                      frame.depth, s.config.splat_size_m,
                                      s.config.occlusion_tolerance_m, method=method,
                                      neighbours=s.config.render_neighbours,

@@ -199,7 +199,7 @@ def _segmenter(header: dict) -> dict:
 
 STATES = {  # what a release other than this one could have written, and what is named
     "segmenter setting": (lambda h, t: (_segmenter(h), t), "culling"),
-    "state version": (lambda h, t: ({**h, "version": 2}, t), "state version 2"),
+    "state version": (lambda h, t: ({**h, "version": 3}, t), "state version 3"),
     "state header field": (lambda h, t: ({k: v for k, v in h.items() if k != "frames_seen"},
                                          t), "frames_seen"),
     "tree column": (lambda h, t: (h, _tree_arrays(

@@ -23,8 +23,9 @@ from fapc.data.source import (
     detect_format,
     labels_reason,
     open_source,
+    pose_conventions,
     scan_paths,
 )
 
 __all__ += ["DatasetError", "FrameSource", "detect_format", "labels_reason", "open_source",
-            "scan_paths"]
+            "pose_conventions", "scan_paths"]

@@ -97,6 +97,10 @@ class ScanNetReader:
             NYU40 ids: ``None`` or ``"nyu40"``, and a map of ScanNet ids is refused.
     """
 
+    # the poses' conventions (fapc.geometry.frames): OpenCV camera axes, world +z up
+    camera_axes = "opencv"
+    world_up = (0.0, 0.0, 1.0)
+
     def __init__(
         self,
         root: str | Path,

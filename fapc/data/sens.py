@@ -167,6 +167,10 @@ class SensReader:
     (``None`` when whole), raised after the last complete frame when iterating.
     """
 
+    # the poses' conventions (fapc.geometry.frames): OpenCV camera axes, world +z up
+    camera_axes = "opencv"
+    world_up = (0.0, 0.0, 1.0)
+
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         if not self.path.is_file():

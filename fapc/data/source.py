@@ -36,7 +36,12 @@ class DatasetError(ValueError):
 
 @runtime_checkable
 class FrameSource(Protocol):
-    """A sequence of RGB-D frames from one scan."""
+    """A sequence of RGB-D frames from one scan.
+
+    Every reader of this package also says how its poses are to be read:
+    ``camera_axes`` ("opencv") and ``world_up`` ((0, 0, 1)), the settings of
+    ``SegmenterConfig`` of the same names (:func:`pose_conventions`).
+    """
 
     name: str  # the scan's name (folder or file stem)
     intrinsics: Intrinsics  # the depth camera, at the frames' resolution
@@ -51,6 +56,13 @@ class FrameSource(Protocol):
     def invalid_pose_indices(self) -> list[int]:
         """Positions (0..len-1) of frames yielded with ``pose=None``."""
         ...
+
+
+def pose_conventions(source: Any) -> dict[str, Any]:
+    """The ``camera_axes`` and ``world_up`` a source declares (SegmenterConfig and session
+    settings), as keywords; {} for a source that declares neither (e.g. a list of frames:
+    OpenCV axes and an estimated up then)."""
+    return {k: getattr(source, k) for k in ("camera_axes", "world_up") if hasattr(source, k)}
 
 
 def check_position(i: int, length: int, name: str) -> int:

@@ -255,6 +255,10 @@ class TumReader:
         depth_factor: depth PNG units per metre.
     """
 
+    # the poses' conventions (fapc.geometry.frames): OpenCV camera axes, world +z up
+    camera_axes = "opencv"
+    world_up = (0.0, 0.0, 1.0)
+
     def __init__(
         self,
         root: str | Path,

@@ -10,6 +10,7 @@ import torch
 
 from fapc.data.frame import Frame, Intrinsics
 from fapc.geometry import PixelPoints, backproject, valid_pixels
+from fapc.geometry.frames import opencv_pose
 from fapc.gltree import GLTree, GLTreeConfig, Neighbourhood
 from fapc.model import (
     FAPCNet,
@@ -24,6 +25,7 @@ from fapc.pipeline.checks import check_frame
 from fapc.pipeline.fusion import f2f_fuse, fuse_2d3d, gather_neighbourhood, scatter_max
 from fapc.pipeline.render import render_labels
 from fapc.pipeline.types import FrameError, FrameOutput, MapPoints, SegmenterConfig, empty_points
+from fapc.pipeline.world import WorldFrame, WorldInfo, WorldPlan, WorldSettings
 
 
 class _Step(NamedTuple):
@@ -49,10 +51,13 @@ class TrainStep(NamedTuple):
 class OnlineSegmenter:
     """Online semantic segmentation of one scan (paper section 3, Algorithm of Fig. 3).
 
-    ``step(frame)`` fuses one RGB-D frame into the map: 2D encoder, sampling of valid
-    depth pixels, GLTree update, 2D-3D fusion, n-ring neighbourhoods, fusion-aware point
-    convolution, frame-to-frame fusion, classification and memory update. The model may
-    be shared between segmenters (it holds no per-scan state).
+    ``step(frame)`` fuses one RGB-D frame into the map: the pose brought to the scan's
+    gravity-aligned internal frame (``world``), 2D encoder, sampling of valid depth pixels,
+    GLTree update, 2D-3D fusion, n-ring neighbourhoods, fusion-aware point convolution,
+    frame-to-frame fusion, classification and memory update. Poses in and coordinates out
+    are in the client's world frame and camera axes (``SegmenterConfig.camera_axes``,
+    ``world_up``, ``floor_height``). The model may be shared between segmenters (it holds
+    no per-scan state).
     """
 
     def __init__(self, config: SegmenterConfig | None = None, model: FAPCNet | None = None):
@@ -68,6 +73,9 @@ class OnlineSegmenter:
                          self.config.feature_dtype)
         self.intrinsics: Intrinsics | None = self.config.intrinsics
         self.frames_seen = 0
+        c = self.config
+        self.world = WorldFrame(WorldSettings(c.camera_axes, c.world_up, c.floor_height,
+                                              c.camera_height_prior))
 
     def _tree_config(self) -> GLTreeConfig:
         c = self.config
@@ -89,15 +97,18 @@ class OnlineSegmenter:
         check_frame(frame, self.intrinsics, self.config)
         timings["decode"] = _ms(t0)
         t = time.perf_counter()
-        pix = self._sample(frame)
+        plan = self.world.plan(frame, self.config.min_depth, self.config.max_depth)
+        timings["world"] = _ms(t)
+        t = time.perf_counter()
+        inner, pix = self._sample(frame, plan)
         timings["sampling"] = _ms(t)
         with torch.inference_mode():
             t = time.perf_counter()
-            fmap = self.model.encode_frame(frame.color, frame.depth, frame.intrinsics,
-                                           frame.pose)
+            fmap = self.model.encode_frame(inner.color, inner.depth, inner.intrinsics,
+                                           inner.pose, plan.floor)
             timings["encoder2d"] = _ms(t, fmap.device)
-            out = self._point_stage(frame, pix, fmap, timings)
-        self._finish(frame)
+            out = self._point_stage(inner, pix, fmap, timings)
+        self._finish(frame, plan)
         image = None
         if label_image:
             t = time.perf_counter()
@@ -105,11 +116,20 @@ class OnlineSegmenter:
             timings["label_image"] = _ms(t)
         timings["total"] = _ms(t0)
         return FrameOutput(
-            frame_index=int(frame.index), point_ids=out.ids, xyz=self.tree.xyz[out.ids].copy(),
+            frame_index=int(frame.index), point_ids=out.ids,
+            xyz=self.world.alignment.to_client(self.tree.xyz[out.ids]),
             labels=out.labels, confidence=out.confidence, uncertainty=out.uncertainty,
             timings_ms=timings,
             map_points=self.num_points, label_image=image,
         )
+
+    def encoder_view(self, frame: Frame) -> tuple[np.ndarray, float]:
+        """What the 2D encoder takes of ``frame`` besides its images: its (4, 4)
+        camera-to-internal pose and the floor's internal z (for training, which encodes a
+        batch of frames before stepping them). Changes nothing."""
+        check_frame(frame, self.intrinsics, self.config)
+        plan = self.world.plan(frame, self.config.min_depth, self.config.max_depth)
+        return plan.pose, plan.floor
 
     def train_step(self, frame: Frame, features: torch.Tensor) -> TrainStep:
         """The step with gradients, for training: ``features`` (C2d, h, w) from the encoder.
@@ -117,27 +137,33 @@ class OnlineSegmenter:
         The map memory is updated with detached values, as in :meth:`step`.
         """
         check_frame(frame, self.intrinsics, self.config)
-        pix = self._sample(frame)
-        out = self._point_stage(frame, pix, features, None)
-        self._finish(frame)
+        plan = self.world.plan(frame, self.config.min_depth, self.config.max_depth)
+        inner, pix = self._sample(frame, plan)
+        out = self._point_stage(inner, pix, features, None)
+        self._finish(frame, plan)
         inv = torch.from_numpy(out.inverse).to(out.logits.device)
         return TrainStep(out.logits[inv], pix.rows[out.kept], pix.cols[out.kept])
 
-    def _sample(self, frame: Frame) -> PixelPoints:
-        """Up to ``points_per_frame`` valid-depth pixels, a function of (seed, frames seen);
-        :class:`FrameError` when the map could not take their points."""
+    def _sample(self, frame: Frame, plan: WorldPlan) -> tuple[Frame, PixelPoints]:
+        """The frame with its internal pose, and up to ``points_per_frame`` of its
+        valid-depth pixels lifted to the internal frame, a function of (seed, frames seen);
+        :class:`FrameError` when the map could not take their points. When the plan moves
+        the map to a new internal frame, ``self.tree`` is the moved map afterwards."""
         c = self.config
+        inner = frame.with_pose(plan.pose)
         flat = valid_pixels(frame.depth, c.min_depth, c.max_depth)
         if flat.size > c.points_per_frame:
             rng = np.random.default_rng([c.seed, self.frames_seen])
             flat = flat[np.sort(rng.choice(flat.size, c.points_per_frame, replace=False))]
-        pix = backproject(frame.depth, frame.intrinsics, frame.pose, flat)
+        pix = backproject(frame.depth, frame.intrinsics, plan.pose, flat)
         try:
-            self.tree.check_points(pix.points)
+            tree = self.tree if plan.move is None else self.tree.transformed(*plan.move)
+            tree.check_points(pix.points)
         except ValueError as e:  # a finite, rigid pose can still be absurdly far
             raise FrameError(f"frame {frame.index}: the pose puts the frame's points out of "
                              f"the map's reach: {e}") from None
-        return pix
+        self.tree = tree
+        return inner, pix
 
     def _point_stage(
         self, frame: Frame, pix: PixelPoints, fmap: torch.Tensor,
@@ -197,10 +223,16 @@ class OnlineSegmenter:
             return self.tree.ring_neighbours(ids, k)
         return self.tree.knn(ids, k)
 
-    def _finish(self, frame: Frame) -> None:
+    def _finish(self, frame: Frame, plan: WorldPlan) -> None:
         if self.intrinsics is None:
             self.intrinsics = frame.intrinsics
+        self.world.commit(plan)
         self.frames_seen += 1
+
+    @property
+    def world_info(self) -> WorldInfo:
+        """The scan's world up and floor in the client's world frame, given or estimated."""
+        return self.world.info()
 
     # ---- the map -----------------------------------------------------------------------
     def map_points(self) -> MapPoints:
@@ -209,8 +241,9 @@ class OnlineSegmenter:
             return empty_points()
         t = self.tree
         return MapPoints(
-            t.xyz.copy(), t.slot(memory.COLOR).copy(), t.slot(memory.LABEL).copy(),
-            t.slot(memory.CONF).astype(np.float32), t.observations.astype(np.int32),
+            self.world.alignment.to_client(t.xyz), t.slot(memory.COLOR).copy(),
+            t.slot(memory.LABEL).copy(), t.slot(memory.CONF).astype(np.float32),
+            t.observations.astype(np.int32),
         )
 
     def render_labels(
@@ -220,12 +253,16 @@ class OnlineSegmenter:
         """(H, W) uint8 projection of the map's labels (255 = none).
 
         Args:
-            pose: (4, 4) camera-to-world. depth: optional (H, W) float32 metres of the
-                frame, to drop occluded points and label only pixels with a reading;
-                without it the render is always "splat".
+            pose: (4, 4) camera-to-world, the client's world frame and camera axes (as
+                the frames'). depth: optional (H, W) float32 metres of the frame, to drop
+                occluded points and label only pixels with a reading; without it the
+                render is always "splat".
             method: "surface" or "splat"; None = ``config.render``.
         """
         c = self.config
+        pose = opencv_pose(pose, c.camera_axes)
+        if self.world.alignment is not None:
+            pose = self.world.alignment.pose(pose)
         return render_labels(self.tree.xyz, self.tree.slot(memory.LABEL), intrinsics, pose,
                              depth, c.splat_size_m, c.occlusion_tolerance_m,
                              method=method or c.render, neighbours=c.render_neighbours,

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 from typing import Any, NamedTuple
 
 import numpy as np
 
 from fapc.data.frame import Intrinsics
+from fapc.geometry.frames import CAMERA_AXES, unit_up
 
 NEIGHBOURHOODS = ("octree", "euclidean")
 FEATURE_DTYPES = ("float16", "float32")
@@ -15,7 +17,7 @@ DEVICES = ("auto", "cpu", "cuda")
 RENDERS = ("surface", "splat")  # label images: see fapc.pipeline.render
 PIXEL_SAMPLINGS = ("bilinear", "depth")  # 2D features at the sampled pixels
 TIMING_KEYS = (
-    "decode", "encoder2d", "sampling", "tree_update", "neighbours", "point_conv",
+    "decode", "world", "encoder2d", "sampling", "tree_update", "neighbours", "point_conv",
     "memory_update", "total",
 )
 
@@ -55,6 +57,17 @@ class SegmenterConfig:
     splat_size_m: float = 0.04
     # label image: a projected point further than this from the frame's depth is occluded
     occlusion_tolerance_m: float = 0.1
+    # the client's pose conventions (fapc.geometry.frames, docs/frames.md): camera axes of
+    # the camera-to-world poses, "opencv" (x right, y down, z forward) or "opengl" (x right,
+    # y up, looking down -z: ARKit, ARCore, WebXR)
+    camera_axes: str = "opencv"
+    # world up, a vector in world coordinates (normalised here): (0, 0, 1) for ScanNet,
+    # TUM, ROS; (0, 1, 0) for ARKit, ARCore, WebXR; None: estimated from the frames
+    world_up: tuple[float, float, float] | None = None
+    # the floor's height along world_up, metres from the world origin; None: estimated
+    floor_height: float | None = None
+    # metres a camera is taken to be above the floor until a floor has been seen
+    camera_height_prior: float = 1.5
 
     def __post_init__(self) -> None:
         if not isinstance(self.points_per_frame, int) or self.points_per_frame < 1:
@@ -75,6 +88,19 @@ class SegmenterConfig:
             raise ValueError(f"render_neighbours must be an int >= 1, got {self.render_neighbours}")
         if self.render_radius_m <= 0:
             raise ValueError(f"render_radius_m must be > 0, got {self.render_radius_m}")
+        self._check_world()
+
+    def _check_world(self) -> None:
+        if self.camera_axes not in CAMERA_AXES:
+            raise ValueError(f"camera_axes must be one of {CAMERA_AXES}, "
+                             f"got {self.camera_axes!r}")
+        if self.world_up is not None:  # normalised: frozen, so set through object
+            object.__setattr__(self, "world_up", tuple(float(v) for v in unit_up(self.world_up)))
+        if self.floor_height is not None and not math.isfinite(self.floor_height):
+            raise ValueError(f"floor_height must be finite or None, got {self.floor_height}")
+        if not 0 < self.camera_height_prior < math.inf:
+            raise ValueError(f"camera_height_prior must be > 0 metres, "
+                             f"got {self.camera_height_prior}")
 
     def to_dict(self) -> dict[str, Any]:
         data = asdict(self)
@@ -98,7 +124,7 @@ class FrameOutput(NamedTuple):
 
     frame_index: int  # the frame's own index (Frame.index)
     point_ids: np.ndarray  # (N,) int64 map ids touched by the frame, ascending
-    xyz: np.ndarray  # (N, 3) float32 world metres (the map point positions)
+    xyz: np.ndarray  # (N, 3) float32 metres, the client's world frame (map point positions)
     labels: np.ndarray  # (N,) uint8 class index 0..19
     confidence: np.ndarray  # (N,) float32 in [0, 1], softmax probability of the label
     uncertainty: np.ndarray  # (N,) float32 the model's uncertainty (ModelConfig.uncertainty)
@@ -110,7 +136,7 @@ class FrameOutput(NamedTuple):
 class MapPoints(NamedTuple):
     """Every point of the map."""
 
-    xyz: np.ndarray  # (N, 3) float32 world metres
+    xyz: np.ndarray  # (N, 3) float32 metres, the client's world frame
     color: np.ndarray  # (N, 3) uint8 RGB of the latest observation
     labels: np.ndarray  # (N,) uint8 class index (255 = never classified)
     confidence: np.ndarray  # (N,) float32

@@ -57,6 +57,9 @@ class SyntheticScan:
     """
 
     has_labels = True
+    # the poses' conventions (fapc.geometry.frames): OpenCV camera axes, world +z up
+    camera_axes = "opencv"
+    world_up = (0.0, 0.0, 1.0)
 
     def __init__(
         self,
