@@ -33,6 +33,7 @@ from fapc.client.replay import (
     open_frames,
 )
 from fapc.data.frame import Frame, Intrinsics
+from fapc.data.source import pose_conventions
 from fapc.v1 import service_pb2 as pb
 
 logger = logging.getLogger(__name__)
@@ -198,6 +199,7 @@ class AsyncClient(Connection):
         """
         frames = open_frames(source)
         if session is None:
+            config = {**pose_conventions(frames), **config}  # a reader's axes and up
             frames, intrinsics = await awith_camera(frames)
             session = await self.create_session(intrinsics, **config)
         results = self.stream(session, frames, fps=fps, encoding=encoding,

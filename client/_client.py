@@ -28,6 +28,7 @@ from fapc.client.replay import (
     with_camera,
 )
 from fapc.data.frame import Frame, Intrinsics
+from fapc.data.source import pose_conventions
 from fapc.v1 import service_pb2 as pb
 
 logger = logging.getLogger(__name__)
@@ -259,10 +260,13 @@ class Client(Connection):
         """Replay a frame source (a dataset path, a reader, a SyntheticScan, frames).
 
         Without ``session`` one is created from the source's camera with ``config``
-        (:func:`session_config` keywords); ``.session`` of the returned iterator has it.
+        (:func:`session_config` keywords; a dataset reader's ``camera_axes`` and
+        ``world_up`` unless ``config`` says otherwise); ``.session`` of the returned
+        iterator has it.
         """
         frames = open_frames(source)
         if session is None:
+            config = {**pose_conventions(frames), **config}  # a reader's axes and up
             frames, intrinsics = with_camera(frames)
             session = self.create_session(intrinsics, **config)
         results = self.stream(session, frames, fps=fps, encoding=encoding,

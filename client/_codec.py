@@ -10,7 +10,9 @@ import numpy as np
 from fapc.client._errors import FapcError, error_for
 from fapc.client.ply import write_ply
 from fapc.data.frame import Frame, Intrinsics
+from fapc.geometry.frames import WorldInfo
 from fapc.v1 import service_pb2 as pb
+from fapc.v1 import types_pb2 as tpb
 from fapc.wire import (
     DEFAULT_DEPTH_SCALE,
     array_from_pb,
@@ -19,6 +21,7 @@ from fapc.wire import (
     encode_depth,
     intrinsics_to_pb,
     pose_to_pb,
+    world_from_pb,
 )
 
 BACKLOGS = {"all": pb.BACKLOG_POLICY_ALL, "latest": pb.BACKLOG_POLICY_LATEST}
@@ -26,6 +29,7 @@ FRAME_ERRORS = {
     "end_stream": pb.FRAME_ERROR_POLICY_END_STREAM,
     "report": pb.FRAME_ERROR_POLICY_REPORT,
 }
+CAMERA_AXES = {"opencv": tpb.CAMERA_AXES_OPENCV, "opengl": tpb.CAMERA_AXES_OPENGL}
 STATUS_NAMES = {
     pb.FRAME_STATUS_PROCESSED: "processed",
     pb.FRAME_STATUS_DROPPED: "dropped",
@@ -44,7 +48,7 @@ class FrameResult:
     timestamp: float  # the frame's timestamp, echoed
     status: str  # "processed", "dropped" (backlog latest), "skipped" (no pose), "rejected"
     point_ids: np.ndarray  # (N,) int64 map ids touched by the frame
-    xyz: np.ndarray  # (N, 3) float32, world frame, metres
+    xyz: np.ndarray  # (N, 3) float32, metres, the client's world frame (that of the poses)
     labels: np.ndarray  # (N,) uint8 class index 0..19
     confidence: np.ndarray  # (N,) float32 in [0, 1]
     label_image: np.ndarray | None  # (H, W) uint8 class per pixel, 255 = none; if asked for
@@ -67,7 +71,7 @@ class FrameResult:
 class MapData:
     """A session's whole labelled map."""
 
-    xyz: np.ndarray  # (N, 3) float32, world frame, metres
+    xyz: np.ndarray  # (N, 3) float32, metres, the client's world frame (that of the poses)
     color: np.ndarray  # (N, 3) uint8 RGB
     labels: np.ndarray  # (N,) uint8 class index 0..19
     confidence: np.ndarray  # (N,) float32 in [0, 1]
@@ -127,6 +131,7 @@ class SessionInfo:
     streaming: bool
     memory_bytes: int
     snapshot_index: int | None = None  # last index the latest snapshot covers; None: none
+    world: WorldInfo | None = None  # world up and floor, given or estimated; None: closed
 
 
 @dataclass(frozen=True)
@@ -158,13 +163,23 @@ def session_config(
     max_depth: float = 0.0,
     name: str = "",
     model: str = "",
+    camera_axes: str = "opencv",
+    world_up: tuple[float, float, float] | None = None,
+    floor_height: float | None = None,
 ) -> pb.SessionConfig:
-    """The ``SessionConfig`` message; 0 / "" = the server's default (see the proto)."""
+    """The ``SessionConfig`` message; 0 / "" = the server's default (see the proto).
+
+    ``camera_axes`` of the poses ("opencv" or "opengl"), ``world_up`` (a direction in the
+    poses' world; None: the server estimates it) and ``floor_height`` (metres along it;
+    None: estimated): docs/frames.md says what each source needs."""
     if backlog not in BACKLOGS:
         raise ValueError(f"backlog must be one of {sorted(BACKLOGS)}, got {backlog!r}")
     if frame_errors not in FRAME_ERRORS:
         choices = sorted(FRAME_ERRORS)
         raise ValueError(f"frame_errors must be one of {choices}, got {frame_errors!r}")
+    if camera_axes not in CAMERA_AXES:
+        raise ValueError(f"camera_axes must be one of {sorted(CAMERA_AXES)}, "
+                         f"got {camera_axes!r}")
     return pb.SessionConfig(
         intrinsics=intrinsics_to_pb(intrinsics),
         depth_scale=depth_scale,
@@ -177,6 +192,10 @@ def session_config(
         min_depth=min_depth,
         max_depth=max_depth,
         name=name,
+        camera_axes=CAMERA_AXES[camera_axes],
+        world_up=None if world_up is None else tpb.Vector3(x=world_up[0], y=world_up[1],
+                                                          z=world_up[2]),
+        floor_height=floor_height,
     )
 
 
@@ -303,6 +322,7 @@ def session_info(msg: pb.SessionInfo) -> SessionInfo:
         streaming=msg.streaming,
         memory_bytes=msg.memory_bytes,
         snapshot_index=int(msg.snapshot_index) if msg.HasField("snapshot_index") else None,
+        world=world_from_pb(msg.world) if msg.HasField("world") else None,
     )
 
 

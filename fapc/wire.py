@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 
 from fapc.data.frame import Intrinsics
+from fapc.geometry.frames import WorldInfo
 from fapc.v1 import service_pb2 as pb
 from fapc.v1 import types_pb2 as tpb
 
@@ -111,6 +112,32 @@ def pose_from_pb(msg: tpb.Pose, field: str) -> np.ndarray | None:
 
 
 # ---------------------------------------------------------------- images
+
+
+_SOURCES = {"given": tpb.WORLD_SOURCE_GIVEN, "estimated": tpb.WORLD_SOURCE_ESTIMATED,
+            "prior": tpb.WORLD_SOURCE_PRIOR}
+
+
+def world_to_pb(info: WorldInfo) -> tpb.WorldFrame:
+    """A scan's world up and floor (``OnlineSegmenter.world_info``) as a message."""
+    msg = tpb.WorldFrame(up_fixed=info.up_fixed)
+    if info.up is not None:
+        msg.up.x, msg.up.y, msg.up.z = info.up
+        msg.up_source = _SOURCES[info.up_source]
+    if info.floor_height is not None:
+        msg.floor_height = info.floor_height
+        msg.floor_source = _SOURCES[info.floor_source]
+    return msg
+
+
+def world_from_pb(msg: tpb.WorldFrame) -> WorldInfo:
+    names = {v: k for k, v in _SOURCES.items()}
+    return WorldInfo(
+        up=(msg.up.x, msg.up.y, msg.up.z) if msg.HasField("up") else None,
+        up_source=names.get(msg.up_source, "estimated"), up_fixed=msg.up_fixed,
+        floor_height=msg.floor_height if msg.HasField("floor_height") else None,
+        floor_source=names.get(msg.floor_source, "prior"),
+    )
 
 
 def png_size(data: bytes) -> tuple[int, int] | None:

@@ -9,14 +9,17 @@ import math
 import grpc
 
 from fapc.data.frame import Intrinsics
+from fapc.geometry.frames import unit_up
 from fapc.pipeline import SegmenterConfig
 from fapc.server import codec
 from fapc.server.config import ServerConfig
 from fapc.server.errors import ServiceError
 from fapc.v1 import service_pb2 as pb
+from fapc.v1 import types_pb2 as tpb
 from fapc.wire import DEFAULT_DEPTH_SCALE, WireError, intrinsics_from_pb
 
 MAX_NAME_BYTES = 200
+CAMERA_AXES = {tpb.CAMERA_AXES_OPENCV: "opencv", tpb.CAMERA_AXES_OPENGL: "opengl"}
 
 
 def effective_config(request: pb.SessionConfig, config: ServerConfig, model_name: str
@@ -62,7 +65,27 @@ def effective_config(request: pb.SessionConfig, config: ServerConfig, model_name
     out.results.points = request.results.points if request.results.HasField("points") else True
     out.results.label_image = request.results.label_image
     check_result_size(out, k, lim.max_message_bytes, out.results.label_image)
+    _world_conventions(request, out)
     return out, k
+
+
+def _world_conventions(request: pb.SessionConfig, out: pb.SessionConfig) -> None:
+    """Check and fill camera_axes, world_up (normalised) and floor_height."""
+    bad = grpc.StatusCode.INVALID_ARGUMENT
+    if request.camera_axes not in tpb.CameraAxes.values():
+        raise ServiceError(bad, f"camera_axes: {request.camera_axes} is not a CameraAxes "
+                           f"({', '.join(f'{v} {k}' for k, v in tpb.CameraAxes.items())})")
+    out.camera_axes = request.camera_axes or tpb.CAMERA_AXES_OPENCV
+    if request.HasField("world_up"):
+        v = request.world_up
+        try:
+            up = unit_up((v.x, v.y, v.z))
+        except ValueError as e:
+            raise ServiceError(bad, f"{e} (a direction, any length)") from None
+        out.world_up.x, out.world_up.y, out.world_up.z = (float(c) for c in up)
+    if request.HasField("floor_height") and not math.isfinite(request.floor_height):
+        raise ServiceError(bad, f"floor_height: must be finite metres, "
+                           f"got {request.floor_height}")
 
 
 def check_result_size(cfg: pb.SessionConfig, k: Intrinsics, max_message_bytes: int,
@@ -119,4 +142,8 @@ def segmenter_config(cfg: pb.SessionConfig, k: Intrinsics, config: ServerConfig
         max_depth=cfg.max_depth, neighbourhood=seg.neighbourhood,
         feature_dtype=seg.feature_dtype, device="auto", max_points=int(cfg.max_points),
         intrinsics=k, render=seg.label_render, pixel_sampling=seg.pixel_sampling,
+        camera_axes=CAMERA_AXES[cfg.camera_axes],
+        world_up=(cfg.world_up.x, cfg.world_up.y, cfg.world_up.z)
+        if cfg.HasField("world_up") else None,
+        floor_height=cfg.floor_height if cfg.HasField("floor_height") else None,
     )

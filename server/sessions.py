@@ -29,6 +29,7 @@ from fapc.server.config import ServerConfig, physical_memory_bytes
 from fapc.server.errors import ServiceError
 from fapc.server.session_config import effective_config, segmenter_config
 from fapc.v1 import service_pb2 as pb
+from fapc.wire import world_to_pb
 
 log = logging.getLogger(__name__)
 
@@ -118,6 +119,8 @@ class Session:
         )
         if self.snapshot_index is not None:
             info.snapshot_index = self.snapshot_index
+        if self.segmenter is not None:
+            info.world.CopyFrom(world_to_pb(self.segmenter.world_info))
         return info
 
 

@@ -48,7 +48,7 @@ class ResultOptions(_message.Message):
     def __init__(self, points: _Optional[bool] = ..., label_image: _Optional[bool] = ...) -> None: ...
 
 class SessionConfig(_message.Message):
-    __slots__ = ("intrinsics", "depth_scale", "model", "points_per_frame", "backlog", "results", "frame_errors", "max_points", "min_depth", "max_depth", "name")
+    __slots__ = ("intrinsics", "depth_scale", "model", "points_per_frame", "backlog", "results", "frame_errors", "max_points", "min_depth", "max_depth", "name", "camera_axes", "world_up", "floor_height")
     INTRINSICS_FIELD_NUMBER: _ClassVar[int]
     DEPTH_SCALE_FIELD_NUMBER: _ClassVar[int]
     MODEL_FIELD_NUMBER: _ClassVar[int]
@@ -60,6 +60,9 @@ class SessionConfig(_message.Message):
     MIN_DEPTH_FIELD_NUMBER: _ClassVar[int]
     MAX_DEPTH_FIELD_NUMBER: _ClassVar[int]
     NAME_FIELD_NUMBER: _ClassVar[int]
+    CAMERA_AXES_FIELD_NUMBER: _ClassVar[int]
+    WORLD_UP_FIELD_NUMBER: _ClassVar[int]
+    FLOOR_HEIGHT_FIELD_NUMBER: _ClassVar[int]
     intrinsics: _types_pb2.CameraIntrinsics
     depth_scale: float
     model: str
@@ -71,7 +74,10 @@ class SessionConfig(_message.Message):
     min_depth: float
     max_depth: float
     name: str
-    def __init__(self, intrinsics: _Optional[_Union[_types_pb2.CameraIntrinsics, _Mapping]] = ..., depth_scale: _Optional[float] = ..., model: _Optional[str] = ..., points_per_frame: _Optional[int] = ..., backlog: _Optional[_Union[BacklogPolicy, str]] = ..., results: _Optional[_Union[ResultOptions, _Mapping]] = ..., frame_errors: _Optional[_Union[FrameErrorPolicy, str]] = ..., max_points: _Optional[int] = ..., min_depth: _Optional[float] = ..., max_depth: _Optional[float] = ..., name: _Optional[str] = ...) -> None: ...
+    camera_axes: _types_pb2.CameraAxes
+    world_up: _types_pb2.Vector3
+    floor_height: float
+    def __init__(self, intrinsics: _Optional[_Union[_types_pb2.CameraIntrinsics, _Mapping]] = ..., depth_scale: _Optional[float] = ..., model: _Optional[str] = ..., points_per_frame: _Optional[int] = ..., backlog: _Optional[_Union[BacklogPolicy, str]] = ..., results: _Optional[_Union[ResultOptions, _Mapping]] = ..., frame_errors: _Optional[_Union[FrameErrorPolicy, str]] = ..., max_points: _Optional[int] = ..., min_depth: _Optional[float] = ..., max_depth: _Optional[float] = ..., name: _Optional[str] = ..., camera_axes: _Optional[_Union[_types_pb2.CameraAxes, str]] = ..., world_up: _Optional[_Union[_types_pb2.Vector3, _Mapping]] = ..., floor_height: _Optional[float] = ...) -> None: ...
 
 class ServerLimits(_message.Message):
     __slots__ = ("max_sessions", "max_message_bytes", "idle_timeout_s", "max_points_per_session", "max_points_per_frame", "max_queued_frames", "max_points_total")
@@ -217,7 +223,7 @@ class MapChunk(_message.Message):
     def __init__(self, offset: _Optional[int] = ..., num_points: _Optional[int] = ..., total_points: _Optional[int] = ..., xyz: _Optional[_Union[_types_pb2.Array, _Mapping]] = ..., color: _Optional[_Union[_types_pb2.Array, _Mapping]] = ..., labels: _Optional[_Union[_types_pb2.Array, _Mapping]] = ..., confidence: _Optional[_Union[_types_pb2.Array, _Mapping]] = ..., observations: _Optional[_Union[_types_pb2.Array, _Mapping]] = ...) -> None: ...
 
 class SessionInfo(_message.Message):
-    __slots__ = ("session_id", "name", "config", "created_unix", "last_active_unix", "frames_processed", "frames_dropped", "frames_rejected", "frames_skipped", "map_points", "last_frame_index", "streaming", "memory_bytes", "snapshot_index")
+    __slots__ = ("session_id", "name", "config", "created_unix", "last_active_unix", "frames_processed", "frames_dropped", "frames_rejected", "frames_skipped", "map_points", "last_frame_index", "streaming", "memory_bytes", "snapshot_index", "world")
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     NAME_FIELD_NUMBER: _ClassVar[int]
     CONFIG_FIELD_NUMBER: _ClassVar[int]
@@ -232,6 +238,7 @@ class SessionInfo(_message.Message):
     STREAMING_FIELD_NUMBER: _ClassVar[int]
     MEMORY_BYTES_FIELD_NUMBER: _ClassVar[int]
     SNAPSHOT_INDEX_FIELD_NUMBER: _ClassVar[int]
+    WORLD_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     name: str
     config: SessionConfig
@@ -246,7 +253,8 @@ class SessionInfo(_message.Message):
     streaming: bool
     memory_bytes: int
     snapshot_index: int
-    def __init__(self, session_id: _Optional[str] = ..., name: _Optional[str] = ..., config: _Optional[_Union[SessionConfig, _Mapping]] = ..., created_unix: _Optional[float] = ..., last_active_unix: _Optional[float] = ..., frames_processed: _Optional[int] = ..., frames_dropped: _Optional[int] = ..., frames_rejected: _Optional[int] = ..., frames_skipped: _Optional[int] = ..., map_points: _Optional[int] = ..., last_frame_index: _Optional[int] = ..., streaming: _Optional[bool] = ..., memory_bytes: _Optional[int] = ..., snapshot_index: _Optional[int] = ...) -> None: ...
+    world: _types_pb2.WorldFrame
+    def __init__(self, session_id: _Optional[str] = ..., name: _Optional[str] = ..., config: _Optional[_Union[SessionConfig, _Mapping]] = ..., created_unix: _Optional[float] = ..., last_active_unix: _Optional[float] = ..., frames_processed: _Optional[int] = ..., frames_dropped: _Optional[int] = ..., frames_rejected: _Optional[int] = ..., frames_skipped: _Optional[int] = ..., map_points: _Optional[int] = ..., last_frame_index: _Optional[int] = ..., streaming: _Optional[bool] = ..., memory_bytes: _Optional[int] = ..., snapshot_index: _Optional[int] = ..., world: _Optional[_Union[_types_pb2.WorldFrame, _Mapping]] = ...) -> None: ...
 
 class ListSessionsRequest(_message.Message):
     __slots__ = ()

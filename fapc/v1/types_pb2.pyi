@@ -2,7 +2,7 @@ from google.protobuf.internal import containers as _containers
 from google.protobuf.internal import enum_type_wrapper as _enum_type_wrapper
 from google.protobuf import descriptor as _descriptor
 from google.protobuf import message as _message
-from collections.abc import Iterable as _Iterable
+from collections.abc import Iterable as _Iterable, Mapping as _Mapping
 from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
 
 DESCRIPTOR: _descriptor.FileDescriptor
@@ -30,6 +30,19 @@ class DepthEncoding(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     DEPTH_ENCODING_UNSPECIFIED: _ClassVar[DepthEncoding]
     DEPTH_ENCODING_PNG16: _ClassVar[DepthEncoding]
     DEPTH_ENCODING_RAW_UINT16: _ClassVar[DepthEncoding]
+
+class CameraAxes(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    CAMERA_AXES_UNSPECIFIED: _ClassVar[CameraAxes]
+    CAMERA_AXES_OPENCV: _ClassVar[CameraAxes]
+    CAMERA_AXES_OPENGL: _ClassVar[CameraAxes]
+
+class WorldSource(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    WORLD_SOURCE_UNSPECIFIED: _ClassVar[WorldSource]
+    WORLD_SOURCE_GIVEN: _ClassVar[WorldSource]
+    WORLD_SOURCE_ESTIMATED: _ClassVar[WorldSource]
+    WORLD_SOURCE_PRIOR: _ClassVar[WorldSource]
 DTYPE_UNSPECIFIED: DType
 DTYPE_UINT8: DType
 DTYPE_UINT16: DType
@@ -45,6 +58,13 @@ COLOR_ENCODING_RAW_RGB8: ColorEncoding
 DEPTH_ENCODING_UNSPECIFIED: DepthEncoding
 DEPTH_ENCODING_PNG16: DepthEncoding
 DEPTH_ENCODING_RAW_UINT16: DepthEncoding
+CAMERA_AXES_UNSPECIFIED: CameraAxes
+CAMERA_AXES_OPENCV: CameraAxes
+CAMERA_AXES_OPENGL: CameraAxes
+WORLD_SOURCE_UNSPECIFIED: WorldSource
+WORLD_SOURCE_GIVEN: WorldSource
+WORLD_SOURCE_ESTIMATED: WorldSource
+WORLD_SOURCE_PRIOR: WorldSource
 
 class Array(_message.Message):
     __slots__ = ("dtype", "shape", "data")
@@ -105,3 +125,27 @@ class Pose(_message.Message):
     matrix: _containers.RepeatedScalarFieldContainer[float]
     invalid: bool
     def __init__(self, matrix: _Optional[_Iterable[float]] = ..., invalid: _Optional[bool] = ...) -> None: ...
+
+class Vector3(_message.Message):
+    __slots__ = ("x", "y", "z")
+    X_FIELD_NUMBER: _ClassVar[int]
+    Y_FIELD_NUMBER: _ClassVar[int]
+    Z_FIELD_NUMBER: _ClassVar[int]
+    x: float
+    y: float
+    z: float
+    def __init__(self, x: _Optional[float] = ..., y: _Optional[float] = ..., z: _Optional[float] = ...) -> None: ...
+
+class WorldFrame(_message.Message):
+    __slots__ = ("up", "up_source", "up_fixed", "floor_height", "floor_source")
+    UP_FIELD_NUMBER: _ClassVar[int]
+    UP_SOURCE_FIELD_NUMBER: _ClassVar[int]
+    UP_FIXED_FIELD_NUMBER: _ClassVar[int]
+    FLOOR_HEIGHT_FIELD_NUMBER: _ClassVar[int]
+    FLOOR_SOURCE_FIELD_NUMBER: _ClassVar[int]
+    up: Vector3
+    up_source: WorldSource
+    up_fixed: bool
+    floor_height: float
+    floor_source: WorldSource
+    def __init__(self, up: _Optional[_Union[Vector3, _Mapping]] = ..., up_source: _Optional[_Union[WorldSource, str]] = ..., up_fixed: _Optional[bool] = ..., floor_height: _Optional[float] = ..., floor_source: _Optional[_Union[WorldSource, str]] = ...) -> None: ...
