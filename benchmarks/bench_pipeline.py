@@ -10,7 +10,9 @@ octree neighbourhood and with the paper's FuseNet config (a few frames only: it 
 ~100x slower on CPU), all in this run, and prints medians per stage and the ratios.
 Then the optional label image (``step(frame, label_image=True)``, ``render_labels``) on the
 finished map from each of the scan's last views: the "surface" render (the default) against
-the "splat" one as the baseline, both measured here.
+the "splat" one as the baseline, both measured here. The rows run with the world up the
+scan declares (+z), and once more with it estimated from the frames (``world`` is the
+stage that brings each pose to the internal frame and estimates up and floor).
 
 ``--device cuda`` runs every row on the GPU and adds the light octree on the CPU as the
 baseline of the ratios, measured in the same run; stage timings on CUDA wait for the
@@ -86,6 +88,17 @@ def render_times(seg: OnlineSegmenter, frames: list, views: int = 10) -> dict[st
     return out
 
 
+def world_times(given: list, estimated: list, seg: OnlineSegmenter) -> None:
+    """The world stage with the up given and estimated: median, and mean over the frames
+    before the estimate was fixed (where estimation does its work)."""
+    fixed = seg.world.state.frames if not seg.world_info.up_fixed else None
+    ms = [o.timings_ms["world"] for o in estimated]
+    print(f"world frame stage, median ms per frame: up given {medians(given)['world']:.2f}, "
+          f"up estimated {statistics.median(ms):.2f} (mean of the first 5 frames "
+          f"{statistics.mean(ms[:5]):.2f}); estimate {seg.world_info.up} "
+          f"{'fixed' if fixed is None else 'not fixed'}")
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--frames", type=int, default=60)
@@ -113,21 +126,26 @@ def main(argv: list[str] | None = None) -> int:
     model, source = light_model(args.weights, dev)
     print(f"light model: {source}; {args.points} points per frame; device {dev}"
           + (f" ({torch.cuda.get_device_name()})" if dev == "cuda" else ""))
-    config = SegmenterConfig(points_per_frame=args.points, device=dev)
+    config = SegmenterConfig(points_per_frame=args.points, device=dev, world_up=scan.world_up)
     runs: dict[str, dict[str, float]] = {}
     baseline = "light octree"
     if dev == "cuda":
         baseline = "light octree cpu"
         cpu_model, _ = light_model(args.weights, "cpu")
         cpu_outs, _ = stream(cpu_model, frames, SegmenterConfig(points_per_frame=args.points,
-                                                                device="cpu"))
+                                                                device="cpu",
+                                                                world_up=scan.world_up))
         runs[baseline] = medians(cpu_outs)
     suffix = " cuda" if dev == "cuda" else ""
     outs, seg = stream(model, frames, config)
     runs["light octree" + suffix] = medians(outs)
     knn_outs, _ = stream(model, frames, SegmenterConfig(points_per_frame=args.points,
-                                                        device=dev, neighbourhood="euclidean"))
+                                                        device=dev, neighbourhood="euclidean",
+                                                        world_up=scan.world_up))
     runs["light euclidean" + suffix] = medians(knn_outs)
+    est_outs, est_seg = stream(model, frames, SegmenterConfig(points_per_frame=args.points,
+                                                              device=dev))
+    runs["light up estimated" + suffix] = medians(est_outs)
     if args.paper_frames > 0:
         torch.manual_seed(0)
         paper = FAPCNet(ModelConfig.paper()).to(dev).eval()
@@ -139,6 +157,8 @@ def main(argv: list[str] | None = None) -> int:
     print()
     for name, row in runs.items():
         print(f"ratio total {name} / {baseline}: {row['total'] / base:.2f}")
+    print()
+    world_times(outs, est_outs, est_seg)
     print()
     print(f"flatness (light octree{suffix}): map points at end of quarter -> median total ms")
     for points, ms in flatness(outs):

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from fapc.eval_scans import HELD_OUT_SEED, SYNTHETIC_DEFAULTS
+from fapc.eval_worlds import UP_CHOICES, WORLD_VIEWS
 from fapc.evaluate import (
     ABLATIONS,
     BASELINE,
@@ -27,6 +28,7 @@ from fapc.evaluate import (
     ablation_key,
     evaluate_models,
     neighbourhood_sweep,
+    world_variants,
 )
 from fapc.pipeline.types import PIXEL_SAMPLINGS, RENDERS
 
@@ -100,6 +102,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         f"or the rows named ({', '.join(TRAINED_ABLATIONS)})")
     parser.add_argument("--neighbourhood-sizes", type=int, nargs="+", default=(), metavar="K",
                         help="also compare octree and Euclidean neighbourhoods of these sizes")
+    parser.add_argument("--world-frames", nargs="*", default=None, metavar="KEY",
+                        choices=tuple(WORLD_VIEWS),
+                        help="also run the full model on the scans re-expressed in other "
+                        "clients' world frames and camera axes (images untouched): all of "
+                        f"them, or those named ({', '.join(WORLD_VIEWS)})")
+    parser.add_argument("--world-up", choices=UP_CHOICES, default="both",
+                        help="--world-frames rows with the world up given to the segmenter "
+                        "(as a client that knows gravity), estimated from the frames, or "
+                        "both (default)")
     parser.add_argument("--json", type=Path, default=None, metavar="OUT",
                         help="write every figure as JSON")
     parser.add_argument("--plot", type=Path, default=None, metavar="OUT.png",
@@ -193,7 +204,9 @@ def run(args: argparse.Namespace) -> int:
                             pixel_sampling=args.pixel_sampling)
         sweep = neighbourhood_sweep(args.neighbourhood_sizes)
         baseline = (BASELINE,) if args.baseline_weights is not None else ()
-        variants = (FULL, *baseline, *chosen_ablations(args.ablations), *sweep)
+        worlds = () if args.world_frames is None else \
+            world_variants(args.world_frames or tuple(WORLD_VIEWS), args.world_up)
+        variants = (FULL, *baseline, *chosen_ablations(args.ablations), *sweep, *worlds)
         unused = set(own) - {ablation_key(v) for v in variants}
         if unused:
             raise ValueError(f"--ablation-weights {', '.join(sorted(unused))}: no row runs "

@@ -127,7 +127,8 @@ def variant_dict(variant, results: Sequence) -> dict[str, Any]:
     points = pooled(results, "points")
     curve = pooled(results, "fusion")
     return {
-        "switches": asdict(variant),
+        "switches": {**asdict(variant), "world": None if variant.world is None
+                     else variant.world.key},
         "online_2d": scores_dict(pooled(results, "online")),
         # how far another draw of as many scans could move mean_iou_gt_classes
         "online_2d_ci95": [_num(x) for x in miou_interval([r.online for r in results])]
@@ -308,7 +309,7 @@ def _variant_row(name: str, v: dict[str, Any]) -> str:
     reach = (v.get("reach_m") or {}).get("radius")
     cm = f"{'-':>5}" if reach is None else f"{100 * reach:>5.1f}"
     return (
-        f"{name:<26} {'on' if sw['fusion_2d3d'] else 'off':>4} "
+        f"{name:<30} {'on' if sw['fusion_2d3d'] else 'off':>4} "
         f"{'on' if sw['fusion_f2f'] else 'off':>4} {sw['neighbourhood']:>9} {k:>3} {cm} "
         f"{_f(o['accuracy'])} {_f(o['mean_iou'])} {_f(band)} {_f(v['final_2d']['mean_iou'])} "
         f"{_f(None if p3 is None else p3['mean_iou'])} {_f(v['ms_per_frame'], 6)}"
@@ -369,7 +370,7 @@ def _ablation_table(report: dict[str, Any]) -> list[str]:
         head,
         "(r cm: mean distance to a point's farthest neighbour on the finished maps; "
         "bound: 2D mIoU near class boundaries)",
-        f"{'variant':<26} {'2D3D':>4} {'f2f':>4} {'nbhd':>9} {'K':>3} {'r cm':>5} {'acc':>6} "
+        f"{'variant':<30} {'2D3D':>4} {'f2f':>4} {'nbhd':>9} {'K':>3} {'r cm':>5} {'acc':>6} "
         f"{'mIoU':>6} {'bound':>6} {'final':>6} {'3D':>6} {'ms/fr':>6}",
     ]
     lines += [_variant_row(n, v) for n, v in report["variants"].items()]

@@ -28,6 +28,8 @@ class Scan:
     name: str
     frames: list[Frame]
     scene: object | None
+    # the world up its poses are in, as its reader declares it (every reader: +z)
+    world_up: tuple[float, float, float] | None = (0.0, 0.0, 1.0)
 
 
 @dataclass(frozen=True)
@@ -45,7 +47,7 @@ class SyntheticSpec:
 
         scan = SyntheticScan(self.seed, num_frames=self.frames, width=self.width,
                              height=self.height)
-        return Scan(scan.name, list(scan), scan.scene)
+        return Scan(scan.name, list(scan), scan.scene, scan.world_up)
 
 
 @dataclass(frozen=True)
@@ -67,7 +69,7 @@ class DatasetSpec:
             if self.max_frames is not None and len(frames) >= self.max_frames:
                 break
             frames.append(frame)
-        return Scan(source.name, frames, None)
+        return Scan(source.name, frames, None, getattr(source, "world_up", None))
 
 
 ScanSpec = SyntheticSpec | DatasetSpec

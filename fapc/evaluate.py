@@ -41,6 +41,7 @@ from fapc.eval_scoring import (
     neighbourhood_extent,
     point_ground_truth,
 )
+from fapc.eval_worlds import UP_CHOICES, WORLD_VIEWS, WorldView
 from fapc.metrics import (
     Confusion,
     FusionCohort,
@@ -64,6 +65,10 @@ class Variant:
     neighbourhood: str = "octree"  # "octree" n-ring or "euclidean" kNN
     neighbours: int | None = None  # K neighbours of the convolution (None: the model's own)
     baseline: bool = False  # runs the --baseline-weights instead of --weights
+    # the scans re-expressed in another client's world frame and camera axes (None: as the
+    # reader gives them), with the world up given to the segmenter or left to estimate
+    world: WorldView | None = None
+    up_given: bool = True
 
 
 FULL = Variant("full", "full")
@@ -75,6 +80,25 @@ ABLATIONS: tuple[Variant, ...] = (
     Variant("euclidean kNN", "euclidean", neighbourhood="euclidean"),
 )
 BASELINE = Variant("baseline weights", "base", baseline=True)  # full switches, other weights
+
+
+def world_variants(keys: Sequence[str], up: str) -> tuple[Variant, ...]:
+    """The full model in each world view of ``keys`` (:data:`WORLD_VIEWS`), with the up
+    given, estimated or ``both``: the rows of ``--world-frames``."""
+    if up not in UP_CHOICES:
+        raise ValueError(f"--world-up must be one of {UP_CHOICES}, got {up!r}")
+    modes = {"given": (True,), "estimated": (False,), "both": (True, False)}[up]
+    out = []
+    for key in keys:
+        if key not in WORLD_VIEWS:
+            raise ValueError(f"--world-frames: {key!r} is not one of {', '.join(WORLD_VIEWS)}")
+        for given in modes:
+            if key == "canonical" and given:
+                continue  # the full row itself
+            word = "up given" if given else "up estimated"
+            out.append(Variant(f"world {key}, {word}", f"{key}{'' if given else '~'}",
+                               world=WORLD_VIEWS[key], up_given=given))
+    return tuple(out)
 
 
 def neighbourhood_sweep(sizes: Sequence[int]) -> tuple[Variant, ...]:
@@ -205,11 +229,14 @@ class ScanResult:
 # --- running the segmenter ---------------------------------------------------------------
 
 
-def segmenter_config(variant: Variant, config: EvalConfig):
-    """The SegmenterConfig of a variant."""
+def segmenter_config(variant: Variant, config: EvalConfig,
+                     world_up: tuple[float, float, float] | None = (0.0, 0.0, 1.0)):
+    """The SegmenterConfig of a variant on scans whose poses have ``world_up``."""
     from fapc.pipeline import SegmenterConfig
 
+    view = variant.world or WORLD_VIEWS["canonical"]
     return SegmenterConfig(
+        **view.settings(world_up, variant.up_given),
         points_per_frame=config.points_per_frame,
         fusion_2d3d=variant.fusion_2d3d,
         fusion_f2f=variant.fusion_f2f,
@@ -221,21 +248,23 @@ def segmenter_config(variant: Variant, config: EvalConfig):
     )
 
 
-def _online_step(seg, frame: Frame, result: ScanResult, counter: FusionCounter,
-                 truth: SceneTruth | None, config: EvalConfig) -> None:
-    out = seg.step(frame)
+def _online_step(seg, frame: Frame, view: WorldView, result: ScanResult,
+                 counter: FusionCounter, truth: SceneTruth | None, config: EvalConfig) -> None:
+    pose = view.pose(frame.pose)  # the client's; the scoring below stays canonical
+    out = seg.step(frame.with_pose(pose))
     result.frames += 1
     result.total_ms += float(out.timings_ms.get("total", 0.0))
     for stage, ms in out.timings_ms.items():
         result.stage_ms[stage] = result.stage_ms.get(stage, 0.0) + float(ms)
-    predicted = seg.render_labels(frame.intrinsics, frame.pose, frame.depth)
+    predicted = seg.render_labels(frame.intrinsics, pose, frame.depth)
     result.online += frame_confusion(frame, predicted)
     result.boundary += boundary_confusion(frame, predicted, config.boundary_px)
     fusions = counter.observe(out.point_ids)
+    xyz = view.canonical(out.xyz)
     if truth is not None:
-        gt = truth.labels(out.point_ids, out.xyz)
+        gt = truth.labels(out.point_ids, xyz)
     else:
-        gt = point_ground_truth(frame, out.xyz, None, config.depth_tolerance)
+        gt = point_ground_truth(frame, xyz, None, config.depth_tolerance)
     result.fusion += accuracy_by_fusions(fusions, gt, out.labels, config.max_fusions)
     counter.record(out.point_ids, fusions, gt, out.labels)
 
@@ -247,40 +276,43 @@ def evaluate_scan(
     config: EvalConfig,
     model,
     truth: SceneTruth | None = None,
+    world_up: tuple[float, float, float] | None = (0.0, 0.0, 1.0),
 ) -> ScanResult:
     """Run one variant over one scan's frames and score it.
 
     ``truth``: the scan's synthetic scene (3D ground truth), or None for dataset scans.
+    ``world_up``: the up of the frames' world, as their reader declares it.
     """
     from fapc.pipeline import FrameError, OnlineSegmenter
 
-    seg = OnlineSegmenter(segmenter_config(variant, config), model=model)
+    view = variant.world or WORLD_VIEWS["canonical"]
+    seg = OnlineSegmenter(segmenter_config(variant, config, world_up), model=model)
     result = ScanResult(
         name, Confusion.empty(), Confusion.empty(), None, FusionCurve.empty(config.max_fusions)
     )
     counter = FusionCounter(config.cohort_fusions)
     for frame in frames:
         try:
-            _online_step(seg, frame, result, counter, truth, config)
+            _online_step(seg, frame, view, result, counter, truth, config)
         except FrameError as err:
             result.skipped.append(f"{frame.index}: {err}")
-    _score_finished_map(seg, frames, result, truth)
+    _score_finished_map(seg, frames, view, result, truth)
     result.reach = neighbourhood_extent(seg)
     result.cohort = counter.cohort()
     return result
 
 
-def _score_finished_map(seg, frames: Sequence[Frame], result: ScanResult,
+def _score_finished_map(seg, frames: Sequence[Frame], view: WorldView, result: ScanResult,
                         truth: SceneTruth | None) -> None:
     for frame in frames:
         if frame.has_valid_pose and frame.label is not None:
-            predicted = seg.render_labels(frame.intrinsics, frame.pose, frame.depth)
+            predicted = seg.render_labels(frame.intrinsics, view.pose(frame.pose), frame.depth)
             result.final += frame_confusion(frame, predicted)
     mp = seg.map_points()
     result.map_points = len(mp.xyz)
     if truth is not None:
         ids = np.arange(len(mp.xyz))  # map arrays are indexed by point id
-        result.points = confusion_matrix(truth.labels(ids, mp.xyz), mp.labels)
+        result.points = confusion_matrix(truth.labels(ids, view.canonical(mp.xyz)), mp.labels)
 
 
 def warm_up(frame: Frame, variants: Sequence[Variant], config: EvalConfig, models) -> None:
@@ -291,7 +323,8 @@ def warm_up(frame: Frame, variants: Sequence[Variant], config: EvalConfig, model
     for variant in variants:
         seg = OnlineSegmenter(segmenter_config(variant, config), model=models[variant.name])
         try:
-            seg.step(frame)
+            seg.step(frame.with_pose((variant.world or WORLD_VIEWS["canonical"]).pose(
+                frame.pose)))
         except FrameError:
             return
 
@@ -316,7 +349,7 @@ def score_scan(scan: Scan, variants: Sequence[Variant], config: EvalConfig,
     for variant in variants:
         t0 = time.perf_counter()
         out[variant.name] = res = evaluate_scan(scan.name, scan.frames, variant, config,
-                                                models[variant.name], truth)
+                                                models[variant.name], truth, scan.world_up)
         log.info("%s / %s: %d frames in %.1f s", scan.name, variant.name, res.frames,
                  time.perf_counter() - t0)
     return out

@@ -834,3 +834,33 @@ def test_a_checkpoint_or_a_damaged_file_as_weights_is_a_one_line_error(tmp_path,
         assert cli.main([*base, *flags]) == 2, flags
         (line,) = _error_lines(capsys)
         assert message in line, line
+
+
+def test_world_frames_score_the_same_scans_in_other_clients_conventions(tmp_path,
+                                                                        random_weights):
+    """--world-frames re-expresses the poses (y up and OpenGL axes here): with the up
+    given, every figure equals the canonical run's; with it estimated, the rows exist."""
+    out_json = tmp_path / "eval.json"
+    argv = ["evaluate", "--synthetic", "1", "--seed", "20000", "--frames", "3", "--width", "64",
+            "--height", "48", "--points", "256", "--weights", str(random_weights), "--device",
+            "cpu", "--world-frames", "arkit", "random", "--json", str(out_json)]
+    assert cli.main(argv) == 0
+    report = json.loads(out_json.read_text())
+    names = ["full", "world arkit, up given", "world arkit, up estimated",
+             "world random, up given", "world random, up estimated"]
+    assert list(report["variants"]) == names
+    full = report["variants"]["full"]
+    for name in ("world arkit, up given", "world random, up given"):
+        row = report["variants"][name]
+        assert row["switches"]["world"] in name
+        for part in ("online_2d", "final_2d", "points_3d"):
+            assert row[part]["mean_iou"] == pytest.approx(full[part]["mean_iou"], abs=1e-9)
+
+
+def test_an_unknown_world_view_is_refused():
+    from fapc.evaluate import world_variants
+
+    with pytest.raises(ValueError, match="--world-frames"):
+        world_variants(["unity"], "given")
+    with pytest.raises(ValueError, match="--world-up"):
+        world_variants(["yaw"], "sometimes")
