@@ -32,6 +32,7 @@ _CODES = {dt.newbyteorder("=").kind + str(dt.itemsize): code for code, dt in _DT
 # on it (consistent hashing), the client sends it
 SESSION_HEADER = "x-fapc-session"
 DEFAULT_DEPTH_SCALE = 0.001  # metres per depth unit when a frame and its session say nothing
+MAX_FRAME_INDEX = 2**31 - 1  # FrameRequest.index at most: the map records frames as int32
 _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 

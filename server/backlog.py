@@ -41,11 +41,13 @@ class Dropped:
 
 @dataclass(frozen=True)
 class Refused:
-    """A frame refused on arrival (its index does not increase within the stream): REJECTED
-    under ``frame_errors=report``, else the end of the call, in frame order."""
+    """A frame refused on arrival (its index does not increase within the stream, or is out
+    of range): REJECTED under ``frame_errors=report``, else the end of the call, in frame
+    order."""
 
     request: pb.FrameRequest
     message: str
+    code: grpc.StatusCode = grpc.StatusCode.FAILED_PRECONDITION
 
 
 @dataclass(frozen=True)

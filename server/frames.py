@@ -46,7 +46,7 @@ class FrameProcessor:
 
     def refused(self, session: Session, item: Refused) -> pb.FrameResult:
         """A frame refused on arrival: REJECTED (``frame_errors=report``) or re-raised."""
-        error = ServiceError(grpc.StatusCode.FAILED_PRECONDITION, item.message)
+        error = ServiceError(item.code, item.message)
         return self._rejected(session, item.request, error)
 
     async def frame(self, session: Session, item: Pending) -> pb.FrameResult | None:

@@ -371,6 +371,9 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
             except ServiceError as e:  # its final snapshot failed: kept, retried later
                 log.warning("idle session kept open", extra={"session": session.id,
                                                              "error": e.message})
+            except Exception:  # a bug in one session must not keep the others open
+                log.exception("idle session could not be closed",
+                              extra={"session": session.id})
         return freed
 
     async def check_streams(self) -> int:

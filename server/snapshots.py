@@ -43,6 +43,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
 
+from fapc.wire import MAX_FRAME_INDEX
+
 log = logging.getLogger(__name__)
 
 MAGIC = b"FAPCSNAP"
@@ -152,12 +154,24 @@ def decode_snapshot(data: bytes, where: str) -> SessionSnapshot:
         fields = {name: header[name] for name in _HEADER_FIELDS}
         fields["epoch"] = int(header.get("epoch", 0))  # absent: written before fencing
         fields["model_digest"] = str(header.get("model_digest", ""))  # absent: before digests
+        _check_numbers(fields)
         config = base64.b64decode(header["config"], validate=True)
     except (UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
         if isinstance(e, SnapshotIncompatible):
             raise
         raise SnapshotCorrupt(f"{where}: snapshot header is unreadable: {e}") from None
     return SessionSnapshot(config=config, state=rest[4 + size:], **fields)
+
+
+def _check_numbers(fields: dict) -> None:
+    """``ValueError`` unless the counters and the last index fit a session's (a release
+    that took frame indices over 2^31 - 1 wrote them into snapshots)."""
+    for name in ("frames_processed", "frames_dropped", "frames_rejected", "frames_skipped"):
+        if type(fields[name]) is not int or not 0 <= fields[name] < 2**64:
+            raise ValueError(f"{name} {fields[name]!r} is not a frame count")
+    last = fields["last_index"]
+    if type(last) is not int or not -1 <= last <= MAX_FRAME_INDEX:
+        raise ValueError(f"last_index {last!r} is not a frame index (-1 to {MAX_FRAME_INDEX})")
 
 
 @dataclass(frozen=True)

@@ -21,6 +21,7 @@ from fapc.server.frames import FrameProcessor
 from fapc.server.resume import Snapshotter
 from fapc.server.sessions import ServiceError, Session, shown_id
 from fapc.v1 import service_pb2 as pb
+from fapc.wire import MAX_FRAME_INDEX
 
 log = logging.getLogger(__name__)
 
@@ -29,7 +30,8 @@ RESUME_TRAILER = (("x-fapc-resume", "1"),)  # a drained stream: resume the sessi
 
 async def read_requests(first: pb.FrameRequest, requests: AsyncIterator[pb.FrameRequest],
                         session: Session, backlog: Backlog) -> None:
-    """Requests -> backlog, then End (or Fail on a stream-level error)."""
+    """Requests -> backlog, then End (or Fail on a stream-level error). A frame whose index
+    is out of range or does not increase is refused here, so no state ever records it."""
     last = -1
     try:
         request: pb.FrameRequest | None = first
@@ -41,7 +43,11 @@ async def read_requests(first: pb.FrameRequest, requests: AsyncIterator[pb.Frame
                                        "session"))
                 return
             session.touch()
-            if request.index <= last:
+            if request.index > MAX_FRAME_INDEX:  # before a skip, drop or step records it
+                await backlog.put(Refused(request, f"index: frame {request.index} is over "
+                                          f"{MAX_FRAME_INDEX} (2^31 - 1), the largest index",
+                                          grpc.StatusCode.INVALID_ARGUMENT))
+            elif request.index <= last:
                 await backlog.put(Refused(request, f"index: frame {request.index} after "
                                           f"frame {last} in this stream; indices must "
                                           "increase"))

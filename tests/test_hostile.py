@@ -1,0 +1,119 @@
+"""What a hostile or careless client found from outside (issue 20), through a real server on
+port 0: frame indices past int32, unparseable unary requests, camera sizes past the
+server's limit, GetMap with tiny chunks. Each test failed before its fix.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from dataclasses import replace
+
+import grpc
+import pytest
+from _servers import (
+    HEADER,
+    make_config,
+    new_session,
+    request,
+    serving,
+    snap_config,
+    stream,
+)
+
+from fapc.data.synthetic import SyntheticScan
+from fapc.server.snapshots import decode_snapshot, encode_snapshot
+from fapc.v1 import service_pb2 as pb
+
+W, H = 80, 60
+OVER_INT32 = (2**31, 2**31 + 1, 2**32 - 1, 2**32, 2**63 - 1, 2**63, 2**64 - 1)
+
+
+@pytest.fixture(scope="module")
+def scan():
+    return SyntheticScan(6, num_frames=6, width=W, height=H)
+
+
+@pytest.fixture(scope="module")
+def frames(scan):
+    return list(scan)
+
+
+def indexed(frame, sid: str, index: int, pose_invalid: bool = False) -> pb.FrameRequest:
+    msg = request(frame, sid)
+    msg.index = index
+    if pose_invalid:  # answered SKIPPED without a step: the path that recorded the index
+        msg.pose.Clear()
+        msg.pose.invalid = True
+    return msg
+
+
+async def _until_empty(stub) -> None:
+    for _ in range(2000):  # a bound on a hang, not a timing assertion
+        if not (await stub.ListSessions(pb.ListSessionsRequest())).sessions:
+            return
+        await asyncio.sleep(0.01)
+    raise AssertionError("the idle reaper did not expire the sessions")
+
+
+# ---------------------------------------------------------------- 1. frame indices
+
+
+@pytest.mark.parametrize("backlog", ["all", "latest"])
+async def test_an_index_over_int32_is_refused_before_a_skip_or_drop_records_it(
+        model, scan, frames, backlog):
+    """An index of 2^63 with pose.invalid was answered SKIPPED and recorded (and, under
+    ``latest``, one replaced by a newer frame was recorded DROPPED): GetSession, CloseSession
+    and ListSessions then failed UNKNOWN for every caller, and the idle reaper stopped at
+    that session, so no other one expired either."""
+    async with serving(model, make_config(idle_timeout_s=1.0)) as s:
+        sid = await new_session(s.stub, scan, backlog=backlog, frame_errors="report")
+        bad = [indexed(frames[0], sid, i, pose_invalid=n % 2 == 0)
+               for n, i in enumerate(OVER_INT32)]
+        session = s.server.servicer.sessions.get(sid)
+        async with session.lock:  # frames pile up: under latest, all but the last dropped
+            call = s.stub.StreamFrames(iter([*bad, indexed(frames[1], sid, 5)]),
+                                       metadata=((HEADER, sid),))
+            await asyncio.sleep(0.5)
+        results = [r async for r in call]
+        assert [r.index for r in results] == [*OVER_INT32, 5]
+        for r in results[:-1]:
+            assert r.status == pb.FRAME_STATUS_REJECTED, r
+            assert r.error.code == grpc.StatusCode.INVALID_ARGUMENT.value[0]
+            assert "index" in r.error.message and "2147483647" in r.error.message
+        assert results[-1].status == pb.FRAME_STATUS_PROCESSED
+        info = await s.stub.GetSession(pb.SessionRef(session_id=sid))
+        assert (info.last_frame_index, info.frames_rejected) == (5, len(OVER_INT32))
+        bystander = await new_session(s.stub, scan)  # after it: the reaper reaches it second
+        listed = await s.stub.ListSessions(pb.ListSessionsRequest())
+        assert {x.session_id for x in listed.sessions} == {bystander, sid}
+        await _until_empty(s.stub)  # the reaper expires both
+
+
+async def test_an_index_over_int32_ends_an_end_stream_session_invalid_argument(
+        model, scan, frames):
+    async with serving(model) as s:
+        sid = await new_session(s.stub, scan)
+        results, error = await stream(s.stub, sid, [request(frames[0], sid),
+                                                    indexed(frames[1], sid, 2**63, True)])
+        assert [r.index for r in results] == [0]
+        assert error.code() == grpc.StatusCode.INVALID_ARGUMENT and "index" in error.details()
+        closed = await s.stub.CloseSession(pb.SessionRef(session_id=sid))
+        assert closed.last_frame_index == 0
+
+
+async def test_a_snapshot_holding_an_index_over_int32_is_refused_not_resumed(
+        model, scan, frames, tmp_path):
+    """A release that took such indices snapshotted them (a drain): resuming one answered
+    UNKNOWN and left a session no listing or reaper could get past."""
+    async with serving(model, snap_config(tmp_path, every_frames=1)) as s:
+        sid = await new_session(s.stub, scan)
+        await stream(s.stub, sid, [request(frames[0], sid)])
+    path = tmp_path / "snaps" / f"{sid}.snap"
+    snap = decode_snapshot(path.read_bytes(), "test")
+    path.write_bytes(encode_snapshot(replace(snap, last_index=2**63)))
+    async with serving(model, snap_config(tmp_path)) as s:
+        with pytest.raises(grpc.aio.AioRpcError) as e:
+            await s.stub.ResumeSession(pb.SessionRef(session_id=sid))
+        assert e.value.code() == grpc.StatusCode.DATA_LOSS
+        assert "last_index 9223372036854775808 is not a frame index" in e.value.details()
+        assert not (await s.stub.ListSessions(pb.ListSessionsRequest())).sessions
