@@ -5,7 +5,7 @@ allocates the whole image (2.7 GB) before it finds the data truncated. PNG heade
 checked in :mod:`fapc.wire`; this reads a JPEG's frame header (SOFn) the same way, so a
 frame whose declared size is not the session's is refused without decoding it.
 
-:class:`WireGuard` answers a stream message that is not a protobuf message at all.
+:class:`WireGuard` answers a request that is not a protobuf message at all.
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ from typing import Any
 import grpc
 from google.protobuf.message import DecodeError
 
+from fapc.server.auth import PROTECTED_SERVICE
 from fapc.v1 import types_pb2 as tpb
 from fapc.wire import WireError
 
@@ -67,52 +68,90 @@ def check_jpeg(msg: tpb.ColorImage, field: str, expect: tuple[int, int]) -> None
                         f"session's {expect[0]}x{expect[1]}")
 
 
-class _Undecodable:
-    """Where a stream's first unparseable message was (set by :func:`_parsed`)."""
+class Unparsed:
+    """A request whose bytes are not a message of its type (:func:`_lenient`'s answer)."""
 
-    def __init__(self) -> None:
-        self.message = ""
+    def __init__(self, size: int, error: str):
+        self.size, self.error = size, error
+
+    def ByteSize(self) -> int:  # read by the per-principal size limit, as a message's
+        return self.size
 
 
-async def _parsed(requests: AsyncIterator[Any], bad: _Undecodable, method: str
-                  ) -> AsyncIterator[Any]:
-    """The stream's requests up to the first one that cannot be parsed."""
-    count = 0
-    while True:
+def _lenient(deserializer: Callable[[bytes], Any]) -> Callable[[bytes], Any]:
+    """``deserializer`` answering :class:`Unparsed` where it would raise ``DecodeError``,
+    which gRPC turns into ``UNKNOWN`` before any interceptor sees the call."""
+    def parse(data: bytes) -> Any:
         try:
-            request = await anext(requests)
-        except StopAsyncIteration:
-            return
+            return deserializer(data)
         except DecodeError as e:
-            bad.message = (f"{method.rsplit('/', 1)[-1]}: message {count} of the stream is not "
-                           f"a valid protobuf message ({e})")
+            return Unparsed(len(data), str(e))
+    return parse
+
+
+def _refusal(method: str, what: str, request: Unparsed) -> str:
+    return f"{method.rsplit('/', 1)[-1]}: {what} is not a valid protobuf message " \
+           f"({request.error})"
+
+
+async def _parsed(requests: AsyncIterator[Any], bad: list[str], method: str
+                  ) -> AsyncIterator[Any]:
+    """The stream's requests up to the first one that cannot be parsed (its refusal kept
+    in ``bad``)."""
+    count = 0
+    async for request in requests:
+        if isinstance(request, Unparsed):
+            bad.append(_refusal(method, f"message {count} of the stream", request))
             return
         count += 1
         yield request
 
 
 class WireGuard(grpc.aio.ServerInterceptor):
-    """A stream message that cannot be parsed ends the call ``INVALID_ARGUMENT`` (after
-    the frames before it are answered) instead of gRPC's ``UNKNOWN`` with a traceback."""
+    """A request of the service that cannot be parsed ends the call ``INVALID_ARGUMENT``
+    (a stream's after the frames before it are answered) instead of gRPC's ``UNKNOWN``
+    with a traceback. Listed after the authentication interceptor, which wraps it, so a
+    call without credentials is ``UNAUTHENTICATED`` whatever its bytes."""
 
     async def intercept_service(
         self, continuation: Callable[[grpc.HandlerCallDetails], Awaitable[Any]],
         details: grpc.HandlerCallDetails,
     ) -> Any:
         handler = await continuation(details)
-        if handler is None or handler.stream_stream is None:
-            return handler
-        inner = handler.stream_stream
         method = details.method
+        if handler is None or not method.startswith(PROTECTED_SERVICE):
+            return handler
+        codec = {"request_deserializer": _lenient(handler.request_deserializer),
+                 "response_serializer": handler.response_serializer}
+        bad = grpc.StatusCode.INVALID_ARGUMENT
+        if handler.unary_unary is not None:
+            inner_uu = handler.unary_unary
+
+            async def unary_unary(request: Any, context: grpc.aio.ServicerContext) -> Any:
+                if isinstance(request, Unparsed):
+                    await context.abort(bad, _refusal(method, "the request", request))
+                return await inner_uu(request, context)
+
+            return grpc.unary_unary_rpc_method_handler(unary_unary, **codec)
+        if handler.unary_stream is not None:
+            inner_us = handler.unary_stream
+
+            async def unary_stream(request: Any, context: grpc.aio.ServicerContext
+                                   ) -> AsyncIterator[Any]:
+                if isinstance(request, Unparsed):
+                    await context.abort(bad, _refusal(method, "the request", request))
+                async for response in inner_us(request, context):
+                    yield response
+
+            return grpc.unary_stream_rpc_method_handler(unary_stream, **codec)
+        inner = handler.stream_stream
 
         async def stream_stream(requests: AsyncIterator[Any], context: grpc.aio.ServicerContext
                                 ) -> AsyncIterator[Any]:
-            bad = _Undecodable()
-            async for response in inner(_parsed(requests, bad, method), context):
+            refused: list[str] = []
+            async for response in inner(_parsed(requests, refused, method), context):
                 yield response
-            if bad.message:
-                await context.abort(grpc.StatusCode.INVALID_ARGUMENT, bad.message)
+            if refused:
+                await context.abort(bad, refused[0])
 
-        return grpc.stream_stream_rpc_method_handler(
-            stream_stream, request_deserializer=handler.request_deserializer,
-            response_serializer=handler.response_serializer)
+        return grpc.stream_stream_rpc_method_handler(stream_stream, **codec)

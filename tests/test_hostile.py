@@ -117,3 +117,37 @@ async def test_a_snapshot_holding_an_index_over_int32_is_refused_not_resumed(
         assert e.value.code() == grpc.StatusCode.DATA_LOSS
         assert "last_index 9223372036854775808 is not a frame index" in e.value.details()
         assert not (await s.stub.ListSessions(pb.ListSessionsRequest())).sessions
+
+
+# ---------------------------------------------------------------- 2. unparseable requests
+
+UNARY = ("CreateSession", "GetSession", "CloseSession", "ListSessions", "GetServerInfo",
+         "ResumeSession")
+
+
+async def _raw_call(channel, method: str, data: bytes, **kw) -> grpc.aio.AioRpcError:
+    """The error of ``method`` sent ``data`` as its request (bytes in and out)."""
+    path = f"/fapc.v1.SegmentationService/{method}"
+    with pytest.raises(grpc.aio.AioRpcError) as e:
+        if method == "GetMap":
+            async for _ in channel.unary_stream(path)(data, **kw):
+                pass
+        else:
+            await channel.unary_unary(path)(data, **kw)
+    return e.value
+
+
+@pytest.mark.parametrize("data", [b"\xff\xff\xff\x0f", b"\x0a\x02\xc3\x28"],
+                         ids=["bad-tag", "bad-utf8"])
+async def test_unparseable_unary_requests_are_invalid_argument(model, data):
+    """They answered UNKNOWN "Unexpected <class 'DecodeError'>" (StreamFrames answered
+    INVALID_ARGUMENT)."""
+    async with serving(model) as s:
+        for method in (*UNARY, "GetMap"):
+            if data[0] == 0x0A and method in ("ListSessions", "GetServerInfo"):
+                continue  # field 1 is unknown to these empty messages: a valid request
+            error = await _raw_call(s.channel, method, data)
+            assert error.code() == grpc.StatusCode.INVALID_ARGUMENT, (method, error)
+            assert f"{method}: the request is not a valid protobuf message" in (
+                error.details())
+        assert (await s.stub.GetServerInfo(pb.GetServerInfoRequest())).serving

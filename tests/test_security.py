@@ -183,6 +183,30 @@ async def test_tokens_authenticate_and_health_needs_none(model, tmp_path):
             assert reply.status == health_pb2.HealthCheckResponse.SERVING
 
 
+async def test_unparseable_requests_are_unauthenticated_before_they_are_invalid(model,
+                                                                              tmp_path):
+    """Unparseable bytes answered UNKNOWN even without a token: gRPC's deserialiser ran
+    before the interceptors."""
+    auth = AuthConfig(principals_file=principals_file(tmp_path))
+    garbage = b"\xff\xff\xff\x0f"
+    async with serving(model, config(auth=auth)) as target, \
+            grpc.aio.insecure_channel(target) as channel:
+        calls = {name: channel.unary_unary(f"/fapc.v1.SegmentationService/{name}")
+                 for name in ("CreateSession", "GetSession", "ListSessions", "ResumeSession")}
+        get_map = channel.unary_stream("/fapc.v1.SegmentationService/GetMap")
+        frames = channel.stream_stream("/fapc.v1.SegmentationService/StreamFrames")
+        calls["GetMap"] = lambda data, metadata: get_map(data, metadata=metadata).read()
+        calls["StreamFrames"] = lambda data, metadata: frames(
+            iter([data]), metadata=metadata).read()
+        for name, call in calls.items():
+            for token, code in ((None, grpc.StatusCode.UNAUTHENTICATED),
+                                (ALICE, grpc.StatusCode.INVALID_ARGUMENT)):
+                metadata = (("authorization", f"Bearer {token}"),) if token else ()
+                with pytest.raises(grpc.aio.AioRpcError) as err:
+                    await call(garbage, metadata=metadata)
+                assert err.value.code() == code, (name, token, err.value)
+
+
 async def test_another_principals_session_is_not_found_like_an_unknown_id(model, frames,
                                                                           tmp_path):
     auth = AuthConfig(principals_file=principals_file(tmp_path))
