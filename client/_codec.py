@@ -92,6 +92,7 @@ class Limits:
     max_points_per_frame: int
     max_queued_frames: int
     max_points_total: int = 0  # all sessions' maps together; 0 = no bound
+    max_frame_pixels: int = 0  # a session's camera width x height at most; 0 = not said
 
 
 @dataclass(frozen=True)
@@ -280,6 +281,7 @@ def limits(msg: pb.ServerLimits) -> Limits:
         max_points_per_session=msg.max_points_per_session,
         max_points_per_frame=msg.max_points_per_frame,
         max_queued_frames=msg.max_queued_frames, max_points_total=msg.max_points_total,
+        max_frame_pixels=msg.max_frame_pixels,
     )
 
 

@@ -47,6 +47,9 @@ class LimitsConfig:
     max_points_total: int = 0
     max_points_per_frame: int = 16384  # SessionConfig.points_per_frame at most
     max_queued_frames: int = 4  # backlog "all": frames queued before flow control holds
+    # a session's camera width x height at most, pixels: what one frame may take to decode
+    # (images are checked against it first); 1920 x 1440 by default
+    max_frame_pixels: int = 1920 * 1440
 
 
 @dataclass(frozen=True)
@@ -240,7 +243,7 @@ class ServerConfig:
 def _check_limits(lim: LimitsConfig) -> None:
     _require_finite(lim, "limits.")
     for name in ("max_sessions", "max_message_bytes", "max_points_per_session",
-                 "max_points_per_frame", "max_queued_frames"):
+                 "max_points_per_frame", "max_queued_frames", "max_frame_pixels"):
         if getattr(lim, name) < 1:
             raise ValueError(f"limits.{name} must be >= 1, got {getattr(lim, name)}")
     if lim.max_message_bytes > MAX_MESSAGE_BYTES:

@@ -108,6 +108,7 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
             idle_timeout_s=lim.idle_timeout_s, max_points_per_session=lim.max_points_per_session,
             max_points_per_frame=lim.max_points_per_frame,
             max_queued_frames=lim.max_queued_frames, max_points_total=lim.max_points_total,
+            max_frame_pixels=lim.max_frame_pixels,
         )
 
     def _lookup(self, session_id: str, *, touch: bool = True) -> Session:

@@ -30,6 +30,9 @@ def effective_config(request: pb.SessionConfig, config: ServerConfig, model_name
     except WireError as e:
         raise ServiceError(bad, str(e)) from None
     lim, seg = config.limits, config.segmenter
+    if k.width * k.height > lim.max_frame_pixels:
+        raise ServiceError(bad, f"intrinsics: {k.width}x{k.height} is {k.width * k.height} "
+                           f"pixels, over the server's max_frame_pixels {lim.max_frame_pixels}")
     out = pb.SessionConfig()
     out.CopyFrom(request)
     if request.model and request.model != model_name:
@@ -101,6 +104,9 @@ def check_resumed_limits(cfg: pb.SessionConfig, config: ServerConfig) -> None:
         k = intrinsics_from_pb(cfg.intrinsics, "intrinsics")
     except WireError:  # restoring the session refuses it, saying so
         k = None
+    if k is not None and k.width * k.height > lim.max_frame_pixels:
+        over.append(f"{k.width}x{k.height} pixels > limits.max_frame_pixels "
+                    f"{lim.max_frame_pixels}")
     need = 0 if k is None else result_bytes(cfg, k, cfg.results.label_image)
     if need > lim.max_message_bytes:
         over.append(f"results of up to {need} bytes > limits.max_message_bytes "

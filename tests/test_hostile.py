@@ -20,7 +20,10 @@ from _servers import (
     stream,
 )
 
+from fapc.client import session_config
+from fapc.data.frame import Intrinsics
 from fapc.data.synthetic import SyntheticScan
+from fapc.server import LimitsConfig
 from fapc.server.snapshots import decode_snapshot, encode_snapshot
 from fapc.v1 import service_pb2 as pb
 
@@ -151,3 +154,41 @@ async def test_unparseable_unary_requests_are_invalid_argument(model, data):
             assert f"{method}: the request is not a valid protobuf message" in (
                 error.details())
         assert (await s.stub.GetServerInfo(pb.GetServerInfoRequest())).serving
+
+
+# ---------------------------------------------------------------- 3. camera sizes
+
+
+async def test_a_camera_over_max_frame_pixels_is_refused_at_create_session(model, scan):
+    """CreateSession took 30000 x 30000 (and 4294967295 squared): one 1.76 MB frame of such
+    a session then held a worker for 43.6 s and took 12.5 GB."""
+    limit = LimitsConfig().max_frame_pixels
+    async with serving(model) as s:
+        created = await s.stub.CreateSession(session_config(scan.intrinsics))
+        assert created.limits.max_frame_pixels == limit == 1920 * 1440
+        for w, h, ok in ((1920, 1440, True), (1, limit, True), (1921, 1440, False),
+                         (1, limit + 1, False), (30000, 30000, False),
+                         (2**32 - 1, 2**32 - 1, False)):
+            k = Intrinsics(500.0, 500.0, w / 2, h / 2, w, h)
+            if ok:
+                await s.stub.CreateSession(session_config(k, points_per_frame=64))
+                continue
+            with pytest.raises(grpc.aio.AioRpcError) as e:
+                await s.stub.CreateSession(session_config(k))
+            assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+            assert f"intrinsics: {w}x{h} is {w * h} pixels, over the server's " \
+                   f"max_frame_pixels {limit}" == e.value.details()
+
+
+async def test_a_session_over_this_servers_max_frame_pixels_is_not_resumed(model, scan, frames,
+                                                                         tmp_path):
+    async with serving(model, snap_config(tmp_path, every_frames=1)) as s:
+        sid = await new_session(s.stub, scan)
+        await stream(s.stub, sid, [request(frames[0], sid)])
+    small = snap_config(tmp_path)
+    small = replace(small, limits=replace(small.limits, max_frame_pixels=W * H - 1))
+    async with serving(model, small) as s:
+        with pytest.raises(grpc.aio.AioRpcError) as e:
+            await s.stub.ResumeSession(pb.SessionRef(session_id=sid))
+        assert e.value.code() == grpc.StatusCode.FAILED_PRECONDITION
+        assert f"{W}x{H} pixels > limits.max_frame_pixels {W * H - 1}" in e.value.details()

@@ -74,7 +74,7 @@ class SessionConfig(_message.Message):
     def __init__(self, intrinsics: _Optional[_Union[_types_pb2.CameraIntrinsics, _Mapping]] = ..., depth_scale: _Optional[float] = ..., model: _Optional[str] = ..., points_per_frame: _Optional[int] = ..., backlog: _Optional[_Union[BacklogPolicy, str]] = ..., results: _Optional[_Union[ResultOptions, _Mapping]] = ..., frame_errors: _Optional[_Union[FrameErrorPolicy, str]] = ..., max_points: _Optional[int] = ..., min_depth: _Optional[float] = ..., max_depth: _Optional[float] = ..., name: _Optional[str] = ...) -> None: ...
 
 class ServerLimits(_message.Message):
-    __slots__ = ("max_sessions", "max_message_bytes", "idle_timeout_s", "max_points_per_session", "max_points_per_frame", "max_queued_frames", "max_points_total")
+    __slots__ = ("max_sessions", "max_message_bytes", "idle_timeout_s", "max_points_per_session", "max_points_per_frame", "max_queued_frames", "max_points_total", "max_frame_pixels")
     MAX_SESSIONS_FIELD_NUMBER: _ClassVar[int]
     MAX_MESSAGE_BYTES_FIELD_NUMBER: _ClassVar[int]
     IDLE_TIMEOUT_S_FIELD_NUMBER: _ClassVar[int]
@@ -82,6 +82,7 @@ class ServerLimits(_message.Message):
     MAX_POINTS_PER_FRAME_FIELD_NUMBER: _ClassVar[int]
     MAX_QUEUED_FRAMES_FIELD_NUMBER: _ClassVar[int]
     MAX_POINTS_TOTAL_FIELD_NUMBER: _ClassVar[int]
+    MAX_FRAME_PIXELS_FIELD_NUMBER: _ClassVar[int]
     max_sessions: int
     max_message_bytes: int
     idle_timeout_s: float
@@ -89,7 +90,8 @@ class ServerLimits(_message.Message):
     max_points_per_frame: int
     max_queued_frames: int
     max_points_total: int
-    def __init__(self, max_sessions: _Optional[int] = ..., max_message_bytes: _Optional[int] = ..., idle_timeout_s: _Optional[float] = ..., max_points_per_session: _Optional[int] = ..., max_points_per_frame: _Optional[int] = ..., max_queued_frames: _Optional[int] = ..., max_points_total: _Optional[int] = ...) -> None: ...
+    max_frame_pixels: int
+    def __init__(self, max_sessions: _Optional[int] = ..., max_message_bytes: _Optional[int] = ..., idle_timeout_s: _Optional[float] = ..., max_points_per_session: _Optional[int] = ..., max_points_per_frame: _Optional[int] = ..., max_queued_frames: _Optional[int] = ..., max_points_total: _Optional[int] = ..., max_frame_pixels: _Optional[int] = ...) -> None: ...
 
 class Session(_message.Message):
     __slots__ = ("session_id", "config", "limits", "last_frame_index", "resumed")
