@@ -23,6 +23,8 @@ from fapc.wire import (
 
 MAP_BYTES_PER_POINT = 12 + 3 + 1 + 4 + 4  # xyz f32, colour u8, label u8, confidence, obs i32
 MESSAGE_OVERHEAD = 4096  # bytes kept free in each map chunk for framing and small fields
+MIN_CHUNK_POINTS = 1024  # GetMap chunks at least (a smaller ask is read as this): few chunks
+MAX_CHUNK_BYTES = 4 << 20  # GetMap chunks at most: each takes the event loop a few ms only
 RESULT_BYTES_PER_POINT = 8 + 12 + 1 + 4  # id i64, xyz f32, label u8, confidence f32
 
 
@@ -117,9 +119,12 @@ def status_result(
 
 
 def map_chunk_points(max_message_bytes: int, requested: int) -> int:
-    """Points per GetMap chunk so that each chunk stays under the message limit."""
-    fit = max(1, (max_message_bytes - MESSAGE_OVERHEAD) // MAP_BYTES_PER_POINT)
-    return min(fit, requested) if requested > 0 else fit
+    """Points per GetMap chunk: ``requested`` (0: as many as fit) but at least
+    :data:`MIN_CHUNK_POINTS`, so a map is never thousands of tiny messages that starve
+    other calls; each chunk under the message limit and :data:`MAX_CHUNK_BYTES`."""
+    room = min(max_message_bytes, MAX_CHUNK_BYTES) - MESSAGE_OVERHEAD
+    fit = max(1, room // MAP_BYTES_PER_POINT)
+    return min(fit, max(requested, MIN_CHUNK_POINTS)) if requested > 0 else fit
 
 
 def map_chunks(points: MapPoints, per_chunk: int) -> Iterator[pb.MapChunk]:

@@ -9,9 +9,11 @@ import asyncio
 from dataclasses import replace
 
 import grpc
+import numpy as np
 import pytest
 from _servers import (
     HEADER,
+    get_map,
     make_config,
     new_session,
     request,
@@ -23,7 +25,8 @@ from _servers import (
 from fapc.client import session_config
 from fapc.data.frame import Intrinsics
 from fapc.data.synthetic import SyntheticScan
-from fapc.server import LimitsConfig
+from fapc.server import LimitsConfig, codec
+from fapc.server.codec import MIN_CHUNK_POINTS
 from fapc.server.snapshots import decode_snapshot, encode_snapshot
 from fapc.v1 import service_pb2 as pb
 
@@ -192,3 +195,33 @@ async def test_a_session_over_this_servers_max_frame_pixels_is_not_resumed(model
             await s.stub.ResumeSession(pb.SessionRef(session_id=sid))
         assert e.value.code() == grpc.StatusCode.FAILED_PRECONDITION
         assert f"{W}x{H} pixels > limits.max_frame_pixels {W * H - 1}" in e.value.details()
+
+
+# ---------------------------------------------------------------- 4. GetMap chunks
+
+
+async def test_tiny_map_chunks_are_read_as_the_floor_so_a_map_is_few_messages(
+        model, scan, frames):
+    """max_points_per_chunk = 1 made a 10k-point map 10k messages per call: ten such calls
+    held another session's frames (5 FPS) back from 115 ms to a median of 9.8 s."""
+    async with serving(model) as s:
+        sid = await new_session(s.stub, scan, points_per_frame=2048)
+        await stream(s.stub, sid, [request(f, sid) for f in frames[:4]])
+        whole = await get_map(s.stub, sid)
+        total = len(whole["labels"])
+        assert total > 2 * MIN_CHUNK_POINTS
+        tiny = await get_map(s.stub, sid, per_chunk=1)
+        assert len(tiny["chunks"]) == -(-total // MIN_CHUNK_POINTS)
+        assert set(tiny["chunks"][:-1]) == {MIN_CHUNK_POINTS}
+        assert all(np.array_equal(whole[k], tiny[k]) for k in ("xyz", "labels", "color"))
+        asked = await get_map(s.stub, sid, per_chunk=MIN_CHUNK_POINTS + 7)  # honoured
+        assert asked["chunks"][0] == MIN_CHUNK_POINTS + 7
+
+
+def test_map_chunks_stay_under_the_message_limit_and_max_chunk_bytes():
+    per_point = codec.MAP_BYTES_PER_POINT
+    assert codec.map_chunk_points(16 << 20, 0) * per_point <= codec.MAX_CHUNK_BYTES
+    assert codec.map_chunk_points(2**31 - 1, 10**9) * per_point <= codec.MAX_CHUNK_BYTES
+    assert codec.map_chunk_points(64 * 1024, 0) * per_point <= 64 * 1024
+    assert codec.map_chunk_points(10_000, 1) * per_point <= 10_000  # the limit wins
+    assert codec.map_chunk_points(16 << 20, 1) == MIN_CHUNK_POINTS

@@ -87,8 +87,9 @@ async def test_session_life_cycle_matches_the_pipeline_in_process(model, scan, f
         ref_map = seg.map_points()
         np.testing.assert_array_equal(whole["xyz"].reshape(-1, 3), ref_map.xyz)
         np.testing.assert_array_equal(whole["labels"], ref_map.labels)
-        chunked = await get_map(s.stub, sid, per_chunk=100)
-        assert same_map(whole, chunked) and chunked["chunks"].max() == 100
+        chunked = await get_map(s.stub, sid, per_chunk=100)  # read as MIN_CHUNK_POINTS
+        assert same_map(whole, chunked) and len(whole["labels"]) < codec.MIN_CHUNK_POINTS
+        assert list(chunked["chunks"]) == [len(whole["labels"])]
 
         listed = await s.stub.ListSessions(pb.ListSessionsRequest())
         assert [x.session_id for x in listed.sessions] == [sid]
