@@ -42,6 +42,7 @@ from fapc.server.sessions import (
 )
 from fapc.server.snapshot_redis import RedisStore
 from fapc.server.snapshots import (
+    HEAD_BYTES,
     LocalDirStore,
     SessionSnapshot,
     SnapshotCorrupt,
@@ -53,6 +54,7 @@ from fapc.server.snapshots import (
     check_id,
     decode_snapshot,
     encode_snapshot,
+    header_owner,
 )
 from fapc.v1 import service_pb2 as pb
 
@@ -289,8 +291,14 @@ async def stale_many(snapshots: Snapshotter | None, sessions: Sequence[Session],
 
 async def _owned_snapshot(snapshots: Snapshotter, session_id: str, principal: str | None,
                           missing: ServiceError) -> SessionSnapshot:
-    """The session's latest snapshot, if ``principal`` (None: auth off) owns it."""
+    """The session's latest snapshot, if ``principal`` (None: auth off) owns it. With a
+    principal, the blob's first bytes are read alone first: another's id is answered after
+    the same one store read as an unknown id, not after reading and verifying its map."""
     try:
+        if principal is not None:
+            head = await snapshots._run(snapshots.store.get, session_id, HEAD_BYTES)
+            if head is None or header_owner(head) not in (principal, None):
+                raise missing
         snap = await snapshots.load(session_id)
     except SnapshotRefused as e:
         if principal is not None and e.principal is not None and e.principal != principal:

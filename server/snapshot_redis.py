@@ -156,8 +156,10 @@ class RedisStore:
             raise self._fail(f"write {session_id}", e) from None
         self._checked(session_id, epoch, answer)
 
-    def get(self, session_id: str) -> bytes | None:
+    def get(self, session_id: str, size: int = -1) -> bytes | None:
         try:
+            if size >= 0:  # GETRANGE answers b"" for a missing key
+                return self._redis.getrange(self.key(session_id), 0, size - 1) or None
             return self._redis.get(self.key(session_id))
         except self._errors as e:
             raise self._fail(f"read {session_id}", e) from None

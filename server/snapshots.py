@@ -53,6 +53,7 @@ _DIGEST = 32
 _SAFE_ID = re.compile(r"[A-Za-z0-9_-]{1,128}")  # session ids are hex or URL-safe base64
 _TMP_NAME = re.compile(r"\.[A-Za-z0-9_-]{1,128}\.[0-9a-f]{32}\.tmp")  # LocalDirStore._stage
 STALE_TMP_S = 3600.0  # a temporary file untouched this long is a dead writer's, not staging
+HEAD_BYTES = 64 * 1024  # a blob's first bytes hold its header (whose config is under 1 KiB)
 
 
 class SnapshotRefused(ValueError):
@@ -174,6 +175,19 @@ def _check_numbers(fields: dict) -> None:
         raise ValueError(f"last_index {last!r} is not a frame index (-1 to {MAX_FRAME_INDEX})")
 
 
+def header_owner(head: bytes) -> str | None:
+    """The owner principal a blob's first bytes name, unverified (the checksum needs the
+    whole blob): enough to answer another principal without reading the rest. ``None``
+    when they hold no readable header."""
+    start = len(MAGIC) + _DIGEST
+    try:
+        (size,) = struct.unpack("<I", head[start:start + 4])
+        owner = json.loads(head[start + 4:start + 4 + size]).get("principal")
+    except (struct.error, ValueError, AttributeError):
+        return None
+    return owner if isinstance(owner, str) else None
+
+
 @dataclass(frozen=True)
 class StoreSetup:
     """What a store's own configuration means for the sessions in it (read at start)."""
@@ -201,7 +215,8 @@ class SnapshotStore(Protocol):
 
     def put(self, session_id: str, data: bytes, epoch: int) -> None: ...  # or SnapshotFenced
 
-    def get(self, session_id: str) -> bytes | None: ...  # None: no snapshot
+    # None: no snapshot; ``size`` >= 0: its first ``size`` bytes only
+    def get(self, session_id: str, size: int = -1) -> bytes | None: ...
 
     def delete(self, session_id: str, epoch: int) -> None: ...  # snapshot and epoch; fenced
 
@@ -403,9 +418,10 @@ class LocalDirStore:
             if tmp is not None:
                 tmp.unlink(missing_ok=True)  # gone after the rename; left when refused
 
-    def get(self, session_id: str) -> bytes | None:
+    def get(self, session_id: str, size: int = -1) -> bytes | None:
         try:
-            return self.file(session_id).read_bytes()
+            with open(self.file(session_id), "rb") as f:
+                return f.read(size)
         except FileNotFoundError:
             return None
         except OSError as e:

@@ -314,6 +314,35 @@ async def test_another_principals_unresumable_snapshot_is_not_found_too(model, f
                 await alice.resume_session(filed)
 
 
+async def test_another_principals_snapshot_is_refused_from_its_header_alone(model, frames,
+                                                                          tmp_path):
+    """ResumeSession read and verified the whole of another principal's snapshot before it
+    compared the owner: 5.8 ms against 2.4 ms for an unknown id, and a torn blob answered
+    DATA_LOSS, both telling that the id has a snapshot. Now one read of the blob's first
+    bytes answers both alike, whatever the rest holds."""
+    auth = AuthConfig(principals_file=principals_file(tmp_path))
+    shared = SnapshotConfig(store="dir", path=str(tmp_path / "store"), every_frames=1)
+    async with serving(model, config(auth=auth, snapshots=shared)) as first, \
+            serving(model, config(auth=auth, snapshots=shared)) as target:
+        async with AsyncClient(first, token=ALICE) as alice:
+            session = await alice.create_session(frames[0].intrinsics, points_per_frame=128)
+            await stream_all(alice, session, frames[:1], reconnect=None)
+        path = tmp_path / "store" / f"{session.id}.snap"
+        blob = bytearray(path.read_bytes())
+        blob[-1] ^= 0xFF  # the map's last byte: the checksum fails, the header is intact
+        path.write_bytes(bytes(blob))
+        async with AsyncClient(target, token=BOB) as bob:
+            messages = []
+            for sid in (session.id, secrets.token_hex(16)):
+                with pytest.raises(SessionNotFound) as err:
+                    await bob.resume_session(sid)
+                messages.append(err.value.details.replace(sid, "<id>"))
+            assert messages[0] == messages[1]
+        async with AsyncClient(target, token=ALICE) as alice:  # the owner is told why
+            with pytest.raises(SnapshotCorrupt, match="checksum mismatch"):
+                await alice.resume_session(session)
+
+
 async def test_resumes_at_once_cannot_pass_the_principals_session_limit(model, frames,
                                                                           tmp_path):
     """Each resume checked the limit before its awaits on the store and was opened after

@@ -39,12 +39,14 @@ from fapc.server.session_snapshot import progress, restored_session, snapshot_of
 from fapc.server.sessions import Session
 from fapc.server.snapshot_redis import RedisStore
 from fapc.server.snapshots import (
+    HEAD_BYTES,
     LocalDirStore,
     SessionSnapshot,
     SnapshotCorrupt,
     SnapshotStoreError,
     decode_snapshot,
     encode_snapshot,
+    header_owner,
 )
 from fapc.v1 import service_pb2 as pb
 from fapc.v1 import service_pb2_grpc as pb_grpc
@@ -130,8 +132,12 @@ def test_local_store_replaces_atomically_and_leaves_no_temporary_file(tmp_path):
     store = LocalDirStore(tmp_path)
     epoch = store.claim("abc")
     store.put("abc", encode_snapshot(_snapshot(b"one")), epoch)
-    store.put("abc", encode_snapshot(_snapshot(b"two")), epoch)
+    two = encode_snapshot(replace(_snapshot(b"two"), principal="alice"))
+    store.put("abc", two, epoch)
     assert decode_snapshot(store.get("abc"), "t").state == b"two"
+    assert store.get("abc", 12) == two[:12]
+    assert header_owner(store.get("abc", HEAD_BYTES)) == "alice"
+    assert store.get("abd", HEAD_BYTES) is None and header_owner(b"FAPCSNAP") is None
     assert sorted(p.name for p in tmp_path.iterdir()) == ["abc.lock", "abc.owner", "abc.snap"]
     store.delete("abc", epoch)
     assert store.get("abc") is None and list(tmp_path.iterdir()) == []
@@ -162,6 +168,9 @@ def test_redis_store_round_trip_is_exact(redis_url, model, scan, frames):
     epoch = store.claim("s" * 24)
     store.put("s" * 24, blob, epoch)
     assert store.get("s" * 24) == blob
+    assert store.get("s" * 24, HEAD_BYTES) == blob[:HEAD_BYTES] and len(blob) > HEAD_BYTES
+    assert header_owner(store.get("s" * 24, HEAD_BYTES)) == "alice"
+    assert store.get("t" * 24, 8) is None  # GETRANGE of a missing key: no snapshot
     back = restored_session(decode_snapshot(store.get("s" * 24), "redis"), model, "untrained")
     assert_same_map(seg, back.segmenter)
     store.delete("s" * 24, epoch)
