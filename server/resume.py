@@ -111,14 +111,18 @@ class Snapshotter:
                         extra={"store": self.store.describe()})
 
     def due(self, session: Session, now: float | None = None) -> bool:
-        """Whether the periodic policy asks for a snapshot of ``session`` now."""
+        """Whether the periodic policy asks for a snapshot of ``session`` now: after its
+        first frame (so that it is resumable from its first result on), then after each
+        ``every_frames``-th frame of its life, or ``every_s`` seconds after the last."""
         if session.snapshot_mark == progress(session):
             return False
         cfg, now = self.config, time.monotonic() if now is None else now
         done = sum(session.snapshot_mark[:3]) if session.snapshot_mark is not None else 0
-        since = sum(progress(session)[:3]) - done
-        by_count = cfg.every_frames > 0 and since >= cfg.every_frames
-        by_time = cfg.every_s > 0 and now - session.snapshot_at >= cfg.every_s
+        total = sum(progress(session)[:3])  # frames fused, dropped or skipped
+        first = session.snapshot_mark is None and total > 0
+        by_count = cfg.every_frames > 0 and (
+            first or total // cfg.every_frames > done // cfg.every_frames)
+        by_time = cfg.every_s > 0 and (first or now - session.snapshot_at >= cfg.every_s)
         return by_count or by_time
 
     async def _run(self, fn, *args):

@@ -195,20 +195,34 @@ def test_due_after_n_frames_or_t_seconds_since_the_last_snapshot(scan, tmp_path)
     assert not policy.due(s, now=105.0) and policy.due(s, now=110.0)
 
 
-async def test_results_carry_the_snapshot_index_every_n_frames(model, scan, frames, tmp_path):
+async def test_results_carry_the_snapshot_index_from_the_first_then_every_n_frames(
+        model, scan, frames, tmp_path):
     async with serving(model, snap_config(tmp_path, every_frames=3)) as s:
         sid = await new_session(s.stub, scan)
         results, error = await stream(s.stub, sid, [request(f, sid) for f in frames[:7]])
         assert error is None
         marks = [r.snapshot_index if r.HasField("snapshot_index") else None for r in results]
-        assert marks == [None, None, 2, 2, 2, 5, 5]
+        assert marks == [0, 0, 2, 2, 2, 5, 5]
         info = await s.stub.GetSession(pb.SessionRef(session_id=sid))
         assert info.snapshot_index == 5
         snap = decode_snapshot((tmp_path / "snaps" / f"{sid}.snap").read_bytes(), "t")
         assert snap.last_index == 5 and snap.frames_processed == 6
         registry = s.server.servicer.metrics.registry
         assert registry.get_sample_value(
-            "fapc_snapshots_total", {"why": "periodic", "result": "written"}) == 2
+            "fapc_snapshots_total", {"why": "periodic", "result": "written"}) == 3
+
+
+async def test_a_session_is_resumable_elsewhere_from_its_first_result_on(model, scan, frames,
+                                                                        tmp_path):
+    """With the default every_frames (30), a server killed after frame 25 left nothing to
+    resume: the first snapshot came after frame 29, and no result had said so."""
+    async with serving(model, snap_config(tmp_path)) as s:  # every_frames: the default
+        sid = await new_session(s.stub, scan)
+        results, _ = await stream(s.stub, sid, [request(f, sid) for f in frames[:3]])
+        assert [r.snapshot_index for r in results] == [0, 0, 0]
+        async with serving(model, snap_config(tmp_path)) as other:  # as after a SIGKILL
+            resumed = await other.stub.ResumeSession(pb.SessionRef(session_id=sid))
+            assert resumed.resumed and resumed.last_frame_index == 0
 
 
 async def test_resume_takes_over_an_open_session_or_says_not_found(model, scan, frames,
