@@ -185,13 +185,19 @@ class LimitHit(Exception):
 
 
 def authenticate(context: grpc.aio.ServicerContext, principals: Principals) -> Principal | None:
-    """The caller of ``context``: bearer token first, then a verified client certificate."""
-    for key, value in context.invocation_metadata() or ():
-        if key == "authorization":
-            scheme, _, token = str(value).partition(" ")
-            if scheme.lower() == "bearer" and token:
-                return principals.from_token(token.strip())
-            return None
+    """The caller of ``context``: bearer token first (``Bearer``, any case, then one or more
+    spaces: RFC 6750; spaces around the token ignored), then a verified client certificate.
+    ``ValueError`` saying why for a request with several ``authorization`` headers: which
+    one counts would be a proxy's or library's choice, so none does."""
+    values = [str(v) for key, v in context.invocation_metadata() or () if key == "authorization"]
+    if len(values) > 1:
+        raise ValueError(f"authorization: {len(values)} headers in one request; send one "
+                         "'Bearer <token>'")
+    if values:
+        scheme, _, token = values[0].partition(" ")
+        if scheme.lower() == "bearer" and token.strip():
+            return principals.from_token(token.strip())
+        return None
     auth = context.auth_context() or {}
     for cn in auth.get("x509_common_name", ()):
         principal = principals.from_cert(cn.decode(errors="replace"))
@@ -231,12 +237,15 @@ class AuthInterceptor(grpc.aio.ServerInterceptor):
 
     async def begin(self, context: grpc.aio.ServicerContext, method: str) -> Principal:
         """Authenticate (or end the call UNAUTHENTICATED) and set the call's principal."""
-        principal = authenticate(context, self.principals)
+        why = "authorization: a known 'Bearer <token>' or client certificate is required"
+        try:
+            principal = authenticate(context, self.principals)
+        except ValueError as e:
+            principal, why = None, str(e)
         if principal is None:
-            log.info("unauthenticated call", extra={"method": method, "peer": context.peer()})
-            await context.abort(grpc.StatusCode.UNAUTHENTICATED,
-                                "authorization: a known 'Bearer <token>' or client certificate "
-                                "is required")
+            log.info("unauthenticated call", extra={"method": method, "peer": context.peer(),
+                                                    "detail": why})
+            await context.abort(grpc.StatusCode.UNAUTHENTICATED, why)
         _PRINCIPAL.set(principal)
         return principal
 

@@ -32,6 +32,7 @@ from fapc.data.synthetic import SyntheticScan
 from fapc.server import MetricsConfig, ServerConfig, WorkersConfig, create_server
 from fapc.server.auth import RateBuckets, hash_token, parse_principals
 from fapc.server.config import AuthConfig, SnapshotConfig, TlsConfig
+from fapc.v1 import service_pb2 as pb
 from fapc.v1 import service_pb2_grpc as pb_grpc
 
 W, H = 80, 60
@@ -181,6 +182,39 @@ async def test_tokens_authenticate_and_health_needs_none(model, tmp_path):
             health = health_pb2_grpc.HealthStub(channel)
             reply = await health.Check(health_pb2.HealthCheckRequest(service=""))
             assert reply.status == health_pb2.HealthCheckResponse.SERVING
+
+
+@pytest.mark.parametrize("headers, who", [
+    ((f"Bearer {ALICE}",), "alice"),
+    ((f"bearer {ALICE}",), "alice"),  # RFC 6750: the scheme is case-insensitive
+    ((f"Bearer  {ALICE}",), "alice"),  # 1*SP between scheme and token
+    ((f"Bearer {ALICE} ",), "alice"),  # HTTP's optional white space after a value
+    ((f"Basic {ALICE}",), None), (("Bearer",), None), (("Bearer  ",), None), ((ALICE,), None),
+    ((f"Bearer {ALICE}", f"Bearer {BOB}"), "2 headers"),  # was alice
+    ((f"Bearer {BOB}", f"Bearer {ALICE}"), "2 headers"),
+    ((f"Bearer {ALICE}", f"Bearer {ALICE}"), "2 headers"),
+])
+async def test_bearer_header_forms_and_two_headers_are_refused(model, frames, tmp_path,
+                                                                headers, who):
+    """"alice's header followed by bob's" authenticated as alice: whichever header a
+    proxy or library puts first decided who the caller was."""
+    auth = AuthConfig(principals_file=principals_file(tmp_path))
+    async with serving(model, config(auth=auth)) as target, \
+            grpc.aio.insecure_channel(target) as channel, \
+            AsyncClient(target, token=ALICE) as alice:
+        session = await alice.create_session(frames[0].intrinsics)
+        stub = pb_grpc.SegmentationServiceStub(channel)
+        metadata = tuple(("authorization", value) for value in headers)
+        if who == "alice":  # alice's sessions, hers only
+            listed = await stub.ListSessions(pb.ListSessionsRequest(), metadata=metadata)
+            assert [s.session_id for s in listed.sessions] == [session.id]
+            return
+        with pytest.raises(grpc.aio.AioRpcError) as err:
+            await stub.ListSessions(pb.ListSessionsRequest(), metadata=metadata)
+        assert err.value.code() == grpc.StatusCode.UNAUTHENTICATED
+        assert err.value.details().startswith("authorization: ")
+        if who:
+            assert "2 headers in one request; send one 'Bearer <token>'" in err.value.details()
 
 
 async def test_unparseable_requests_are_unauthenticated_before_they_are_invalid(model,
