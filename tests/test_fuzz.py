@@ -1,10 +1,12 @@
 """Fuzz ``FrameRequest`` against a real ``fapc-server`` process: ~10,000 cases of random
 bytes (raw messages through a generic stream with identity serializers) and random field
 values (shapes, sizes, encodings, NaN, huge integers, JPEG/PNG headers declaring huge
-images). The server never dies, another session is untouched (its map equal, it still
-streams), and every bad frame gets a clear status: a REJECTED result (the fuzzed session
-uses ``frame_errors=report``, so one stream carries many cases) or a stream that ends
-with one of the service's statuses and a message.
+images); then random bytes on every unary call, frame indices around 2^31, 2^32 and 2^63,
+and cameras at and beyond the server's max_frame_pixels. The server never dies, another
+session is untouched (its map equal, it still streams), and every bad frame gets a clear
+status: a REJECTED result (the fuzzed session uses ``frame_errors=report``, so one stream
+carries many cases) or a stream that ends with one of the service's statuses and a
+message.
 """
 
 from __future__ import annotations
@@ -247,6 +249,86 @@ def test_fuzzed_frames_get_clear_statuses_and_leave_other_sessions_alone(server)
                                       metadata=((HEADER, victim),)))
         assert [r.status for r in more] == [pb.FRAME_STATUS_PROCESSED]
         assert stub.GetSession(pb.SessionRef(session_id=fuzzed)).frames_rejected > 0
+
+
+UNARY = {"CreateSession": "uu", "GetSession": "uu", "CloseSession": "uu",
+         "ListSessions": "uu", "GetServerInfo": "uu", "ResumeSession": "uu", "GetMap": "us"}
+UNARY_CODES = {grpc.StatusCode.OK, grpc.StatusCode.INVALID_ARGUMENT, grpc.StatusCode.NOT_FOUND,
+               grpc.StatusCode.RESOURCE_EXHAUSTED, grpc.StatusCode.FAILED_PRECONDITION}
+INDICES = sorted({base + d for base in (2**31, 2**32, 2**63) for d in (-1, 0, 1)} | {2**64 - 1})
+MAX_FRAME_PIXELS = 1920 * 1440  # the server's default limits.max_frame_pixels
+
+
+def unary_code(channel, method: str, data: bytes) -> grpc.StatusCode:
+    """The status of ``method`` sent ``data`` as its request (OK when it answered)."""
+    path = f"/fapc.v1.SegmentationService/{method}"
+    try:
+        if UNARY[method] == "us":
+            list(channel.unary_stream(path)(data, timeout=60))
+        else:
+            channel.unary_unary(path)(data, timeout=60)
+    except grpc.RpcError as e:
+        assert e.code() in UNARY_CODES and e.details(), (method, data, e.code(), e.details())
+        return e.code()
+    return grpc.StatusCode.OK
+
+
+def test_fuzzed_unary_calls_indices_and_camera_sizes_get_clear_statuses(server):
+    """Bytes on every unary call: never UNKNOWN (``ff ff ff 0f``, no protobuf at all, is
+    INVALID_ARGUMENT everywhere). Frame indices at and around 2^31, 2^32 and 2^63, pose
+    valid or not: INVALID_ARGUMENT above 2^31 - 1, and the session (and every listing of
+    it) works on. Cameras at the server's max_frame_pixels and beyond it."""
+    rng = random.Random(20)
+    frames = list(SyntheticScan(9, num_frames=2, width=W, height=H))
+    with grpc.insecure_channel(server.target) as channel:
+        stub = pb_grpc.SegmentationServiceStub(channel)
+        before = {x.session_id for x in stub.ListSessions(pb.ListSessionsRequest()).sessions}
+        for method in UNARY:
+            assert unary_code(channel, method, b"\xff\xff\xff\x0f") == \
+                grpc.StatusCode.INVALID_ARGUMENT, method
+            for _ in range(150):
+                unary_code(channel, method, rng.randbytes(rng.randrange(1, 200)))
+        for opened in stub.ListSessions(pb.ListSessionsRequest()).sessions:
+            if opened.session_id not in before:  # made by random bytes that parsed
+                stub.CloseSession(pb.SessionRef(session_id=opened.session_id))
+        sid = stub.CreateSession(session_config(frames[0].intrinsics, points_per_frame=64,
+                                                frame_errors="report")).session_id
+        requests = []
+        for index in INDICES:
+            for invalid_pose in (False, True):
+                msg = frame_request(frames[0], session_id=sid)
+                msg.index = index
+                if invalid_pose:
+                    msg.pose.Clear()
+                    msg.pose.invalid = True
+                requests.append(msg)
+        results = list(stub.StreamFrames(iter(requests), metadata=((HEADER, sid),)))
+        assert len(results) == len(requests)
+        for result in results:
+            if result.index < 2**31:
+                assert result.status != pb.FRAME_STATUS_REJECTED or result.index == 2**31 - 1
+                continue
+            assert result.status == pb.FRAME_STATUS_REJECTED, result.index
+            assert result.error.code == grpc.StatusCode.INVALID_ARGUMENT.value[0]
+        info = stub.GetSession(pb.SessionRef(session_id=sid))
+        assert info.last_frame_index == 2**31 - 1
+        assert sid in {x.session_id for x in stub.ListSessions(pb.ListSessionsRequest()).sessions}
+        stub.CloseSession(pb.SessionRef(session_id=sid))
+        for w, h in ((1920, 1440), (1, MAX_FRAME_PIXELS), (1921, 1440), (1440, 1921),
+                     (1, MAX_FRAME_PIXELS + 1), (30000, 30000), (65535, 65535),
+                     (2**32 - 1, 2**32 - 1)):
+            cfg = session_config(frames[0].intrinsics, points_per_frame=64)
+            cfg.intrinsics.width, cfg.intrinsics.height = w, h
+            try:
+                made = stub.CreateSession(cfg).session_id
+            except grpc.RpcError as e:
+                assert w * h > MAX_FRAME_PIXELS, (w, h)
+                assert e.code() == grpc.StatusCode.INVALID_ARGUMENT
+                assert f"max_frame_pixels {MAX_FRAME_PIXELS}" in e.details()
+                continue
+            assert w * h <= MAX_FRAME_PIXELS, (w, h)
+            stub.CloseSession(pb.SessionRef(session_id=made))
+        assert server.process.poll() is None and is_serving(server.target)
 
 
 @pytest.mark.parametrize("progressive", [False, True])
