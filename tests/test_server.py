@@ -215,7 +215,7 @@ BAD_FRAMES = {
     "non-rigid pose": (_non_rigid, grpc.StatusCode.INVALID_ARGUMENT, "rigid"),
     "short pose": (_short_pose, grpc.StatusCode.INVALID_ARGUMENT, "pose.matrix"),
     "index 2^31": (lambda r: setattr(r, "index", 2**31), grpc.StatusCode.INVALID_ARGUMENT,
-                   "frame index 2147483648 does not fit int32"),
+                   "index: frame 2147483648 is over 2147483647 (2^31 - 1)"),
     "far pose": (_far_pose, grpc.StatusCode.INVALID_ARGUMENT, "out of the map's reach"),
     "farther pose": (_farther_pose, grpc.StatusCode.INVALID_ARGUMENT, "out of the map's reach"),
     "empty frame": (lambda r: (r.ClearField("color"), r.ClearField("depth")),
