@@ -178,7 +178,7 @@ class SnapshotConfig:
     redis_url: str = "redis://localhost:6379/0"  # store "redis": the server
     redis_prefix: str = "fapc:snapshot:"  # store "redis": key prefix (one key per session)
     ttl_s: float = 0.0  # store "redis": a snapshot expires this long after written; 0 = never
-    every_frames: int = 30  # a snapshot after a session's 1st frame, then each Nth; 0 = none
+    every_frames: int = 30  # a snapshot after the 1st frame, then each Nth; 0: not by count
     every_s: float = 0.0  # ... or once this many seconds passed since its last; 0 = not by time
     keep_on_close: bool = False  # CloseSession writes a final snapshot (resumable) instead
     # of deleting the session's; idle expiry and drain always write one
