@@ -43,6 +43,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
 
+from fapc.wire import MAX_FRAME_INDEX
+
 log = logging.getLogger(__name__)
 
 MAGIC = b"FAPCSNAP"
@@ -51,6 +53,7 @@ _DIGEST = 32
 _SAFE_ID = re.compile(r"[A-Za-z0-9_-]{1,128}")  # session ids are hex or URL-safe base64
 _TMP_NAME = re.compile(r"\.[A-Za-z0-9_-]{1,128}\.[0-9a-f]{32}\.tmp")  # LocalDirStore._stage
 STALE_TMP_S = 3600.0  # a temporary file untouched this long is a dead writer's, not staging
+HEAD_BYTES = 64 * 1024  # a blob's first bytes hold its header (whose config is under 1 KiB)
 
 
 class SnapshotRefused(ValueError):
@@ -152,12 +155,37 @@ def decode_snapshot(data: bytes, where: str) -> SessionSnapshot:
         fields = {name: header[name] for name in _HEADER_FIELDS}
         fields["epoch"] = int(header.get("epoch", 0))  # absent: written before fencing
         fields["model_digest"] = str(header.get("model_digest", ""))  # absent: before digests
+        _check_numbers(fields)
         config = base64.b64decode(header["config"], validate=True)
     except (UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
         if isinstance(e, SnapshotIncompatible):
             raise
         raise SnapshotCorrupt(f"{where}: snapshot header is unreadable: {e}") from None
     return SessionSnapshot(config=config, state=rest[4 + size:], **fields)
+
+
+def _check_numbers(fields: dict) -> None:
+    """``ValueError`` unless the counters and the last index fit a session's (a release
+    that took frame indices over 2^31 - 1 wrote them into snapshots)."""
+    for name in ("frames_processed", "frames_dropped", "frames_rejected", "frames_skipped"):
+        if type(fields[name]) is not int or not 0 <= fields[name] < 2**64:
+            raise ValueError(f"{name} {fields[name]!r} is not a frame count")
+    last = fields["last_index"]
+    if type(last) is not int or not -1 <= last <= MAX_FRAME_INDEX:
+        raise ValueError(f"last_index {last!r} is not a frame index (-1 to {MAX_FRAME_INDEX})")
+
+
+def header_owner(head: bytes) -> str | None:
+    """The owner principal a blob's first bytes name, unverified (the checksum needs the
+    whole blob): enough to answer another principal without reading the rest. ``None``
+    when they hold no readable header."""
+    start = len(MAGIC) + _DIGEST
+    try:
+        (size,) = struct.unpack("<I", head[start:start + 4])
+        owner = json.loads(head[start + 4:start + 4 + size]).get("principal")
+    except (struct.error, ValueError, AttributeError):
+        return None
+    return owner if isinstance(owner, str) else None
 
 
 @dataclass(frozen=True)
@@ -187,7 +215,8 @@ class SnapshotStore(Protocol):
 
     def put(self, session_id: str, data: bytes, epoch: int) -> None: ...  # or SnapshotFenced
 
-    def get(self, session_id: str) -> bytes | None: ...  # None: no snapshot
+    # None: no snapshot; ``size`` >= 0: its first ``size`` bytes only
+    def get(self, session_id: str, size: int = -1) -> bytes | None: ...
 
     def delete(self, session_id: str, epoch: int) -> None: ...  # snapshot and epoch; fenced
 
@@ -389,9 +418,10 @@ class LocalDirStore:
             if tmp is not None:
                 tmp.unlink(missing_ok=True)  # gone after the rename; left when refused
 
-    def get(self, session_id: str) -> bytes | None:
+    def get(self, session_id: str, size: int = -1) -> bytes | None:
         try:
-            return self.file(session_id).read_bytes()
+            with open(self.file(session_id), "rb") as f:
+                return f.read(size)
         except FileNotFoundError:
             return None
         except OSError as e:

@@ -87,8 +87,9 @@ async def test_session_life_cycle_matches_the_pipeline_in_process(model, scan, f
         ref_map = seg.map_points()
         np.testing.assert_array_equal(whole["xyz"].reshape(-1, 3), ref_map.xyz)
         np.testing.assert_array_equal(whole["labels"], ref_map.labels)
-        chunked = await get_map(s.stub, sid, per_chunk=100)
-        assert same_map(whole, chunked) and chunked["chunks"].max() == 100
+        chunked = await get_map(s.stub, sid, per_chunk=100)  # read as MIN_CHUNK_POINTS
+        assert same_map(whole, chunked) and len(whole["labels"]) < codec.MIN_CHUNK_POINTS
+        assert list(chunked["chunks"]) == [len(whole["labels"])]
 
         listed = await s.stub.ListSessions(pb.ListSessionsRequest())
         assert [x.session_id for x in listed.sessions] == [sid]
@@ -214,7 +215,7 @@ BAD_FRAMES = {
     "non-rigid pose": (_non_rigid, grpc.StatusCode.INVALID_ARGUMENT, "rigid"),
     "short pose": (_short_pose, grpc.StatusCode.INVALID_ARGUMENT, "pose.matrix"),
     "index 2^31": (lambda r: setattr(r, "index", 2**31), grpc.StatusCode.INVALID_ARGUMENT,
-                   "frame index 2147483648 does not fit int32"),
+                   "index: frame 2147483648 is over 2147483647 (2^31 - 1)"),
     "far pose": (_far_pose, grpc.StatusCode.INVALID_ARGUMENT, "out of the map's reach"),
     "farther pose": (_farther_pose, grpc.StatusCode.INVALID_ARGUMENT, "out of the map's reach"),
     "empty frame": (lambda r: (r.ClearField("color"), r.ClearField("depth")),

@@ -39,12 +39,14 @@ from fapc.server.session_snapshot import progress, restored_session, snapshot_of
 from fapc.server.sessions import Session
 from fapc.server.snapshot_redis import RedisStore
 from fapc.server.snapshots import (
+    HEAD_BYTES,
     LocalDirStore,
     SessionSnapshot,
     SnapshotCorrupt,
     SnapshotStoreError,
     decode_snapshot,
     encode_snapshot,
+    header_owner,
 )
 from fapc.v1 import service_pb2 as pb
 from fapc.v1 import service_pb2_grpc as pb_grpc
@@ -130,8 +132,12 @@ def test_local_store_replaces_atomically_and_leaves_no_temporary_file(tmp_path):
     store = LocalDirStore(tmp_path)
     epoch = store.claim("abc")
     store.put("abc", encode_snapshot(_snapshot(b"one")), epoch)
-    store.put("abc", encode_snapshot(_snapshot(b"two")), epoch)
+    two = encode_snapshot(replace(_snapshot(b"two"), principal="alice"))
+    store.put("abc", two, epoch)
     assert decode_snapshot(store.get("abc"), "t").state == b"two"
+    assert store.get("abc", 12) == two[:12]
+    assert header_owner(store.get("abc", HEAD_BYTES)) == "alice"
+    assert store.get("abd", HEAD_BYTES) is None and header_owner(b"FAPCSNAP") is None
     assert sorted(p.name for p in tmp_path.iterdir()) == ["abc.lock", "abc.owner", "abc.snap"]
     store.delete("abc", epoch)
     assert store.get("abc") is None and list(tmp_path.iterdir()) == []
@@ -162,6 +168,9 @@ def test_redis_store_round_trip_is_exact(redis_url, model, scan, frames):
     epoch = store.claim("s" * 24)
     store.put("s" * 24, blob, epoch)
     assert store.get("s" * 24) == blob
+    assert store.get("s" * 24, HEAD_BYTES) == blob[:HEAD_BYTES] and len(blob) > HEAD_BYTES
+    assert header_owner(store.get("s" * 24, HEAD_BYTES)) == "alice"
+    assert store.get("t" * 24, 8) is None  # GETRANGE of a missing key: no snapshot
     back = restored_session(decode_snapshot(store.get("s" * 24), "redis"), model, "untrained")
     assert_same_map(seg, back.segmenter)
     store.delete("s" * 24, epoch)
@@ -186,20 +195,34 @@ def test_due_after_n_frames_or_t_seconds_since_the_last_snapshot(scan, tmp_path)
     assert not policy.due(s, now=105.0) and policy.due(s, now=110.0)
 
 
-async def test_results_carry_the_snapshot_index_every_n_frames(model, scan, frames, tmp_path):
+async def test_results_carry_the_snapshot_index_from_the_first_then_every_n_frames(
+        model, scan, frames, tmp_path):
     async with serving(model, snap_config(tmp_path, every_frames=3)) as s:
         sid = await new_session(s.stub, scan)
         results, error = await stream(s.stub, sid, [request(f, sid) for f in frames[:7]])
         assert error is None
         marks = [r.snapshot_index if r.HasField("snapshot_index") else None for r in results]
-        assert marks == [None, None, 2, 2, 2, 5, 5]
+        assert marks == [0, 0, 2, 2, 2, 5, 5]
         info = await s.stub.GetSession(pb.SessionRef(session_id=sid))
         assert info.snapshot_index == 5
         snap = decode_snapshot((tmp_path / "snaps" / f"{sid}.snap").read_bytes(), "t")
         assert snap.last_index == 5 and snap.frames_processed == 6
         registry = s.server.servicer.metrics.registry
         assert registry.get_sample_value(
-            "fapc_snapshots_total", {"why": "periodic", "result": "written"}) == 2
+            "fapc_snapshots_total", {"why": "periodic", "result": "written"}) == 3
+
+
+async def test_a_session_is_resumable_elsewhere_from_its_first_result_on(model, scan, frames,
+                                                                        tmp_path):
+    """With the default every_frames (30), a server killed after frame 25 left nothing to
+    resume: the first snapshot came after frame 29, and no result had said so."""
+    async with serving(model, snap_config(tmp_path)) as s:  # every_frames: the default
+        sid = await new_session(s.stub, scan)
+        results, _ = await stream(s.stub, sid, [request(f, sid) for f in frames[:3]])
+        assert [r.snapshot_index for r in results] == [0, 0, 0]
+        async with serving(model, snap_config(tmp_path)) as other:  # as after a SIGKILL
+            resumed = await other.stub.ResumeSession(pb.SessionRef(session_id=sid))
+            assert resumed.resumed and resumed.last_frame_index == 0
 
 
 async def test_resume_takes_over_an_open_session_or_says_not_found(model, scan, frames,
