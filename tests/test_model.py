@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from fapc.data.frame import Intrinsics
 from fapc.model import (
@@ -136,6 +137,73 @@ def test_depth_guided_sampling_of_a_tiny_depth_is_finite():
     got = sample_pixel_features_by_depth(fmap, np.array([3, 0]), np.array([5, 15]), depth)
     want = sample_pixel_features(fmap, np.array([3, 0]), np.array([5, 15]), 8, 16)
     torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+
+
+def depth_guided_reference(features, rows, cols, depth, sigma=0.02):
+    """sample_pixel_features_by_depth as it was written first, in torch (cell means by
+    adaptive pooling, weights per corner, softmax, weighted corner sum), but in float64."""
+    features = features.double()
+    c, h, w = features.shape
+    height, width = depth.shape
+    d = torch.from_numpy(np.where(np.isfinite(depth), depth, 0).astype(np.float64))
+    valid = (d > 0).float()
+    total = F.adaptive_avg_pool2d((d * valid).view(1, 1, height, width), (h, w))
+    count = F.adaptive_avg_pool2d(valid.view(1, 1, height, width), (h, w))
+    cell_depth, cell_valid = (total / count.clamp_min(1e-12)).view(-1), (count > 0).view(-1)
+    r, q = torch.from_numpy(rows), torch.from_numpy(cols)
+    pixel_depth = d[r, q]
+    y, x = (r.double() + 0.5) * (h / height) - 0.5, (q.double() + 0.5) * (w / width) - 0.5
+    y0, x0 = y.floor(), x.floor()
+    fy, fx = y - y0, x - x0
+    tolerance = (sigma * pixel_depth).clamp_min(1e-6)
+    logits, cells = [], []
+    for dy, wy in ((0, 1 - fy), (1, fy)):
+        for dx, wx in ((0, 1 - fx), (1, fx)):
+            cell = (y0.long() + dy).clamp(0, h - 1) * w + (x0.long() + dx).clamp(0, w - 1)
+            gap = (cell_depth[cell] - pixel_depth) / tolerance
+            near = torch.where(cell_valid[cell], -0.5 * gap * gap,
+                               torch.full_like(gap, math.log(1e-3)))
+            logits.append(torch.log(wy * wx) + near)
+            cells.append(cell)
+    weight = torch.softmax(torch.stack(logits, 1), dim=1)  # (P, 4)
+    corner = features.reshape(c, h * w)[:, torch.stack(cells, 1)]  # (C, P, 4)
+    return (corner * weight.unsqueeze(0)).sum(-1).t().float()
+
+
+@pytest.mark.parametrize("frame,fmap,pixels", [
+    ((8, 16), (4, 8), 0), ((8, 16), (4, 8), 1), ((1, 1), (1, 1), 1), ((5, 7), (5, 7), 12),
+    ((20, 30), (6, 8), 50), ((240, 320), (60, 80), 4096), ((7, 9), (3, 4), 40),
+    ((6, 10), (12, 20), 30),  # a feature map finer than the frame
+])
+def test_depth_guided_sampling_matches_the_torch_reference(frame, fmap, pixels):
+    """The numba weights and torch gather against the first, all-torch version, on depths
+    with holes (0, NaN), edges of 1-3 m and readings along the frame's borders."""
+    rng = np.random.default_rng(pixels)
+    width = frame[1]
+    depth = rng.choice([1.0, 1.02, 2.0, 3.0], size=frame).astype(np.float32)
+    depth += rng.normal(0, 0.01, frame).astype(np.float32)
+    holes = rng.random(frame) < 0.2
+    depth[holes] = rng.choice([0.0, np.nan], size=int(holes.sum()))
+    flat = np.flatnonzero(np.isfinite(depth) & (depth > 0))
+    flat = rng.choice(flat, min(pixels, flat.size), replace=False) if flat.size else flat[:0]
+    rows, cols = flat // width, flat % width
+    features = torch.randn(5, *fmap)
+    got = sample_pixel_features_by_depth(features, rows, cols, depth)
+    assert got.shape == (rows.size, 5)
+    torch.testing.assert_close(got, depth_guided_reference(features, rows, cols, depth),
+                               atol=1e-5, rtol=1e-5)
+
+
+def test_depth_guided_sampling_reads_no_inf_reading():
+    """+inf (ROS's "too far") is no reading: the cell averages the others, as with a 0."""
+    fmap = torch.randn(3, 4, 8)
+    depth = np.full((8, 16), 2.0, np.float32)
+    depth[0, 0] = 0.0
+    inf = depth.copy()
+    inf[0, 0] = np.inf
+    rows, cols = np.array([0, 1, 5]), np.array([1, 0, 9])
+    torch.testing.assert_close(sample_pixel_features_by_depth(fmap, rows, cols, inf),
+                               sample_pixel_features_by_depth(fmap, rows, cols, depth))
 
 
 def test_hha_of_a_floor_seen_from_above():

@@ -7,10 +7,9 @@ from fapc.model.encoder2d import (
     build_encoder,
     init_weights,
     prepare_inputs,
-    sample_pixel_features,
-    sample_pixel_features_by_depth,
 )
 from fapc.model.fapc_net import FAPCNet, uncertainty
+from fapc.model.pixels import sample_pixel_features, sample_pixel_features_by_depth
 from fapc.model.pointconv import FusionAwarePointConv
 from fapc.model.weights import (
     DEFAULT_WEIGHTS,

@@ -4,13 +4,11 @@ Both take a normalised RGB image and a depth image and return per-pixel features
 Depth features are fused into the RGB branch by addition at the end of every encoder
 stage (FuseNet's fusion); the decoder brings the RGB branch back up to full resolution
 (FuseNet) or to half the input resolution (light). Callers sample the feature map at
-pixel positions with :func:`sample_pixel_features`, so the output resolution may differ
-from the frame's.
+pixel positions (``fapc.model.pixels``), so the output resolution may differ from the
+frame's.
 """
 
 from __future__ import annotations
-
-import math
 
 import cv2
 import numpy as np
@@ -198,76 +196,3 @@ def prepare_inputs(
     d = torch.from_numpy(np.ascontiguousarray(depth, dtype=np.float32)).to(device)
     d = d.view(1, 1, *d.shape) / config.depth_scale_m  # (1, 1, h, w)
     return rgb, d
-
-
-def sample_pixel_features(
-    features: torch.Tensor, rows: np.ndarray, cols: np.ndarray, height: int, width: int
-) -> torch.Tensor:
-    """Bilinearly sample a feature map at pixel centres of the full-resolution frame.
-
-    Args:
-        features: (C, h, w) float32 feature map covering the (height, width) frame.
-        rows, cols: (P,) int64 pixel positions in the full-resolution frame.
-    Returns:
-        (P, C) float32 on the device of ``features``.
-    """
-    device = features.device
-    gx = (torch.from_numpy(cols.astype(np.float32)).to(device) + 0.5) / width * 2.0 - 1.0
-    gy = (torch.from_numpy(rows.astype(np.float32)).to(device) + 0.5) / height * 2.0 - 1.0
-    grid = torch.stack([gx, gy], dim=-1).view(1, 1, -1, 2)  # (1, 1, P, 2)
-    out = F.grid_sample(features.unsqueeze(0), grid, mode="bilinear", align_corners=False,
-                        padding_mode="border")  # (1, C, 1, P)
-    return out[0, :, 0].t()  # (P, C)
-
-
-def sample_pixel_features_by_depth(
-    features: torch.Tensor, rows: np.ndarray, cols: np.ndarray, depth: np.ndarray,
-    sigma: float = 0.02,
-) -> torch.Tensor:
-    """:func:`sample_pixel_features` guided by depth (joint bilateral upsampling): each of
-    the four feature cells a pixel interpolates between also weighs
-    exp(-((d_cell - d) / (sigma d))^2 / 2), d the pixel's depth and d_cell the mean valid
-    depth of the cell's pixels, so a pixel beside a depth edge takes the features of its
-    own side rather than a mix of both. With equal depths it is the bilinear sample.
-
-    Args:
-        features: (C, h, w) float32 feature map covering the frame.
-        rows, cols: (P,) int64 pixel positions with a valid reading in ``depth``.
-        depth: (H, W) float32 metres of the frame (0 or NaN: no reading).
-        sigma: the depth tolerance, a fraction of the pixel's depth.
-    Returns:
-        (P, C) float32 on the device of ``features``.
-    """
-    device = features.device
-    c, h, w = features.shape
-    height, width = depth.shape
-    d = torch.nan_to_num(torch.from_numpy(np.ascontiguousarray(depth, np.float32)).to(device))
-    valid = (d > 0).float()
-    total = F.adaptive_avg_pool2d((d * valid).view(1, 1, height, width), (h, w))
-    count = F.adaptive_avg_pool2d(valid.view(1, 1, height, width), (h, w))
-    cell_depth = (total / count.clamp_min(1e-12)).view(-1)
-    cell_valid = (count > 0).view(-1)
-    r = torch.from_numpy(rows).to(device)
-    q = torch.from_numpy(cols).to(device)
-    pixel_depth = d[r, q]
-    y = (r.float() + 0.5) * (h / height) - 0.5  # align_corners=False, as grid_sample
-    x = (q.float() + 0.5) * (w / width) - 0.5
-    y0, x0 = y.floor(), x.floor()
-    fy, fx = y - y0, x - x0
-    tolerance = (sigma * pixel_depth).clamp_min(1e-6)  # metres; a tiny depth is no 0/0
-    logits, cells = [], []
-    for dy, wy in ((0, 1 - fy), (1, fy)):
-        for dx, wx in ((0, 1 - fx), (1, fx)):
-            cell = ((y0.long() + dy).clamp(0, h - 1) * w
-                    + (x0.long() + dx).clamp(0, w - 1))  # border padding, as grid_sample
-            gap = (cell_depth[cell] - pixel_depth) / tolerance
-            near = torch.where(cell_valid[cell], -0.5 * gap * gap,
-                               torch.full_like(gap, math.log(1e-3)))
-            logits.append(torch.log(wy * wx) + near)  # log(0) = -inf: a cell not reached
-            cells.append(cell)
-    # normalised in log space: where every cell is far from the pixel's depth (a thin
-    # object, a lone pixel) the exponentials underflow, and the nearest cell must win
-    # rather than the feature fall to zero
-    weight = torch.softmax(torch.stack(logits, 1), dim=1)  # (P, 4)
-    corner = features.reshape(c, h * w)[:, torch.stack(cells, 1)]  # (C, P, 4)
-    return (corner * weight.unsqueeze(0)).sum(-1).t()
