@@ -1,4 +1,4 @@
-"""The two fusions of the paper and the neighbourhood gather, as pure tensor functions.
+"""The two fusions of the paper, as pure tensor functions (the gather is in ``gather.py``).
 
 - 2D-3D fusion: a point's input feature is the elementwise max over the 2D features of
   every pixel that ever observed it (``scatter_max`` over this frame's pixels, then max
@@ -9,8 +9,6 @@
 """
 
 from __future__ import annotations
-
-from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -51,47 +49,3 @@ def f2f_fuse(
     if not enabled:
         return conv
     return torch.where(has_best.unsqueeze(1), torch.maximum(conv, best), conv)
-
-
-class Gathered(NamedTuple):
-    """Inputs of the point convolution for U query points with K neighbours."""
-
-    rel_xyz: torch.Tensor  # (U, K, 3) float32 neighbour minus query, metres
-    features: torch.Tensor  # (U, K, C) float32 fused 2D features of the neighbours
-    valid: torch.Tensor  # (U, K) bool
-
-
-def gather_neighbourhood(
-    query_ids: np.ndarray,
-    query_features: torch.Tensor,
-    index: np.ndarray,
-    valid: np.ndarray,
-    xyz: np.ndarray,
-    stored_features: np.ndarray,
-) -> Gathered:
-    """Neighbour features: this frame's fused ones for touched points, the map's otherwise.
-
-    Args:
-        query_ids: (U,) int64 ascending unique ids touched by the frame.
-        query_features: (U, C) float32 their fused features (may carry gradients).
-        index: (U, K) int64 neighbour ids (column 0 = the point itself).
-        valid: (U, K) bool.
-        xyz: (N, 3) float32 map positions (indexable by id).
-        stored_features: (N, C) stored fused features of the map (any float dtype).
-    """
-    u, k = index.shape
-    device = query_features.device
-    flat = index.reshape(-1)
-    pos = np.minimum(np.searchsorted(query_ids, flat), max(u - 1, 0))
-    touched = query_ids[pos] == flat if u else np.zeros(0, bool)
-    others = np.unique(flat[~touched])
-    stored = torch.from_numpy(stored_features[others].astype(np.float32)).to(device)
-    table = torch.cat([query_features, stored])  # (U + O, C)
-    rows = np.where(touched, pos, u + np.searchsorted(others, flat))
-    feats = table[torch.from_numpy(rows).to(device)].view(u, k, table.shape[1])  # (U, K, C)
-    rel = xyz[index] - xyz[query_ids][:, None, :]  # (U, K, 3)
-    return Gathered(
-        torch.from_numpy(rel.astype(np.float32)).to(device),
-        feats,
-        torch.from_numpy(valid).to(device),
-    )

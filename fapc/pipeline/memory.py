@@ -16,6 +16,8 @@ LABEL = "label"  # () uint8 latest predicted class, IGNORE = never classified
 CONF = "conf"  # () float16 latest softmax probability of the label
 COLOR = "color"  # (3,) uint8 RGB of the latest observation
 SLOTS = (F2D, BEST, BEST_UNC, LABEL, CONF, COLOR)
+# the feature slots' dtypes (SegmenterConfig.feature_dtype)
+_TORCH_DTYPES = {np.dtype(np.float16): torch.float16, np.dtype(np.float32): torch.float32}
 
 
 def add_slots(tree: GLTree, feature_2d: int, feature: int, dtype: str) -> None:
@@ -39,14 +41,16 @@ def check_slots(tree: GLTree, feature_2d: int, feature: int) -> None:
 
 
 def read_features(tree: GLTree, name: str, ids: np.ndarray, device: torch.device) -> torch.Tensor:
-    """(U, C) float32 tensor of slot ``name`` at ``ids``."""
-    return torch.from_numpy(tree.slot(name)[ids].astype(np.float32)).to(device)
+    """(U, C) float32 tensor of slot ``name`` at ``ids`` (rows copied in the slot's dtype,
+    widened by torch on ``device``: numpy's float16 conversion is several times slower)."""
+    return torch.from_numpy(tree.slot(name)[ids]).to(device).float()
 
 
 def write_features(tree: GLTree, name: str, ids: np.ndarray, values: torch.Tensor) -> None:
-    """Store (U, C) ``values`` (detached, cast to the slot dtype) at ``ids``."""
+    """Store (U, C) ``values`` (detached, rounded to the slot dtype on their device) at
+    ``ids``."""
     slot = tree.slot(name)
-    slot[ids] = values.detach().to("cpu", torch.float32).numpy().astype(slot.dtype)
+    slot[ids] = values.detach().to(_TORCH_DTYPES[slot.dtype]).cpu().numpy()
 
 
 def record_predictions(

@@ -22,7 +22,8 @@ from fapc.model import (
 from fapc.model.fapc_net import uncertainty
 from fapc.pipeline import memory
 from fapc.pipeline.checks import check_frame
-from fapc.pipeline.fusion import f2f_fuse, fuse_2d3d, gather_neighbourhood, scatter_max
+from fapc.pipeline.fusion import f2f_fuse, fuse_2d3d, scatter_max
+from fapc.pipeline.gather import RowScratch, gather_neighbourhood
 from fapc.pipeline.render import render_labels
 from fapc.pipeline.types import FrameError, FrameOutput, MapPoints, SegmenterConfig, empty_points
 from fapc.pipeline.world import WorldFrame, WorldInfo, WorldPlan, WorldSettings
@@ -73,6 +74,7 @@ class OnlineSegmenter:
                          self.config.feature_dtype)
         self.intrinsics: Intrinsics | None = self.config.intrinsics
         self.frames_seen = 0
+        self._rows = RowScratch()  # the neighbour gather's id -> row table, kept between frames
         c = self.config
         self.world = WorldFrame(WorldSettings(c.camera_axes, c.world_up, c.floor_height,
                                               c.camera_height_prior))
@@ -173,11 +175,6 @@ class OnlineSegmenter:
         # training (timings None) skips the CUDA synchronisations that time each stage
         sync = device if timings is not None else None
         timings = {} if timings is None else timings
-        if c.pixel_sampling == "depth":
-            pixel_feats = sample_pixel_features_by_depth(fmap, pix.rows, pix.cols, frame.depth)
-        else:
-            pixel_feats = sample_pixel_features(fmap, pix.rows, pix.cols, frame.height,
-                                                frame.width)
         t = time.perf_counter()
         res = tree.update(pix.points, int(frame.index))
         kept = np.flatnonzero(res.ids >= 0)
@@ -185,13 +182,10 @@ class OnlineSegmenter:
         tree.slot(memory.COLOR)[res.ids[kept]] = frame.color[pix.rows[kept], pix.cols[kept]]
         timings["tree_update"] = _ms(t)
         t = time.perf_counter()
-        current = scatter_max(pixel_feats[torch.from_numpy(kept).to(device)], inverse, ids.size)
-        fused2d = fuse_2d3d(current, memory.read_features(tree, memory.F2D, ids, device),
-                            c.fusion_2d3d)
-        memory.write_features(tree, memory.F2D, ids, fused2d)
+        fused2d = self._fuse_2d3d(frame, pix.rows[kept], pix.cols[kept], fmap, ids, inverse)
         nb = self.neighbourhood(ids)
         gathered = gather_neighbourhood(ids, fused2d, nb.index, nb.valid, tree.xyz,
-                                        tree.slot(memory.F2D))
+                                        tree.slot(memory.F2D), self._rows)
         timings["neighbours"] = _ms(t, sync)
         t = time.perf_counter()
         conv = self.model.point_features(*gathered)  # (U, D)
@@ -200,7 +194,36 @@ class OnlineSegmenter:
         logits = self.model.classify(f2f_fuse(conv, best, has_best, c.fusion_f2f))
         timings["point_conv"] = _ms(t, sync)
         t = time.perf_counter()
-        mc = self.model.config
+        labels, confidence, unc = self._record(ids, conv, logits)
+        timings["memory_update"] = _ms(t)
+        return _Step(ids, inverse.astype(np.int64), kept, logits, labels, confidence, unc)
+
+    def _fuse_2d3d(
+        self, frame: Frame, rows: np.ndarray, cols: np.ndarray, fmap: torch.Tensor,
+        ids: np.ndarray, inverse: np.ndarray,
+    ) -> torch.Tensor:
+        """2D-3D fusion of the U points ``ids`` that the frame's kept pixels (``rows``,
+        ``cols``: (P',) int64; ``inverse`` (P',) their row in ``ids``) observed: the max of
+        the pixels' features per point and of the stored max, written back to the map.
+        Returns (U, C2d) float32 on the device of ``fmap`` (with its gradients)."""
+        c, tree = self.config, self.tree
+        if c.pixel_sampling == "depth":
+            pixel_feats = sample_pixel_features_by_depth(fmap, rows, cols, frame.depth)
+        else:
+            pixel_feats = sample_pixel_features(fmap, rows, cols, frame.height, frame.width)
+        current = scatter_max(pixel_feats, inverse, ids.size)  # (U, C2d)
+        fused2d = fuse_2d3d(current, memory.read_features(tree, memory.F2D, ids, fmap.device),
+                            c.fusion_2d3d)
+        memory.write_features(tree, memory.F2D, ids, fused2d)
+        return fused2d
+
+    def _record(
+        self, ids: np.ndarray, conv: torch.Tensor, logits: torch.Tensor,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Memory update of the U points ``ids`` from their (U, D) conv features and
+        (U, classes) output logits. Returns labels (U,) uint8, confidence (U,) float32 and
+        the output's uncertainty (U,) float32."""
+        c, mc = self.config, self.model.config
         with torch.no_grad():
             unc = uncertainty(logits, mc.uncertainty).cpu().numpy()
             confidence, labels = torch.softmax(logits.float(), dim=-1).max(dim=-1)
@@ -209,10 +232,8 @@ class OnlineSegmenter:
                 uncertainty(self.model.classify(conv), mc.uncertainty).cpu().numpy()
         labels = labels.cpu().numpy().astype(np.uint8)
         confidence = confidence.cpu().numpy().astype(np.float32)
-        memory.record_predictions(tree, ids, conv, own, labels, confidence, c.fusion_f2f)
-        timings["memory_update"] = _ms(t)
-        return _Step(ids, inverse.astype(np.int64), kept, logits, labels, confidence,
-                     unc.astype(np.float32))
+        memory.record_predictions(self.tree, ids, conv, own, labels, confidence, c.fusion_f2f)
+        return labels, confidence, unc.astype(np.float32)
 
     def neighbourhood(self, ids: np.ndarray) -> Neighbourhood:
         """The point convolution's neighbourhoods of map points ``ids`` (U,): column 0 the
