@@ -9,7 +9,9 @@ then :meth:`FAPCNet.classify` and :func:`uncertainty`.
 
 from __future__ import annotations
 
+import logging
 import math
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -19,6 +21,9 @@ from fapc.data.frame import Intrinsics
 from fapc.model.config import ModelConfig
 from fapc.model.encoder2d import build_encoder, prepare_inputs
 from fapc.model.pointconv import FusionAwarePointConv
+from fapc.model.runtime import EncoderRun, RuntimeUnavailable, build_encoder_run, runtime_order
+
+log = logging.getLogger(__name__)
 
 
 class FAPCNet(nn.Module):
@@ -43,6 +48,8 @@ class FAPCNet(nn.Module):
             pc.coord_scale_m, pc.center_skip,
         )
         self.classifier = nn.Linear(pc.feature_dim, self.config.num_classes)
+        self.runtime = "torch"  # where encode_frame runs the encoder: see use_runtime
+        self._encoder_run: EncoderRun | None = None
 
     @property
     def feature_2d_dim(self) -> int:
@@ -72,7 +79,40 @@ class FAPCNet(nn.Module):
         """
         rgb, d = prepare_inputs(color, depth, self.config.encoder, self.device, intrinsics,
                                 pose, floor)
+        run = self._encoder_run
+        if run is not None and not self.training and not torch.is_grad_enabled() \
+                and rgb.device.type == "cpu":
+            return run(rgb, d)[0]
         return self.encode(rgb, d)[0]
+
+    def use_runtime(self, name: str = "auto", cache: Path | None = None) -> str:
+        """Run :meth:`encode_frame`'s encoder on runtime ``name`` from now on ("auto",
+        "torch", "onnxruntime", "openvino"; ``fapc.model.runtime``) and return the one in
+        use: torch where the one asked for cannot run this encoder here (logged, with
+        why). ``cache``: folder of the ONNX exports (default ``runtime.cache_dir()``).
+        The runtime runs the weights of this call: call it again after changing them.
+        Training and anything with gradients always run the torch module."""
+        from fapc.model.weights import weights_digest  # weights.py imports this module
+
+        self._encoder_run, self.runtime = None, "torch"
+        enc, why = self.config.encoder, []
+        for chosen in runtime_order(name, enc.kind, self.device):
+            try:
+                if self.device.type != "cpu":
+                    raise RuntimeUnavailable(f"the model is on {self.device}, {chosen} "
+                                             "runs on the CPU")
+                run = build_encoder_run(self.encoder, chosen, _probe(self.config),
+                                        weights_digest(self.encoder), torch.get_num_threads(),
+                                        cache)
+            except RuntimeUnavailable as err:
+                why.append(f"{chosen}: {err}")
+                continue
+            self._encoder_run, self.runtime = run, chosen
+            return chosen
+        if why:
+            (log.info if name == "auto" else log.warning)(
+                "model.runtime %s: the encoder runs on torch (%s)", name, "; ".join(why))
+        return "torch"
 
     def aux_logits(self, features: torch.Tensor) -> torch.Tensor:
         if self.aux_head is None:
@@ -86,6 +126,20 @@ class FAPCNet(nn.Module):
 
     def classify(self, features: torch.Tensor) -> torch.Tensor:
         return self.classifier(features)
+
+
+def _probe(config: ModelConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """Random (1, 3, h, w) RGB and (1, D, h, w) depth of the encoder's input size, the
+    input a runtime's features are checked on; RuntimeUnavailable when the size follows
+    the frame (``input_width`` 0)."""
+    enc = config.encoder
+    if not enc.input_width:
+        raise RuntimeUnavailable("the encoder's input size follows the frame's "
+                                 "(encoder.input_width 0)")
+    g = torch.Generator().manual_seed(0)
+    size = (enc.input_height, enc.input_width)
+    channels = 3 if enc.depth_input == "hha" else 1
+    return torch.randn(1, 3, *size, generator=g), torch.randn(1, channels, *size, generator=g)
 
 
 def uncertainty(logits: torch.Tensor, kind: str = "entropy") -> torch.Tensor:

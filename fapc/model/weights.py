@@ -79,9 +79,11 @@ def _read_weights(path: str | Path) -> dict[str, Any]:
     return blob
 
 
-def load_weights(path: str | Path, device: str | torch.device | None = None) -> FAPCNet:
+def load_weights(path: str | Path, device: str | torch.device | None = None,
+                 runtime: str = "auto") -> FAPCNet:
     """A model in eval mode from a file written by :func:`save_weights`; ValueError for
-    a file that is not one."""
+    a file that is not one. ``runtime``: where its encoder runs at inference
+    (:meth:`FAPCNet.use_runtime`; "auto" = the measured best on the device)."""
     blob = _read_weights(path)
     model = FAPCNet(ModelConfig.from_dict(blob["model_config"]))
     try:
@@ -89,7 +91,9 @@ def load_weights(path: str | Path, device: str | torch.device | None = None) -> 
     except RuntimeError as err:
         raise ValueError(f"{path}: its parameters do not fit its model config "
                          f"({str(err).splitlines()[0]})") from None
-    return model.to(resolve_device(device)).eval()
+    model = model.to(resolve_device(device)).eval()
+    model.use_runtime(runtime)
+    return model
 
 
 def weights_meta(path: str | Path) -> dict[str, Any]:
@@ -100,16 +104,18 @@ def weights_meta(path: str | Path) -> dict[str, Any]:
     return {k: v for k, v in blob.items() if k not in ("format", "model_config", "state_dict")}
 
 
-def load_default_model(device: str | torch.device | None = None) -> FAPCNet:
+def load_default_model(device: str | torch.device | None = None,
+                       runtime: str = "auto") -> FAPCNet:
     """The shipped light weights (``fapc/weights/fapc_light.pt``), eval mode.
 
     Args:
         device: "cpu", "cuda", a ``torch.device``, or ``None``/"auto" (CUDA if present).
+        runtime: where the encoder runs at inference, as :func:`load_weights`.
     """
     if not DEFAULT_WEIGHTS.exists():
         raise FileNotFoundError(f"shipped weights missing: {DEFAULT_WEIGHTS}")
     log.debug("loading %s", DEFAULT_WEIGHTS)
-    return load_weights(DEFAULT_WEIGHTS, device)
+    return load_weights(DEFAULT_WEIGHTS, device, runtime)
 
 
 def weights_digest(model: torch.nn.Module) -> str:
