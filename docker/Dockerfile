@@ -30,7 +30,8 @@ COPY server ./server
 COPY client ./client
 # The check runs outside /src (whose fapc/ would shadow the installed package) and fails
 # the build when a CUDA torch slipped in (a wheel in /wheels or another index).
-RUN pip install --no-cache-dir --find-links /wheels . \
+# [onnxruntime]: the light encoder's fastest CPU runtime (model.runtime auto, docs/model.md)
+RUN pip install --no-cache-dir --find-links /wheels ".[onnxruntime]" \
  && cd / && python -c "import fapc.server, fapc.client, torch; \
 assert torch.version.cuda is None, 'CUDA build of torch in the CPU image'; \
 print('torch', torch.__version__)"

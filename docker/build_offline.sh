@@ -88,9 +88,10 @@ build_wheels() {
     mkdir -p "$WHEELS"
     log "pip download into $WHEELS ($TORCH_SPEC, the project's dependencies, build requirements)"
     # The project's own dependencies come from pyproject.toml through `pip download .`
+    # (with the onnxruntime extra the CPU image installs)
     # (pip builds its metadata; the project itself is not saved as an archive).
     "$PYTHON" -m pip download --quiet --dest "$WHEELS" --only-binary=:all: \
-        "$TORCH_SPEC" "$ROOT" "setuptools>=68" wheel
+        "$TORCH_SPEC" "$ROOT[onnxruntime]" "setuptools>=68" wheel
     rm -f "$WHEELS"/fapc-*
     log "wheelhouse: $(find "$WHEELS" -name '*.whl' | wc -l) wheels, $(du -sh "$WHEELS" | cut -f1)"
 }

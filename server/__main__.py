@@ -26,7 +26,8 @@ EXAMPLES = """examples:
 _FLAGS = {
     "host": "host", "port": "port", "workers": "workers.workers",
     "torch_threads": "workers.torch_threads", "weights": "model.weights",
-    "device": "model.device", "metrics_port": "metrics.port", "log_level": "log_level",
+    "device": "model.device", "runtime": "model.runtime", "metrics_port": "metrics.port",
+    "log_level": "log_level",
     "log_format": "log_format", "max_sessions": "limits.max_sessions",
     "idle_timeout": "limits.idle_timeout_s", "grace": "grace_s",
 }
@@ -46,6 +47,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--torch-threads", type=int, help="torch threads (0 = cores // workers)")
     p.add_argument("--weights", help="weights file, or 'untrained' (default: shipped weights)")
     p.add_argument("--device", help="auto, cpu, cuda, cuda:N")
+    p.add_argument("--runtime", help="the 2D encoder's: auto, torch, onnxruntime, openvino")
     p.add_argument("--metrics-port", type=int, help="Prometheus port (-1 = off)")
     p.add_argument("--max-sessions", type=int)
     p.add_argument("--idle-timeout", type=float, help="seconds before an idle session closes")

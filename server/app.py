@@ -55,10 +55,12 @@ def load_model(settings: ModelSettings) -> tuple[FAPCNet, str]:
     if settings.weights == UNTRAINED:
         torch.manual_seed(settings.seed)
         model = FAPCNet(ModelConfig.light()).to(resolve_device(settings.device)).eval()
+        model.use_runtime(settings.runtime)
         return model, UNTRAINED
     if settings.weights:
-        return load_weights(settings.weights, settings.device), Path(settings.weights).stem
-    return load_default_model(settings.device), DEFAULT_WEIGHTS.stem
+        return (load_weights(settings.weights, settings.device, settings.runtime),
+                Path(settings.weights).stem)
+    return load_default_model(settings.device, settings.runtime), DEFAULT_WEIGHTS.stem
 
 
 def server_options(config: ServerConfig) -> list[tuple[str, Any]]:
@@ -210,6 +212,7 @@ class FapcServer:
         await self._set_health(health_pb2.HealthCheckResponse.SERVING)
         log.info("server ready", extra={"port": self.port, "model": model_name,
                                         "device": self.servicer.device,
+                                        "runtime": model.runtime,
                                         "workers": self.servicer.workers,
                                         "torch_threads": self.servicer.torch_threads})
 

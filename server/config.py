@@ -11,6 +11,7 @@ import os
 from dataclasses import dataclass, field, fields
 from typing import Any
 
+from fapc.model.runtime import RUNTIMES
 from fapc.pipeline.types import FEATURE_DTYPES, NEIGHBOURHOODS, PIXEL_SAMPLINGS, RENDERS
 
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
@@ -67,6 +68,14 @@ class ModelSettings:
     weights: str = ""  # "" = the shipped weights; a path = that file; "untrained" = random
     device: str = "auto"  # "auto" (CUDA if present), "cpu", "cuda", "cuda:1", ...
     seed: int = 0  # torch seed of the "untrained" network (tests, service benchmarks)
+    # where the 2D encoder runs: "auto" (ONNX Runtime on CPU for the light encoder, else
+    # torch), "torch", "onnxruntime" or "openvino"; torch where the one named cannot run
+    # (CUDA, package missing): docs/model.md, "The encoder's runtime"
+    runtime: str = "auto"
+
+    def __post_init__(self) -> None:
+        if self.runtime not in RUNTIMES:
+            raise ValueError(f"model.runtime must be one of {RUNTIMES}, got {self.runtime!r}")
 
 
 @dataclass(frozen=True)

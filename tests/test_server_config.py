@@ -91,6 +91,8 @@ def test_yaml_then_env_then_overrides(tmp_path):
     ({"auth.cert_principals": "true", "tls.cert_file": "s.pem", "tls.key_file": "s.key"},
      r"auth\.cert_principals: needs tls\.client_ca_file"),
     ({"tls.reload_check_s": "-1"}, r"tls\.reload_check_s must be >= 0, got -1"),
+    ({"model.runtime": "tensorrt"}, r"model\.runtime must be one of \('auto', 'torch', "
+                                    r"'onnxruntime', 'openvino'\), got 'tensorrt'"),
 ])
 def test_bad_settings_name_the_key(source, match):
     with pytest.raises(ValueError, match=match):
@@ -264,6 +266,8 @@ def test_fapc_server_warns_of_an_unknown_fapc_variable(tmp_path):
 def test_cli_rejects_a_bad_setting_before_loading_anything(capsys):
     assert main(["--set", "limits.max_sessions=-3"]) == 2
     assert "limits.max_sessions must be >= 1" in capsys.readouterr().err
+    assert main(["--runtime", "tensorrt"]) == 2
+    assert "model.runtime must be one of" in capsys.readouterr().err
 
 
 def test_cli_help_lists_the_flags():
