@@ -242,7 +242,8 @@ def pointconv_reference(conv: FusionAwarePointConv, rel, feats, valid) -> torch.
     return out if conv.skip is None else out + conv.skip(feats[:, 0])
 
 
-@pytest.mark.parametrize("n,k,skip", [(0, 9, False), (1, 1, True), (5, 9, False), (17, 4, True)])
+@pytest.mark.parametrize("n,k,skip", [(0, 9, False), (1, 1, True), (5, 9, False), (17, 4, True),
+                                      (300, 9, True)])
 def test_point_conv_matches_loop_reference(n, k, skip):
     torch.manual_seed(n)
     conv = FusionAwarePointConv(6, (8, 16, 16), 5, (12, 7), 0.1, center_skip=skip).eval()
@@ -252,6 +253,8 @@ def test_point_conv_matches_loop_reference(n, k, skip):
     valid = torch.rand(n, k) > 0.3
     if n:
         valid[:, 0] = True
+    if n > 2:
+        valid[2] = False  # no valid neighbour at all: a zero convolution, no 0/0
     with torch.no_grad():
         got = conv(rel, feats, valid)
         assert got.shape == (n, 7)

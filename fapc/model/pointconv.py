@@ -70,19 +70,32 @@ class FusionAwarePointConv(nn.Module):
             nn.init.zeros_(self.skip.weight)
             nn.init.zeros_(self.skip.bias)
 
+    def _weights(self, rel_xyz: torch.Tensor) -> torch.Tensor:
+        """The weight net on (N, K, 3) offsets -> (Cmid, N, K): its layers applied to the
+        (3, N K) columns, W @ x + b, which on CPU runs about twice as fast as the rows
+        (matrix products with 8 or 16 outputs are slow in the row layout)."""
+        n, k, _ = rel_xyz.shape
+        x = (rel_xyz / self.coord_scale_m).reshape(n * k, 3).t()  # (3, N K)
+        for layer in self.weight_net:
+            if isinstance(layer, nn.Linear):
+                x = torch.addmm(layer.bias.unsqueeze(1), layer.weight, x)
+            else:
+                x = layer(x)
+        return x.view(self.weight_out, n, k)
+
     def forward(
         self, rel_xyz: torch.Tensor, features: torch.Tensor, valid: torch.Tensor
     ) -> torch.Tensor:
         n, _, c = features.shape
         if c != self.in_channels:
             raise ValueError(f"features have {c} channels, the conv expects {self.in_channels}")
-        weights = self.weight_net(rel_xyz / self.coord_scale_m)  # (N, K, Cmid)
+        weights = self._weights(rel_xyz)  # (Cmid, N, K)
         # the mean over the valid neighbours folded into their weights: padding weighs 0
         share = valid / valid.sum(dim=1, keepdim=True).clamp_min(1)  # (N, K)
-        weights = weights * share.unsqueeze(-1).to(weights.dtype)
+        weights = weights * share.to(weights.dtype)
         # (Cmid x K)(K x C) per point: a batched matmul whose operands need no copy (3x
         # faster on CPU than (C x K)(K x Cmid) of the transposed features)
-        conv = torch.bmm(weights.transpose(1, 2), features)  # (N, Cmid, C)
+        conv = torch.bmm(weights.transpose(0, 1), features)  # (N, Cmid, C)
         conv = conv.transpose(1, 2).reshape(n, c * self.weight_out)  # (N, C * Cmid), c-major
         out = self.fc(self.norm(conv))  # (N, D)
         if self.skip is not None:
