@@ -26,6 +26,7 @@ from pathlib import Path
 
 import torch
 
+from fapc._malloc import keep_freed_memory
 from fapc.data.synthetic import SyntheticScan
 from fapc.model import DEFAULT_WEIGHTS, FAPCNet, ModelConfig, load_weights, prepare_inputs
 from fapc.model.runtime import onnxruntime_run, openvino_run
@@ -131,6 +132,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-compile", action="store_true", help="skip torch.compile (~1 min)")
     p.add_argument("--compile-paper", action="store_true", help="torch.compile FuseNet too")
     args = p.parse_args(argv)
+    keep_freed_memory()  # as fapc and fapc-server run (fapc/_malloc.py)
     torch.set_num_threads(args.threads)
     frames = list(SyntheticScan(9001, max(args.frames, args.paper_frames), 320, 240))
     print(f"scene 9001, 320x240, {args.rounds} rounds, {args.threads} thread(s)")

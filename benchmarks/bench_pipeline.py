@@ -2,6 +2,7 @@
 
     python benchmarks/bench_pipeline.py [--frames 60] [--width 320 --height 240]
         [--points 4096] [--paper-frames 3] [--weights PATH] [--threads N] [--device cuda]
+        [--runtime auto|torch|onnxruntime|openvino]
 
 Streams one synthetic scan (``fapc.data.synthetic.SyntheticScan``) through
 ``OnlineSegmenter`` with the light model (shipped weights when present, else random
@@ -12,7 +13,11 @@ Then the optional label image (``step(frame, label_image=True)``, ``render_label
 finished map from each of the scan's last views: the "surface" render (the default) against
 the "splat" one as the baseline, both measured here. The rows run with the world up the
 scan declares (+z), and once more with it estimated from the frames (``world`` is the
-stage that brings each pose to the internal frame and estimates up and floor).
+stage that brings each pose to the internal frame and estimates up and floor). The light
+encoder runs on ``--runtime`` (the default "auto": ONNX Runtime on CPU where installed);
+where that is not torch, the light octree row runs once more with the torch encoder. Each
+row's total / encoder2d, its FPS beside the encoder's alone and the sum of the point
+stages (tree_update, neighbours, point_conv, memory_update) close the table.
 
 ``--device cuda`` runs every row on the GPU and adds the light octree on the CPU as the
 baseline of the ratios, measured in the same run; stage timings on CUDA wait for the
@@ -29,18 +34,23 @@ import time
 import numpy as np
 import torch
 
+from fapc._malloc import keep_freed_memory
 from fapc.data.synthetic import SyntheticScan
 from fapc.model import DEFAULT_WEIGHTS, FAPCNet, ModelConfig, load_weights
+from fapc.model.runtime import RUNTIMES
 from fapc.pipeline import TIMING_KEYS, OnlineSegmenter, SegmenterConfig
 from fapc.pipeline.types import RENDERS
 
 
-def light_model(weights: str | None, device: str = "cpu") -> tuple[FAPCNet, str]:
+def light_model(weights: str | None, device: str = "cpu",
+                runtime: str = "auto") -> tuple[FAPCNet, str]:
     path = weights or (str(DEFAULT_WEIGHTS) if DEFAULT_WEIGHTS.exists() else None)
     if path:
-        return load_weights(path, device), path
+        return load_weights(path, device, runtime), path
     torch.manual_seed(0)
-    return FAPCNet(ModelConfig.light()).to(device).eval(), "random init"
+    model = FAPCNet(ModelConfig.light()).to(device).eval()
+    model.use_runtime(runtime)
+    return model, "random init"
 
 
 def stream(model: FAPCNet, frames: list, config: SegmenterConfig) -> tuple[list, OnlineSegmenter]:
@@ -51,6 +61,9 @@ def stream(model: FAPCNet, frames: list, config: SegmenterConfig) -> tuple[list,
     for frame in frames:
         outs.append(seg.step(frame))
     return outs, seg
+
+
+POINT_STAGES = ("tree_update", "neighbours", "point_conv", "memory_update")
 
 
 def medians(outs: list) -> dict[str, float]:
@@ -111,7 +124,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=0, help="torch threads (0 = default)")
     p.add_argument("--device", default="cpu", choices=("cpu", "cuda"),
                    help="where the rows run; cuda adds a CPU baseline row")
+    p.add_argument("--runtime", default="auto", choices=RUNTIMES,
+                   help="the light encoder's (model.runtime); another one than torch adds "
+                        "the light octree row with the torch encoder")
     args = p.parse_args(argv)
+    keep_freed_memory()  # as fapc and fapc-server run (fapc/_malloc.py)
     if args.device == "cuda" and not torch.cuda.is_available():
         p.error("--device cuda: CUDA is not available")
     if args.threads > 0:
@@ -123,9 +140,10 @@ def main(argv: list[str] | None = None) -> int:
           f"{args.height}, rendered in {time.perf_counter() - t:.1f} s; torch threads "
           f"{torch.get_num_threads()}")
     dev = args.device
-    model, source = light_model(args.weights, dev)
+    model, source = light_model(args.weights, dev, args.runtime)
     print(f"light model: {source}; {args.points} points per frame; device {dev}"
-          + (f" ({torch.cuda.get_device_name()})" if dev == "cuda" else ""))
+          + (f" ({torch.cuda.get_device_name()})" if dev == "cuda" else "")
+          + f"; encoder runtime {model.runtime}")
     config = SegmenterConfig(points_per_frame=args.points, device=dev, world_up=scan.world_up)
     runs: dict[str, dict[str, float]] = {}
     baseline = "light octree"
@@ -139,6 +157,9 @@ def main(argv: list[str] | None = None) -> int:
     suffix = " cuda" if dev == "cuda" else ""
     outs, seg = stream(model, frames, config)
     runs["light octree" + suffix] = medians(outs)
+    if model.runtime != "torch":
+        torch_model, _ = light_model(args.weights, dev, "torch")
+        runs["light torch enc" + suffix] = medians(stream(torch_model, frames, config)[0])
     knn_outs, _ = stream(model, frames, SegmenterConfig(points_per_frame=args.points,
                                                         device=dev, neighbourhood="euclidean",
                                                         world_up=scan.world_up))
@@ -157,6 +178,11 @@ def main(argv: list[str] | None = None) -> int:
     print()
     for name, row in runs.items():
         print(f"ratio total {name} / {baseline}: {row['total'] / base:.2f}")
+    print()
+    for name, row in runs.items():
+        print(f"{name}: total / encoder2d {row['total'] / row['encoder2d']:.2f}; whole step "
+              f"{1000 / row['total']:.1f} FPS, the encoder alone {1000 / row['encoder2d']:.1f} "
+              f"FPS; point stages {sum(row[k] for k in POINT_STAGES):.2f} ms")
     print()
     world_times(outs, est_outs, est_seg)
     print()

@@ -25,6 +25,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import torch
 
+from fapc._malloc import keep_freed_memory
 from fapc.data.synthetic import SyntheticScan
 from fapc.pipeline import TIMING_KEYS, OnlineSegmenter, SegmenterConfig
 
@@ -64,6 +65,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-label-image", action="store_true", help="no label image per frame")
     p.add_argument("--json", default=None, metavar="OUT", help="also write the figures")
     args = p.parse_args(argv)
+    keep_freed_memory()  # as fapc and fapc-server run (fapc/_malloc.py)
     torch.set_num_threads(1)  # as each server worker runs
     label_image = not args.no_label_image
     scans = [list(SyntheticScan(seed, args.frames, 320, 240)) for seed in SCENES]

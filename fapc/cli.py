@@ -14,6 +14,8 @@ import logging
 import sys
 from collections.abc import Sequence
 
+from fapc._malloc import keep_freed_memory
+
 # (command words, module, one-line help)
 COMMANDS: tuple[tuple[str, str, str], ...] = (
     ("data info", "fapc.data.info", "detect a dataset's format and describe it"),
@@ -67,6 +69,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         level=logging.DEBUG if verbose else logging.INFO,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
     )
+    keep_freed_memory()  # the frames' tensors reuse the heap (fapc/_malloc.py)
     return int(module.run(args) or 0)
 
 

@@ -19,6 +19,7 @@ from concurrent.futures import ProcessPoolExecutor
 from contextlib import contextmanager
 from typing import Any
 
+from fapc._malloc import keep_freed_memory
 from fapc.eval_scans import ScanSpec
 from fapc.evaluate import EvalConfig, ScanResult, Variant, WeightFiles, score_scan
 
@@ -30,6 +31,7 @@ _worker: dict[str, Any] = {}  # one worker process's models and settings
 
 
 def _start(files: WeightFiles, variants: Sequence[Variant], config: EvalConfig) -> None:
+    keep_freed_memory()  # as the parent does (fapc.cli); a spawned worker starts afresh
     _worker.update(models=files.models(variants), variants=variants, config=config, warm=True)
 
 

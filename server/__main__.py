@@ -78,7 +78,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         log.warning("environment variable %s is not a setting; ignored%s", name,
                     f" (did you mean {closest}?)" if closest else "",
                     extra={"variable": name})
+    from fapc._malloc import keep_freed_memory
     from fapc.server.app import StartupError, serve  # torch and the model after the flags
+
+    keep_freed_memory()  # the frames' tensors reuse the heap (fapc/_malloc.py)
 
     try:
         with contextlib.suppress(KeyboardInterrupt):  # a second Ctrl-C during the drain
