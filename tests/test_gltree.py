@@ -314,9 +314,10 @@ def test_every_numba_kernel_releases_the_gil():
     from numba.core.registry import CPUDispatcher
 
     modules = ("fapc.gltree.box", "fapc.gltree.hashgrid", "fapc.gltree.intervals",
-               "fapc.gltree.kernels", "fapc.gltree.neighbours", "fapc.pipeline.vote")
+               "fapc.gltree.kernels", "fapc.gltree.neighbours", "fapc.pipeline.vote",
+               "fapc.pipeline.gather", "fapc.model.pixels")
     kernels = {f"{m}.{name}": obj for m in modules
                for name, obj in vars(importlib.import_module(m)).items()
                if isinstance(obj, CPUDispatcher)}
-    assert len(kernels) >= 30
+    assert len(kernels) >= 33
     assert [k for k, d in kernels.items() if not d.targetoptions.get("nogil")] == []
