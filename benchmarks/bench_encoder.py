@@ -21,6 +21,7 @@ import statistics
 import sys
 import tempfile
 import time
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 
@@ -44,7 +45,8 @@ def export(encoder: torch.nn.Module, probe: tuple, path: Path) -> str:
     """Write ``encoder`` as ONNX to ``path``; which exporter did it."""
     for dynamo in (False, True):
         try:
-            with torch.no_grad():
+            with torch.no_grad(), warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # the exporters' deprecation notes
                 torch.onnx.export(encoder, probe, str(path), input_names=["rgb", "depth"],
                                   output_names=["features"], opset_version=17 + dynamo,
                                   dynamo=dynamo)
