@@ -18,6 +18,7 @@ import yaml
 from fapc._run_folder import first_line, previous_run, read_blob, resume_history, truncate_log
 from fapc._train_data import ScanBank, Sequence, augment, frame_at_size
 from fapc.data.labels import IGNORE, NUM_CLASSES, nyu40_to_class
+from fapc.data.source import pose_conventions
 from fapc.metrics import Confusion, confusion_matrix, scores
 from fapc.model import FAPCNet, ModelConfig, prepare_inputs, resolve_device, save_weights
 from fapc.model.widen import widen_state, widens
@@ -191,8 +192,11 @@ class Trainer:
         if s.freeze_encoder:  # BatchNorm statistics stay as initialised too
             self.model.encoder.eval()
         self.optimizer.zero_grad(set_to_none=True)
-        seg_config = self._segmenter_config(s.points_per_frame, c.seed + step)
-        segs = [OnlineSegmenter(seg_config, model=self.model) for _ in sequences]
+        # every other sequence leaves the world up to the estimator, so the model learns
+        # with its small errors (and the map moves of an unfixed estimate) as well
+        segs = [OnlineSegmenter(self._segmenter_config(
+            s.points_per_frame, c.seed + step, self.train_bank.sources[seq.scan],
+            estimate_up=b % 2 == 1), model=self.model) for b, seq in enumerate(sequences)]
         for t in range(history):
             self._fuse_history(segs, [self._frame(seq, t) for seq in sequences])
         totals = np.zeros(4)
@@ -275,9 +279,10 @@ class Trainer:
         v = self.config.val
         self.model.eval()
         total, frames = Confusion.empty(NUM_CLASSES), 0
-        seg_config = self._segmenter_config(v.points_per_frame, self.config.seed)
         for scan in range(min(v.max_scans, len(self.val_bank))):
-            seg = OnlineSegmenter(seg_config, model=self.model)
+            seg = OnlineSegmenter(self._segmenter_config(
+                v.points_per_frame, self.config.seed, self.val_bank.sources[scan]),
+                model=self.model)
             for i in range(min(v.max_frames, self.val_bank.length(scan))):
                 frame = self.val_bank.frame(scan, i)
                 if frame.pose is None or frame.label is None:
@@ -298,13 +303,18 @@ class Trainer:
             self.best_miou = val.miou
             save_weights(self.model, self.out / "best.pt", self._meta(val_miou=val.miou))
 
-    def _segmenter_config(self, points_per_frame: int, seed: int) -> SegmenterConfig:
-        """The segmenter of training and validation, with the run's switches."""
+    def _segmenter_config(self, points_per_frame: int, seed: int, source,
+                          estimate_up: bool = False) -> SegmenterConfig:
+        """The segmenter of training and validation, with the run's switches and the pose
+        conventions ``source`` declares (its world up left to estimate if ``estimate_up``)."""
         c = self.config
+        conventions = pose_conventions(source)
+        if estimate_up:
+            conventions.pop("world_up", None)
         return SegmenterConfig(points_per_frame=points_per_frame, seed=seed,
                                neighbourhood=c.neighbourhood, device="auto",
                                fusion_2d3d=c.fusion_2d3d, fusion_f2f=c.fusion_f2f,
-                               pixel_sampling=c.pixel_sampling)
+                               pixel_sampling=c.pixel_sampling, **conventions)
 
     # ---- files -----------------------------------------------------------------------------
     def _meta(self, **extra) -> dict:

@@ -318,13 +318,14 @@ def _update_floor(s: WorldState, pose: np.ndarray, cam_n: np.ndarray, cam_p: np.
     up_cam = pose[2, :3]  # internal +z in camera coordinates
     up_facing = _dot(cam_n, up_cam) > FLOOR_COS
     z = _dot(cam_p[up_facing], up_cam) + pose[2, 3]
-    bins = np.floor((z + FLOOR_RANGE_M) / FLOOR_BIN_M).astype(np.int64)
-    inside = (bins >= 0) & (bins < _BINS)
+    at = np.floor((z + FLOOR_RANGE_M) / FLOOR_BIN_M)  # float: a far pose must not wrap
+    inside = (at >= 0) & (at < _BINS)
+    bins = at[inside].astype(np.int64)
     hist = s.floor_hist.copy()
     a = area[up_facing][inside]
-    seen = np.bincount(bins[inside], a, _BINS)
+    seen = np.bincount(bins, a, _BINS)
     hist[:, 0] += seen
-    hist[:, 1] += np.bincount(bins[inside], a * z[inside], _BINS)
+    hist[:, 1] += np.bincount(bins, a * z[inside], _BINS)
     hist[:, 2] = np.maximum(hist[:, 2], np.convolve(seen, np.ones(3), mode="same"))
     return replace(s, floor_hist=hist, lowest_camera=min(s.lowest_camera, float(pose[2, 3])))
 
