@@ -40,15 +40,6 @@ class Dropped:
 
 
 @dataclass(frozen=True)
-class Refused:
-    """A frame refused on arrival (its index does not increase within the stream): REJECTED
-    under ``frame_errors=report``, else the end of the call, in frame order."""
-
-    request: pb.FrameRequest
-    message: str
-
-
-@dataclass(frozen=True)
 class End:
     """The client half-closed the stream: no more frames."""
 
@@ -62,7 +53,7 @@ class Fail:
     resume: bool = False  # drain: snapshot the session first, tell the client to resume
 
 
-Item = Pending | Dropped | Refused | End | Fail
+Item = Pending | Dropped | End | Fail
 
 
 class AllBacklog:

@@ -17,7 +17,7 @@ import grpc
 
 from fapc.pipeline import FrameError
 from fapc.server import codec
-from fapc.server.backlog import Dropped, Pending, Refused
+from fapc.server.backlog import Dropped, Pending
 from fapc.server.metrics import Metrics
 from fapc.server.session_config import check_result_size
 from fapc.server.sessions import ServiceError, Session
@@ -36,18 +36,20 @@ class FrameProcessor:
         self.frames_processed = 0  # frames fused since the server started
 
     def dropped(self, session: Session, item: Dropped) -> pb.FrameResult:
+        """DROPPED, or for an index not after the session's last frame the answer to a bad
+        frame (REJECTED under ``frame_errors=report``, else ServiceError)."""
+        request = pb.FrameRequest(index=item.index, timestamp=item.timestamp)
+        try:
+            _check_index(session, request)
+        except ServiceError as e:
+            return self._rejected(session, request, e)
         session.frames_dropped += 1
-        session.last_index = max(session.last_index, item.index)
+        session.last_index = item.index
         self.metrics.dropped.inc()
         self.metrics.frames.labels("dropped").inc()
         return codec.status_result(item.index, item.timestamp, pb.FRAME_STATUS_DROPPED,
                                    map_points=session.map_points,
                                    frames_dropped=session.frames_dropped)
-
-    def refused(self, session: Session, item: Refused) -> pb.FrameResult:
-        """A frame refused on arrival: REJECTED (``frame_errors=report``) or re-raised."""
-        error = ServiceError(grpc.StatusCode.FAILED_PRECONDITION, item.message)
-        return self._rejected(session, item.request, error)
 
     async def frame(self, session: Session, item: Pending) -> pb.FrameResult | None:
         """Step one frame under the session's lock; bad frames per ``frame_errors``."""

@@ -15,7 +15,7 @@ from collections.abc import AsyncIterator
 
 import grpc
 
-from fapc.server.backlog import Backlog, Dropped, End, Fail, Pending, Refused
+from fapc.server.backlog import Backlog, Dropped, End, Fail, Pending
 from fapc.server.fencing import Fence
 from fapc.server.frames import FrameProcessor
 from fapc.server.resume import Snapshotter
@@ -29,8 +29,9 @@ RESUME_TRAILER = (("x-fapc-resume", "1"),)  # a drained stream: resume the sessi
 
 async def read_requests(first: pb.FrameRequest, requests: AsyncIterator[pb.FrameRequest],
                         session: Session, backlog: Backlog) -> None:
-    """Requests -> backlog, then End (or Fail on a stream-level error)."""
-    last = -1
+    """Requests -> backlog, then End (or Fail on a stream-level error). Indices are
+    checked when a frame's turn comes, against the session's last frame: a frame rejected
+    meanwhile does not consume its index, so its corrected re-send is taken."""
     try:
         request: pb.FrameRequest | None = first
         while request is not None:
@@ -41,13 +42,7 @@ async def read_requests(first: pb.FrameRequest, requests: AsyncIterator[pb.Frame
                                        "session"))
                 return
             session.touch()
-            if request.index <= last:
-                await backlog.put(Refused(request, f"index: frame {request.index} after "
-                                          f"frame {last} in this stream; indices must "
-                                          "increase"))
-            else:
-                last = request.index
-                await backlog.put(Pending(request))
+            await backlog.put(Pending(request))
             request = await anext(requests, None)
         await backlog.put(End())
     except asyncio.CancelledError:
@@ -71,11 +66,8 @@ async def work(session: Session, backlog: Backlog, frames: FrameProcessor, fence
             if item.resume:  # drain: durable before the client resumes elsewhere
                 await fence.snapshot(session, "drain")
             raise ServiceError(item.code, item.message, RESUME_TRAILER if item.resume else ())
-        if isinstance(item, Dropped):
-            yield _stamp(session, frames.dropped(session, item))
-            continue
-        if isinstance(item, Refused):  # raises ServiceError unless frame_errors=report
-            yield _stamp(session, frames.refused(session, item))
+        if isinstance(item, Dropped):  # raises ServiceError when out of order (unless
+            yield _stamp(session, frames.dropped(session, item))  # frame_errors=report)
             continue
         result = await frames.frame(session, item)
         if result is not None:

@@ -20,6 +20,7 @@ from fapc.client import session_config
 from fapc.data.synthetic import SyntheticScan
 from fapc.pipeline import OnlineSegmenter, SegmenterConfig
 from fapc.server import LimitsConfig, codec
+from fapc.server.backlog import Dropped
 from fapc.v1 import service_pb2 as pb
 from fapc.wire import decode_color, decode_depth, decode_label_image, encode_label_image
 
@@ -290,13 +291,49 @@ async def test_report_policy_answers_bad_frames_in_stream(model, scan, frames):
         assert "pose" in results[1].error.message and results[1].num_points == 0
         # an index repeated within the stream is a bad frame too, not the end of the call
         assert results[3].error.code == grpc.StatusCode.FAILED_PRECONDITION.value[0]
-        assert "after frame 2 in this stream" in results[3].error.message
+        assert "not after the session's last frame 2" in results[3].error.message
         assert results[4].error.code == grpc.StatusCode.INVALID_ARGUMENT.value[0]
         assert "out of the map's reach" in results[4].error.message
         info = await s.stub.GetSession(pb.SessionRef(session_id=sid))
         assert (info.frames_processed, info.frames_rejected) == (3, 3)
         results, error = await stream(s.stub, sid, [dup])
         assert results[0].error.code == grpc.StatusCode.FAILED_PRECONDITION.value[0]
+
+
+async def test_a_rejected_frame_can_be_sent_again_under_its_index(model, scan, frames):
+    """frame_errors=report: the corrected frame of a rejected index, in the same stream,
+    is fused (it was refused "indices must increase"); a fused index stays taken."""
+    async with serving(model) as s:
+        sid = await new_session(s.stub, scan, frame_errors="report")
+        bad = request(frames[1], sid)
+        bad.pose.matrix[3] = float("nan")
+        results, error = await stream(s.stub, sid, [
+            request(frames[0], sid), bad, request(frames[1], sid), request(frames[1], sid),
+            request(frames[2], sid)])
+        assert error is None
+        assert [(r.index, pb.FrameStatus.Name(r.status)[13:]) for r in results] == [
+            (0, "PROCESSED"), (1, "REJECTED"), (1, "PROCESSED"), (1, "REJECTED"),
+            (2, "PROCESSED")]
+        assert "pose" in results[1].error.message
+        assert results[3].error.code == grpc.StatusCode.FAILED_PRECONDITION.value[0]
+        assert "not after the session's last frame 1" in results[3].error.message
+        info = await s.stub.GetSession(pb.SessionRef(session_id=sid))
+        assert (info.frames_processed, info.frames_rejected, info.last_frame_index) == (3, 2, 2)
+
+
+async def test_a_dropped_frame_out_of_order_is_refused_not_dropped(model, scan, frames):
+    """backlog=latest: a frame replaced before it started is DROPPED only when its index
+    comes after the session's last frame; an older index is a bad frame like any other."""
+    async with serving(model) as s:
+        sid = await new_session(s.stub, scan, backlog="latest", frame_errors="report")
+        results, _ = await stream(s.stub, sid, [request(frames[3], sid)])
+        assert results[0].status == pb.FRAME_STATUS_PROCESSED
+        server = s.server.servicer
+        session = server.sessions.get(sid)
+        stale = server.frames.dropped(session, Dropped(2, 0.0))
+        fresh = server.frames.dropped(session, Dropped(4, 0.0))
+    assert stale.status == pb.FRAME_STATUS_REJECTED and "not after" in stale.error.message
+    assert fresh.status == pb.FRAME_STATUS_DROPPED and session.last_index == 4
 
 
 @pytest.mark.parametrize("index", [1, 0])  # duplicate, out of order
