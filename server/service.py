@@ -162,6 +162,7 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
 
     async def CloseSession(self, request: pb.SessionRef,
                            context: grpc.aio.ServicerContext) -> pb.SessionInfo:
+        """The session's final counters: ``info()`` keeps its map size at the close."""
         try:
             session = self._lookup(request.session_id, touch=False)
             await self.close_session(session, CLIENT_CLOSE)
@@ -180,7 +181,6 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
         async with session.lock:
             if if_idle and not self.sessions.is_idle(session):
                 return False
-            info = session.info()
             if not await self.fence.final(session, client):
                 raise ServiceError(
                     grpc.StatusCode.UNAVAILABLE,
@@ -192,8 +192,6 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
         if backlog is not None:  # its next frame would find the session closed anyway
             backlog.interrupt(Fail(grpc.StatusCode.NOT_FOUND, f"session {session.id} was {reason}"))
         self.metrics.sessions_closed.labels("client" if client else "idle").inc()
-        log.debug("session final counters", extra={"session": session.id,
-                                                   "map_points": info.map_points})
         return True
 
     async def ResumeSession(self, request: pb.SessionRef,

@@ -74,6 +74,7 @@ class Session:
     stream: object | None = None  # the attached stream's token (at most one)
     principal: str = ""  # who created it (auth on); only they can reach it
     closed_reason: str = ""
+    final: tuple[int, int] = (0, 0)  # map points and memory bytes at the close
     snapshot_index: int | None = None  # last index the latest snapshot covers (None: none)
     snapshot_mark: tuple[int, ...] | None = None  # session_snapshot.progress() at it; None: never
     snapshot_at: float = field(default_factory=time.monotonic)  # when (every_s policy)
@@ -88,7 +89,7 @@ class Session:
 
     @property
     def map_points(self) -> int:
-        return self.segmenter.num_points if self.segmenter is not None else 0
+        return self.segmenter.num_points if self.segmenter is not None else self.final[0]
 
     def wait_for_step(self) -> None:
         """Worker thread: return once no frame of this session is being stepped."""
@@ -105,7 +106,7 @@ class Session:
 
     def memory_bytes(self) -> int:
         seg = self.segmenter
-        return int(seg.bytes_per_point() * seg.num_points) if seg is not None else 0
+        return int(seg.bytes_per_point() * seg.num_points) if seg is not None else self.final[1]
 
     def info(self) -> pb.SessionInfo:
         info = pb.SessionInfo(
@@ -266,13 +267,15 @@ class SessionManager:
         if self._open.pop(session.id, None) is None:
             return
         session.closed_reason = reason
+        session.final = (session.map_points, session.memory_bytes())  # CloseSession's answer
         session.segmenter = None  # a step still running in a worker keeps its own reference
         self._gone[session.id] = reason
         self._gone_owner[session.id] = session.principal
         while len(self._gone) > GONE_REMEMBERED:
             self._gone_owner.pop(self._gone.popitem(last=False)[0], None)
         log.info("session closed", extra={"session": session.id, "reason": reason,
-                                          "frames": session.frames_processed})
+                                          "frames": session.frames_processed,
+                                          "map_points": session.final[0]})
 
     def adopt(self, session: Session, held_points: int = 0) -> Session:
         """Open a session restored from a snapshot (same id); the one already open here

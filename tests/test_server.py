@@ -94,7 +94,8 @@ async def test_session_life_cycle_matches_the_pipeline_in_process(model, scan, f
         listed = await s.stub.ListSessions(pb.ListSessionsRequest())
         assert [x.session_id for x in listed.sessions] == [sid]
         closed = await s.stub.CloseSession(pb.SessionRef(session_id=sid))
-        assert closed.frames_processed == 3
+        assert closed.frames_processed == 3  # the final counters, not those of a freed map
+        assert (closed.map_points, closed.memory_bytes) == (info.map_points, info.memory_bytes)
         with pytest.raises(grpc.aio.AioRpcError) as e:
             await s.stub.GetSession(pb.SessionRef(session_id=sid))
         assert e.value.code() == grpc.StatusCode.NOT_FOUND and "closed" in e.value.details()
