@@ -70,8 +70,15 @@ class MapData:
     xyz: np.ndarray  # (N, 3) float32, world frame, metres
     color: np.ndarray  # (N, 3) uint8 RGB
     labels: np.ndarray  # (N,) uint8 class index 0..19
-    confidence: np.ndarray  # (N,) float32 in [0, 1]
-    observations: np.ndarray  # (N,) int32 frames that observed each point
+    confidence: np.ndarray  # (N,) float32 in [0, 1], the latest streamed value
+    observations: np.ndarray  # (N,) int32 frame pixels fused into each point
+    frames_observed: np.ndarray | None = None  # (N,) int32 frames that observed each point
+    #   (None from a server older than the field)
+
+    @property
+    def point_ids(self) -> np.ndarray:
+        """(N,) int64 the id of each row: a point's id is its row (FrameResult.point_ids)."""
+        return np.arange(len(self.xyz), dtype=np.int64)
 
     def __len__(self) -> int:
         return len(self.xyz)
@@ -142,6 +149,8 @@ class ServerInfo:
     torch_threads: int = 0
     uptime_s: float = 0.0
     serving: bool = True
+    class_names: tuple[str, ...] = ()  # name of each class index (ServerInfo.classes)
+    palette: np.ndarray | None = None  # (classes, 3) uint8 RGB the project draws them in
 
 
 def session_config(
@@ -269,6 +278,8 @@ def map_data(chunks: list[pb.MapChunk]) -> MapData:
         labels=cat("labels", np.uint8, 1),
         confidence=cat("confidence", np.float32, 1),
         observations=cat("observations", np.int32, 1),
+        frames_observed=cat("frames_observed", np.int32, 1)
+        if all(c.HasField("frames_observed") for c in chunks if c.num_points) else None,
     )
 
 
@@ -318,4 +329,7 @@ def server_info(msg: pb.ServerInfo) -> ServerInfo:
         torch_threads=msg.torch_threads,
         uptime_s=msg.uptime_s,
         serving=msg.serving,
+        class_names=tuple(c.name for c in msg.classes),
+        palette=np.array([(c.red, c.green, c.blue) for c in msg.classes],
+                         np.uint8).reshape(-1, 3),
     )

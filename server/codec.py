@@ -8,6 +8,7 @@ from typing import NamedTuple
 import numpy as np
 
 from fapc.data.frame import Frame, Intrinsics
+from fapc.data.labels import CLASS_NAMES, PALETTE, SCANNET20_NYU40_IDS
 from fapc.pipeline import FrameOutput, MapPoints
 from fapc.server.guards import check_jpeg
 from fapc.v1 import service_pb2 as pb
@@ -21,7 +22,8 @@ from fapc.wire import (
     pose_from_pb,
 )
 
-MAP_BYTES_PER_POINT = 12 + 3 + 1 + 4 + 4  # xyz f32, colour u8, label u8, confidence, obs i32
+# xyz f32, colour u8, label u8, confidence f32, observations and frames i32, id i64
+MAP_BYTES_PER_POINT = 12 + 3 + 1 + 4 + 4 + 4 + 8
 MESSAGE_OVERHEAD = 4096  # bytes kept free in each map chunk for framing and small fields
 RESULT_BYTES_PER_POINT = 8 + 12 + 1 + 4  # id i64, xyz f32, label u8, confidence f32
 
@@ -116,6 +118,13 @@ def status_result(
     return msg
 
 
+def label_classes() -> list[pb.LabelClass]:
+    """``ServerInfo.classes``: entry i names class index i, with its NYU40 id and colour."""
+    return [pb.LabelClass(name=name, nyu40_id=nyu40, red=int(r), green=int(g), blue=int(b))
+            for name, nyu40, (r, g, b) in zip(CLASS_NAMES, SCANNET20_NYU40_IDS, PALETTE,
+                                              strict=True)]
+
+
 def map_chunk_points(max_message_bytes: int, requested: int) -> int:
     """Points per GetMap chunk so that each chunk stays under the message limit."""
     fit = max(1, (max_message_bytes - MESSAGE_OVERHEAD) // MAP_BYTES_PER_POINT)
@@ -138,4 +147,7 @@ def map_chunks(points: MapPoints, per_chunk: int) -> Iterator[pb.MapChunk]:
             labels=array_to_pb(points.labels[part].astype(np.uint8, copy=False)),
             confidence=array_to_pb(points.confidence[part].astype(np.float32, copy=False)),
             observations=array_to_pb(points.observations[part].astype(np.int32, copy=False)),
+            frames_observed=array_to_pb(points.frames_observed[part].astype(np.int32,
+                                                                           copy=False)),
+            point_ids=array_to_pb(np.arange(start, end, dtype=np.int64)),  # id = row
         )

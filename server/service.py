@@ -21,6 +21,7 @@ import grpc
 import torch
 
 import fapc
+from fapc.data.labels import IGNORE
 from fapc.model import FAPCNet
 from fapc.server import codec
 from fapc.server.auth import current_principal
@@ -266,7 +267,8 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
             device=self.device,
             limits=self._limits(), load=load, workers=self.workers,
             torch_threads=self.torch_threads, uptime_s=time.monotonic() - self.started,
-            serving=self.ready and not self.draining,
+            serving=self.ready and not self.draining, classes=codec.label_classes(),
+            no_label=IGNORE,
         )
 
     async def GetMap(self, request: pb.GetMapRequest,

@@ -75,7 +75,8 @@ async def get_map(stub, sid, per_chunk=0) -> dict[str, np.ndarray]:
                                                             max_points_per_chunk=per_chunk))]
     out = {}
     for name, dtype in (("xyz", "<f4"), ("color", "u1"), ("labels", "u1"),
-                        ("confidence", "<f4"), ("observations", "<i4")):
+                        ("confidence", "<f4"), ("observations", "<i4"),
+                        ("frames_observed", "<i4"), ("point_ids", "<i8")):
         parts = [np.frombuffer(getattr(c, name).data, dtype) for c in chunks]
         out[name] = np.concatenate(parts) if parts else np.zeros(0, dtype)
     out["chunks"] = np.array([c.num_points for c in chunks])

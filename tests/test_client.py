@@ -81,6 +81,8 @@ def test_replay_yields_typed_results_and_the_map_writes_ply(client, scan, tmp_pa
     assert len(whole) == info.map_points
     assert set(results[-1].point_ids.tolist()) <= set(range(len(whole)))
     np.testing.assert_array_equal(whole.xyz[results[-1].point_ids], results[-1].xyz)
+    assert whole.frames_observed.max() <= 4 and (whole.frames_observed >= 1).all()
+    np.testing.assert_array_equal(whole.point_ids, np.arange(len(whole)))
     chunked = client.get_map(replay.session_id, max_points_per_chunk=97)
     np.testing.assert_array_equal(chunked.xyz, whole.xyz)
     rows = read_ply(whole.write_ply(tmp_path / "map.ply"))
@@ -154,6 +156,7 @@ def test_session_calls_and_errors_are_the_librarys_own(client, scan):
     assert session.intrinsics == scan.intrinsics and session.limits.max_sessions == 4
     info = client.server_info()
     assert info.model == "untrained" and info.serving and info.load["sessions"] >= 1
+    assert info.class_names[:2] == ("wall", "floor") and info.palette.shape == (20, 3)
     assert [s.id for s in client.list_sessions()] == [session.id]
     frames = list(scan)
     assert len(list(client.stream(session, frames[:2]))) == 2

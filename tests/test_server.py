@@ -46,7 +46,8 @@ def arrays(result: pb.FrameResult):
 
 def same_map(a, b) -> bool:
     return all(np.array_equal(a[k], b[k]) for k in ("xyz", "color", "labels", "confidence",
-                                                     "observations"))
+                                                     "observations", "frames_observed",
+                                                     "point_ids"))
 
 
 # ---------------------------------------------------------------- life cycle

@@ -244,6 +244,50 @@ async def test_a_resume_refused_for_its_state_fences_nobody(model, scan, frames,
         assert error is None and results[0].snapshot_index == 2  # a's writes still land
 
 
+
+def _before_frame_counts(arrays: dict) -> dict:
+    """The tree as releases before ``frames_observed`` wrote it: no ``frames`` slot, the
+    confidences stored as float16."""
+    meta = [m for m in json.loads(arrays["slots"].tobytes()) if m["name"] != "frames"]
+    for m in meta:
+        if m["name"] == "conf":
+            m["dtype"] = "<f2"
+    arrays = {k: v for k, v in arrays.items() if k != "slot/frames"}
+    arrays["slot/conf"] = arrays["slot/conf"].astype(np.float16)
+    arrays["slots"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
+    return arrays
+
+
+async def test_a_snapshot_from_before_frame_counts_resumes_with_them_derived(model, scan,
+                                                                             frames, tmp_path):
+    """Its points count at most min(observations, frames fused) frames (an upper bound);
+    later frames count one each, and results and map still agree on the (float16)
+    confidences it stores."""
+    config = snap_config(tmp_path, every_frames=1)
+    store = LocalDirStore(tmp_path / "snaps")
+    async with serving(model, config) as s:
+        sid = await new_session(s.stub, scan)
+        await stream(s.stub, sid, [request(f, sid) for f in frames[:3]])
+        before = await get_map(s.stub, sid)
+    rewrite(store, sid, lambda snap: replace(snap, state=_join(
+        snap.state, _split(snap.state)[0],
+        _tree_arrays(_split(snap.state)[1], _before_frame_counts))))
+    async with serving(model, config) as s:
+        assert (await s.stub.ResumeSession(pb.SessionRef(session_id=sid))).resumed
+        resumed = await get_map(s.stub, sid)
+        np.testing.assert_array_equal(resumed["frames_observed"],
+                                      np.minimum(before["observations"], 3))
+        assert (resumed["frames_observed"] >= before["frames_observed"]).all()
+        results, error = await stream(s.stub, sid, [request(frames[3], sid)])
+        after = await get_map(s.stub, sid)
+    assert error is None
+    ids = np.frombuffer(results[0].point_ids.data, "<i8")
+    np.testing.assert_array_equal(after["confidence"][ids],
+                                  np.frombuffer(results[0].confidence.data, "<f4"))
+    old = ids[ids < len(before["labels"])]
+    np.testing.assert_array_equal(after["frames_observed"][old],
+                                  resumed["frames_observed"][old] + 1)
+
 # ------------------------------------------------------------------ limits
 
 

@@ -182,7 +182,7 @@ class OnlineSegmenter:
             own = unc if mc.f2f_uncertainty == "fused" or not c.fusion_f2f else \
                 uncertainty(self.model.classify(conv), mc.uncertainty).cpu().numpy()
         labels = labels.cpu().numpy().astype(np.uint8)
-        confidence = confidence.cpu().numpy().astype(np.float32)
+        confidence = memory.stored_confidence(tree, confidence.cpu().numpy())  # as stored
         memory.record_predictions(tree, ids, conv, own, labels, confidence, c.fusion_f2f)
         timings["memory_update"] = _ms(t)
         return _Step(ids, inverse.astype(np.int64), kept, logits, labels, confidence,
@@ -204,13 +204,15 @@ class OnlineSegmenter:
 
     # ---- the map -----------------------------------------------------------------------
     def map_points(self) -> MapPoints:
-        """Copies of every map point's position, colour, label, confidence, observations."""
+        """Copies of every map point's position, colour, label, confidence, observation and
+        frame counts."""
         if self.num_points == 0:
             return empty_points()
         t = self.tree
         return MapPoints(
             t.xyz.copy(), t.slot(memory.COLOR).copy(), t.slot(memory.LABEL).copy(),
             t.slot(memory.CONF).astype(np.float32), t.observations.astype(np.int32),
+            t.slot(memory.FRAMES).copy(),
         )
 
     def render_labels(

@@ -62,6 +62,7 @@ def _restore(cls: type, header: dict[str, Any], tree_bytes: bytes, model: Any) -
     if json.loads(json.dumps(seg.model.config.to_dict())) != header["model_config"]:
         raise ValueError("state was made with a different model configuration")
     tree = GLTree.from_bytes(tree_bytes)
+    memory.add_missing_slots(tree)  # an older release's snapshot
     memory.check_slots(tree, seg.model.feature_2d_dim, seg.model.feature_dim)
     seg.tree = tree
     seg.frames_seen = int(header["frames_seen"])

@@ -100,7 +100,8 @@ class FrameOutput(NamedTuple):
     point_ids: np.ndarray  # (N,) int64 map ids touched by the frame, ascending
     xyz: np.ndarray  # (N, 3) float32 world metres (the map point positions)
     labels: np.ndarray  # (N,) uint8 class index 0..19
-    confidence: np.ndarray  # (N,) float32 in [0, 1], softmax probability of the label
+    confidence: np.ndarray  # (N,) float32 in [0, 1], softmax probability of the label,
+    #   as the map stores it (MapPoints.confidence holds the same values)
     uncertainty: np.ndarray  # (N,) float32 the model's uncertainty (ModelConfig.uncertainty)
     timings_ms: dict[str, float]  # TIMING_KEYS -> ms, and "label_image" when one was made
     map_points: int  # map size after the frame
@@ -113,10 +114,12 @@ class MapPoints(NamedTuple):
     xyz: np.ndarray  # (N, 3) float32 world metres
     color: np.ndarray  # (N, 3) uint8 RGB of the latest observation
     labels: np.ndarray  # (N,) uint8 class index (255 = never classified)
-    confidence: np.ndarray  # (N,) float32
+    confidence: np.ndarray  # (N,) float32 of the latest FrameOutput.confidence
     observations: np.ndarray  # (N,) int32 times the point was fused from a frame pixel
+    frames_observed: np.ndarray  # (N,) int32 frames that fused into the point, once each
 
 
 def empty_points() -> MapPoints:
     return MapPoints(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8),
-                     np.zeros(0, np.uint8), np.zeros(0, np.float32), np.zeros(0, np.int32))
+                     np.zeros(0, np.uint8), np.zeros(0, np.float32), np.zeros(0, np.int32),
+                     np.zeros(0, np.int32))

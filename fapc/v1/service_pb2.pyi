@@ -197,7 +197,7 @@ class GetMapRequest(_message.Message):
     def __init__(self, session_id: _Optional[str] = ..., max_points_per_chunk: _Optional[int] = ...) -> None: ...
 
 class MapChunk(_message.Message):
-    __slots__ = ("offset", "num_points", "total_points", "xyz", "color", "labels", "confidence", "observations")
+    __slots__ = ("offset", "num_points", "total_points", "xyz", "color", "labels", "confidence", "observations", "frames_observed", "point_ids")
     OFFSET_FIELD_NUMBER: _ClassVar[int]
     NUM_POINTS_FIELD_NUMBER: _ClassVar[int]
     TOTAL_POINTS_FIELD_NUMBER: _ClassVar[int]
@@ -206,6 +206,8 @@ class MapChunk(_message.Message):
     LABELS_FIELD_NUMBER: _ClassVar[int]
     CONFIDENCE_FIELD_NUMBER: _ClassVar[int]
     OBSERVATIONS_FIELD_NUMBER: _ClassVar[int]
+    FRAMES_OBSERVED_FIELD_NUMBER: _ClassVar[int]
+    POINT_IDS_FIELD_NUMBER: _ClassVar[int]
     offset: int
     num_points: int
     total_points: int
@@ -214,7 +216,9 @@ class MapChunk(_message.Message):
     labels: _types_pb2.Array
     confidence: _types_pb2.Array
     observations: _types_pb2.Array
-    def __init__(self, offset: _Optional[int] = ..., num_points: _Optional[int] = ..., total_points: _Optional[int] = ..., xyz: _Optional[_Union[_types_pb2.Array, _Mapping]] = ..., color: _Optional[_Union[_types_pb2.Array, _Mapping]] = ..., labels: _Optional[_Union[_types_pb2.Array, _Mapping]] = ..., confidence: _Optional[_Union[_types_pb2.Array, _Mapping]] = ..., observations: _Optional[_Union[_types_pb2.Array, _Mapping]] = ...) -> None: ...
+    frames_observed: _types_pb2.Array
+    point_ids: _types_pb2.Array
+    def __init__(self, offset: _Optional[int] = ..., num_points: _Optional[int] = ..., total_points: _Optional[int] = ..., xyz: _Optional[_Union[_types_pb2.Array, _Mapping]] = ..., color: _Optional[_Union[_types_pb2.Array, _Mapping]] = ..., labels: _Optional[_Union[_types_pb2.Array, _Mapping]] = ..., confidence: _Optional[_Union[_types_pb2.Array, _Mapping]] = ..., observations: _Optional[_Union[_types_pb2.Array, _Mapping]] = ..., frames_observed: _Optional[_Union[_types_pb2.Array, _Mapping]] = ..., point_ids: _Optional[_Union[_types_pb2.Array, _Mapping]] = ...) -> None: ...
 
 class SessionInfo(_message.Message):
     __slots__ = ("session_id", "name", "config", "created_unix", "last_active_unix", "frames_processed", "frames_dropped", "frames_rejected", "frames_skipped", "map_points", "last_frame_index", "streaming", "memory_bytes", "snapshot_index")
@@ -279,7 +283,7 @@ class ServerLoad(_message.Message):
     def __init__(self, sessions: _Optional[int] = ..., streaming_sessions: _Optional[int] = ..., queued_frames: _Optional[int] = ..., busy_workers: _Optional[int] = ..., frames_processed: _Optional[int] = ..., map_points: _Optional[int] = ...) -> None: ...
 
 class ServerInfo(_message.Message):
-    __slots__ = ("version", "model", "device", "limits", "load", "workers", "torch_threads", "uptime_s", "serving")
+    __slots__ = ("version", "model", "device", "limits", "load", "workers", "torch_threads", "uptime_s", "serving", "classes", "no_label")
     VERSION_FIELD_NUMBER: _ClassVar[int]
     MODEL_FIELD_NUMBER: _ClassVar[int]
     DEVICE_FIELD_NUMBER: _ClassVar[int]
@@ -289,6 +293,8 @@ class ServerInfo(_message.Message):
     TORCH_THREADS_FIELD_NUMBER: _ClassVar[int]
     UPTIME_S_FIELD_NUMBER: _ClassVar[int]
     SERVING_FIELD_NUMBER: _ClassVar[int]
+    CLASSES_FIELD_NUMBER: _ClassVar[int]
+    NO_LABEL_FIELD_NUMBER: _ClassVar[int]
     version: str
     model: str
     device: str
@@ -298,4 +304,20 @@ class ServerInfo(_message.Message):
     torch_threads: int
     uptime_s: float
     serving: bool
-    def __init__(self, version: _Optional[str] = ..., model: _Optional[str] = ..., device: _Optional[str] = ..., limits: _Optional[_Union[ServerLimits, _Mapping]] = ..., load: _Optional[_Union[ServerLoad, _Mapping]] = ..., workers: _Optional[int] = ..., torch_threads: _Optional[int] = ..., uptime_s: _Optional[float] = ..., serving: _Optional[bool] = ...) -> None: ...
+    classes: _containers.RepeatedCompositeFieldContainer[LabelClass]
+    no_label: int
+    def __init__(self, version: _Optional[str] = ..., model: _Optional[str] = ..., device: _Optional[str] = ..., limits: _Optional[_Union[ServerLimits, _Mapping]] = ..., load: _Optional[_Union[ServerLoad, _Mapping]] = ..., workers: _Optional[int] = ..., torch_threads: _Optional[int] = ..., uptime_s: _Optional[float] = ..., serving: _Optional[bool] = ..., classes: _Optional[_Iterable[_Union[LabelClass, _Mapping]]] = ..., no_label: _Optional[int] = ...) -> None: ...
+
+class LabelClass(_message.Message):
+    __slots__ = ("name", "nyu40_id", "red", "green", "blue")
+    NAME_FIELD_NUMBER: _ClassVar[int]
+    NYU40_ID_FIELD_NUMBER: _ClassVar[int]
+    RED_FIELD_NUMBER: _ClassVar[int]
+    GREEN_FIELD_NUMBER: _ClassVar[int]
+    BLUE_FIELD_NUMBER: _ClassVar[int]
+    name: str
+    nyu40_id: int
+    red: int
+    green: int
+    blue: int
+    def __init__(self, name: _Optional[str] = ..., nyu40_id: _Optional[int] = ..., red: _Optional[int] = ..., green: _Optional[int] = ..., blue: _Optional[int] = ...) -> None: ...

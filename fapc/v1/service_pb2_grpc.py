@@ -91,8 +91,10 @@ class SegmentationServiceServicer:
 
     def StreamFrames(self, request_iterator, context):
         """Stream a session's frames and receive one FrameResult per frame, in frame order.
-        The session id is in the first FrameRequest and in the `x-fapc-session` request
-        metadata (so a proxy can route on it). One stream per session at a time: a new
+        Required: the session id in the first FrameRequest (session_id). Optional: the same id
+        in the `x-fapc-session` request metadata, for a proxy that routes on it; when both are
+        set and differ, the call ends FAILED_PRECONDITION ("session_id: the first frame names
+        ... but x-fapc-session metadata names ..."). One stream per session at a time: a new
         stream takes the session over, the old one ends ABORTED after its frame in progress.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
