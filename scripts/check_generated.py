@@ -15,12 +15,13 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def main() -> int:
-    protos = sorted((ROOT / "proto").rglob("*.proto"))
+    sys.path.insert(0, str(ROOT / "scripts"))
+    from gen_proto import fapc_protos, generate
+
+    protos = fapc_protos()  # proto/grpc/health/v1 is grpcio-health-checking's to generate
     if not protos:
         print("no .proto files yet: nothing to check")
         return 0
-    sys.path.insert(0, str(ROOT / "scripts"))
-    from gen_proto import generate
 
     with tempfile.TemporaryDirectory() as tmp:
         generate(Path(tmp))

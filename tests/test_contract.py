@@ -1,18 +1,22 @@
 """What a client written from proto/ and docs/ alone relies on, through a real server:
 map rows and the ids results name, frame counts, confidences that agree, the label
-classes."""
+classes, and the standard health proto shipped."""
 
 from __future__ import annotations
 
 from collections import Counter
+from pathlib import Path
 
 import numpy as np
 import pytest
 from _servers import get_map, new_session, request, serving, stream
+from google.protobuf import descriptor_pb2
 
 from fapc.data.labels import CLASS_NAMES, IGNORE, PALETTE, SCANNET20_NYU40_IDS
 from fapc.data.synthetic import SyntheticScan
 from fapc.v1 import service_pb2 as pb
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
@@ -71,3 +75,28 @@ async def test_server_info_names_the_classes_and_their_colours(model):
     np.testing.assert_array_equal([(c.red, c.green, c.blue) for c in info.classes], PALETTE)
     assert info.no_label == IGNORE == 255
 
+
+def test_the_shipped_health_proto_is_the_one_the_server_serves(tmp_path):
+    """proto/grpc/health/v1/health.proto (for clients in other languages) describes what
+    grpcio-health-checking serves: same messages, fields and methods."""
+    from grpc_health.v1 import health_pb2
+    from grpc_tools import protoc
+
+    out = tmp_path / "health.pb"
+    assert protoc.main(["protoc", f"-I{ROOT / 'proto'}", f"--descriptor_set_out={out}",
+                        "grpc/health/v1/health.proto"]) == 0
+    shipped = descriptor_pb2.FileDescriptorSet.FromString(out.read_bytes()).file[0]
+    served = descriptor_pb2.FileDescriptorProto()
+    health_pb2.DESCRIPTOR.CopyToProto(served)
+    for proto in (shipped, served):  # the file's name and language options are not wire
+        proto.ClearField("options")
+        proto.ClearField("name")  # grpcio-health-checking's is grpc_health/v1/health.proto
+        _strip_json_names(proto.message_type)  # protoc adds them, the package's lacks them
+    assert shipped == served
+
+
+def _strip_json_names(messages) -> None:
+    for message in messages:
+        for field in message.field:
+            field.ClearField("json_name")
+        _strip_json_names(message.nested_type)

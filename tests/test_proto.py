@@ -16,7 +16,7 @@ from fapc import wire
 from fapc.v1 import types_pb2 as tpb
 
 ROOT = Path(__file__).resolve().parents[1]
-PROTOS = sorted((ROOT / "proto").rglob("*.proto"))
+PROTOS = sorted((ROOT / "proto" / "fapc").rglob("*.proto"))  # ours; grpc/health is gRPC's
 
 
 def test_regenerating_the_proto_changes_nothing(tmp_path):
