@@ -38,6 +38,7 @@ from fapc.model import (
 from fapc.server import auth, guards, tls
 from fapc.server.config import ModelSettings, ServerConfig
 from fapc.server.service import SERVICE_NAME, SegmentationServicer
+from fapc.server.warmup import warm_up
 from fapc.v1 import service_pb2_grpc as pb_grpc
 
 log = logging.getLogger(__name__)
@@ -180,13 +181,16 @@ class FapcServer:
             await self.health.set(name, status)
 
     async def start(self, model: FAPCNet | None = None, model_name: str = "") -> None:
-        """Listen (health NOT_SERVING), load the model off the loop, then SERVING."""
+        """Listen (health NOT_SERVING), load the model and warm up off the loop (calls
+        meanwhile: UNAVAILABLE), then SERVING: the first frame is served at full speed."""
         await self._set_health(health_pb2.HealthCheckResponse.NOT_SERVING)
         await self.grpc.start()
         try:
             if model is None:
                 model, model_name = await asyncio.to_thread(_load_model_checked,
                                                             self.config.model)
+            with _Starting("model", "warm-up failed", errors=(RuntimeError, ValueError)):
+                await asyncio.to_thread(warm_up, model, self.config)
             if self.servicer.snapshots is not None:  # an unreachable store fails the start
                 with _Starting(_store_setting(self.config)):
                     await asyncio.to_thread(self.servicer.snapshots.check)

@@ -88,7 +88,8 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
     @property
     def sessions(self) -> SessionManager:
         if self._sessions is None:
-            raise ServiceError(grpc.StatusCode.UNAVAILABLE, "the model is still loading")
+            raise ServiceError(grpc.StatusCode.UNAVAILABLE,
+                               "the server is still starting (loading the model, warming up)")
         return self._sessions
 
     # ------------------------------------------------------------ helpers

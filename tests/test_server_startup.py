@@ -291,3 +291,54 @@ async def test_a_not_yet_valid_certificate_starts_with_a_warning(model, tmp_path
         await server.stop(0)
     warning, = (r.getMessage() for r in caplog.records if r.name == "fapc.server.tls")
     assert f"the certificate is not valid before {NOW + DAY:%Y-%m-%d %H:%M:%S} UTC" in warning
+
+
+# ---------------------------------------------------------------- warm-up
+
+_FIRST_FRAMES = """
+import asyncio, logging, sys
+import grpc
+from numba.core.registry import CPUDispatcher
+from fapc.client import frame_request, session_config
+from fapc.data.synthetic import SyntheticScan
+from fapc.server import MetricsConfig, ServerConfig, create_server
+from fapc.server.config import ModelSettings
+from fapc.v1 import service_pb2 as pb, service_pb2_grpc as pb_grpc
+
+def compiled():
+    return {f"{m}.{n}": len(d.signatures) for m, mod in list(sys.modules.items())
+            if m.startswith("fapc") for n, d in vars(mod).items() if isinstance(d, CPUDispatcher)}
+
+async def main():
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    config = ServerConfig(host="127.0.0.1", port=0, metrics=MetricsConfig(port=-1),
+                          model=ModelSettings(weights="untrained"))
+    server, port = await create_server(config)
+    before = compiled()
+    scan = SyntheticScan(1, num_frames=4, width=96, height=72)
+    async with grpc.aio.insecure_channel(f"127.0.0.1:{port}") as channel:
+        stub = pb_grpc.SegmentationServiceStub(channel)
+        sid = (await stub.CreateSession(session_config(scan.intrinsics, label_image=True))
+               ).session_id
+        async for r in stub.StreamFrames(iter([frame_request(f, session_id=sid) for f in scan])):
+            assert r.status == pb.FRAME_STATUS_PROCESSED, r
+        [c async for c in stub.GetMap(pb.GetMapRequest(session_id=sid))]
+    await server.stop(0)
+    new = {k: v for k, v in compiled().items() if v != before.get(k, 0)}
+    print("compiled by the frames:", new)
+
+asyncio.run(main())
+"""
+
+
+def test_the_server_is_serving_only_once_its_first_frames_need_no_compiling():
+    """Health said SERVING while the numba kernels still had to compile: the first frame
+    took 10-25x the others. Start-up warms up first (a fresh process, so that no other
+    test compiled them), saying so in the log."""
+    out = subprocess.run([sys.executable, "-c", _FIRST_FRAMES], capture_output=True,
+                         text=True, timeout=600, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert out.returncode == 0, out.stderr
+    assert "compiled by the frames: {}" in out.stdout, out.stdout
+    log = out.stderr.splitlines()
+    warming = next(i for i, line in enumerate(log) if line.startswith("warming up"))
+    assert log[warming + 1:].index("warm-up done") < log[warming + 1:].index("server ready")
