@@ -47,7 +47,7 @@ spec:
             - { name: FAPC_SNAPSHOTS_REDIS_URL, value: "redis://fapc-redis:6379/0" }
             - { name: FAPC_SNAPSHOTS_TTL_S, value: "86400" }
             # a session's snapshot must fit Redis's largest value (proto-max-bulk-len,
-            # 512 MB): about 1.9 million points at ~285 B each; the server warns otherwise
+            # 512 MB): about 1.8 million points at ~291 B each; the server warns otherwise
             - { name: FAPC_LIMITS_MAX_POINTS_PER_SESSION, value: "1500000" }
           ports:
             - { name: grpc, containerPort: 50051 }
