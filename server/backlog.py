@@ -40,6 +40,16 @@ class Dropped:
 
 
 @dataclass(frozen=True)
+class Refused:
+    """A frame refused on arrival (its index is out of range): REJECTED under
+    ``frame_errors=report``, else the end of the call, in frame order."""
+
+    request: pb.FrameRequest
+    message: str
+    code: grpc.StatusCode = grpc.StatusCode.FAILED_PRECONDITION
+
+
+@dataclass(frozen=True)
 class End:
     """The client half-closed the stream: no more frames."""
 
@@ -53,7 +63,7 @@ class Fail:
     resume: bool = False  # drain: snapshot the session first, tell the client to resume
 
 
-Item = Pending | Dropped | End | Fail
+Item = Pending | Dropped | Refused | End | Fail
 
 
 class AllBacklog:

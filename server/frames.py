@@ -17,7 +17,7 @@ import grpc
 
 from fapc.pipeline import FrameError
 from fapc.server import codec
-from fapc.server.backlog import Dropped, Pending
+from fapc.server.backlog import Dropped, Pending, Refused
 from fapc.server.metrics import Metrics
 from fapc.server.session_config import check_result_size
 from fapc.server.sessions import ServiceError, Session
@@ -50,6 +50,11 @@ class FrameProcessor:
         return codec.status_result(item.index, item.timestamp, pb.FRAME_STATUS_DROPPED,
                                    map_points=session.map_points,
                                    frames_dropped=session.frames_dropped)
+
+    def refused(self, session: Session, item: Refused) -> pb.FrameResult:
+        """A frame refused on arrival: REJECTED (``frame_errors=report``) or re-raised."""
+        error = ServiceError(item.code, item.message)
+        return self._rejected(session, item.request, error)
 
     async def frame(self, session: Session, item: Pending) -> pb.FrameResult | None:
         """Step one frame under the session's lock; bad frames per ``frame_errors``."""

@@ -42,6 +42,7 @@ from fapc.server.sessions import (
 )
 from fapc.server.snapshot_redis import RedisStore
 from fapc.server.snapshots import (
+    HEAD_BYTES,
     LocalDirStore,
     SessionSnapshot,
     SnapshotCorrupt,
@@ -53,6 +54,7 @@ from fapc.server.snapshots import (
     check_id,
     decode_snapshot,
     encode_snapshot,
+    header_owner,
 )
 from fapc.v1 import service_pb2 as pb
 
@@ -109,14 +111,18 @@ class Snapshotter:
                         extra={"store": self.store.describe()})
 
     def due(self, session: Session, now: float | None = None) -> bool:
-        """Whether the periodic policy asks for a snapshot of ``session`` now."""
+        """Whether the periodic policy asks for a snapshot of ``session`` now: after its
+        first frame (so that it is resumable from its first result on), then after each
+        ``every_frames``-th frame of its life, or ``every_s`` seconds after the last."""
         if session.snapshot_mark == progress(session):
             return False
         cfg, now = self.config, time.monotonic() if now is None else now
         done = sum(session.snapshot_mark[:3]) if session.snapshot_mark is not None else 0
-        since = sum(progress(session)[:3]) - done
-        by_count = cfg.every_frames > 0 and since >= cfg.every_frames
-        by_time = cfg.every_s > 0 and now - session.snapshot_at >= cfg.every_s
+        total = sum(progress(session)[:3])  # frames fused, dropped or skipped
+        first = session.snapshot_mark is None and total > 0
+        by_count = cfg.every_frames > 0 and (
+            first or total // cfg.every_frames > done // cfg.every_frames)
+        by_time = cfg.every_s > 0 and (first or now - session.snapshot_at >= cfg.every_s)
         return by_count or by_time
 
     async def _run(self, fn, *args):
@@ -289,8 +295,14 @@ async def stale_many(snapshots: Snapshotter | None, sessions: Sequence[Session],
 
 async def _owned_snapshot(snapshots: Snapshotter, session_id: str, principal: str | None,
                           missing: ServiceError) -> SessionSnapshot:
-    """The session's latest snapshot, if ``principal`` (None: auth off) owns it."""
+    """The session's latest snapshot, if ``principal`` (None: auth off) owns it. With a
+    principal, the blob's first bytes are read alone first: another's id is answered after
+    the same one store read as an unknown id, not after reading and verifying its map."""
     try:
+        if principal is not None:
+            head = await snapshots._run(snapshots.store.get, session_id, HEAD_BYTES)
+            if head is None or header_owner(head) not in (principal, None):
+                raise missing
         snap = await snapshots.load(session_id)
     except SnapshotRefused as e:
         if principal is not None and e.principal is not None and e.principal != principal:

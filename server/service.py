@@ -110,6 +110,7 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
             idle_timeout_s=lim.idle_timeout_s, max_points_per_session=lim.max_points_per_session,
             max_points_per_frame=lim.max_points_per_frame,
             max_queued_frames=lim.max_queued_frames, max_points_total=lim.max_points_total,
+            max_frame_pixels=lim.max_frame_pixels,
         )
 
     def _lookup(self, session_id: str, *, touch: bool = True) -> Session:
@@ -372,6 +373,9 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
             except ServiceError as e:  # its final snapshot failed: kept, retried later
                 log.warning("idle session kept open", extra={"session": session.id,
                                                              "error": e.message})
+            except Exception:  # a bug in one session must not keep the others open
+                log.exception("idle session could not be closed",
+                              extra={"session": session.id})
         return freed
 
     async def check_streams(self) -> int:

@@ -9,14 +9,17 @@ import math
 import grpc
 
 from fapc.data.frame import Intrinsics
+from fapc.geometry.frames import unit_up
 from fapc.pipeline import SegmenterConfig
 from fapc.server import codec
 from fapc.server.config import ServerConfig
 from fapc.server.errors import ServiceError
 from fapc.v1 import service_pb2 as pb
+from fapc.v1 import types_pb2 as tpb
 from fapc.wire import DEFAULT_DEPTH_SCALE, WireError, intrinsics_from_pb
 
 MAX_NAME_BYTES = 200
+CAMERA_AXES = {tpb.CAMERA_AXES_OPENCV: "opencv", tpb.CAMERA_AXES_OPENGL: "opengl"}
 
 
 def effective_config(request: pb.SessionConfig, config: ServerConfig, model_name: str
@@ -30,6 +33,9 @@ def effective_config(request: pb.SessionConfig, config: ServerConfig, model_name
     except WireError as e:
         raise ServiceError(bad, str(e)) from None
     lim, seg = config.limits, config.segmenter
+    if k.width * k.height > lim.max_frame_pixels:
+        raise ServiceError(bad, f"intrinsics: {k.width}x{k.height} is {k.width * k.height} "
+                           f"pixels, over the server's max_frame_pixels {lim.max_frame_pixels}")
     out = pb.SessionConfig()
     out.CopyFrom(request)
     if request.model and request.model != model_name:
@@ -62,7 +68,27 @@ def effective_config(request: pb.SessionConfig, config: ServerConfig, model_name
     out.results.points = request.results.points if request.results.HasField("points") else True
     out.results.label_image = request.results.label_image
     check_result_size(out, k, lim.max_message_bytes, out.results.label_image)
+    _world_conventions(request, out)
     return out, k
+
+
+def _world_conventions(request: pb.SessionConfig, out: pb.SessionConfig) -> None:
+    """Check and fill camera_axes, world_up (normalised) and floor_height."""
+    bad = grpc.StatusCode.INVALID_ARGUMENT
+    if request.camera_axes not in tpb.CameraAxes.values():
+        raise ServiceError(bad, f"camera_axes: {request.camera_axes} is not a CameraAxes "
+                           f"({', '.join(f'{v} {k}' for k, v in tpb.CameraAxes.items())})")
+    out.camera_axes = request.camera_axes or tpb.CAMERA_AXES_OPENCV
+    if request.HasField("world_up"):
+        v = request.world_up
+        try:
+            up = unit_up((v.x, v.y, v.z))
+        except ValueError as e:
+            raise ServiceError(bad, f"{e} (a direction, any length)") from None
+        out.world_up.x, out.world_up.y, out.world_up.z = (float(c) for c in up)
+    if request.HasField("floor_height") and not math.isfinite(request.floor_height):
+        raise ServiceError(bad, f"floor_height: must be finite metres, "
+                           f"got {request.floor_height}")
 
 
 def check_result_size(cfg: pb.SessionConfig, k: Intrinsics, max_message_bytes: int,
@@ -101,6 +127,9 @@ def check_resumed_limits(cfg: pb.SessionConfig, config: ServerConfig) -> None:
         k = intrinsics_from_pb(cfg.intrinsics, "intrinsics")
     except WireError:  # restoring the session refuses it, saying so
         k = None
+    if k is not None and k.width * k.height > lim.max_frame_pixels:
+        over.append(f"{k.width}x{k.height} pixels > limits.max_frame_pixels "
+                    f"{lim.max_frame_pixels}")
     need = 0 if k is None else result_bytes(cfg, k, cfg.results.label_image)
     if need > lim.max_message_bytes:
         over.append(f"results of up to {need} bytes > limits.max_message_bytes "
@@ -119,4 +148,8 @@ def segmenter_config(cfg: pb.SessionConfig, k: Intrinsics, config: ServerConfig
         max_depth=cfg.max_depth, neighbourhood=seg.neighbourhood,
         feature_dtype=seg.feature_dtype, device="auto", max_points=int(cfg.max_points),
         intrinsics=k, render=seg.label_render, pixel_sampling=seg.pixel_sampling,
+        camera_axes=CAMERA_AXES[cfg.camera_axes],
+        world_up=(cfg.world_up.x, cfg.world_up.y, cfg.world_up.z)
+        if cfg.HasField("world_up") else None,
+        floor_height=cfg.floor_height if cfg.HasField("floor_height") else None,
     )

@@ -15,12 +15,13 @@ from collections.abc import AsyncIterator
 
 import grpc
 
-from fapc.server.backlog import Backlog, Dropped, End, Fail, Pending
+from fapc.server.backlog import Backlog, Dropped, End, Fail, Pending, Refused
 from fapc.server.fencing import Fence
 from fapc.server.frames import FrameProcessor
 from fapc.server.resume import Snapshotter
 from fapc.server.sessions import ServiceError, Session, shown_id
 from fapc.v1 import service_pb2 as pb
+from fapc.wire import MAX_FRAME_INDEX
 
 log = logging.getLogger(__name__)
 
@@ -29,8 +30,9 @@ RESUME_TRAILER = (("x-fapc-resume", "1"),)  # a drained stream: resume the sessi
 
 async def read_requests(first: pb.FrameRequest, requests: AsyncIterator[pb.FrameRequest],
                         session: Session, backlog: Backlog) -> None:
-    """Requests -> backlog, then End (or Fail on a stream-level error). Indices are
-    checked when a frame's turn comes, against the session's last frame: a frame rejected
+    """Requests -> backlog, then End (or Fail on a stream-level error). A frame whose index
+    is out of range is refused here, so no state ever records it. Whether an index comes
+    after the session's last frame is checked when its turn comes: a frame rejected
     meanwhile does not consume its index, so its corrected re-send is taken."""
     try:
         request: pb.FrameRequest | None = first
@@ -42,7 +44,12 @@ async def read_requests(first: pb.FrameRequest, requests: AsyncIterator[pb.Frame
                                        "session"))
                 return
             session.touch()
-            await backlog.put(Pending(request))
+            if request.index > MAX_FRAME_INDEX:  # before a skip, drop or step records it
+                await backlog.put(Refused(request, f"index: frame {request.index} is over "
+                                          f"{MAX_FRAME_INDEX} (2^31 - 1), the largest index",
+                                          grpc.StatusCode.INVALID_ARGUMENT))
+            else:
+                await backlog.put(Pending(request))
             request = await anext(requests, None)
         await backlog.put(End())
     except asyncio.CancelledError:
@@ -68,6 +75,9 @@ async def work(session: Session, backlog: Backlog, frames: FrameProcessor, fence
             raise ServiceError(item.code, item.message, RESUME_TRAILER if item.resume else ())
         if isinstance(item, Dropped):  # raises ServiceError when out of order (unless
             yield _stamp(session, frames.dropped(session, item))  # frame_errors=report)
+            continue
+        if isinstance(item, Refused):  # raises ServiceError unless frame_errors=report
+            yield _stamp(session, frames.refused(session, item))
             continue
         result = await frames.frame(session, item)
         if result is not None:

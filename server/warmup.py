@@ -23,6 +23,7 @@ from fapc.server import codec
 from fapc.server.config import ServerConfig
 from fapc.server.session_config import segmenter_config
 from fapc.v1 import service_pb2 as pb
+from fapc.v1 import types_pb2 as tpb
 from fapc.wire import encode_color, encode_depth, pose_to_pb
 
 log = logging.getLogger(__name__)
@@ -45,7 +46,8 @@ def warm_up(model: FAPCNet, config: ServerConfig) -> float:
     # warm-up's (a max_message_bytes too small for any result must not stop the start)
     s = config.segmenter
     cfg = pb.SessionConfig(points_per_frame=s.points_per_frame, min_depth=s.min_depth,
-                           max_depth=s.max_depth, max_points=config.limits.max_points_per_session)
+                           max_depth=s.max_depth, max_points=config.limits.max_points_per_session,
+                           camera_axes=tpb.CAMERA_AXES_OPENCV)  # world up: estimated
     seg = OnlineSegmenter(segmenter_config(cfg, K, config), model=model)
     scale = max(0.001, s.max_depth / 60000)  # metres per depth unit: max_depth fits uint16
     for index in range(2):

@@ -35,10 +35,10 @@ def _ids(result: pb.FrameResult) -> np.ndarray:
 
 async def test_map_rows_are_the_ids_results_name_and_hold_their_values(model, scan, frames):
     async with serving(model) as s:
-        sid = await new_session(s.stub, scan)
+        sid = await new_session(s.stub, scan, points_per_frame=1024)
         results, error = await stream(s.stub, sid, [request(f, sid) for f in frames])
         assert error is None
-        whole = await get_map(s.stub, sid, per_chunk=97)  # several chunks, offsets > 0
+        whole = await get_map(s.stub, sid, per_chunk=1024)  # several chunks, offsets > 0
     assert len(whole["chunks"]) > 1
     np.testing.assert_array_equal(whole["point_ids"], np.arange(whole["labels"].size))
     last = results[-1]  # nothing updated its points since: the map holds its values

@@ -32,6 +32,7 @@ from fapc.data.synthetic import SyntheticScan
 from fapc.server import MetricsConfig, ServerConfig, WorkersConfig, create_server
 from fapc.server.auth import RateBuckets, hash_token, parse_principals
 from fapc.server.config import AuthConfig, SnapshotConfig, TlsConfig
+from fapc.v1 import service_pb2 as pb
 from fapc.v1 import service_pb2_grpc as pb_grpc
 
 W, H = 80, 60
@@ -183,6 +184,63 @@ async def test_tokens_authenticate_and_health_needs_none(model, tmp_path):
             assert reply.status == health_pb2.HealthCheckResponse.SERVING
 
 
+@pytest.mark.parametrize("headers, who", [
+    ((f"Bearer {ALICE}",), "alice"),
+    ((f"bearer {ALICE}",), "alice"),  # RFC 6750: the scheme is case-insensitive
+    ((f"Bearer  {ALICE}",), "alice"),  # 1*SP between scheme and token
+    ((f"Bearer {ALICE} ",), "alice"),  # HTTP's optional white space after a value
+    ((f"Basic {ALICE}",), None), (("Bearer",), None), (("Bearer  ",), None), ((ALICE,), None),
+    ((f"Bearer {ALICE}", f"Bearer {BOB}"), "2 headers"),  # was alice
+    ((f"Bearer {BOB}", f"Bearer {ALICE}"), "2 headers"),
+    ((f"Bearer {ALICE}", f"Bearer {ALICE}"), "2 headers"),
+])
+async def test_bearer_header_forms_and_two_headers_are_refused(model, frames, tmp_path,
+                                                                headers, who):
+    """"alice's header followed by bob's" authenticated as alice: whichever header a
+    proxy or library puts first decided who the caller was."""
+    auth = AuthConfig(principals_file=principals_file(tmp_path))
+    async with serving(model, config(auth=auth)) as target, \
+            grpc.aio.insecure_channel(target) as channel, \
+            AsyncClient(target, token=ALICE) as alice:
+        session = await alice.create_session(frames[0].intrinsics)
+        stub = pb_grpc.SegmentationServiceStub(channel)
+        metadata = tuple(("authorization", value) for value in headers)
+        if who == "alice":  # alice's sessions, hers only
+            listed = await stub.ListSessions(pb.ListSessionsRequest(), metadata=metadata)
+            assert [s.session_id for s in listed.sessions] == [session.id]
+            return
+        with pytest.raises(grpc.aio.AioRpcError) as err:
+            await stub.ListSessions(pb.ListSessionsRequest(), metadata=metadata)
+        assert err.value.code() == grpc.StatusCode.UNAUTHENTICATED
+        assert err.value.details().startswith("authorization: ")
+        if who:
+            assert "2 headers in one request; send one 'Bearer <token>'" in err.value.details()
+
+
+async def test_unparseable_requests_are_unauthenticated_before_they_are_invalid(model,
+                                                                              tmp_path):
+    """Unparseable bytes answered UNKNOWN even without a token: gRPC's deserialiser ran
+    before the interceptors."""
+    auth = AuthConfig(principals_file=principals_file(tmp_path))
+    garbage = b"\xff\xff\xff\x0f"
+    async with serving(model, config(auth=auth)) as target, \
+            grpc.aio.insecure_channel(target) as channel:
+        calls = {name: channel.unary_unary(f"/fapc.v1.SegmentationService/{name}")
+                 for name in ("CreateSession", "GetSession", "ListSessions", "ResumeSession")}
+        get_map = channel.unary_stream("/fapc.v1.SegmentationService/GetMap")
+        frames = channel.stream_stream("/fapc.v1.SegmentationService/StreamFrames")
+        calls["GetMap"] = lambda data, metadata: get_map(data, metadata=metadata).read()
+        calls["StreamFrames"] = lambda data, metadata: frames(
+            iter([data]), metadata=metadata).read()
+        for name, call in calls.items():
+            for token, code in ((None, grpc.StatusCode.UNAUTHENTICATED),
+                                (ALICE, grpc.StatusCode.INVALID_ARGUMENT)):
+                metadata = (("authorization", f"Bearer {token}"),) if token else ()
+                with pytest.raises(grpc.aio.AioRpcError) as err:
+                    await call(garbage, metadata=metadata)
+                assert err.value.code() == code, (name, token, err.value)
+
+
 async def test_another_principals_session_is_not_found_like_an_unknown_id(model, frames,
                                                                           tmp_path):
     auth = AuthConfig(principals_file=principals_file(tmp_path))
@@ -288,6 +346,35 @@ async def test_another_principals_unresumable_snapshot_is_not_found_too(model, f
                 await alice.resume_session(old.id)
             with pytest.raises(SnapshotCorrupt, match="filed under another session's id"):
                 await alice.resume_session(filed)
+
+
+async def test_another_principals_snapshot_is_refused_from_its_header_alone(model, frames,
+                                                                          tmp_path):
+    """ResumeSession read and verified the whole of another principal's snapshot before it
+    compared the owner: 5.8 ms against 2.4 ms for an unknown id, and a torn blob answered
+    DATA_LOSS, both telling that the id has a snapshot. Now one read of the blob's first
+    bytes answers both alike, whatever the rest holds."""
+    auth = AuthConfig(principals_file=principals_file(tmp_path))
+    shared = SnapshotConfig(store="dir", path=str(tmp_path / "store"), every_frames=1)
+    async with serving(model, config(auth=auth, snapshots=shared)) as first, \
+            serving(model, config(auth=auth, snapshots=shared)) as target:
+        async with AsyncClient(first, token=ALICE) as alice:
+            session = await alice.create_session(frames[0].intrinsics, points_per_frame=128)
+            await stream_all(alice, session, frames[:1], reconnect=None)
+        path = tmp_path / "store" / f"{session.id}.snap"
+        blob = bytearray(path.read_bytes())
+        blob[-1] ^= 0xFF  # the map's last byte: the checksum fails, the header is intact
+        path.write_bytes(bytes(blob))
+        async with AsyncClient(target, token=BOB) as bob:
+            messages = []
+            for sid in (session.id, secrets.token_hex(16)):
+                with pytest.raises(SessionNotFound) as err:
+                    await bob.resume_session(sid)
+                messages.append(err.value.details.replace(sid, "<id>"))
+            assert messages[0] == messages[1]
+        async with AsyncClient(target, token=ALICE) as alice:  # the owner is told why
+            with pytest.raises(SnapshotCorrupt, match="checksum mismatch"):
+                await alice.resume_session(session)
 
 
 async def test_resumes_at_once_cannot_pass_the_principals_session_limit(model, frames,

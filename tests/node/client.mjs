@@ -16,7 +16,7 @@ import * as grpc from "@grpc/grpc-js";
 import * as protoLoader from "@grpc/proto-loader";
 
 const PROTO = path.resolve(path.dirname(fileURLToPath(import.meta.url)), "../../proto");
-const W = 64, H = 48, FRAMES = 4, POINTS = 512;
+const W = 64, H = 48, FRAMES = 4, POINTS = 1024;
 const LOAD = { keepCase: true, longs: Number, enums: String, defaults: true, includeDirs: [PROTO] };
 
 function load(file) {
@@ -82,7 +82,8 @@ function streamFrames(client, sessionId, requests) {
 }
 
 function readMap(client, sessionId) {
-  const call = client.GetMap({ session_id: sessionId, max_points_per_chunk: 300 });
+  // chunks of 1024 points (the server's smallest): several for this map
+  const call = client.GetMap({ session_id: sessionId, max_points_per_chunk: 1024 });
   const chunks = [];
   return new Promise((resolve, reject) => {
     call.on("data", (c) => chunks.push(c));
