@@ -31,8 +31,9 @@ RESUME_TRAILER = (("x-fapc-resume", "1"),)  # a drained stream: resume the sessi
 async def read_requests(first: pb.FrameRequest, requests: AsyncIterator[pb.FrameRequest],
                         session: Session, backlog: Backlog) -> None:
     """Requests -> backlog, then End (or Fail on a stream-level error). A frame whose index
-    is out of range or does not increase is refused here, so no state ever records it."""
-    last = -1
+    is out of range is refused here, so no state ever records it. Whether an index comes
+    after the session's last frame is checked when its turn comes: a frame rejected
+    meanwhile does not consume its index, so its corrected re-send is taken."""
     try:
         request: pb.FrameRequest | None = first
         while request is not None:
@@ -47,12 +48,7 @@ async def read_requests(first: pb.FrameRequest, requests: AsyncIterator[pb.Frame
                 await backlog.put(Refused(request, f"index: frame {request.index} is over "
                                           f"{MAX_FRAME_INDEX} (2^31 - 1), the largest index",
                                           grpc.StatusCode.INVALID_ARGUMENT))
-            elif request.index <= last:
-                await backlog.put(Refused(request, f"index: frame {request.index} after "
-                                          f"frame {last} in this stream; indices must "
-                                          "increase"))
             else:
-                last = request.index
                 await backlog.put(Pending(request))
             request = await anext(requests, None)
         await backlog.put(End())
@@ -77,8 +73,8 @@ async def work(session: Session, backlog: Backlog, frames: FrameProcessor, fence
             if item.resume:  # drain: durable before the client resumes elsewhere
                 await fence.snapshot(session, "drain")
             raise ServiceError(item.code, item.message, RESUME_TRAILER if item.resume else ())
-        if isinstance(item, Dropped):
-            yield _stamp(session, frames.dropped(session, item))
+        if isinstance(item, Dropped):  # raises ServiceError when out of order (unless
+            yield _stamp(session, frames.dropped(session, item))  # frame_errors=report)
             continue
         if isinstance(item, Refused):  # raises ServiceError unless frame_errors=report
             yield _stamp(session, frames.refused(session, item))
