@@ -3,6 +3,8 @@ depend on the client's world frame or camera axes."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from _segmenters import tiny_model
@@ -15,6 +17,7 @@ from fapc.pipeline import OnlineSegmenter, SegmenterConfig
 from fapc.pipeline.world import WorldFrame, WorldSettings, estimate_up
 
 GL = np.diag([1.0, -1.0, -1.0, 1.0])
+TUM = Path(__file__).resolve().parents[2] / "shared/data/tum_rgbd_fr1_xyz"
 K = Intrinsics(120.0, 120.0, 79.5, 59.5, 160, 120)
 
 
@@ -149,11 +152,37 @@ def test_before_a_floor_is_seen_it_is_the_prior_below_the_first_camera():
     assert plan.floor == pytest.approx(-1.5)  # internal: below the first camera
 
 
-def test_a_large_floor_close_below_a_low_camera_is_the_floor():
+def test_a_desk_below_a_camera_that_moves_down_to_it_is_not_the_floor():
+    """A camera looking down at a desk and lowering towards it (as the TUM desk sequence
+    does): the desk is never 1 m below every camera, so the prior stays."""
     world = WorldFrame(settings())
-    observe(world, plane_frame(0.5, 4.0, pitch_target=(1.0, 0.0)))  # a robot's camera
+    for i, h in enumerate((0.9, 0.8, 0.7, 0.6)):  # heights above the desk (z = 0)
+        observe(world, plane_frame(h, 2.0, i, pitch_target=(0.8, 0.0)))
+    assert world.info().floor_source == "prior"
+
+
+def test_a_robots_low_camera_keeps_the_prior_unless_the_floor_is_given():
+    world = WorldFrame(settings())
+    observe(world, plane_frame(0.5, 4.0, pitch_target=(1.0, 0.0)))
+    assert world.info().floor_source == "prior"
+    given = WorldFrame(settings(floor_height=0.0))
+    observe(given, plane_frame(0.5, 4.0, pitch_target=(1.0, 0.0)))
+    assert given.info().floor_height == 0.0
+
+
+@pytest.mark.skipif(not TUM.is_dir(), reason=f"TUM sample sequence absent at {TUM}")
+def test_the_tum_desk_is_not_taken_for_the_floor():
+    """The real TUM fr1/xyz camera looks down at a desk 0.78 m high and hardly sees the
+    floor (its mocap frame's z = 0): the desk must not become the floor."""
+    from fapc.data import open_source
+
+    world = WorldFrame(settings())
+    for frame in open_source(TUM):
+        if frame.pose is not None:
+            observe(world, frame)
     info = world.info()
-    assert info.floor_source == "estimated" and abs(info.floor_height) < 0.01
+    assert info.floor_source == "prior" or abs(info.floor_height) < 0.1
+    assert abs(info.floor_height) < 0.3  # the prior, 1.5 m below the first camera at 1.66 m
 
 
 def test_a_given_floor_is_kept():

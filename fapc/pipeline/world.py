@@ -14,11 +14,11 @@ its own world frame.
   is fixed. While it is not, a change of more than ``REALIGN_DEG`` moves the map into the
   new internal frame (its points keep their ids).
 - **The floor** is the lowest large up-facing surface below the cameras (a histogram of
-  the heights of up-facing surface area over the frames): one frame must see at least
-  ``FLOOR_MIN_AREA_M2`` of it, and ``FLOOR_ANY_HEIGHT_M2`` unless it lies near or below
-  the prior, which puts it ``camera_height_prior`` below the first camera (a hand-held or
-  head-mounted camera is usually 1.2 to 1.7 m above it; a table top 0.7 m below such a
-  camera is not taken for the floor). Before one is seen, the prior is the floor. It
+  the heights of up-facing surface area over the frames, :func:`_floor_seen`): one frame
+  must see at least ``FLOOR_MIN_AREA_M2`` of it, and it must lie ``FLOOR_HAND_HELD_M``
+  below every camera (a hand-held or head-mounted camera is 1.2 to 1.7 m above the floor,
+  0.5 to 0.9 m above a desk it looks at; a robot's lower camera gives ``floor_height``).
+  Before one is seen, a prior puts it ``camera_height_prior`` below the first camera. It
   only feeds the HHA height channel.
 """
 
@@ -54,9 +54,7 @@ REALIGN_DEG = 1.0  # an unfixed estimate moving this far moves the map
 FLOOR_COS = np.cos(np.radians(15.0))  # normal . up above: an up-facing surface
 FLOOR_BIN_M, FLOOR_RANGE_M = 0.02, 16.0  # height histogram: bin, +- range around camera 1
 FLOOR_MIN_AREA_M2 = 0.25  # an up-facing plane with this much area in view may be the floor
-FLOOR_ANY_HEIGHT_M2 = 1.5  # ... at any height below the cameras when one frame sees this much
-FLOOR_PRIOR_SLACK_M = 0.6  # ... else only when within this of the prior or below it
-FLOOR_BELOW_CAMERA_M = 0.1  # the floor lies at least this far below every camera
+FLOOR_HAND_HELD_M = 1.0  # ... when it lies this far below every camera
 _BINS = round(2 * FLOOR_RANGE_M / FLOOR_BIN_M)
 
 
@@ -297,20 +295,24 @@ def floor_internal(s: WorldState, g: WorldSettings) -> float:
 
 
 def _floor_seen(s: WorldState, g: WorldSettings) -> float | None:
-    """Internal z of the lowest up-facing plane that can be the floor, or None."""
+    """Internal z of the lowest up-facing plane that can be the floor, or None.
+
+    A plane is a peak of the height histogram that one frame saw at least
+    ``FLOOR_MIN_AREA_M2`` of (within +-1 bin). It can be the floor when it lies
+    ``FLOOR_HAND_HELD_M`` below every camera: a hand-held or head-mounted camera is 1.2 to
+    1.7 m above the floor but only 0.5 to 0.9 m above a desk it looks at. A camera lower
+    than that (a robot's) never finds its floor this way: its client gives
+    ``floor_height`` (a ROS ``map`` frame on the floor: 0)."""
     area, mass = s.floor_hist[:, 0], s.floor_hist[:, 2]
-    centres = (np.arange(_BINS) + 0.5) * FLOOR_BIN_M - FLOOR_RANGE_M
-    below = centres < s.lowest_camera - FLOOR_BELOW_CAMERA_M
-    prior = -float(g.camera_height_prior)
-    ok = below & ((mass >= FLOOR_ANY_HEIGHT_M2) |
-                  ((mass >= FLOOR_MIN_AREA_M2) & (centres <= prior + FLOOR_PRIOR_SLACK_M)))
-    if not ok.any():
-        return None
-    first = int(np.flatnonzero(ok)[0])
-    lo, hi = first, min(first + 4, _BINS)
-    peak = lo + int(np.argmax(mass[lo:hi]))  # the plane's own bin, not its lower flank
-    sl = slice(max(peak - 1, 0), peak + 2)
-    return float(s.floor_hist[sl, 1].sum() / max(area[sl].sum(), 1e-12))
+    inner = mass[1:-1]
+    peaks = 1 + np.flatnonzero((inner >= mass[:-2]) & (inner > mass[2:]) &
+                               (inner >= FLOOR_MIN_AREA_M2))
+    for peak in peaks:  # lowest first
+        sl = slice(peak - 1, peak + 2)
+        z = float(s.floor_hist[sl, 1].sum() / max(area[sl].sum(), 1e-12))
+        if z <= s.lowest_camera - FLOOR_HAND_HELD_M:
+            return z
+    return None
 
 
 def _update_floor(s: WorldState, pose: np.ndarray, cam_n: np.ndarray, cam_p: np.ndarray,
