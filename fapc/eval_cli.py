@@ -115,6 +115,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="write every figure as JSON")
     parser.add_argument("--plot", type=Path, default=None, metavar="OUT.png",
                         help="PNG plot of accuracy by number of fusions")
+    parser.add_argument("--reliability", type=Path, default=None, metavar="OUT.png",
+                        help="PNG reliability diagrams (accuracy against confidence) of the "
+                        "per-frame and the final map confidences")
 
 
 def ablation_weights(args: argparse.Namespace) -> dict[str, Path]:
@@ -178,7 +181,7 @@ def chosen_ablations(keys: Sequence[str] | None) -> tuple[Variant, ...]:
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from fapc import eval_parallel, eval_plot, eval_report, eval_scans
+    from fapc import eval_calibration, eval_parallel, eval_plot, eval_report, eval_scans
     from fapc.model import DEFAULT_WEIGHTS
 
     try:
@@ -239,4 +242,7 @@ def run(args: argparse.Namespace) -> int:
     if args.plot is not None:
         eval_plot.plot_fusion_curves(results, variants, args.plot)
         print(f"wrote {args.plot}")
+    if args.reliability is not None:
+        eval_calibration.plot_reliability(report, args.reliability)
+        print(f"wrote {args.reliability}")
     return 0

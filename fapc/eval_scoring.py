@@ -103,7 +103,19 @@ def neighbourhood_extent(seg, sample: int = 2000, seed: int = 0) -> Reach | None
 def point_ground_truth(
     frame: Frame, xyz: np.ndarray, scene: object | None, depth_tolerance: float = 0.05
 ) -> np.ndarray:
-    """Ground-truth classes of world points seen in ``frame``.
+    """Ground-truth classes of world points seen in ``frame``: the benchmark classes of
+    :func:`point_nyu40`.
+
+    Returns:
+        (N,) uint8 class indices or IGNORE.
+    """
+    return nyu40_to_class(point_nyu40(frame, xyz, scene, depth_tolerance))
+
+
+def point_nyu40(
+    frame: Frame, xyz: np.ndarray, scene: object | None, depth_tolerance: float = 0.05
+) -> np.ndarray:
+    """Ground-truth NYU40 ids of world points seen in ``frame``.
 
     With a synthetic ``scene`` (``labels_at``) the exact surface label; otherwise the
     label pixel the point projects onto, when the frame's depth there agrees with the
@@ -112,18 +124,17 @@ def point_ground_truth(
     Args:
         xyz: (N, 3) float32, world frame, metres.
     Returns:
-        (N,) uint8 class indices or IGNORE.
+        (N,) uint16 NYU40 ids, 0 = unknown.
     """
     if scene is not None:
-        return nyu40_to_class(scene.labels_at(np.asarray(xyz, np.float64)))
-    out = np.full(len(xyz), IGNORE, np.uint8)
+        return scene.labels_at(np.asarray(xyz, np.float64)).astype(np.uint16)
+    out = np.zeros(len(xyz), np.uint16)
     if frame.label is None or frame.pose is None or len(xyz) == 0:
         return out
     proj = project(xyz, frame.intrinsics, frame.pose)
     rows, cols = proj.rows[proj.visible], proj.cols[proj.visible]
     seen = np.abs(frame.depth[rows, cols] - proj.depth[proj.visible]) < depth_tolerance
-    labels = nyu40_to_class(frame.label[rows, cols])
-    out[np.flatnonzero(proj.visible)[seen]] = labels[seen]
+    out[np.flatnonzero(proj.visible)[seen]] = frame.label[rows, cols][seen]
     return out
 
 
@@ -163,7 +174,8 @@ class FusionCounter:
 
 
 class SceneTruth:
-    """A synthetic scene's classes for map points, cached by point id for one scan.
+    """A synthetic scene's NYU40 ids and classes for map points, cached by point id for
+    one scan.
 
     The variants of a scan build maps of the same geometry (features never move
     points), so one cache serves them all; an entry is recomputed whenever its point
@@ -173,21 +185,24 @@ class SceneTruth:
     def __init__(self, scene: object, tolerance: float = 0.02) -> None:
         self.scene, self.tolerance = scene, tolerance
         self._xyz = np.full((0, 3), np.nan, np.float32)
-        self._classes = np.zeros(0, np.uint8)
+        self._nyu40 = np.zeros(0, np.uint16)
 
     def labels(self, point_ids: np.ndarray, xyz: np.ndarray) -> np.ndarray:
         """(N,) int64 ids and their (N, 3) float32 world xyz -> (N,) uint8 classes."""
+        return nyu40_to_class(self.nyu40(point_ids, xyz))
+
+    def nyu40(self, point_ids: np.ndarray, xyz: np.ndarray) -> np.ndarray:
+        """(N,) int64 ids and their (N, 3) float32 world xyz -> (N,) uint16 NYU40 ids."""
         ids = np.asarray(point_ids, np.int64)
-        if ids.size and ids.max() >= len(self._classes):
-            size = max(2 * len(self._classes), int(ids.max()) + 1)
+        if ids.size and ids.max() >= len(self._nyu40):
+            size = max(2 * len(self._nyu40), int(ids.max()) + 1)
             self._xyz = np.concatenate([self._xyz, np.full((size - len(self._xyz), 3), np.nan,
                                                            np.float32)])
-            self._classes = np.concatenate([self._classes, np.zeros(size - len(self._classes),
-                                                                    np.uint8)])
+            self._nyu40 = np.concatenate([self._nyu40, np.zeros(size - len(self._nyu40),
+                                                                np.uint16)])
         moved = np.abs(self._xyz[ids] - xyz).max(axis=1) > self.tolerance
         stale = moved | np.isnan(self._xyz[ids, 0])
         if stale.any():
-            fresh = nyu40_to_class(self.scene.labels_at(np.asarray(xyz[stale], np.float64)))
-            self._classes[ids[stale]] = fresh
+            self._nyu40[ids[stale]] = self.scene.labels_at(np.asarray(xyz[stale], np.float64))
             self._xyz[ids[stale]] = xyz[stale]
-        return self._classes[ids]
+        return self._nyu40[ids]

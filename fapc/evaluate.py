@@ -30,7 +30,9 @@ from typing import Any
 
 import numpy as np
 
+from fapc.calibration import ConfidenceHistogram, Reliability, reliability
 from fapc.data.frame import Frame
+from fapc.data.labels import IGNORE, OUTSIDE_NYU40_IDS, nyu40_to_class
 from fapc.eval_scans import Scan
 from fapc.eval_scoring import (
     FusionCounter,
@@ -39,7 +41,7 @@ from fapc.eval_scoring import (
     boundary_confusion,
     frame_confusion,
     neighbourhood_extent,
-    point_ground_truth,
+    point_nyu40,
 )
 from fapc.eval_worlds import UP_CHOICES, WORLD_VIEWS, WorldView
 from fapc.metrics import (
@@ -165,6 +167,7 @@ def with_neighbours(model, k: int | None):
     config = replace(model.config, pointconv=replace(pc, neighbours=int(k)))
     copy = FAPCNet(config)
     copy.load_state_dict(model.state_dict())
+    copy.temperature = model.temperature
     return copy.to(model.device).eval()
 
 
@@ -224,6 +227,14 @@ class ScanResult:
     # the online pixels near a ground-truth class boundary (EvalConfig.boundary_px)
     boundary: Confusion = field(default_factory=Confusion.empty)
     reach: Reach | None = None  # how far the neighbourhoods reach on the finished map
+    # confidence against correctness (fapc.calibration): of the points each frame
+    # touched, as streamed; and of the finished map's points (synthetic scans only)
+    frame_calibration: Reliability = field(default_factory=Reliability.empty)
+    map_calibration: Reliability | None = None
+    # confidences of points whose truth is an NYU40 id outside the 20 classes, by id
+    frame_outside: ConfidenceHistogram = field(
+        default_factory=lambda: ConfidenceHistogram.empty(OUTSIDE_NYU40_IDS))
+    map_outside: ConfidenceHistogram | None = None
 
 
 # --- running the segmenter ---------------------------------------------------------------
@@ -262,11 +273,16 @@ def _online_step(seg, frame: Frame, view: WorldView, result: ScanResult,
     fusions = counter.observe(out.point_ids)
     xyz = view.canonical(out.xyz)
     if truth is not None:
-        gt = truth.labels(out.point_ids, xyz)
+        nyu40 = truth.nyu40(out.point_ids, xyz)
     else:
-        gt = point_ground_truth(frame, xyz, None, config.depth_tolerance)
+        nyu40 = point_nyu40(frame, xyz, None, config.depth_tolerance)
+    gt = nyu40_to_class(nyu40)
     result.fusion += accuracy_by_fusions(fusions, gt, out.labels, config.max_fusions)
     counter.record(out.point_ids, fusions, gt, out.labels)
+    known = gt != IGNORE
+    result.frame_calibration += reliability(out.confidence[known],
+                                            out.labels[known] == gt[known])
+    result.frame_outside = result.frame_outside.add(nyu40, out.confidence)
 
 
 def evaluate_scan(
@@ -312,7 +328,15 @@ def _score_finished_map(seg, frames: Sequence[Frame], view: WorldView, result: S
     result.map_points = len(mp.xyz)
     if truth is not None:
         ids = np.arange(len(mp.xyz))  # map arrays are indexed by point id
-        result.points = confusion_matrix(truth.labels(ids, view.canonical(mp.xyz)), mp.labels)
+        nyu40 = truth.nyu40(ids, view.canonical(mp.xyz))
+        gt = nyu40_to_class(nyu40)
+        result.points = confusion_matrix(gt, mp.labels)
+        known, labelled = gt != IGNORE, mp.labels != IGNORE
+        scored = known & labelled
+        result.map_calibration = reliability(mp.confidence[scored],
+                                             mp.labels[scored] == gt[scored])
+        result.map_outside = ConfidenceHistogram.empty(OUTSIDE_NYU40_IDS).add(
+            nyu40[labelled], mp.confidence[labelled])
 
 
 def warm_up(frame: Frame, variants: Sequence[Variant], config: EvalConfig, models) -> None:

@@ -864,3 +864,57 @@ def test_an_unknown_world_view_is_refused():
         world_variants(["unity"], "given")
     with pytest.raises(ValueError, match="--world-up"):
         world_variants(["yaw"], "sometimes")
+
+
+def test_calibration_figures_are_those_of_the_streamed_and_the_map_points(random_weights):
+    from fapc.calibration import reliability
+    from fapc.data.labels import OUTSIDE_NYU40_IDS
+    from fapc.evaluate import segmenter_config
+
+    model = load_weights(random_weights, "cpu")
+    model.temperature = 0.05  # an untrained model's confidences, spread out
+    scan = SyntheticScan(20_001, num_frames=3, width=64, height=48)
+    frames = list(scan)
+    config = EvalConfig(points_per_frame=300, device="cpu")
+    res = evaluate_scan(scan.name, frames, ABLATIONS[0], config, model, SceneTruth(scan.scene))
+    seg = OnlineSegmenter(segmenter_config(ABLATIONS[0], config), model=model)  # by hand
+    conf, right, outside = [], [], []
+    for frame in frames:
+        out = seg.step(frame)
+        nyu = scan.scene.labels_at(out.xyz.astype(np.float64))
+        gt = nyu40_to_class(nyu)
+        known = gt != IGNORE
+        conf.append(out.confidence[known])
+        right.append(out.labels[known] == gt[known])
+        outside.append(out.confidence[np.isin(nyu, OUTSIDE_NYU40_IDS)])
+    want = reliability(np.concatenate(conf), np.concatenate(right))
+    got = res.frame_calibration
+    assert got.points == want.points > 0 and np.array_equal(got.count, want.count)
+    assert got.ece == pytest.approx(want.ece) and got.wrong_high == want.wrong_high
+    assert res.frame_outside.points() == sum(len(o) for o in outside) > 0
+    mp = seg.map_points()
+    gt = nyu40_to_class(scan.scene.labels_at(mp.xyz.astype(np.float64)))
+    known = gt != IGNORE
+    want = reliability(mp.confidence[known], mp.labels[known] == gt[known])
+    assert res.map_calibration.points == want.points == res.points.counts.sum()
+    assert res.map_calibration.ece == pytest.approx(want.ece)
+
+
+def test_fapc_evaluate_reports_calibration_and_draws_the_reliability_diagram(
+        tmp_path, random_weights, capsys):
+    out_json, out_png = tmp_path / "eval.json", tmp_path / "rel.png"
+    argv = ["evaluate", "--synthetic", "1", "--seed", "20000", "--frames", "2", "--width", "64",
+            "--height", "48", "--points", "256", "--weights", str(random_weights), "--device",
+            "cpu", "--json", str(out_json), "--reliability", str(out_png)]
+    assert cli.main(argv) == 0
+    printed = capsys.readouterr().out
+    assert "confidence per frame: ECE" in printed and "confidence final map: ECE" in printed
+    full = json.loads(out_json.read_text())["variants"]["full"]
+    frame, final = full["calibration"]["per_frame"], full["calibration"]["final_map"]
+    assert frame["points"] == sum(full["fusion"]["points"])  # every touched point with a truth
+    assert final["points"] == full["points_3d"]["scored"]
+    for c in (frame, final):
+        assert sum(c["bins"]["points"]) == c["points"] and len(c["bins"]["points"]) == 15
+        assert 0.0 <= c["ece"] <= 1.0
+    assert set(full["outside_classes"]["per_frame"]) == {"objects", "all", "by_id"}
+    assert out_png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

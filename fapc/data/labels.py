@@ -38,6 +38,17 @@ NYU40 = {
     "otherprop": 40,
 }
 
+# NYU40 ids outside the 20 benchmark classes (ScanNet's "no label" there): monitors and
+# other props, lamps, boxes, bags, people, books, pillows, ceilings ... Training may
+# teach the model to be unsure on them (``schedule.outlier_weight``).
+OUTSIDE_NYU40_IDS: tuple[int, ...] = tuple(
+    i for i in range(1, 41) if i not in SCANNET20_NYU40_IDS)
+# the objects among them, as evaluation reports them: every outside id but the ceiling,
+# a room's shell that is one large plane and would outweigh every object
+OUTSIDE_OBJECT_NYU40_IDS: tuple[int, ...] = tuple(
+    i for i in OUTSIDE_NYU40_IDS if i != 22)
+NYU40_NAMES: dict[int, str] = {}  # NYU40 id -> name, filled below from NYU40
+
 # ScanNet's benchmark colours, RGB, per class index.
 PALETTE = np.array(
     [
@@ -49,6 +60,8 @@ PALETTE = np.array(
     dtype=np.uint8,
 )
 IGNORE_COLOR = np.array((0, 0, 0), dtype=np.uint8)
+
+NYU40_NAMES.update({v: k for k, v in NYU40.items()})
 
 _NYU40_TO_CLASS = np.full(65536, IGNORE, dtype=np.uint8)
 for _index, _nyu in enumerate(SCANNET20_NYU40_IDS):
@@ -68,6 +81,13 @@ def nyu40_to_class(nyu40: np.ndarray) -> np.ndarray:
     if nyu40.size and (nyu40.min() < 0 or nyu40.max() > 65535):
         raise ValueError("nyu40 ids must lie in 0..65535")
     return _NYU40_TO_CLASS[nyu40.astype(np.int64, copy=False)]
+
+
+def is_outside(nyu40: np.ndarray, objects_only: bool = False) -> np.ndarray:
+    """(...) NYU40 ids -> (...) bool: a labelled id outside the 20 benchmark classes
+    (:data:`OUTSIDE_NYU40_IDS`; ``objects_only``: :data:`OUTSIDE_OBJECT_NYU40_IDS`)."""
+    ids = OUTSIDE_OBJECT_NYU40_IDS if objects_only else OUTSIDE_NYU40_IDS
+    return np.isin(np.asarray(nyu40), ids)
 
 
 def class_to_nyu40(classes: np.ndarray) -> np.ndarray:

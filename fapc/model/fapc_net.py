@@ -29,7 +29,14 @@ class FAPCNet(nn.Module):
         aux_logits: (B, C2d, h', w') -> (B, classes, h', w').
         point_features: rel_xyz (N, K, 3), features (N, K, C2d), valid (N, K) -> (N, D).
         classify: (N, D) -> (N, classes) logits.
+        confidence: (N, classes) logits -> (N,) float32 confidence, (N,) int64 label.
+
+    ``temperature`` (a float, not a parameter: 1.0 unless the weights file records a
+    fitted one, :mod:`fapc.calibrate`) divides the logits for the reported confidence
+    only; labels, uncertainty and so the frame-to-frame fusion never see it.
     """
+
+    temperature: float = 1.0
 
     def __init__(self, config: ModelConfig | None = None) -> None:
         super().__init__()
@@ -86,6 +93,19 @@ class FAPCNet(nn.Module):
 
     def classify(self, features: torch.Tensor) -> torch.Tensor:
         return self.classifier(features)
+
+    def confidence(self, logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The label and its calibrated confidence: softmax(logits / temperature) at the
+        argmax of the logits (the same argmax for any temperature).
+
+        Args:
+            logits: (N, classes).
+        Returns:
+            (N,) float32 confidence in [1 / classes, 1], (N,) int64 label.
+        """
+        labels = logits.argmax(dim=-1)
+        probs = torch.softmax(logits.float() / float(self.temperature), dim=-1)
+        return probs.gather(-1, labels.unsqueeze(-1)).squeeze(-1), labels
 
 
 def uncertainty(logits: torch.Tensor, kind: str = "entropy") -> torch.Tensor:

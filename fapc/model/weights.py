@@ -1,7 +1,9 @@
 """Saving and loading weights together with the configuration that shapes them.
 
 A weights file is a ``torch.save`` dict ``{"format": 1, "model_config": {...},
-"state_dict": {...}}``; the shipped light weights live in ``fapc/weights/`` with a JSON
+"state_dict": {...}, "temperature": T, ...}``; ``temperature`` (> 0; files without it:
+1.0) divides the logits for the reported confidence only (``fapc calibrate`` fits it).
+The shipped light weights live in ``fapc/weights/`` with a JSON
 beside them recording how they were trained.
 """
 
@@ -9,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import math
 import os
 from pathlib import Path
 from typing import Any
@@ -42,7 +45,8 @@ def save_weights(model: FAPCNet, path: str | Path, extra: dict[str, Any] | None 
     so a run killed while saving leaves the previous weights, never half of a file.
     """
     state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
-    blob = {"format": FORMAT, "model_config": model.config.to_dict(), "state_dict": state}
+    blob = {"format": FORMAT, "model_config": model.config.to_dict(), "state_dict": state,
+            "temperature": float(getattr(model, "temperature", 1.0))}
     blob.update(extra or {})
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -89,7 +93,19 @@ def load_weights(path: str | Path, device: str | torch.device | None = None) -> 
     except RuntimeError as err:
         raise ValueError(f"{path}: its parameters do not fit its model config "
                          f"({str(err).splitlines()[0]})") from None
+    model.temperature = _temperature(path, blob.get("temperature", 1.0))
     return model.to(resolve_device(device)).eval()
+
+
+def _temperature(path: str | Path, value: Any) -> float:
+    """A weights file's recorded temperature, checked: a finite number > 0."""
+    try:
+        t = float(value)
+    except (TypeError, ValueError):
+        t = math.nan
+    if not (math.isfinite(t) and t > 0):
+        raise ValueError(f"{path}: temperature must be a finite number > 0, got {value!r}")
+    return t
 
 
 def weights_meta(path: str | Path) -> dict[str, Any]:
@@ -116,10 +132,15 @@ def weights_digest(model: torch.nn.Module) -> str:
     """SHA-256 (hex) of a model's parameters and buffers: names, dtypes, shapes and
     values, wherever they live. Equal digests compute the same network; the service
     records it in session snapshots, so a replica with other weights under the same name
-    refuses to continue a map whose stored features came from this one."""
+    refuses to continue a map whose stored features came from this one. A temperature
+    other than 1 (the map's stored confidences depend on it) is part of the digest; at 1
+    the digest is what it was before temperatures existed."""
     digest = hashlib.sha256()
     for name, tensor in sorted(model.state_dict().items()):
         flat = tensor.detach().to("cpu").contiguous().reshape(-1)
         digest.update(f"{name}|{flat.dtype}|{tuple(tensor.shape)}|".encode())
         digest.update(flat.view(torch.uint8).numpy().tobytes())
+    temperature = float(getattr(model, "temperature", 1.0))
+    if temperature != 1.0:
+        digest.update(f"temperature|{temperature!r}".encode())
     return digest.hexdigest()

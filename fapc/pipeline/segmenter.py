@@ -90,8 +90,10 @@ class OnlineSegmenter:
         return self.tree.num_points
 
     # ---- the step ----------------------------------------------------------------------
-    def step(self, frame: Frame, label_image: bool = False) -> FrameOutput:
-        """Fuse one frame; raise :class:`FrameError` (map unchanged) for a bad frame."""
+    def step(self, frame: Frame, label_image: bool = False,
+             logits: bool = False) -> FrameOutput:
+        """Fuse one frame; raise :class:`FrameError` (map unchanged) for a bad frame.
+        ``logits``: also return the touched points' logits (``FrameOutput.logits``)."""
         timings: dict[str, float] = {}
         t0 = time.perf_counter()
         check_frame(frame, self.intrinsics, self.config)
@@ -121,6 +123,7 @@ class OnlineSegmenter:
             labels=out.labels, confidence=out.confidence, uncertainty=out.uncertainty,
             timings_ms=timings,
             map_points=self.num_points, label_image=image,
+            logits=out.logits.float().cpu().numpy() if logits else None,
         )
 
     def encoder_view(self, frame: Frame) -> tuple[np.ndarray, float]:
@@ -203,7 +206,9 @@ class OnlineSegmenter:
         mc = self.model.config
         with torch.no_grad():
             unc = uncertainty(logits, mc.uncertainty).cpu().numpy()
-            confidence, labels = torch.softmax(logits.float(), dim=-1).max(dim=-1)
+            # the reported confidence is calibrated (model.temperature); labels and the
+            # uncertainties that steer the fusion come from the logits as they are
+            confidence, labels = self.model.confidence(logits)
             # the uncertainty that decides whether conv replaces the stored best feature
             own = unc if mc.f2f_uncertainty == "fused" or not c.fusion_f2f else \
                 uncertainty(self.model.classify(conv), mc.uncertainty).cpu().numpy()

@@ -131,6 +131,9 @@ class FrameOutput(NamedTuple):
     timings_ms: dict[str, float]  # TIMING_KEYS -> ms, and "label_image" when one was made
     map_points: int  # map size after the frame
     label_image: np.ndarray | None  # (H, W) uint8 class per pixel (255 = none) or None
+    # (N, classes) float32 the classifier's logits of the touched points, before any
+    # temperature: only when step(..., logits=True) asked (calibration fits on them)
+    logits: np.ndarray | None = None
 
 
 class MapPoints(NamedTuple):
