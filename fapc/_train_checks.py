@@ -28,8 +28,10 @@ AT_LEAST: dict[str, int] = {
 }
 POSITIVE = ("schedule.lr", "schedule.grad_clip")  # finite numbers > 0
 NON_NEGATIVE = ("schedule.weight_decay", "schedule.aux_weight", "schedule.class_balance",
-                "augment.brightness", "augment.contrast", "augment.channel_gain",
-                "augment.noise_std", "augment.depth_noise")  # finite numbers >= 0
+                "schedule.outlier_weight", "augment.brightness", "augment.contrast",
+                "augment.channel_gain", "augment.noise_std",
+                "augment.depth_noise")  # finite numbers >= 0
+SHARES = ("augment.harsh_sensor",)  # numbers in [0, 1]
 
 
 def as_setting(value: Any, kind: Any) -> Any:
@@ -75,6 +77,10 @@ def check_ranges(obj: Any) -> None:
         value = _get(obj, name)
         if not (math.isfinite(value) and value >= 0):
             raise ValueError(f"{name} must be a finite number >= 0, got {value}")
+    for name in SHARES:
+        value = _get(obj, name)
+        if not 0 <= value <= 1:
+            raise ValueError(f"{name} must be a number in [0, 1], got {value}")
     if not DEVICE.fullmatch(obj.device):
         raise ValueError(f"device must be 'auto', 'cpu', 'cuda' or 'cuda:N', got {obj.device!r}")
 

@@ -104,7 +104,10 @@ def frame_at_size(frame: Frame, width: int, height: int) -> Frame:
 
 
 def augment(frame: Frame, aug: Augment, config) -> Frame:
-    """Colour gain/brightness/contrast, colour noise and depth noise (AugmentConfig)."""
+    """Colour gain/brightness/contrast, colour noise and depth noise (AugmentConfig), after
+    the harsh sensor's effects on a share of the sequences (:func:`harsh_frame`)."""
+    if config.harsh_sensor > 0:
+        frame = harsh_frame(frame, aug, config.harsh_sensor)
     rng = np.random.default_rng([aug.seed, frame.index])
     color = frame.color.astype(np.float32)
     gain = (1.0 + config.channel_gain * aug.gain) * (1.0 + config.brightness * aug.gain.mean())
@@ -116,3 +119,35 @@ def augment(frame: Frame, aug: Augment, config) -> Frame:
         noise = rng.normal(1.0, config.depth_noise, depth.shape).astype(np.float32)
         depth = np.where(depth > 0, depth * noise, 0.0).astype(np.float32)
     return dataclasses.replace(frame, color=np.clip(color, 0, 255).astype(np.uint8), depth=depth)
+
+
+def harsh_frame(frame: Frame, aug: Augment, share: float) -> Frame:
+    """The frame as the harsh sensor (``SensorConfig.harsh()``) would have recorded it, on
+    ``share`` of the sequences (drawn per sequence from its augmentation seed, so every
+    frame of a sequence gets it or none does); other frames as they are.
+
+    A recorded frame's depth stands for the truth: it gets the harsh sensor's extra axial
+    noise and its grazing (normals from the depth), edge, speckle, range, dark and shiny
+    dropouts, flying pixels and disparity quantisation; its colour the exposure, white
+    balance, blur along a random image motion, shot noise, misregistration and JPEG.
+    """
+    from fapc.data.synthetic import camera
+    from fapc.data.synthetic.sensor import SensorConfig, noisy_depth
+
+    seq = np.random.default_rng([aug.seed, 7])
+    if not seq.random() < share:
+        return frame
+    harsh, base = SensorConfig.harsh(), SensorConfig()
+    draw = camera.draw_scan(harsh, seq)
+    rng = np.random.default_rng([aug.seed, 8, frame.index])
+    extra = dataclasses.replace(  # the noise the harsh sensor has beyond the recorded one's
+        harsh, depth_noise_a=float(np.sqrt(max(harsh.depth_noise_a**2 - base.depth_noise_a**2, 0))),
+        depth_noise_b=float(np.sqrt(max(harsh.depth_noise_b**2 - base.depth_noise_b**2, 0))))
+    cos = camera.incidence_from_depth(frame.depth, frame.intrinsics)
+    depth = noisy_depth(frame.depth, cos, extra, rng)
+    depth = camera.depth_effects(depth, frame.depth, frame.color, frame.label, harsh, rng)
+    angle, pixels = rng.uniform(0, 2 * np.pi), abs(rng.normal(0.0, 8.0)) * frame.width / 320
+    motion = (pixels * np.cos(angle), pixels * np.sin(angle))
+    color = camera.optics(frame.color, harsh, draw, frame.index / 30.0, motion)
+    color = camera.sensor_color(color, harsh, draw, rng)
+    return dataclasses.replace(frame, color=color, depth=depth)

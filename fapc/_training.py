@@ -17,7 +17,7 @@ import yaml
 
 from fapc._run_folder import first_line, previous_run, read_blob, resume_history, truncate_log
 from fapc._train_data import ScanBank, Sequence, augment, frame_at_size
-from fapc.data.labels import IGNORE, NUM_CLASSES, nyu40_to_class
+from fapc.data.labels import IGNORE, NUM_CLASSES, is_outside, nyu40_to_class
 from fapc.metrics import Confusion, confusion_matrix, scores
 from fapc.model import FAPCNet, ModelConfig, prepare_inputs, resolve_device, save_weights
 from fapc.model.widen import widen_state, widens
@@ -38,9 +38,10 @@ class FitResult(NamedTuple):
 
 class StepLoss(NamedTuple):
     loss: float  # total loss of the update
-    point: float  # cross-entropy of the point labels
+    point: float  # cross-entropy of the point labels (+ outlier_weight x outlier, when on)
     aux: float  # cross-entropy of the per-pixel 2D head
     point_acc: float  # accuracy of the point labels
+    outlier: float = 0.0  # outlier exposure: CE to uniform of the points outside the classes
 
 
 class Validation(NamedTuple):
@@ -195,7 +196,7 @@ class Trainer:
         segs = [OnlineSegmenter(seg_config, model=self.model) for _ in sequences]
         for t in range(history):
             self._fuse_history(segs, [self._frame(seq, t) for seq in sequences])
-        totals = np.zeros(4)
+        totals = np.zeros(5)
         for t in range(history, history + s.frames_per_sequence):
             frames = [self._frame(seq, t) for seq in sequences]
             totals += self._frame_losses(segs, frames) / s.frames_per_sequence
@@ -238,35 +239,53 @@ class Trainer:
         frozen = self.config.schedule.freeze_encoder
         with torch.set_grad_enabled(not frozen):
             fmap = self._encode(segs, frames)
-        point_loss, aux_loss, correct, counted = 0.0, 0.0, 0, 0
+        point_loss, aux_loss, outlier_loss, correct, counted = 0.0, 0.0, 0.0, 0, 0
         for b, (seg, frame) in enumerate(zip(segs, frames, strict=True)):
             if frame.label is None:
                 raise ValueError(f"training frame {frame.index} has no label image")
             gt = torch.from_numpy(nyu40_to_class(frame.label).astype(np.int64)).to(self.device)
+            outside = self._outside(frame)
             try:
                 out = seg.train_step(frame, fmap[b])
             except FrameError as exc:  # e.g. a frame without a valid pose: skipped
                 log.debug("skipping a training frame: %s", exc)
                 continue
-            target = gt[torch.from_numpy(out.rows), torch.from_numpy(out.cols)]
+            rows, cols = torch.from_numpy(out.rows), torch.from_numpy(out.cols)
+            target = gt[rows, cols]
+            if outside is not None and outside[rows, cols].any():
+                outlier_loss = outlier_loss + uniform_ce(out.logits[outside[rows, cols]])
             if (target != IGNORE).any():
                 point_loss = point_loss + F.cross_entropy(
                     out.logits, target, weight=self.class_weights, ignore_index=IGNORE)
                 keep = target != IGNORE
                 correct += int((out.logits.argmax(-1)[keep] == target[keep]).sum())
                 counted += int(keep.sum())
-            if not frozen and self.config.schedule.aux_weight > 0 and (gt != IGNORE).any():
+            if not frozen and self.config.schedule.aux_weight > 0 and (
+                    (gt != IGNORE).any() or (outside is not None and outside.any())):
                 aux = self.model.aux_logits(fmap[b: b + 1])
                 aux = F.interpolate(aux, size=gt.shape, mode="bilinear", align_corners=False)
-                aux_loss = aux_loss + F.cross_entropy(aux, gt[None], weight=self.class_weights,
-                                                      ignore_index=IGNORE)
-        n = len(frames)
-        loss = (point_loss + self.config.schedule.aux_weight * aux_loss) / n
-        scale = 1.0 / self.config.schedule.frames_per_sequence
+                if (gt != IGNORE).any():
+                    aux_loss = aux_loss + F.cross_entropy(
+                        aux, gt[None], weight=self.class_weights, ignore_index=IGNORE)
+                if outside is not None and outside.any():
+                    aux_loss = aux_loss + self.config.schedule.outlier_weight * uniform_ce(
+                        aux[0].permute(1, 2, 0)[outside])
+        n, s = len(frames), self.config.schedule
+        if s.outlier_weight > 0:
+            point_loss = point_loss + s.outlier_weight * outlier_loss
+        loss = (point_loss + s.aux_weight * aux_loss) / n
+        scale = 1.0 / s.frames_per_sequence
         if torch.is_tensor(loss):
             (loss * scale).backward()
         return np.array([_f(loss), _f(point_loss) / n, _f(aux_loss) / n,
-                         correct / max(counted, 1)])
+                         correct / max(counted, 1), _f(outlier_loss) / n])
+
+    def _outside(self, frame) -> torch.Tensor | None:
+        """(H, W) bool: the frame's pixels whose NYU40 id lies outside the 20 classes, the
+        targets of outlier exposure; None when it is off."""
+        if self.config.schedule.outlier_weight <= 0:
+            return None
+        return torch.from_numpy(is_outside(frame.label)).to(self.device)
 
     # ---- validation ----------------------------------------------------------------------
     @torch.no_grad()
@@ -380,6 +399,18 @@ def _encoder_view(seg: OnlineSegmenter, frame) -> tuple[np.ndarray | None, float
         return seg.encoder_view(frame)
     except FrameError:
         return frame.pose, 0.0
+
+
+def uniform_ce(logits: torch.Tensor) -> torch.Tensor:
+    """Mean cross-entropy of softmax(logits) to the uniform distribution (outlier exposure,
+    Hendrycks et al. 2019): logsumexp(z) - mean(z), minimal (log C) when all are equal.
+
+    Args:
+        logits: (N, classes), N >= 1.
+    Returns:
+        () scalar.
+    """
+    return (torch.logsumexp(logits, dim=-1) - logits.mean(dim=-1)).mean()
 
 
 def _label_at(frame) -> np.ndarray:

@@ -57,6 +57,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     src.add_argument("--frames", type=int, default=None, help=f"default {d['frames']}")
     src.add_argument("--width", type=int, default=None, help=f"default {d['width']}")
     src.add_argument("--height", type=int, default=None, help=f"default {d['height']}")
+    src.add_argument("--sensor", default=None, choices=("default", "harsh", "ideal"),
+                     help="the synthetic scans' sensor (fapc.data.synthetic.SensorConfig): "
+                     "'harsh' adds what real RGB-D cameras do (default: 'default')")
+    src.add_argument("--generator-version", type=int, default=None, choices=(2, 3),
+                     help="synthetic generator version: 3 adds objects outside the 20 "
+                     "classes (default 2, the held-out sets' own)")
     parser.add_argument("--weights", type=Path, default=None,
                         help="weights to calibrate (default: the shipped light weights)")
     parser.add_argument("--out", type=Path, required=True,
@@ -128,8 +134,8 @@ def _fit_record(streamed: Streamed, temperature: float) -> dict[str, Any]:
 
 def _command(args: argparse.Namespace) -> str:
     words = ["fapc", "calibrate"]
-    for flag in ("weights", "synthetic", "seed", "frames", "width", "height", "max_frames",
-                 "label_map", "points", "keep", "out"):
+    for flag in ("weights", "synthetic", "seed", "frames", "width", "height", "sensor",
+                 "generator_version", "max_frames", "label_map", "points", "keep", "out"):
         value = getattr(args, flag)
         if value is not None:
             words += [f"--{flag.replace('_', '-')}", str(value)]

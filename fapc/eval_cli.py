@@ -56,6 +56,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                      help=f"frames per synthetic scan (default {d['frames']})")
     src.add_argument("--width", type=int, default=None, help=f"default {d['width']}")
     src.add_argument("--height", type=int, default=None, help=f"default {d['height']}")
+    src.add_argument("--sensor", default=None, choices=("default", "harsh", "ideal"),
+                     help="the synthetic scans' sensor (fapc.data.synthetic.SensorConfig): "
+                     "'harsh' adds what real RGB-D cameras do (default: 'default')")
+    src.add_argument("--generator-version", type=int, default=None, choices=(2, 3),
+                     help="synthetic generator version: 3 adds objects outside the 20 "
+                     "classes (default 2, the held-out sets' own)")
     parser.add_argument("--weights", type=Path, default=None,
                         help="weights file (default: the shipped light weights)")
     parser.add_argument("--ablation-weights", nargs="+", default=[], metavar="KEY=PATH",

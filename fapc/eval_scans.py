@@ -18,7 +18,7 @@ log = logging.getLogger(__name__)
 HELD_OUT_SEED = 10_000  # first seed of the default held-out synthetic set (training uses < 10k)
 # the synthetic set of fapc evaluate without --data (flags left unset)
 SYNTHETIC_DEFAULTS = {"synthetic": 5, "seed": HELD_OUT_SEED, "frames": 40, "width": 320,
-                      "height": 240}
+                      "height": 240, "sensor": "default", "generator_version": 2}
 
 
 @dataclass(frozen=True)
@@ -41,12 +41,15 @@ class SyntheticSpec:
     frames: int
     width: int
     height: int
+    sensor: str = "default"  # SensorConfig.preset name: "default", "harsh" or "ideal"
+    generator_version: int = 2  # SyntheticScan's: 3 adds objects outside the 20 classes
 
     def load(self) -> Scan:
-        from fapc.data.synthetic import SyntheticScan
+        from fapc.data.synthetic import SensorConfig, SyntheticScan
 
         scan = SyntheticScan(self.seed, num_frames=self.frames, width=self.width,
-                             height=self.height)
+                             height=self.height, sensor=SensorConfig.preset(self.sensor),
+                             generator_version=self.generator_version)
         return Scan(scan.name, list(scan), scan.scene, scan.world_up)
 
 
@@ -75,10 +78,11 @@ class DatasetSpec:
 ScanSpec = SyntheticSpec | DatasetSpec
 
 
-def synthetic_specs(count: int, seed: int, frames: int, width: int,
-                    height: int) -> list[SyntheticSpec]:
+def synthetic_specs(count: int, seed: int, frames: int, width: int, height: int,
+                    sensor: str = "default", generator_version: int = 2) -> list[SyntheticSpec]:
     """Held-out synthetic scans with seeds ``seed .. seed + count - 1``."""
-    return [SyntheticSpec(seed + i, frames, width, height) for i in range(count)]
+    return [SyntheticSpec(seed + i, frames, width, height, sensor, generator_version)
+            for i in range(count)]
 
 
 def dataset_specs(paths: Sequence[str], max_frames: int | None,
@@ -108,7 +112,8 @@ def check_source_flags(args: argparse.Namespace) -> None:
     """ValueError for flags of the other source (``--data`` with ``--synthetic``, ``--seed``
     ...: they would be ignored) or out of range; fills the synthetic set's unset flags
     with :data:`SYNTHETIC_DEFAULTS`."""
-    synthetic = [f"--{k}" for k in SYNTHETIC_DEFAULTS if getattr(args, k) is not None]
+    synthetic = [f"--{k.replace('_', '-')}" for k in SYNTHETIC_DEFAULTS
+                 if getattr(args, k) is not None]
     if args.data:
         if synthetic:
             raise ValueError(f"--data scores the scans it names: {', '.join(synthetic)} "
@@ -159,7 +164,8 @@ def from_args(args: argparse.Namespace,
     described = {
         "synthetic": args.synthetic, "seeds": [args.seed, args.seed + args.synthetic - 1],
         "frames": args.frames, "width": args.width, "height": args.height,
+        "sensor": args.sensor, "generator_version": args.generator_version,
         "training_scenes_checked": known,
     }
-    return synthetic_specs(args.synthetic, args.seed, args.frames, args.width,
-                           args.height), described
+    return synthetic_specs(args.synthetic, args.seed, args.frames, args.width, args.height,
+                           args.sensor, args.generator_version), described

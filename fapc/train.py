@@ -64,6 +64,13 @@ class ScheduleConfig:
     # keep the 2D encoder (and its aux head) as initialised: only the point convolution
     # and the classifier train, on the encoder's features in eval mode
     freeze_encoder: bool = False
+    # outlier exposure (Hendrycks et al. 2019) on things that are not the 20 classes: the
+    # sampled pixels whose NYU40 id is outside them (fapc.data.labels.OUTSIDE_NYU40_IDS:
+    # monitors, lamps, plants, boxes, bags, people, ceilings ...) get a cross-entropy to
+    # the uniform distribution, this many times the point loss's weight (and the 2D
+    # head's pixels, times aux_weight); 0 = off: they are ignored, as every label outside
+    # the 20 classes always was
+    outlier_weight: float = 0.0
 
 
 @dataclass
@@ -73,6 +80,11 @@ class AugmentConfig:
     channel_gain: float = 0.1  # per-channel gain 1 +- this
     noise_std: float = 3.0  # additive Gaussian colour noise, 0..255 units
     depth_noise: float = 0.005  # multiplicative depth noise (std, fraction)
+    # share of the training sequences that get the harsh sensor's effects on top of their
+    # frames (SensorConfig.harsh(): quantised depth, flying pixels, edge, dark, shiny and
+    # grazing dropout, exposure, white balance, blur, shot noise, misregistration, JPEG;
+    # fapc._train_data.harsh_frame); 0 = off
+    harsh_sensor: float = 0.0
 
 
 @dataclass
@@ -184,6 +196,8 @@ FLAGS: dict[str, tuple[str | None, str, type]] = {
     "device": (None, "device", str), "threads": (None, "threads", int),
     "init_from": (None, "init_from", str), "neighbourhood": (None, "neighbourhood", str),
     "pixel_sampling": (None, "pixel_sampling", str),
+    "outlier_weight": ("schedule", "outlier_weight", float),
+    "harsh_sensor": ("augment", "harsh_sensor", float),
 }
 
 

@@ -918,3 +918,24 @@ def test_fapc_evaluate_reports_calibration_and_draws_the_reliability_diagram(
         assert 0.0 <= c["ece"] <= 1.0
     assert set(full["outside_classes"]["per_frame"]) == {"objects", "all", "by_id"}
     assert out_png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_fapc_evaluate_scores_harsh_sensor_and_version_3_scans(tmp_path, random_weights,
+                                                              capsys):
+    out_json = tmp_path / "harsh.json"
+    base = ["evaluate", "--synthetic", "1", "--seed", "20000", "--frames", "2", "--width", "64",
+            "--height", "48", "--points", "256", "--weights", str(random_weights), "--device",
+            "cpu"]
+    assert cli.main([*base, "--sensor", "harsh", "--generator-version", "3", "--json",
+                     str(out_json)]) == 0
+    report = json.loads(out_json.read_text())
+    assert report["data"]["sensor"] == "harsh" and report["data"]["generator_version"] == 3
+    from fapc.eval_scans import SyntheticSpec
+
+    scan = SyntheticSpec(20000, 2, 64, 48, "harsh", 3).load()
+    plain = SyntheticSpec(20000, 2, 64, 48).load()
+    assert not np.array_equal(scan.frames[0].depth, plain.frames[0].depth)
+    assert len(scan.scene.primitives) > len(plain.scene.primitives)
+    capsys.readouterr()
+    assert cli.main(["evaluate", "--data", str(tmp_path), "--sensor", "harsh"]) == 2
+    assert "--sensor describe(s) a synthetic set" in capsys.readouterr().err

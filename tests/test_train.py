@@ -8,6 +8,7 @@ import itertools
 import json
 import shutil
 
+import numpy as np
 import pytest
 import torch
 import yaml
@@ -707,3 +708,97 @@ def test_bad_flags_are_one_line_errors(scans, tmp_path, capsys):
         (line,) = _errors(capsys)
         assert message in line, line
         assert not out.exists()  # refused before anything is written
+
+
+def test_uniform_ce_is_the_cross_entropy_to_the_uniform_distribution():
+    from fapc._training import uniform_ce
+
+    logits = torch.randn(7, 20) * 3
+    brute = -(torch.log_softmax(logits, -1) * (1 / 20)).sum(-1).mean()
+    assert torch.allclose(uniform_ce(logits), brute)
+    assert torch.allclose(uniform_ce(torch.zeros(3, 20)), torch.tensor(float(np.log(20))))
+
+
+@pytest.fixture(scope="module")
+def outside_scans(tmp_path_factory):
+    """Scans of generator version 3: objects outside the 20 classes in view."""
+    root = tmp_path_factory.mktemp("synth3")
+    write_dataset(root / "train", scenes=2, frames=8, width=64, height=48, seed=13,
+                  generator_version=3, room_types=["office", "bedroom"])
+    write_dataset(root / "val", scenes=1, frames=6, width=64, height=48, seed=12)
+    return root
+
+
+def test_outlier_exposure_makes_points_outside_the_classes_unsure(outside_scans, tmp_path):
+    from fapc.data.labels import is_outside
+
+    runs = {}
+    for weight in (0.0, 1.0):
+        trainer = Trainer(tiny_config(outside_scans, tmp_path / f"w{weight}",
+                                      outlier_weight=weight), progress=False)
+        first = trainer.train_step(0)
+        for _ in range(25):
+            last = trainer.train_step(0)
+        runs[weight] = trainer, first, last
+    _, off_first, off_last = runs[0.0]
+    trainer, first, last = runs[1.0]
+    assert off_first.outlier == off_last.outlier == 0.0  # off: not even measured
+    floor = float(np.log(20))  # its least value, at the uniform distribution
+    assert first.outlier > floor and last.outlier - floor < 0.5 * (first.outlier - floor)
+    # the confidence the two models stream for the outside points of a scan
+    from fapc.eval_scoring import point_nyu40
+    from fapc.pipeline import OnlineSegmenter, SegmenterConfig
+
+    conf = {}
+    for weight, (t, _, _) in runs.items():
+        seg = OnlineSegmenter(SegmenterConfig(points_per_frame=300, device="cpu"),
+                              model=t.model.eval())
+        seen = []
+        for i in range(4):
+            frame = t.train_bank.frame(0, i)
+            out = seg.step(frame)
+            seen.append(out.confidence[is_outside(point_nyu40(frame, out.xyz, None))])
+        conf[weight] = np.concatenate(seen)
+    assert len(conf[1.0]) > 20
+    assert np.median(conf[1.0]) < np.median(conf[0.0])
+
+
+def test_harsh_sensor_share_degrades_whole_sequences_only(scans, tmp_path):
+    from fapc._train_data import Augment, harsh_frame
+
+    trainer = Trainer(tiny_config(scans, tmp_path / "run"), progress=False)
+    frames = [trainer.train_bank.frame(0, i) for i in range(3)]
+    changed = []
+    for seed in range(40):
+        aug = Augment(np.zeros(3), 0.0, seed)
+        outs = [harsh_frame(f, aug, 0.5) for f in frames]
+        hit = [not np.array_equal(o.depth, f.depth) for o, f in zip(outs, frames, strict=True)]
+        assert len(set(hit)) == 1  # a sequence gets it on every frame or on none
+        if hit[0]:
+            o, f = outs[0], frames[0]
+            assert (o.depth > 0).sum() < (f.depth > 0).sum()  # more dropout
+            assert not np.array_equal(o.color, f.color)
+            again = harsh_frame(f, aug, 0.5)
+            assert np.array_equal(again.depth, o.depth) and np.array_equal(again.color, o.color)
+        changed.append(hit[0])
+    assert 10 < sum(changed) < 30
+    aug = Augment(np.zeros(3), 0.0, 0)
+    assert harsh_frame(frames[0], aug, 0.0) is frames[0]
+    # the option reaches the training frames
+    config = tiny_config(scans, tmp_path / "harsh")
+    config.augment.harsh_sensor = 1.0
+    harsh = Trainer(config, progress=False)
+    seq = harsh.train_bank.sample(np.random.default_rng(0), 1, 2, 1)[0]
+    plain_frame, harsh_frame_ = trainer._frame(seq, 0), harsh._frame(seq, 0)
+    assert (harsh_frame_.depth > 0).sum() < (plain_frame.depth > 0).sum()
+
+
+@pytest.mark.parametrize(("settings", "message"), [
+    ({"schedule": {"outlier_weight": -1.0}}, "schedule.outlier_weight must be a finite number"),
+    ({"augment": {"harsh_sensor": 1.5}}, "augment.harsh_sensor must be a number in [0, 1]"),
+    ({"augment": {"harsh_sensor": float("nan")}}, "augment.harsh_sensor must be a number in"),
+])
+def test_the_new_training_options_are_checked(settings, message):
+    with pytest.raises(ValueError) as err:
+        config_from_dict({"data": {"train": "x"}, **settings}).validate()
+    assert message in str(err.value)

@@ -27,6 +27,7 @@ class Layout:
         self.size = np.asarray(size, dtype=np.float64)  # (3,) interior Lx, Ly, Lz, metres
         self.primitives: list[Primitive] = []
         self.boxes: list[np.ndarray] = []  # (6,) xmin, ymin, zmin, xmax, ymax, zmax taken
+        self.placed: list[tuple[Item, Placement]] = []  # every item try_at placed, in order
         self.next_instance = 1
 
     def wall_length(self, wall: int) -> float:
@@ -71,7 +72,13 @@ class Layout:
             return False
         self.primitives.extend(self._instances(item, where))
         self.boxes.append(box)
+        self.placed.append((item, where))
         return True
+
+    def put(self, item: Item, where: Placement) -> None:
+        """Add ``item`` at ``where`` without a check or a box (one standing on another's
+        top, inside that one's box)."""
+        self.primitives.extend(self._instances(item, where))
 
     def _instances(self, item: Item, where: Placement) -> list[Primitive]:
         prims = place(item, where, self.next_instance)

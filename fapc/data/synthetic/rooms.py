@@ -12,7 +12,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from fapc.data.synthetic import fixtures, furniture, walls
+from fapc.data.synthetic import fixtures, furniture, outliers, walls
 from fapc.data.synthetic.clutter import dress
 from fapc.data.synthetic.layout import Layout
 from fapc.data.synthetic.parts import Item, Placement
@@ -223,8 +223,13 @@ _PROGRAMS: dict[str, Callable[[Layout, np.random.Generator], None]] = {
 }
 
 
-def build_room(rng: np.random.Generator, room_type: str) -> Room:
-    """A furnished room of ``room_type`` (one of :data:`ROOM_TYPES`)."""
+def build_room(rng: np.random.Generator, room_type: str,
+               outside_rng: np.random.Generator | None = None) -> Room:
+    """A furnished room of ``room_type`` (one of :data:`ROOM_TYPES`).
+
+    ``outside_rng`` (generator version 3): then also objects outside the 20 classes
+    (:mod:`.outliers`), drawn from it once the room is complete, so ``rng`` draws
+    exactly what it draws without them."""
     if room_type not in _PROGRAMS:
         raise ValueError(f"room_type must be one of {ROOM_TYPES}, got {room_type!r}")
     (x0, x1), (y0, y1) = _SIZES[room_type]
@@ -239,4 +244,7 @@ def build_room(rng: np.random.Generator, room_type: str) -> Room:
              (1.2, 1.5) if bath else (0.6, 1.0))
     _PROGRAMS[room_type](lay, rng)
     _decorate(lay, int(rng.integers(0, 2) if bath else rng.integers(1, 5)))
+    if outside_rng is not None:
+        lay.rng = outside_rng
+        outliers.add_outside_objects(lay, room_type)
     return Room(room_type, size, lay.primitives)

@@ -14,6 +14,7 @@ import numpy as np
 from fapc.data.frame import Frame, Intrinsics
 from fapc.data.scannet import ScanNetWriter
 from fapc.data.source import check_position
+from fapc.data.synthetic import camera
 from fapc.data.synthetic.rooms import ROOM_TYPES
 from fapc.data.synthetic.scene import Scene, make_scene
 from fapc.data.synthetic.sensor import SensorConfig, noisy_color, noisy_depth, noisy_pose
@@ -24,7 +25,11 @@ logger = logging.getLogger(__name__)
 FPS = 30.0  # frame rate the timestamps assume
 SCENES_PER_SEED = 1000  # write_dataset: scene numbers seed * 1000 + i
 # Bumped whenever the same seed would render different arrays; written to synthetic.json.
+# Version 2 renders the shipped weights' training scans and the held-out sets, and stays
+# the default; version 3 is the same rooms with objects outside the 20 classes added
+# (plants, people, bags, boxes, floor lamps, monitors: fapc.data.synthetic.outliers).
 GENERATOR_VERSION = 2
+GENERATOR_VERSIONS = (2, 3)
 
 
 def scannet_intrinsics(width: int, height: int) -> Intrinsics:
@@ -48,6 +53,8 @@ class SyntheticScan:
             a scene number alone names a scene (``sceneNNNN_00`` of any written set).
         sensor: sensor realism; ``None`` = :class:`SensorConfig` defaults.
         trajectory: camera motion; ``None`` = :class:`TrajectoryConfig` defaults.
+        generator_version: 2 (the default) or 3 (the room of version 2 with objects
+            outside the 20 classes added, :data:`GENERATOR_VERSIONS`).
 
     Attributes:
         name: ``sceneNNNN_00`` with NNNN = seed.
@@ -70,6 +77,7 @@ class SyntheticScan:
         room_type: str | None = None,
         sensor: SensorConfig | None = None,
         trajectory: TrajectoryConfig | None = None,
+        generator_version: int = GENERATOR_VERSION,
     ) -> None:
         if not isinstance(seed, int | np.integer) or seed < 0:
             raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
@@ -77,6 +85,10 @@ class SyntheticScan:
             raise ValueError(f"num_frames must be >= 1, got {num_frames}")
         if room_type is not None and room_type not in ROOM_TYPES:
             raise ValueError(f"room_type must be one of {ROOM_TYPES}, got {room_type!r}")
+        if generator_version not in GENERATOR_VERSIONS:
+            raise ValueError(f"generator_version must be one of {GENERATOR_VERSIONS}, "
+                             f"got {generator_version!r}")
+        self.generator_version = int(generator_version)
         self.seed = int(seed)
         self.name = f"scene{self.seed:04d}_00"
         self.intrinsics = scannet_intrinsics(width, height)
@@ -84,8 +96,10 @@ class SyntheticScan:
         rng = np.random.default_rng([self.seed, 0])
         if room_type is None:
             room_type = ROOM_TYPES[self.seed % len(ROOM_TYPES)]
-        self.scene: Scene = make_scene(rng, room_type)
+        outside = np.random.default_rng([self.seed, 5]) if generator_version >= 3 else None
+        self.scene: Scene = make_scene(rng, room_type, outside)
         self.true_poses = scan_trajectory(self.scene, int(num_frames), rng, trajectory)
+        self._draw = camera.draw_scan(self.sensor, np.random.default_rng([self.seed, 4]))
 
     @property
     def room_type(self) -> str:
@@ -103,11 +117,23 @@ class SyntheticScan:
         pose = self.true_poses[i]
         view = self.scene.render(self.intrinsics, pose)
         rng = np.random.default_rng([self.seed, 1, i])
+        cfg, color = self.sensor, view.color
+        if cfg.camera_effects:  # their own draws: those of rng stay what they were
+            effects = np.random.default_rng([self.seed, 3, i])
+            other = self.true_poses[min(abs(i - 1), len(self) - 1)]  # frame 0: frame 1
+            motion = camera.image_motion(other, pose, self.intrinsics)
+            color = camera.optics(color, cfg, self._draw, i / FPS, motion)
+        color = noisy_color(color, cfg, rng)
+        depth = noisy_depth(view.depth, view.cos_incidence, cfg, rng)
+        if cfg.camera_effects:
+            color = camera.sensor_color(color, cfg, self._draw, effects)
+            depth = camera.depth_effects(depth, view.depth, view.color, view.label, cfg,
+                                         effects)
         return Frame(
-            color=noisy_color(view.color, self.sensor, rng),
-            depth=noisy_depth(view.depth, view.cos_incidence, self.sensor, rng),
+            color=color,
+            depth=depth,
             intrinsics=self.intrinsics,
-            pose=noisy_pose(pose, self.sensor, rng),
+            pose=noisy_pose(pose, cfg, rng),
             timestamp=i / FPS,
             index=i,
             label=view.label,
@@ -142,6 +168,7 @@ def write_dataset(
     jpeg_quality: int = 95,
     progress: bool = False,
     force: bool = False,
+    generator_version: int = GENERATOR_VERSION,
 ) -> list[Path]:
     """Render ``scenes`` scans of ``frames`` frames into ScanNet folders under ``out_dir``.
 
@@ -149,7 +176,8 @@ def write_dataset(
     ``out_dir/scene{seed * 1000 + i:04d}_00/``; its room type cycles through
     ``room_types`` (default ``None``: the scan's own, ``ROOM_TYPES[number % 5]``), so
     every set is balanced over room types.
-    Each folder also gets ``synthetic.json`` describing how it was made.
+    Each folder also gets ``synthetic.json`` describing how it was made
+    (``generator_version``: :class:`SyntheticScan`'s).
 
     A scene folder that already holds files is refused (ValueError, before anything is
     written): frames of an earlier, longer or different scan would stay beside the new
@@ -161,6 +189,9 @@ def write_dataset(
     for t in room_types or ():
         if t not in ROOM_TYPES:
             raise ValueError(f"room_types must be drawn from {ROOM_TYPES}, got {t!r}")
+    if generator_version not in GENERATOR_VERSIONS:
+        raise ValueError(f"generator_version must be one of {GENERATOR_VERSIONS}, "
+                         f"got {generator_version!r}")
     types: list[str | None] = list(room_types) if room_types else [None]
     numbers = scene_numbers(scenes, seed)
     out_dir = Path(out_dir)
@@ -173,7 +204,8 @@ def write_dataset(
     bar = _progress(scenes * frames, progress)
     paths = []
     for i, number in enumerate(numbers):
-        scan = SyntheticScan(number, frames, width, height, types[i % len(types)], sensor)
+        scan = SyntheticScan(number, frames, width, height, types[i % len(types)], sensor,
+                             generator_version=generator_version)
         root = out_dir / scan.name
         if root in taken:
             shutil.rmtree(root)
@@ -191,7 +223,7 @@ def write_dataset(
 def _write_meta(root: Path, scan: SyntheticScan) -> None:
     meta = {
         "generator": "fapc.data.synthetic",
-        "generator_version": GENERATOR_VERSION,
+        "generator_version": scan.generator_version,
         "seed": scan.seed,
         "room_type": scan.room_type,
         "frames": len(scan),

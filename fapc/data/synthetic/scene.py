@@ -107,11 +107,13 @@ class Scene:
         return render(self.arrays, intrinsics, pose, self.light, self.ambient)
 
 
-def make_scene(rng: np.random.Generator, room_type: str | None = None) -> Scene:
-    """A random furnished room (``room_type`` drawn when ``None``) and its lighting."""
+def make_scene(rng: np.random.Generator, room_type: str | None = None,
+               outside_rng: np.random.Generator | None = None) -> Scene:
+    """A random furnished room (``room_type`` drawn when ``None``) and its lighting;
+    ``outside_rng``: with objects outside the 20 classes too (generator version 3)."""
     if room_type is None:
         room_type = str(rng.choice(ROOM_TYPES))
-    room = build_room(rng, room_type)
+    room = build_room(rng, room_type, outside_rng)
     light = np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), 1.0])
     return Scene(
         room_type=room.room_type,

@@ -25,13 +25,34 @@ class SensorConfig:
     color_noise: float = 3.0  # sigma of Gaussian colour noise, 8-bit levels
     pose_noise_m: float = 0.005  # sigma of the reported pose's translation error, metres
     pose_noise_deg: float = 0.25  # sigma of the reported pose's rotation error, degrees
+    # camera effects (fapc.data.synthetic.camera), all off by default; harsh() sets them
+    disparity_fb: float = 0.0  # focal length x baseline, px * m (Kinect v1 43.5); 0 = off
+    disparity_step: float = 0.125  # disparity resolution, pixels (Kinect v1: 1/8)
+    flying_pixels: float = 0.0  # probability that a depth-edge pixel reads between sides
+    dark_dropout: float = 0.0  # probability of no depth on black surfaces
+    dark_level: float = 0.12  # luminance 0..1 below which dark surfaces lose depth
+    shiny_dropout: float = 0.0  # probability of no depth on glass, screens, mirrors, metal
+    exposure: float = 0.0  # amplitude of the auto exposure's slow drift, stops
+    white_balance: float = 0.0  # sigma of the per-scan log gain of each colour channel
+    shot_noise: float = 0.0  # colour noise sigma = shot_noise * sqrt(level), 8-bit levels
+    motion_blur: float = 0.0  # exposure time as a share of the frame interval (0 = off)
+    misregistration_px: float = 0.0  # colour shifted against depth by up to this, px at 640
+    jpeg_quality: int = 0  # JPEG round trip of the colour at this quality (0 = none)
 
     def __post_init__(self) -> None:
         for f in fields(self):
             value = getattr(self, f.name)
             if not value >= 0 or (math.isinf(value) and f.name != "max_depth"):
                 raise ValueError(f"sensor.{f.name} must be finite and >= 0, got {value}")
-        for name in ("edge_dropout", "speckle"):
+        if self.jpeg_quality > 100 or self.jpeg_quality != int(self.jpeg_quality):
+            raise ValueError(f"sensor.jpeg_quality must be an integer in 0..100, "
+                             f"got {self.jpeg_quality}")
+        if self.disparity_step <= 0:
+            raise ValueError(f"sensor.disparity_step must be > 0, got {self.disparity_step}")
+        if not 0 < self.dark_level <= 1:
+            raise ValueError(f"sensor.dark_level must be in (0, 1], got {self.dark_level}")
+        for name in ("edge_dropout", "speckle", "flying_pixels", "dark_dropout",
+                     "shiny_dropout"):
             if getattr(self, name) > 1:
                 raise ValueError(f"sensor.{name} is a probability, got {getattr(self, name)}")
         if self.grazing_deg > 90 or self.grazing_ramp_deg > self.grazing_deg:
@@ -40,12 +61,51 @@ class SensorConfig:
         if self.max_depth <= self.min_depth:
             raise ValueError(f"sensor.max_depth must exceed min_depth, got {self.max_depth}")
 
+    @property
+    def camera_effects(self) -> bool:
+        """Whether any effect of :mod:`fapc.data.synthetic.camera` is on."""
+        return any(getattr(self, name) > 0 for name in CAMERA_EFFECTS)
+
+    @classmethod
+    def harsh(cls) -> SensorConfig:
+        """A consumer RGB-D camera at its worst, with parameters from the literature.
+
+        Depth: Kinect v1 structured light (Khoshelham and Elberink 2012: disparity in 1/8
+        px of f b = 580 px x 7.5 cm, so readings 7 cm apart at 5 m; random error growing
+        with z^2, here 3.5 mm/m^2, between Kinect v1's and a RealSense D435's), more
+        dropout at grazing angles than the default (Nguyen et al. 2012: the error grows
+        fast beyond 70 degrees), at edges, on dark and shiny surfaces, flying pixels, a
+        4.5 m range. Colour: auto exposure drifting by up to half a stop, white balance
+        off by ~8 % per channel, shot noise, motion blur over half the frame interval,
+        colour 3 px (at 640) off depth, JPEG at quality 70.
+        """
+        return cls(depth_noise_a=0.0015, depth_noise_b=0.0035, grazing_deg=75.0,
+                   grazing_ramp_deg=15.0, edge_jump=0.04, edge_dropout=0.7, edge_width=2,
+                   speckle=0.005, min_depth=0.4, max_depth=4.5, color_noise=2.0,
+                   disparity_fb=43.5, disparity_step=0.125, flying_pixels=0.5,
+                   dark_dropout=0.8, dark_level=0.12, shiny_dropout=0.5, exposure=0.5,
+                   white_balance=0.08, shot_noise=0.6, motion_blur=0.5,
+                   misregistration_px=3.0, jpeg_quality=70)
+
+    @classmethod
+    def preset(cls, name: str) -> SensorConfig:
+        """``"default"``, ``"harsh"`` or ``"ideal"`` (:data:`SENSOR_PRESETS`)."""
+        if name not in SENSOR_PRESETS:
+            raise ValueError(f"sensor must be one of {SENSOR_PRESETS}, got {name!r}")
+        return {"default": cls, "harsh": cls.harsh, "ideal": cls.ideal}[name]()
+
     @classmethod
     def ideal(cls) -> SensorConfig:
         """A perfect sensor: exact depth everywhere, exact colour and pose."""
         return cls(depth_noise_a=0.0, depth_noise_b=0.0, grazing_deg=90.0, grazing_ramp_deg=0.0,
                    edge_jump=0.0, edge_dropout=0.0, edge_width=0, speckle=0.0, min_depth=0.0,
                    max_depth=math.inf, color_noise=0.0, pose_noise_m=0.0, pose_noise_deg=0.0)
+
+
+SENSOR_PRESETS = ("default", "harsh", "ideal")
+CAMERA_EFFECTS = ("disparity_fb", "flying_pixels", "dark_dropout", "shiny_dropout", "exposure",
+                  "white_balance", "shot_noise", "motion_blur", "misregistration_px",
+                  "jpeg_quality")
 
 
 def depth_sigma(z: np.ndarray, cfg: SensorConfig) -> np.ndarray:
