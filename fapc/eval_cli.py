@@ -121,6 +121,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="write every figure as JSON")
     parser.add_argument("--plot", type=Path, default=None, metavar="OUT.png",
                         help="PNG plot of accuracy by number of fusions")
+    geo = parser.add_argument_group("a recorded sequence without labels (--geometry)")
+    geo.add_argument("--geometry", action="store_true",
+                     help="score one --data sequence from geometry alone: floor, wall and "
+                     "desk planes against their labels, label flips, confidence in --regions")
+    geo.add_argument("--up", type=float, nargs=3, default=(0.0, 0.0, 1.0), metavar=("X", "Y", "Z"),
+                     help="the world's up direction (default +z: ScanNet, synthetic, TUM mocap)")
+    geo.add_argument("--regions", type=Path, default=None, metavar="JSON",
+                     help="image rectangles per frame to report the confidence in "
+                     "(docs/tum_fr1_xyz_monitors.json: the monitors of the TUM desk)")
+    geo.add_argument("--picture", type=Path, default=None, metavar="OUT.png",
+                     help="the finished map's labels projected into frames beside their colour")
+    geo.add_argument("--picture-frames", type=int, nargs="+", default=None, metavar="I",
+                     help="frames of the picture (default: the regions' frames, else first "
+                     "and last)")
     parser.add_argument("--reliability", type=Path, default=None, metavar="OUT.png",
                         help="PNG reliability diagrams (accuracy against confidence) of the "
                         "per-frame and the final map confidences")
@@ -189,6 +203,11 @@ def run(args: argparse.Namespace) -> int:
 
     from fapc import eval_calibration, eval_parallel, eval_plot, eval_report, eval_scans
     from fapc.model import DEFAULT_WEIGHTS
+
+    if args.geometry:
+        from fapc import eval_geometry
+
+        return eval_geometry.run(args)
 
     try:
         for flag, path in (("--weights", args.weights),
