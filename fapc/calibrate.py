@@ -30,6 +30,9 @@ from fapc.data.labels import IGNORE
 log = logging.getLogger(__name__)
 
 
+CALIBRATION_SEED = 30_000  # first synthetic scene of --synthetic without --seed
+
+
 class Streamed(NamedTuple):
     """Per-point logits as streamed, with their ground truth."""
 
@@ -52,8 +55,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     src.add_argument("--synthetic", type=int, default=None, metavar="N",
                      help="render N synthetic scans instead of --data")
     src.add_argument("--seed", type=int, default=None,
-                     help=f"first synthetic scene (default {HELD_OUT_SEED}; pick one that "
-                     "neither training nor evaluation uses, e.g. 30000)")
+                     help=f"first synthetic scene (default {CALIBRATION_SEED}: neither "
+                     f"training nor evaluation's held-out set, which starts at {HELD_OUT_SEED})")
     src.add_argument("--frames", type=int, default=None, help=f"default {d['frames']}")
     src.add_argument("--width", type=int, default=None, help=f"default {d['width']}")
     src.add_argument("--height", type=int, default=None, help=f"default {d['height']}")
@@ -186,6 +189,8 @@ def run(args: argparse.Namespace) -> int:
             if value < least:
                 raise ValueError(f"{flag} must be >= {least}, got {value}")
         meta = weights_meta(source)
+        if not args.data and args.seed is None:  # never evaluation's default scenes
+            args.seed = CALIBRATION_SEED
         # the scans must not be training scans: the same check fapc evaluate makes
         specs, described = eval_scans.from_args(args)
     except ValueError as err:

@@ -217,9 +217,11 @@ def region_figures(streamed: Streamed, regions: dict[int, dict[str, list[int]]],
 
 
 def picture(streamed: Streamed, positions: Sequence[int], out: Path,
-            regions: dict[int, dict[str, list[int]]] | None = None) -> None:
+            regions: dict[int, dict[str, list[int]]] | None = None,
+            scale: float = 0.5) -> None:
     """PNG: for each frame, its colour image beside the finished map's labels projected
-    into it (surface render, over a grey copy of the image), the regions outlined."""
+    into it (surface render, over a grey copy of the image), the regions outlined; the
+    sheet resized by ``scale`` (half: a 640x480 pair becomes 640x240)."""
     import cv2
 
     from fapc.data.labels import PALETTE, colorize
@@ -242,11 +244,13 @@ def picture(streamed: Streamed, positions: Sequence[int], out: Path,
                     (255, 255, 0), 2, cv2.LINE_AA)
         rows.append(np.hstack([left, shown]))
     sheet = np.vstack(rows)
-    legend = np.full((28 * ((len(present) + 3) // 4) + 8, sheet.shape[1], 3), 255, np.uint8)
+    if scale != 1:
+        sheet = cv2.resize(sheet, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+    legend = np.full((20 * ((len(present) + 3) // 4) + 6, sheet.shape[1], 3), 255, np.uint8)
     for k, c in enumerate(sorted(present)):
-        x, y = 10 + (k % 4) * (sheet.shape[1] // 4), 24 + 28 * (k // 4)
-        cv2.rectangle(legend, (x, y - 14), (x + 18, y + 2), tuple(int(v) for v in PALETTE[c]), -1)
-        cv2.putText(legend, CLASS_NAMES[c], (x + 26, y), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 0, 0),
+        x, y = 8 + (k % 4) * (sheet.shape[1] // 4), 16 + 20 * (k // 4)
+        cv2.rectangle(legend, (x, y - 11), (x + 14, y + 1), tuple(int(v) for v in PALETTE[c]), -1)
+        cv2.putText(legend, CLASS_NAMES[c], (x + 20, y), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0),
                     1, cv2.LINE_AA)
     out.parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(out), np.vstack([sheet, legend])[..., ::-1])

@@ -230,3 +230,13 @@ def test_fapc_calibrate_refuses_training_scenes(tmp_path, capsys):
     argv = ["calibrate", "--synthetic", "1", "--seed", "1000", "--out", str(tmp_path / "c.pt")]
     assert cli.main(argv) == 2
     assert "were used in training" in capsys.readouterr().err
+
+
+def test_fapc_calibrate_without_a_seed_never_takes_the_held_out_scenes(tmp_path, tiny_weights):
+    out = tmp_path / "c.pt"
+    argv = ["calibrate", "--weights", str(tiny_weights), "--synthetic", "1", "--frames", "1",
+            "--width", "48", "--height", "36", "--points", "200", "--device", "cpu", "--out",
+            str(out)]
+    assert cli.main(argv) == 0
+    record = json.loads(out.with_suffix(".json").read_text())
+    assert record["calibration"]["scans"] == ["scene30000_00"]  # not 10000, evaluation's
