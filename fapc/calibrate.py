@@ -88,14 +88,16 @@ def stream_logits(scans, model, points_per_frame: int = 4096, keep: int = 1024,
         scans: :class:`fapc.eval_scans.Scan` objects.
     """
     from fapc.eval_scoring import SceneTruth, point_ground_truth
-    from fapc.pipeline import FrameError, OnlineSegmenter, SegmenterConfig
+    from fapc.evaluate import FULL, EvalConfig, segmenter_config
+    from fapc.pipeline import FrameError, OnlineSegmenter
 
+    config = EvalConfig(points_per_frame=points_per_frame, device=device)
     logits, targets, frames, names = [], [], 0, []
     for scan in scans:
         names.append(scan.name)
         truth = None if scan.scene is None else SceneTruth(scan.scene)
-        seg = OnlineSegmenter(SegmenterConfig(points_per_frame=points_per_frame,
-                                              device=device), model=model)
+        # the segmenter fapc evaluate runs, the scan's world up given as its reader says
+        seg = OnlineSegmenter(segmenter_config(FULL, config, scan.world_up), model=model)
         for frame in scan.frames:
             try:
                 out = seg.step(frame, logits=True)

@@ -125,8 +125,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     geo.add_argument("--geometry", action="store_true",
                      help="score one --data sequence from geometry alone: floor, wall and "
                      "desk planes against their labels, label flips, confidence in --regions")
-    geo.add_argument("--up", type=float, nargs=3, default=(0.0, 0.0, 1.0), metavar=("X", "Y", "Z"),
-                     help="the world's up direction (default +z: ScanNet, synthetic, TUM mocap)")
+    geo.add_argument("--up", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
+                     help="the world's up direction for the planes (default: the segmenter's, "
+                     "as the source declares it, +z for TUM's mocap frame, or estimated)")
     geo.add_argument("--regions", type=Path, default=None, metavar="JSON",
                      help="image rectangles per frame to report the confidence in "
                      "(docs/tum_fr1_xyz_monitors.json: the monitors of the TUM desk)")

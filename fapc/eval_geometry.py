@@ -1,8 +1,9 @@
 """``fapc evaluate --geometry``: a recorded sequence without labels (the shared TUM desk
 sequence), scored as far as geometry alone allows.
 
-The sequence is streamed through the segmenter as a client would stream it; then, on the
-finished map (:mod:`fapc.geometry.planes`, ``up`` given):
+The sequence is streamed through the segmenter as a client would stream it (the pose
+conventions its reader declares); then, on the finished map (:mod:`fapc.geometry.planes`,
+with ``--up``, else the segmenter's own up: the source's, or estimated):
 
 - **floor**: the share of the floor plane's points labelled floor;
 - **walls**: the share of the points of large vertical planes labelled wall;
@@ -83,11 +84,11 @@ class Streamed:
     frames: dict[int, Frame] = field(default_factory=dict)  # by position in the sequence
     outputs: dict[int, Any] = field(default_factory=dict)  # FrameOutput of the kept frames
     flips: FlipCounter = field(default_factory=FlipCounter)
-    camera_heights: list[float] = field(default_factory=list)  # metres along up
+    centres: list[np.ndarray] = field(default_factory=list)  # (3,) camera centres, world
     skipped: list[str] = field(default_factory=list)
 
 
-def stream(frames: Iterable[Frame], seg, up: np.ndarray, keep: set[int]) -> Streamed:
+def stream(frames: Iterable[Frame], seg, keep: set[int]) -> Streamed:
     """Step every frame; keep those at the positions ``keep`` and their outputs."""
     from fapc.pipeline import FrameError
 
@@ -99,7 +100,7 @@ def stream(frames: Iterable[Frame], seg, up: np.ndarray, keep: set[int]) -> Stre
             out.skipped.append(f"{i}: {err}")
             continue
         out.flips.observe(step.point_ids, step.labels)
-        out.camera_heights.append(float(np.asarray(frame.pose)[:3, 3] @ up))
+        out.centres.append(np.asarray(frame.pose, np.float64)[:3, 3])
         if i in keep:
             out.frames[i], out.outputs[i] = frame, step
     return out
@@ -260,11 +261,19 @@ __all__ = ["FlipCounter", "Streamed", "label_shares", "picture", "plane_figures"
            "read_regions", "region_figures", "stream"]
 
 
-def report(streamed: Streamed, up: np.ndarray, regions, described: dict) -> dict[str, Any]:
-    """Every figure of a geometry check as a JSON-ready dict."""
+def report(streamed: Streamed, up: np.ndarray | None, regions,
+           described: dict) -> dict[str, Any]:
+    """Every figure of a geometry check as a JSON-ready dict; ``up`` None: the segmenter's
+    own (given by the source, or estimated)."""
     mp = streamed.seg.map_points()
-    height = float(np.mean(streamed.camera_heights)) if streamed.camera_heights else 0.0
-    return {**described, "up": [float(v) for v in up], "frames": len(streamed.camera_heights),
+    world = streamed.seg.world_info
+    if up is None:
+        if world.up is None:
+            raise ValueError("no frame was fused: the segmenter has no up to use")
+        up = np.asarray(world.up, np.float64)
+    height = float(np.mean([c @ up for c in streamed.centres])) if streamed.centres else 0.0
+    return {**described, "up": [float(v) for v in up],
+            "segmenter_world": world._asdict(), "frames": len(streamed.centres),
             "skipped": streamed.skipped,
             "planes": plane_figures(mp.xyz, mp.labels, up, height),
             "label_flips": streamed.flips.figures(),
@@ -274,8 +283,11 @@ def report(streamed: Streamed, up: np.ndarray, regions, described: dict) -> dict
 def format_report(r: dict[str, Any]) -> str:
     """The lines a person reads."""
     p, f = r["planes"], r["label_flips"]
+    w = r["segmenter_world"]
     lines = [f"{r['data']}: {r['frames']} frames, {p['map_points']} map points, weights "
-             f"{r['weights']} (temperature {r['temperature']:g}), up {r['up']}"]
+             f"{r['weights']} (temperature {r['temperature']:g}), up {r['up']}; the "
+             f"segmenter's up {w['up_source']}, its floor {w['floor_source']} at "
+             f"{_f(w['floor_height'])} m"]
     for key, name in (("floor", "floor"), ("desk", "desk or table")):
         v = p[key]
         if v is None:
@@ -316,27 +328,31 @@ def run(args) -> int:
     import sys
 
     from fapc.data import open_source
+    from fapc.data.source import pose_conventions
     from fapc.evaluate import load_model
     from fapc.pipeline import OnlineSegmenter, SegmenterConfig
 
     try:
         if not args.data or len(args.data) != 1:
             raise ValueError("--geometry scores one recorded sequence: give --data PATH")
-        up = np.asarray(args.up, np.float64)
-        if up.shape != (3,) or not np.isfinite(up).all() or not np.linalg.norm(up) > 0:
-            raise ValueError(f"--up must be three finite numbers, not all 0, got {args.up}")
-        up = up / np.linalg.norm(up)
+        up = None
+        if args.up is not None:
+            up = np.asarray(args.up, np.float64)
+            if up.shape != (3,) or not np.isfinite(up).all() or not np.linalg.norm(up) > 0:
+                raise ValueError(f"--up must be three finite numbers, not all 0, got {args.up}")
+            up = up / np.linalg.norm(up)
         regions = read_regions(args.regions) if args.regions else {}
         source = open_source(args.data[0])
     except ValueError as err:
         print(f"fapc evaluate: error: {err}", file=sys.stderr)
         return 2
     model = load_model(args.weights, args.device, args.threads)
-    seg = OnlineSegmenter(SegmenterConfig(points_per_frame=args.points, device=args.device),
-                          model=model)
+    # as a client replaying the source would set the session: its declared conventions
+    seg = OnlineSegmenter(SegmenterConfig(points_per_frame=args.points, device=args.device,
+                                          **pose_conventions(source)), model=model)
     shown = list(args.picture_frames or sorted(regions) or [0, len(source) - 1])
     frames = (f for i, f in enumerate(source) if args.max_frames is None or i < args.max_frames)
-    streamed = stream(frames, seg, up, set(shown) | set(regions))
+    streamed = stream(frames, seg, set(shown) | set(regions))
     described = {"data": str(args.data[0]), "weights": str(args.weights or "shipped default"),
                  "temperature": float(model.temperature), "points_per_frame": args.points}
     try:

@@ -132,7 +132,9 @@ def test_fapc_evaluate_geometry_on_the_tum_sequence(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "label flips" in printed and "frame 0: monitor, streamed" in printed
     report = json.loads(out_json.read_text())
+    # the planes take the segmenter's up: the one the TUM reader declares (mocap +z)
     assert report["frames"] == 4 and report["up"] == [0.0, 0.0, 1.0]
+    assert report["segmenter_world"]["up_source"] == "given"
     whole = report["regions"]["frame 3: all"]["streamed"]
     # every (fused, so unique) point frame 3 streamed lies in the whole image
     assert 300 < whole["points"] <= 600
