@@ -128,6 +128,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     geo.add_argument("--up", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
                      help="the world's up direction for the planes (default: the segmenter's, "
                      "as the source declares it, +z for TUM's mocap frame, or estimated)")
+    geo.add_argument("--floor-height", type=float, default=None, metavar="M",
+                     help="give the segmenter the floor's height along its up, metres "
+                     "(SegmenterConfig.floor_height; default: estimated)")
     geo.add_argument("--regions", type=Path, default=None, metavar="JSON",
                      help="image rectangles per frame to report the confidence in "
                      "(docs/tum_fr1_xyz_monitors.json: the monitors of the TUM desk)")

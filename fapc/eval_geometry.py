@@ -349,12 +349,14 @@ def run(args) -> int:
     model = load_model(args.weights, args.device, args.threads)
     # as a client replaying the source would set the session: its declared conventions
     seg = OnlineSegmenter(SegmenterConfig(points_per_frame=args.points, device=args.device,
+                                          floor_height=args.floor_height,
                                           **pose_conventions(source)), model=model)
     shown = list(args.picture_frames or sorted(regions) or [0, len(source) - 1])
     frames = (f for i, f in enumerate(source) if args.max_frames is None or i < args.max_frames)
     streamed = stream(frames, seg, set(shown) | set(regions))
     described = {"data": str(args.data[0]), "weights": str(args.weights or "shipped default"),
-                 "temperature": float(model.temperature), "points_per_frame": args.points}
+                 "temperature": float(model.temperature), "points_per_frame": args.points,
+                 "floor_height_given": args.floor_height}
     try:
         result = report(streamed, up, regions, described)
     except ValueError as err:

@@ -140,6 +140,10 @@ def test_fapc_evaluate_geometry_on_the_tum_sequence(tmp_path, capsys):
     assert 300 < whole["points"] <= 600
     assert report["label_flips"]["observation_pairs"] > 0
     assert out_png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert cli.main([*argv, "--floor-height", "0"]) == 0  # the floor given to the segmenter
+    given = json.loads(out_json.read_text())["segmenter_world"]
+    assert given["floor_source"] == "given" and given["floor_height"] == pytest.approx(0.0)
+    capsys.readouterr()
     assert cli.main([*argv[:4], "--up", "0", "0", "0"]) == 2
     assert "--up must be" in capsys.readouterr().err
     regions.write_text(json.dumps({"frames": {"9": {"m": [0, 0, 5, 5]}}}))

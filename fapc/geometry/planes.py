@@ -83,7 +83,7 @@ def _extent(xyz: np.ndarray, up: np.ndarray, normal: np.ndarray) -> tuple[float,
 
 def horizontal_planes(xyz: np.ndarray, normals: np.ndarray, up, bin_m: float = 0.02,
                       tol_m: float = 0.03, max_tilt_deg: float = 20.0,
-                      min_points: int = 20) -> list[Plane]:
+                      min_points: int = 10) -> list[Plane]:
     """Horizontal planes, lowest first (the module docstring says how they are found).
 
     Args:
