@@ -17,7 +17,8 @@ import yaml
 
 from fapc._run_folder import first_line, previous_run, read_blob, resume_history, truncate_log
 from fapc._train_data import ScanBank, Sequence, augment, frame_at_size
-from fapc.data.labels import IGNORE, NUM_CLASSES, nyu40_to_class
+from fapc.data.labels import IGNORE, NUM_CLASSES, is_outside, nyu40_to_class
+from fapc.data.source import pose_conventions
 from fapc.metrics import Confusion, confusion_matrix, scores
 from fapc.model import FAPCNet, ModelConfig, prepare_inputs, resolve_device, save_weights
 from fapc.model.widen import widen_state, widens
@@ -38,9 +39,10 @@ class FitResult(NamedTuple):
 
 class StepLoss(NamedTuple):
     loss: float  # total loss of the update
-    point: float  # cross-entropy of the point labels
+    point: float  # cross-entropy of the point labels (+ outlier_weight x outlier, when on)
     aux: float  # cross-entropy of the per-pixel 2D head
     point_acc: float  # accuracy of the point labels
+    outlier: float = 0.0  # outlier exposure: CE to uniform of the points outside the classes
 
 
 class Validation(NamedTuple):
@@ -191,11 +193,14 @@ class Trainer:
         if s.freeze_encoder:  # BatchNorm statistics stay as initialised too
             self.model.encoder.eval()
         self.optimizer.zero_grad(set_to_none=True)
-        seg_config = self._segmenter_config(s.points_per_frame, c.seed + step)
-        segs = [OnlineSegmenter(seg_config, model=self.model) for _ in sequences]
+        # every other sequence leaves the world up to the estimator, so the model learns
+        # with its small errors (and the map moves of an unfixed estimate) as well
+        segs = [OnlineSegmenter(self._segmenter_config(
+            s.points_per_frame, c.seed + step, self.train_bank.sources[seq.scan],
+            estimate_up=b % 2 == 1), model=self.model) for b, seq in enumerate(sequences)]
         for t in range(history):
             self._fuse_history(segs, [self._frame(seq, t) for seq in sequences])
-        totals = np.zeros(4)
+        totals = np.zeros(5)
         for t in range(history, history + s.frames_per_sequence):
             frames = [self._frame(seq, t) for seq in sequences]
             totals += self._frame_losses(segs, frames) / s.frames_per_sequence
@@ -238,35 +243,53 @@ class Trainer:
         frozen = self.config.schedule.freeze_encoder
         with torch.set_grad_enabled(not frozen):
             fmap = self._encode(segs, frames)
-        point_loss, aux_loss, correct, counted = 0.0, 0.0, 0, 0
+        point_loss, aux_loss, outlier_loss, correct, counted = 0.0, 0.0, 0.0, 0, 0
         for b, (seg, frame) in enumerate(zip(segs, frames, strict=True)):
             if frame.label is None:
                 raise ValueError(f"training frame {frame.index} has no label image")
             gt = torch.from_numpy(nyu40_to_class(frame.label).astype(np.int64)).to(self.device)
+            outside = self._outside(frame)
             try:
                 out = seg.train_step(frame, fmap[b])
             except FrameError as exc:  # e.g. a frame without a valid pose: skipped
                 log.debug("skipping a training frame: %s", exc)
                 continue
-            target = gt[torch.from_numpy(out.rows), torch.from_numpy(out.cols)]
+            rows, cols = torch.from_numpy(out.rows), torch.from_numpy(out.cols)
+            target = gt[rows, cols]
+            if outside is not None and outside[rows, cols].any():
+                outlier_loss = outlier_loss + uniform_ce(out.logits[outside[rows, cols]])
             if (target != IGNORE).any():
                 point_loss = point_loss + F.cross_entropy(
                     out.logits, target, weight=self.class_weights, ignore_index=IGNORE)
                 keep = target != IGNORE
                 correct += int((out.logits.argmax(-1)[keep] == target[keep]).sum())
                 counted += int(keep.sum())
-            if not frozen and self.config.schedule.aux_weight > 0 and (gt != IGNORE).any():
+            if not frozen and self.config.schedule.aux_weight > 0 and (
+                    (gt != IGNORE).any() or (outside is not None and outside.any())):
                 aux = self.model.aux_logits(fmap[b: b + 1])
                 aux = F.interpolate(aux, size=gt.shape, mode="bilinear", align_corners=False)
-                aux_loss = aux_loss + F.cross_entropy(aux, gt[None], weight=self.class_weights,
-                                                      ignore_index=IGNORE)
-        n = len(frames)
-        loss = (point_loss + self.config.schedule.aux_weight * aux_loss) / n
-        scale = 1.0 / self.config.schedule.frames_per_sequence
+                if (gt != IGNORE).any():
+                    aux_loss = aux_loss + F.cross_entropy(
+                        aux, gt[None], weight=self.class_weights, ignore_index=IGNORE)
+                if outside is not None and outside.any():
+                    aux_loss = aux_loss + self.config.schedule.outlier_weight * uniform_ce(
+                        aux[0].permute(1, 2, 0)[outside])
+        n, s = len(frames), self.config.schedule
+        if s.outlier_weight > 0:
+            point_loss = point_loss + s.outlier_weight * outlier_loss
+        loss = (point_loss + s.aux_weight * aux_loss) / n
+        scale = 1.0 / s.frames_per_sequence
         if torch.is_tensor(loss):
             (loss * scale).backward()
         return np.array([_f(loss), _f(point_loss) / n, _f(aux_loss) / n,
-                         correct / max(counted, 1)])
+                         correct / max(counted, 1), _f(outlier_loss) / n])
+
+    def _outside(self, frame) -> torch.Tensor | None:
+        """(H, W) bool: the frame's pixels whose NYU40 id lies outside the 20 classes, the
+        targets of outlier exposure; None when it is off."""
+        if self.config.schedule.outlier_weight <= 0:
+            return None
+        return torch.from_numpy(is_outside(frame.label)).to(self.device)
 
     # ---- validation ----------------------------------------------------------------------
     @torch.no_grad()
@@ -275,9 +298,10 @@ class Trainer:
         v = self.config.val
         self.model.eval()
         total, frames = Confusion.empty(NUM_CLASSES), 0
-        seg_config = self._segmenter_config(v.points_per_frame, self.config.seed)
         for scan in range(min(v.max_scans, len(self.val_bank))):
-            seg = OnlineSegmenter(seg_config, model=self.model)
+            seg = OnlineSegmenter(self._segmenter_config(
+                v.points_per_frame, self.config.seed, self.val_bank.sources[scan]),
+                model=self.model)
             for i in range(min(v.max_frames, self.val_bank.length(scan))):
                 frame = self.val_bank.frame(scan, i)
                 if frame.pose is None or frame.label is None:
@@ -298,13 +322,18 @@ class Trainer:
             self.best_miou = val.miou
             save_weights(self.model, self.out / "best.pt", self._meta(val_miou=val.miou))
 
-    def _segmenter_config(self, points_per_frame: int, seed: int) -> SegmenterConfig:
-        """The segmenter of training and validation, with the run's switches."""
+    def _segmenter_config(self, points_per_frame: int, seed: int, source,
+                          estimate_up: bool = False) -> SegmenterConfig:
+        """The segmenter of training and validation, with the run's switches and the pose
+        conventions ``source`` declares (its world up left to estimate if ``estimate_up``)."""
         c = self.config
+        conventions = pose_conventions(source)
+        if estimate_up:
+            conventions.pop("world_up", None)
         return SegmenterConfig(points_per_frame=points_per_frame, seed=seed,
                                neighbourhood=c.neighbourhood, device="auto",
                                fusion_2d3d=c.fusion_2d3d, fusion_f2f=c.fusion_f2f,
-                               pixel_sampling=c.pixel_sampling)
+                               pixel_sampling=c.pixel_sampling, **conventions)
 
     # ---- files -----------------------------------------------------------------------------
     def _meta(self, **extra) -> dict:
@@ -380,6 +409,18 @@ def _encoder_view(seg: OnlineSegmenter, frame) -> tuple[np.ndarray | None, float
         return seg.encoder_view(frame)
     except FrameError:
         return frame.pose, 0.0
+
+
+def uniform_ce(logits: torch.Tensor) -> torch.Tensor:
+    """Mean cross-entropy of softmax(logits) to the uniform distribution (outlier exposure,
+    Hendrycks et al. 2019): logsumexp(z) - mean(z), minimal (log C) when all are equal.
+
+    Args:
+        logits: (N, classes), N >= 1.
+    Returns:
+        () scalar.
+    """
+    return (torch.logsumexp(logits, dim=-1) - logits.mean(dim=-1)).mean()
 
 
 def _label_at(frame) -> np.ndarray:

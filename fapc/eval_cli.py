@@ -56,6 +56,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                      help=f"frames per synthetic scan (default {d['frames']})")
     src.add_argument("--width", type=int, default=None, help=f"default {d['width']}")
     src.add_argument("--height", type=int, default=None, help=f"default {d['height']}")
+    src.add_argument("--sensor", default=None, choices=("default", "harsh", "ideal"),
+                     help="the synthetic scans' sensor (fapc.data.synthetic.SensorConfig): "
+                     "'harsh' adds what real RGB-D cameras do (default: 'default')")
+    src.add_argument("--generator-version", type=int, default=None, choices=(2, 3),
+                     help="synthetic generator version: 3 adds objects outside the 20 "
+                     "classes (default 2, the held-out sets' own)")
     parser.add_argument("--weights", type=Path, default=None,
                         help="weights file (default: the shipped light weights)")
     parser.add_argument("--ablation-weights", nargs="+", default=[], metavar="KEY=PATH",
@@ -115,6 +121,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="write every figure as JSON")
     parser.add_argument("--plot", type=Path, default=None, metavar="OUT.png",
                         help="PNG plot of accuracy by number of fusions")
+    geo = parser.add_argument_group("a recorded sequence without labels (--geometry)")
+    geo.add_argument("--geometry", action="store_true",
+                     help="score one --data sequence from geometry alone: floor, wall and "
+                     "desk planes against their labels, label flips, confidence in --regions")
+    geo.add_argument("--up", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
+                     help="the world's up direction for the planes (default: the segmenter's, "
+                     "as the source declares it, +z for TUM's mocap frame, or estimated)")
+    geo.add_argument("--floor-height", type=float, default=None, metavar="M",
+                     help="give the segmenter the floor's height along its up, metres "
+                     "(SegmenterConfig.floor_height; default: estimated)")
+    geo.add_argument("--regions", type=Path, default=None, metavar="JSON",
+                     help="image rectangles per frame to report the confidence in "
+                     "(docs/tum_fr1_xyz_monitors.json: the monitors of the TUM desk)")
+    geo.add_argument("--picture", type=Path, default=None, metavar="OUT.png",
+                     help="the finished map's labels projected into frames beside their colour")
+    geo.add_argument("--picture-frames", type=int, nargs="+", default=None, metavar="I",
+                     help="frames of the picture (default: the regions' frames, else first "
+                     "and last)")
+    parser.add_argument("--reliability", type=Path, default=None, metavar="OUT.png",
+                        help="PNG reliability diagrams (accuracy against confidence) of the "
+                        "per-frame and the final map confidences")
 
 
 def ablation_weights(args: argparse.Namespace) -> dict[str, Path]:
@@ -178,8 +205,13 @@ def chosen_ablations(keys: Sequence[str] | None) -> tuple[Variant, ...]:
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from fapc import eval_parallel, eval_plot, eval_report, eval_scans
+    from fapc import eval_calibration, eval_parallel, eval_plot, eval_report, eval_scans
     from fapc.model import DEFAULT_WEIGHTS
+
+    if args.geometry:
+        from fapc import eval_geometry
+
+        return eval_geometry.run(args)
 
     try:
         for flag, path in (("--weights", args.weights),
@@ -239,4 +271,7 @@ def run(args: argparse.Namespace) -> int:
     if args.plot is not None:
         eval_plot.plot_fusion_curves(results, variants, args.plot)
         print(f"wrote {args.plot}")
+    if args.reliability is not None:
+        eval_calibration.plot_reliability(report, args.reliability)
+        print(f"wrote {args.reliability}")
     return 0

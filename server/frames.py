@@ -36,8 +36,15 @@ class FrameProcessor:
         self.frames_processed = 0  # frames fused since the server started
 
     def dropped(self, session: Session, item: Dropped) -> pb.FrameResult:
+        """DROPPED, or for an index not after the session's last frame the answer to a bad
+        frame (REJECTED under ``frame_errors=report``, else ServiceError)."""
+        request = pb.FrameRequest(index=item.index, timestamp=item.timestamp)
+        try:
+            _check_index(session, request)
+        except ServiceError as e:
+            return self._rejected(session, request, e)
         session.frames_dropped += 1
-        session.last_index = max(session.last_index, item.index)
+        session.last_index = item.index
         self.metrics.dropped.inc()
         self.metrics.frames.labels("dropped").inc()
         return codec.status_result(item.index, item.timestamp, pb.FRAME_STATUS_DROPPED,

@@ -21,6 +21,7 @@ import grpc
 import torch
 
 import fapc
+from fapc.data.labels import IGNORE
 from fapc.model import FAPCNet
 from fapc.server import codec
 from fapc.server.auth import current_principal
@@ -87,7 +88,8 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
     @property
     def sessions(self) -> SessionManager:
         if self._sessions is None:
-            raise ServiceError(grpc.StatusCode.UNAVAILABLE, "the model is still loading")
+            raise ServiceError(grpc.StatusCode.UNAVAILABLE,
+                               "the server is still starting (loading the model, warming up)")
         return self._sessions
 
     # ------------------------------------------------------------ helpers
@@ -163,6 +165,7 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
 
     async def CloseSession(self, request: pb.SessionRef,
                            context: grpc.aio.ServicerContext) -> pb.SessionInfo:
+        """The session's final counters: ``info()`` keeps its map size at the close."""
         try:
             session = self._lookup(request.session_id, touch=False)
             await self.close_session(session, CLIENT_CLOSE)
@@ -181,7 +184,6 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
         async with session.lock:
             if if_idle and not self.sessions.is_idle(session):
                 return False
-            info = session.info()
             if not await self.fence.final(session, client):
                 raise ServiceError(
                     grpc.StatusCode.UNAVAILABLE,
@@ -193,8 +195,6 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
         if backlog is not None:  # its next frame would find the session closed anyway
             backlog.interrupt(Fail(grpc.StatusCode.NOT_FOUND, f"session {session.id} was {reason}"))
         self.metrics.sessions_closed.labels("client" if client else "idle").inc()
-        log.debug("session final counters", extra={"session": session.id,
-                                                   "map_points": info.map_points})
         return True
 
     async def ResumeSession(self, request: pb.SessionRef,
@@ -269,7 +269,8 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
             device=self.device,
             limits=self._limits(), load=load, workers=self.workers,
             torch_threads=self.torch_threads, uptime_s=time.monotonic() - self.started,
-            serving=self.ready and not self.draining,
+            serving=self.ready and not self.draining, classes=codec.label_classes(),
+            no_label=IGNORE,
         )
 
     async def GetMap(self, request: pb.GetMapRequest,

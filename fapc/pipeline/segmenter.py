@@ -92,8 +92,10 @@ class OnlineSegmenter:
         return self.tree.num_points
 
     # ---- the step ----------------------------------------------------------------------
-    def step(self, frame: Frame, label_image: bool = False) -> FrameOutput:
-        """Fuse one frame; raise :class:`FrameError` (map unchanged) for a bad frame."""
+    def step(self, frame: Frame, label_image: bool = False,
+             logits: bool = False) -> FrameOutput:
+        """Fuse one frame; raise :class:`FrameError` (map unchanged) for a bad frame.
+        ``logits``: also return the touched points' logits (``FrameOutput.logits``)."""
         timings: dict[str, float] = {}
         t0 = time.perf_counter()
         check_frame(frame, self.intrinsics, self.config)
@@ -123,6 +125,7 @@ class OnlineSegmenter:
             labels=out.labels, confidence=out.confidence, uncertainty=out.uncertainty,
             timings_ms=timings,
             map_points=self.num_points, label_image=image,
+            logits=out.logits.float().cpu().numpy() if logits else None,
         )
 
     def encoder_view(self, frame: Frame) -> tuple[np.ndarray, float]:
@@ -226,12 +229,14 @@ class OnlineSegmenter:
         c, mc = self.config, self.model.config
         with torch.no_grad():
             unc = uncertainty(logits, mc.uncertainty).cpu().numpy()
-            confidence, labels = torch.softmax(logits.float(), dim=-1).max(dim=-1)
+            # the reported confidence is calibrated (model.temperature); labels and the
+            # uncertainties that steer the fusion come from the logits as they are
+            confidence, labels = self.model.confidence(logits)
             # the uncertainty that decides whether conv replaces the stored best feature
             own = unc if mc.f2f_uncertainty == "fused" or not c.fusion_f2f else \
                 uncertainty(self.model.classify(conv), mc.uncertainty).cpu().numpy()
         labels = labels.cpu().numpy().astype(np.uint8)
-        confidence = confidence.cpu().numpy().astype(np.float32)
+        confidence = memory.stored_confidence(self.tree, confidence.cpu().numpy())  # as stored
         memory.record_predictions(self.tree, ids, conv, own, labels, confidence, c.fusion_f2f)
         return labels, confidence, unc.astype(np.float32)
 
@@ -257,14 +262,15 @@ class OnlineSegmenter:
 
     # ---- the map -----------------------------------------------------------------------
     def map_points(self) -> MapPoints:
-        """Copies of every map point's position, colour, label, confidence, observations."""
+        """Copies of every map point's position, colour, label, confidence, observation and
+        frame counts."""
         if self.num_points == 0:
             return empty_points()
         t = self.tree
         return MapPoints(
             self.world.alignment.to_client(t.xyz), t.slot(memory.COLOR).copy(),
             t.slot(memory.LABEL).copy(), t.slot(memory.CONF).astype(np.float32),
-            t.observations.astype(np.int32),
+            t.observations.astype(np.int32), t.slot(memory.FRAMES).copy(),
         )
 
     def render_labels(
