@@ -61,7 +61,8 @@ def test_each_runtime_gives_torchs_features(name, frames, torch_model, cache):
 def test_auto_is_onnxruntime_on_cpu_for_the_light_encoder(tmp_path, monkeypatch):
     need("onnxruntime")
     monkeypatch.setenv("FAPC_CACHE_DIR", str(tmp_path))
-    assert load_weights(DEFAULT_WEIGHTS, "cpu").runtime == "onnxruntime"
+    assert load_weights(DEFAULT_WEIGHTS, "cpu", runtime="auto").runtime == "onnxruntime"
+    assert load_weights(DEFAULT_WEIGHTS, "cpu").runtime == "torch"  # the library's default
     assert runtime_order("auto", "light", torch.device("cpu"))[0] == "onnxruntime"
     assert runtime_order("auto", "light", torch.device("cuda")) == ()  # torch on CUDA
     assert runtime_order("auto", "fusenet", torch.device("cpu")) == ()

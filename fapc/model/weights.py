@@ -84,10 +84,12 @@ def _read_weights(path: str | Path) -> dict[str, Any]:
 
 
 def load_weights(path: str | Path, device: str | torch.device | None = None,
-                 runtime: str = "auto") -> FAPCNet:
+                 runtime: str = "torch") -> FAPCNet:
     """A model in eval mode from a file written by :func:`save_weights`; ValueError for
     a file that is not one. ``runtime``: where its encoder runs at inference
-    (:meth:`FAPCNet.use_runtime`; "auto" = the measured best on the device)."""
+    (:meth:`FAPCNet.use_runtime`; "auto" = the measured best on the device). The library
+    runs torch unless asked (evaluation and training figures stay torch's); the server
+    and the demo take "auto" (``model.runtime``)."""
     blob = _read_weights(path)
     model = FAPCNet(ModelConfig.from_dict(blob["model_config"]))
     try:
@@ -121,7 +123,7 @@ def weights_meta(path: str | Path) -> dict[str, Any]:
 
 
 def load_default_model(device: str | torch.device | None = None,
-                       runtime: str = "auto") -> FAPCNet:
+                       runtime: str = "torch") -> FAPCNet:
     """The shipped light weights (``fapc/weights/fapc_light.pt``), eval mode.
 
     Args:
