@@ -80,7 +80,7 @@ class SessionConfig(_message.Message):
     def __init__(self, intrinsics: _Optional[_Union[_types_pb2.CameraIntrinsics, _Mapping]] = ..., depth_scale: _Optional[float] = ..., model: _Optional[str] = ..., points_per_frame: _Optional[int] = ..., backlog: _Optional[_Union[BacklogPolicy, str]] = ..., results: _Optional[_Union[ResultOptions, _Mapping]] = ..., frame_errors: _Optional[_Union[FrameErrorPolicy, str]] = ..., max_points: _Optional[int] = ..., min_depth: _Optional[float] = ..., max_depth: _Optional[float] = ..., name: _Optional[str] = ..., camera_axes: _Optional[_Union[_types_pb2.CameraAxes, str]] = ..., world_up: _Optional[_Union[_types_pb2.Vector3, _Mapping]] = ..., floor_height: _Optional[float] = ...) -> None: ...
 
 class ServerLimits(_message.Message):
-    __slots__ = ("max_sessions", "max_message_bytes", "idle_timeout_s", "max_points_per_session", "max_points_per_frame", "max_queued_frames", "max_points_total", "max_frame_pixels")
+    __slots__ = ("max_sessions", "max_message_bytes", "idle_timeout_s", "max_points_per_session", "max_points_per_frame", "max_queued_frames", "max_points_total", "max_frame_pixels", "max_observers_per_session", "max_observers")
     MAX_SESSIONS_FIELD_NUMBER: _ClassVar[int]
     MAX_MESSAGE_BYTES_FIELD_NUMBER: _ClassVar[int]
     IDLE_TIMEOUT_S_FIELD_NUMBER: _ClassVar[int]
@@ -89,6 +89,8 @@ class ServerLimits(_message.Message):
     MAX_QUEUED_FRAMES_FIELD_NUMBER: _ClassVar[int]
     MAX_POINTS_TOTAL_FIELD_NUMBER: _ClassVar[int]
     MAX_FRAME_PIXELS_FIELD_NUMBER: _ClassVar[int]
+    MAX_OBSERVERS_PER_SESSION_FIELD_NUMBER: _ClassVar[int]
+    MAX_OBSERVERS_FIELD_NUMBER: _ClassVar[int]
     max_sessions: int
     max_message_bytes: int
     idle_timeout_s: float
@@ -97,7 +99,9 @@ class ServerLimits(_message.Message):
     max_queued_frames: int
     max_points_total: int
     max_frame_pixels: int
-    def __init__(self, max_sessions: _Optional[int] = ..., max_message_bytes: _Optional[int] = ..., idle_timeout_s: _Optional[float] = ..., max_points_per_session: _Optional[int] = ..., max_points_per_frame: _Optional[int] = ..., max_queued_frames: _Optional[int] = ..., max_points_total: _Optional[int] = ..., max_frame_pixels: _Optional[int] = ...) -> None: ...
+    max_observers_per_session: int
+    max_observers: int
+    def __init__(self, max_sessions: _Optional[int] = ..., max_message_bytes: _Optional[int] = ..., idle_timeout_s: _Optional[float] = ..., max_points_per_session: _Optional[int] = ..., max_points_per_frame: _Optional[int] = ..., max_queued_frames: _Optional[int] = ..., max_points_total: _Optional[int] = ..., max_frame_pixels: _Optional[int] = ..., max_observers_per_session: _Optional[int] = ..., max_observers: _Optional[int] = ...) -> None: ...
 
 class Session(_message.Message):
     __slots__ = ("session_id", "config", "limits", "last_frame_index", "resumed")
@@ -331,3 +335,35 @@ class LabelClass(_message.Message):
     green: int
     blue: int
     def __init__(self, name: _Optional[str] = ..., nyu40_id: _Optional[int] = ..., red: _Optional[int] = ..., green: _Optional[int] = ..., blue: _Optional[int] = ...) -> None: ...
+
+class WatchRequest(_message.Message):
+    __slots__ = ("session_id", "map", "max_points_per_chunk", "color")
+    SESSION_ID_FIELD_NUMBER: _ClassVar[int]
+    MAP_FIELD_NUMBER: _ClassVar[int]
+    MAX_POINTS_PER_CHUNK_FIELD_NUMBER: _ClassVar[int]
+    COLOR_FIELD_NUMBER: _ClassVar[int]
+    session_id: str
+    map: bool
+    max_points_per_chunk: int
+    color: bool
+    def __init__(self, session_id: _Optional[str] = ..., map: _Optional[bool] = ..., max_points_per_chunk: _Optional[int] = ..., color: _Optional[bool] = ...) -> None: ...
+
+class SessionUpdate(_message.Message):
+    __slots__ = ("map", "frame")
+    MAP_FIELD_NUMBER: _ClassVar[int]
+    FRAME_FIELD_NUMBER: _ClassVar[int]
+    map: MapChunk
+    frame: FrameUpdate
+    def __init__(self, map: _Optional[_Union[MapChunk, _Mapping]] = ..., frame: _Optional[_Union[FrameUpdate, _Mapping]] = ...) -> None: ...
+
+class FrameUpdate(_message.Message):
+    __slots__ = ("result", "pose", "color", "missed")
+    RESULT_FIELD_NUMBER: _ClassVar[int]
+    POSE_FIELD_NUMBER: _ClassVar[int]
+    COLOR_FIELD_NUMBER: _ClassVar[int]
+    MISSED_FIELD_NUMBER: _ClassVar[int]
+    result: FrameResult
+    pose: _types_pb2.Pose
+    color: _types_pb2.ColorImage
+    missed: int
+    def __init__(self, result: _Optional[_Union[FrameResult, _Mapping]] = ..., pose: _Optional[_Union[_types_pb2.Pose, _Mapping]] = ..., color: _Optional[_Union[_types_pb2.ColorImage, _Mapping]] = ..., missed: _Optional[int] = ...) -> None: ...

@@ -75,6 +75,11 @@ class SegmentationServiceStub:
                 request_serializer=fapc_dot_v1_dot_service__pb2.SessionRef.SerializeToString,
                 response_deserializer=fapc_dot_v1_dot_service__pb2.Session.FromString,
                 _registered_method=True)
+        self.WatchSession = channel.unary_stream(
+                '/fapc.v1.SegmentationService/WatchSession',
+                request_serializer=fapc_dot_v1_dot_service__pb2.WatchRequest.SerializeToString,
+                response_deserializer=fapc_dot_v1_dot_service__pb2.SessionUpdate.FromString,
+                _registered_method=True)
 
 
 class SegmentationServiceServicer:
@@ -150,6 +155,24 @@ class SegmentationServiceServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def WatchSession(self, request, context):
+        """Follow a session that another call streams (an operator watching a robot's map, a
+        developer checking a label that flickers): first the map so far, as GetMap's chunks
+        (unless WatchRequest.map is false), then one FrameUpdate per frame the session
+        answers, in order. Any number of callers may watch one session, up to
+        ServerLimits.max_observers_per_session (and max_observers in all): beyond,
+        RESOURCE_EXHAUSTED. Ownership as for every call on the session (auth on: only its
+        principal). An observer never slows the session: one that reads more slowly than the
+        frames come is sent only the newest update, whose `missed` says how many it was not
+        sent (its copy of the map then lacks those frames' points until it reads GetMap again);
+        one that vanishes costs nothing. The call ends NOT_FOUND when the session is closed,
+        UNAVAILABLE when the server drains (WatchSession it again on the replica that resumes
+        it), and never on its own.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_SegmentationServiceServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -192,6 +215,11 @@ def add_SegmentationServiceServicer_to_server(servicer, server):
                     servicer.ResumeSession,
                     request_deserializer=fapc_dot_v1_dot_service__pb2.SessionRef.FromString,
                     response_serializer=fapc_dot_v1_dot_service__pb2.Session.SerializeToString,
+            ),
+            'WatchSession': grpc.unary_stream_rpc_method_handler(
+                    servicer.WatchSession,
+                    request_deserializer=fapc_dot_v1_dot_service__pb2.WatchRequest.FromString,
+                    response_serializer=fapc_dot_v1_dot_service__pb2.SessionUpdate.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -411,6 +439,33 @@ class SegmentationService:
             '/fapc.v1.SegmentationService/ResumeSession',
             fapc_dot_v1_dot_service__pb2.SessionRef.SerializeToString,
             fapc_dot_v1_dot_service__pb2.Session.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def WatchSession(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_stream(
+            request,
+            target,
+            '/fapc.v1.SegmentationService/WatchSession',
+            fapc_dot_v1_dot_service__pb2.WatchRequest.SerializeToString,
+            fapc_dot_v1_dot_service__pb2.SessionUpdate.FromString,
             options,
             channel_credentials,
             insecure,
