@@ -76,7 +76,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         log.warning("environment variable %s is not a setting; ignored%s", name,
                     f" (did you mean {closest}?)" if closest else "",
                     extra={"variable": name})
-    from fapc.server.app import StartupError, serve  # torch and the model after the flags
+    from fapc.server.app import serve  # torch and the model after the flags
+    from fapc.server.errors import StartupError
 
     try:
         with contextlib.suppress(KeyboardInterrupt):  # a second Ctrl-C during the drain

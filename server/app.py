@@ -37,6 +37,7 @@ from fapc.model import (
 )
 from fapc.server import auth, guards, tls
 from fapc.server.config import ModelSettings, ServerConfig
+from fapc.server.errors import StartupError
 from fapc.server.service import SERVICE_NAME, SegmentationServicer
 from fapc.server.warmup import warm_up
 from fapc.v1 import service_pb2_grpc as pb_grpc
@@ -79,16 +80,6 @@ def server_options(config: ServerConfig) -> list[tuple[str, Any]]:
         ("grpc.http2.min_recv_ping_interval_without_data_ms", 20_000),
         ("grpc.http2.max_ping_strikes", 0),
     ]
-
-
-class StartupError(OSError):
-    """The server did not start, and nothing of it is left listening or running.
-
-    The message names the setting (or the file it names) to fix, e.g.
-    ``metrics.port: cannot listen on 0.0.0.0:9464: [Errno 98] Address already in use``.
-    An ``OSError``: what failed is outside the settings' values (a file, a port, the store,
-    the device), and callers that caught the store's ``OSError`` still catch it.
-    """
 
 
 class _Starting:

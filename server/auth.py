@@ -42,6 +42,7 @@ import grpc
 
 from fapc.server.config import AuthConfig
 from fapc.server.config_load import read_yaml
+from fapc.server.errors import LimitHit
 
 log = logging.getLogger(__name__)
 
@@ -178,10 +179,6 @@ class RateBuckets:
             return False
         self._buckets[name] = (tokens - 1.0, now)
         return True
-
-
-class LimitHit(Exception):
-    """A per-principal limit a request went over (ends the call RESOURCE_EXHAUSTED)."""
 
 
 def authenticate(context: grpc.aio.ServicerContext, principals: Principals) -> Principal | None:

@@ -17,9 +17,10 @@ from __future__ import annotations
 from collections.abc import Awaitable, Callable, Sequence
 
 from fapc.server.backlog import Backlog, Fail
+from fapc.server.errors import SessionFenced
 from fapc.server.metrics import Metrics
 from fapc.server.resume import Snapshotter, stale_many
-from fapc.server.sessions import Session, SessionFenced, SessionManager
+from fapc.server.sessions import Session, SessionManager
 
 
 class Fence:

@@ -18,9 +18,10 @@ import grpc
 from fapc.pipeline import FrameError
 from fapc.server import codec
 from fapc.server.backlog import Dropped, Pending, Refused
+from fapc.server.errors import ServiceError
 from fapc.server.metrics import Metrics
 from fapc.server.session_config import check_result_size
-from fapc.server.sessions import ServiceError, Session
+from fapc.server.sessions import Session
 from fapc.v1 import service_pb2 as pb
 from fapc.wire import WireError
 

@@ -24,6 +24,14 @@ from concurrent.futures import ThreadPoolExecutor
 import grpc
 
 from fapc.server.config import SnapshotConfig
+from fapc.server.errors import (
+    ServiceError,
+    SessionFenced,
+    SnapshotCorrupt,
+    SnapshotFenced,
+    SnapshotRefused,
+    SnapshotStoreError,
+)
 from fapc.server.metrics import Metrics
 from fapc.server.session_config import check_resumed_limits
 from fapc.server.session_snapshot import (
@@ -33,23 +41,13 @@ from fapc.server.session_snapshot import (
     snapshot_of,
     snapshot_progress,
 )
-from fapc.server.sessions import (
-    ServiceError,
-    Session,
-    SessionFenced,
-    SessionManager,
-    shown_id,
-)
+from fapc.server.sessions import Session, SessionManager, shown_id
 from fapc.server.snapshot_redis import RedisStore
 from fapc.server.snapshots import (
     HEAD_BYTES,
     LocalDirStore,
     SessionSnapshot,
-    SnapshotCorrupt,
-    SnapshotFenced,
-    SnapshotRefused,
     SnapshotStore,
-    SnapshotStoreError,
     StoreSetup,
     check_id,
     decode_snapshot,

@@ -27,11 +27,12 @@ from fapc.server import codec
 from fapc.server.auth import current_principal
 from fapc.server.backlog import Backlog, Fail, make_backlog
 from fapc.server.config import ServerConfig
+from fapc.server.errors import ServiceError, SessionFenced
 from fapc.server.fencing import Fence
 from fapc.server.frames import FrameProcessor
 from fapc.server.metrics import Metrics
 from fapc.server.resume import Snapshotter, claim_new, resume_from_store
-from fapc.server.sessions import ServiceError, Session, SessionFenced, SessionManager, shown_id
+from fapc.server.sessions import Session, SessionManager, shown_id
 from fapc.server.stream import read_requests, work
 from fapc.v1 import service_pb2 as pb
 from fapc.v1 import service_pb2_grpc as pb_grpc

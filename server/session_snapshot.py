@@ -14,7 +14,8 @@ import grpc
 
 from fapc.model import FAPCNet
 from fapc.pipeline import OnlineSegmenter
-from fapc.server.sessions import ServiceError, Session
+from fapc.server.errors import ServiceError
+from fapc.server.sessions import Session
 from fapc.server.snapshots import SessionSnapshot
 from fapc.v1 import service_pb2 as pb
 from fapc.wire import WireError, intrinsics_from_pb

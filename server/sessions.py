@@ -26,7 +26,7 @@ from fapc.data.frame import Intrinsics
 from fapc.model import FAPCNet, weights_digest
 from fapc.pipeline import MapPoints, OnlineSegmenter, SegmenterConfig
 from fapc.server.config import ServerConfig, physical_memory_bytes
-from fapc.server.errors import ServiceError
+from fapc.server.errors import ServiceError, SessionFenced
 from fapc.server.session_config import effective_config, segmenter_config
 from fapc.v1 import service_pb2 as pb
 from fapc.wire import world_to_pb
@@ -35,25 +35,6 @@ log = logging.getLogger(__name__)
 
 GONE_REMEMBERED = 1024  # closed session ids kept to tell "closed" from "unknown"
 PROPOSED_ID = re.compile(r"[0-9a-f]{32}")  # a client-proposed id: 128 random bits, hex
-
-
-class SessionFenced(ServiceError):
-    """FAILED_PRECONDITION: this replica's claim on the session is stale — the store's
-    ownership epoch is ``current``, not this replica's ``epoch`` (docs/sessions.md,
-    Fencing). ``reason`` is what later calls for the id are told it "was"."""
-
-    def __init__(self, session_id: str, epoch: int, current: int):
-        self.epoch, self.current = epoch, current
-        if current > epoch:
-            self.reason = f"moved to another replica (epoch {current} > {epoch})"
-            message = f"session {session_id} is now served by another replica " \
-                      f"(epoch {current} > {epoch})"
-        else:  # the record is gone (closed or expired elsewhere) or was reset
-            self.reason = f"closed or expired by another replica (epoch {current}, " \
-                          f"this replica's {epoch})"
-            message = f"session {session_id} is no longer owned by this replica: it was " \
-                      f"{self.reason}"
-        super().__init__(grpc.StatusCode.FAILED_PRECONDITION, message)
 
 
 @dataclass

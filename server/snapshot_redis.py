@@ -10,7 +10,8 @@ import logging
 from collections.abc import Sequence
 from urllib.parse import urlsplit, urlunsplit
 
-from fapc.server.snapshots import SnapshotFenced, SnapshotStoreError, StoreSetup, check_id
+from fapc.server.errors import SnapshotFenced, SnapshotStoreError
+from fapc.server.snapshots import StoreSetup, check_id
 
 log = logging.getLogger(__name__)
 

@@ -43,6 +43,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
 
+from fapc.server.errors import (
+    SnapshotCorrupt,
+    SnapshotFenced,
+    SnapshotIncompatible,
+    SnapshotStoreError,
+)
 from fapc.wire import MAX_FRAME_INDEX
 
 log = logging.getLogger(__name__)
@@ -54,43 +60,6 @@ _SAFE_ID = re.compile(r"[A-Za-z0-9_-]{1,128}")  # session ids are hex or URL-saf
 _TMP_NAME = re.compile(r"\.[A-Za-z0-9_-]{1,128}\.[0-9a-f]{32}\.tmp")  # LocalDirStore._stage
 STALE_TMP_S = 3600.0  # a temporary file untouched this long is a dead writer's, not staging
 HEAD_BYTES = 64 * 1024  # a blob's first bytes hold its header (whose config is under 1 KiB)
-
-
-class SnapshotRefused(ValueError):
-    """A stored snapshot this server will not resume. ``principal``: the owner its header
-    names, where the checksum vouches for the header (None: it cannot be told); a caller
-    answers anyone else as if there were no snapshot."""
-
-    def __init__(self, message: str, principal: str | None = None):
-        super().__init__(message)
-        self.principal = principal
-
-
-class SnapshotCorrupt(SnapshotRefused):
-    """A snapshot that cannot be trusted: bad magic, checksum mismatch, unreadable header,
-    or an intact one filed under another session's id."""
-
-
-class SnapshotIncompatible(SnapshotRefused):
-    """An intact snapshot this server cannot continue: another format version
-    (``FAILED_PRECONDITION``, not ``DATA_LOSS``: a server of the writer's release
-    resumes it)."""
-
-
-class SnapshotStoreError(OSError):
-    """The store could not be read or written (I/O error, Redis unreachable)."""
-
-
-class SnapshotFenced(SnapshotStoreError):
-    """A write refused: the session was claimed by a later owner since the writer's claim.
-
-    ``current`` is the stored epoch (0: the session's record is gone: closed or expired).
-    """
-
-    def __init__(self, store: str, session_id: str, epoch: int, current: int):
-        self.session_id, self.epoch, self.current = session_id, epoch, current
-        super().__init__(f"snapshot store {store}: session {session_id} is owned by epoch "
-                         f"{current}, not by this writer's epoch {epoch}: not written")
 
 
 @dataclass(frozen=True)

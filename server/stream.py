@@ -16,10 +16,11 @@ from collections.abc import AsyncIterator
 import grpc
 
 from fapc.server.backlog import Backlog, Dropped, End, Fail, Pending, Refused
+from fapc.server.errors import ServiceError
 from fapc.server.fencing import Fence
 from fapc.server.frames import FrameProcessor
 from fapc.server.resume import Snapshotter
-from fapc.server.sessions import ServiceError, Session, shown_id
+from fapc.server.sessions import Session, shown_id
 from fapc.v1 import service_pb2 as pb
 from fapc.wire import MAX_FRAME_INDEX
 

@@ -45,14 +45,9 @@ from _servers import (
 from fapc.client import session_config
 from fapc.data.synthetic import SyntheticScan
 from fapc.server.config import SnapshotConfig
+from fapc.server.errors import SnapshotFenced, SnapshotStoreError
 from fapc.server.snapshot_redis import RedisStore, redacted
-from fapc.server.snapshots import (
-    MAGIC,
-    LocalDirStore,
-    SnapshotFenced,
-    SnapshotStoreError,
-    decode_snapshot,
-)
+from fapc.server.snapshots import MAGIC, LocalDirStore, decode_snapshot
 from fapc.v1 import service_pb2 as pb
 
 SID = "f" * 32

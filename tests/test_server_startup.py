@@ -28,8 +28,8 @@ from cryptography.x509.oid import NameOID
 
 from fapc.server import MetricsConfig, ServerConfig, WorkersConfig, create_server
 from fapc.server._x509 import check_dates, validity
-from fapc.server.app import StartupError
 from fapc.server.config import AuthConfig, SnapshotConfig, TlsConfig
+from fapc.server.errors import StartupError
 
 NOW = datetime.datetime.now(datetime.UTC).replace(microsecond=0)
 DAY = datetime.timedelta(days=1)

@@ -26,14 +26,8 @@ from fapc.data.synthetic import SyntheticScan
 from fapc.pipeline import OnlineSegmenter, SegmenterConfig
 from fapc.server.app import load_model
 from fapc.server.config import ModelSettings
-from fapc.server.snapshots import (
-    LocalDirStore,
-    SessionSnapshot,
-    SnapshotCorrupt,
-    SnapshotIncompatible,
-    decode_snapshot,
-    encode_snapshot,
-)
+from fapc.server.errors import SnapshotCorrupt, SnapshotIncompatible
+from fapc.server.snapshots import LocalDirStore, SessionSnapshot, decode_snapshot, encode_snapshot
 from fapc.v1 import service_pb2 as pb
 
 

@@ -20,8 +20,9 @@ from _servers import make_config, new_session, request, serving, stream
 from fapc.data.synthetic import SyntheticScan
 from fapc.server import create_server
 from fapc.server.config import SnapshotConfig
+from fapc.server.errors import SnapshotStoreError
 from fapc.server.snapshot_redis import RedisStore, redis_setup
-from fapc.server.snapshots import SnapshotStoreError, StoreSetup, decode_snapshot
+from fapc.server.snapshots import StoreSetup, decode_snapshot
 
 LOST = "snapshot store can lose sessions"
 

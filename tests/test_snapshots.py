@@ -34,6 +34,7 @@ from fapc.data.synthetic import SyntheticScan
 from fapc.pipeline import OnlineSegmenter, SegmenterConfig
 from fapc.server import create_server
 from fapc.server.config import SnapshotConfig
+from fapc.server.errors import SnapshotCorrupt, SnapshotStoreError
 from fapc.server.resume import Snapshotter
 from fapc.server.session_snapshot import progress, restored_session, snapshot_of
 from fapc.server.sessions import Session
@@ -42,8 +43,6 @@ from fapc.server.snapshots import (
     HEAD_BYTES,
     LocalDirStore,
     SessionSnapshot,
-    SnapshotCorrupt,
-    SnapshotStoreError,
     decode_snapshot,
     encode_snapshot,
     header_owner,

@@ -25,8 +25,8 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from fapc.client import AsyncClient, ServerUnavailable, SessionNotFound
 from fapc.data.frame import Intrinsics
 from fapc.server import MetricsConfig, ServerConfig, WorkersConfig, create_server
-from fapc.server.app import StartupError
 from fapc.server.config import AuthConfig, TlsConfig
+from fapc.server.errors import StartupError
 from fapc.server.tls import check_files
 
 _INTRINSICS = Intrinsics(60.0, 60.0, 40.0, 30.0, 80, 60)
