@@ -35,6 +35,9 @@ SESSION_HEADER = "x-fapc-session"
 DEFAULT_DEPTH_SCALE = 0.001  # metres per depth unit when a frame and its session say nothing
 MAX_FRAME_INDEX = 2**31 - 1  # FrameRequest.index at most: the map records frames as int32
 _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+_JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+_JPEG_STANDALONE = {0x01, *range(0xD0, 0xD8)}  # TEM, RSTn: markers without a length
+_JPEG_SOS, _JPEG_EOI = 0xDA, 0xD9
 
 
 class WireError(ValueError):
@@ -148,6 +151,33 @@ def png_size(data: bytes) -> tuple[int, int] | None:
     return struct.unpack(">II", data[16:24])
 
 
+def jpeg_size(data: bytes) -> tuple[int, int] | None:
+    """(width, height) from a JPEG's frame header (SOFn), without decoding; ``None`` when
+    the bytes are not a JPEG or no frame header comes before the scan data."""
+    if not data.startswith(b"\xff\xd8"):
+        return None
+    pos, end = 2, len(data)
+    while pos + 4 <= end:
+        if data[pos] != 0xFF:
+            return None
+        marker = data[pos + 1]
+        if marker == 0xFF:  # fill byte
+            pos += 1
+        elif marker in _JPEG_STANDALONE:
+            pos += 2
+        elif marker in (_JPEG_SOS, _JPEG_EOI):
+            return None
+        else:
+            (length,) = struct.unpack(">H", data[pos + 2:pos + 4])
+            if length < 2 or (marker in _JPEG_SOF and pos + 9 > end):
+                return None
+            if marker in _JPEG_SOF:
+                height, width = struct.unpack(">HH", data[pos + 5:pos + 9])
+                return width, height
+            pos += 2 + length
+    return None
+
+
 def encode_color(rgb: np.ndarray, encoding: str = "jpeg", quality: int = 90) -> tpb.ColorImage:
     """(H, W, 3) uint8 RGB -> ``ColorImage``; ``encoding`` is jpeg, png or raw."""
     h, w = rgb.shape[:2]
@@ -187,8 +217,10 @@ def decode_color(
     """``ColorImage`` -> (H, W, 3) uint8 RGB.
 
     Args:
-        expect: (width, height) the image must have; a PNG's header is checked before
-            decoding, so a small file cannot expand into a huge image.
+        expect: (width, height) the image must have; a PNG's or JPEG's header is checked
+            before decoding, so a small file cannot expand into a huge image (a JPEG of a
+            few hundred bytes can declare 30000 x 30000 pixels, which ``cv2.imdecode``
+            allocates before it finds the data truncated).
     """
     if not msg.data:
         raise WireError(field, "is missing (no image data)")
@@ -203,7 +235,12 @@ def decode_color(
         if size is None:
             raise WireError(field, "is not a PNG file (bad signature or header)")
         _check_expected(field, size, expect)
-    elif msg.encoding != tpb.COLOR_ENCODING_JPEG:
+    elif msg.encoding == tpb.COLOR_ENCODING_JPEG:
+        size = jpeg_size(msg.data)
+        if size is None:
+            raise WireError(field, "corrupt JPEG (no frame header before the scan data)")
+        _check_expected(field, size, expect)
+    else:
         raise WireError(f"{field}.encoding", f"unknown colour encoding {msg.encoding}")
     name = "PNG" if msg.encoding == tpb.COLOR_ENCODING_PNG else "JPEG"
     bgr = cv2.imdecode(np.frombuffer(msg.data, dtype=np.uint8), cv2.IMREAD_COLOR)

@@ -34,7 +34,7 @@ import hashlib
 import logging
 import math
 import time
-from collections.abc import AsyncIterator, Awaitable, Callable, Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -42,12 +42,10 @@ import grpc
 
 from fapc.server.config import AuthConfig
 from fapc.server.config_load import read_yaml
-from fapc.server.errors import LimitHit
+from fapc.server.guards import RequestGate
 
 log = logging.getLogger(__name__)
 
-PROTECTED_SERVICE = "/fapc.v1.SegmentationService/"
-STREAM_METHOD = PROTECTED_SERVICE + "StreamFrames"
 _PRINCIPAL: contextvars.ContextVar[Principal | None] = contextvars.ContextVar(
     "fapc_principal", default=None)
 _LIMIT_KEYS = ("max_sessions", "max_fps", "max_message_bytes")
@@ -203,34 +201,14 @@ def authenticate(context: grpc.aio.ServicerContext, principals: Principals) -> P
     return None
 
 
-class AuthInterceptor(grpc.aio.ServerInterceptor):
+class AuthInterceptor(RequestGate):
     """Authenticates SegmentationService calls and applies per-principal limits."""
+
+    code = grpc.StatusCode.RESOURCE_EXHAUSTED  # a limit hit
 
     def __init__(self, principals: Principals, burst_s: float):
         self.principals = principals
         self.rates = RateBuckets(burst_s)
-
-    async def intercept_service(
-        self, continuation: Callable[[grpc.HandlerCallDetails], Awaitable[Any]],
-        details: grpc.HandlerCallDetails,
-    ) -> Any:
-        handler = await continuation(details)
-        if handler is None or not details.method.startswith(PROTECTED_SERVICE):
-            return handler
-        return _wrap(handler, self, details.method)
-
-    def check_size(self, principal: Principal, request: Any) -> None:
-        limit = principal.max_message_bytes
-        if limit and request.ByteSize() > limit:
-            raise LimitHit(f"max_message_bytes: a request of {request.ByteSize()} bytes is over "
-                           f"principal {principal.name!r}'s limit of {limit} bytes")
-
-    def check_frame(self, principal: Principal, request: Any) -> None:
-        self.check_size(principal, request)
-        if not self.rates.take(principal.name, principal.max_fps):
-            raise LimitHit(f"max_fps: principal {principal.name!r} sent frames faster than "
-                           f"{principal.max_fps:g}/s over its streams (burst "
-                           f"{self.rates.burst_s:g} s); slow down")
 
     async def begin(self, context: grpc.aio.ServicerContext, method: str) -> Principal:
         """Authenticate (or end the call UNAUTHENTICATED) and set the call's principal."""
@@ -246,67 +224,18 @@ class AuthInterceptor(grpc.aio.ServerInterceptor):
         _PRINCIPAL.set(principal)
         return principal
 
-
-async def _limited(requests: AsyncIterator[Any], auth: AuthInterceptor, principal: Principal,
-                   hit: list[str]) -> AsyncIterator[Any]:
-    """The stream's requests until one breaks a limit (its message kept in ``hit``)."""
-    async for request in requests:
-        try:
-            auth.check_frame(principal, request)
-        except LimitHit as e:
-            hit.append(str(e))
-            return
-        yield request
-
-
-def _wrap(handler: grpc.RpcMethodHandler, auth: AuthInterceptor, method: str
-          ) -> grpc.RpcMethodHandler:
-    """The same handler, authenticated and limited."""
-    codec = {"request_deserializer": handler.request_deserializer,
-             "response_serializer": handler.response_serializer}
-    exhausted = grpc.StatusCode.RESOURCE_EXHAUSTED
-    if handler.unary_unary is not None:
-        inner_uu = handler.unary_unary
-
-        async def unary_unary(request: Any, context: grpc.aio.ServicerContext) -> Any:
-            principal = await auth.begin(context, method)
-            try:
-                auth.check_size(principal, request)
-            except LimitHit as e:
-                await context.abort(exhausted, str(e))
-            return await inner_uu(request, context)
-
-        return grpc.unary_unary_rpc_method_handler(unary_unary, **codec)
-    if handler.unary_stream is not None:
-        inner_us = handler.unary_stream
-
-        async def unary_stream(request: Any, context: grpc.aio.ServicerContext
-                               ) -> AsyncIterator[Any]:
-            principal = await auth.begin(context, method)
-            try:
-                auth.check_size(principal, request)
-            except LimitHit as e:
-                await context.abort(exhausted, str(e))
-            async for response in inner_us(request, context):
-                yield response
-
-        return grpc.unary_stream_rpc_method_handler(unary_stream, **codec)
-    if handler.stream_stream is not None:
-        inner_ss = handler.stream_stream
-
-        async def stream_stream(requests: AsyncIterator[Any], context: grpc.aio.ServicerContext
-                                ) -> AsyncIterator[Any]:
-            principal = await auth.begin(context, method)
-            hit: list[str] = []  # frames before the one over a limit are answered, then:
-            async for response in inner_ss(_limited(requests, auth, principal, hit), context):
-                yield response
-            if hit:
-                log.info("principal limit hit", extra={"principal": principal.name,
-                                                       "detail": hit[0]})
-                await context.abort(exhausted, hit[0])
-
-        return grpc.stream_stream_rpc_method_handler(stream_stream, **codec)
-    raise ValueError(f"{method}: stream-unary calls are not part of the service")
+    def refusal(self, principal: Principal, request: Any, method: str, number: int | None
+                ) -> str | None:
+        """A request over the principal's size limit; a stream's frame over its rate."""
+        limit = principal.max_message_bytes
+        if limit and request.ByteSize() > limit:
+            return f"max_message_bytes: a request of {request.ByteSize()} bytes is over " \
+                   f"principal {principal.name!r}'s limit of {limit} bytes"
+        if number is not None and not self.rates.take(principal.name, principal.max_fps):
+            return f"max_fps: principal {principal.name!r} sent frames faster than " \
+                   f"{principal.max_fps:g}/s over its streams (burst " \
+                   f"{self.rates.burst_s:g} s); slow down"
+        return None
 
 
 def server_interceptors(config: AuthConfig) -> list[grpc.aio.ServerInterceptor]:

@@ -10,7 +10,6 @@ import numpy as np
 from fapc.data.frame import Frame, Intrinsics
 from fapc.data.labels import CLASS_NAMES, PALETTE, SCANNET20_NYU40_IDS
 from fapc.pipeline import FrameOutput, MapPoints
-from fapc.server.guards import check_jpeg
 from fapc.v1 import service_pb2 as pb
 from fapc.wire import (
     WireError,
@@ -68,7 +67,6 @@ def decode_frame(
     if not request.HasField("pose"):
         raise WireError("pose", "is missing (set pose.invalid when the source has no pose)")
     depth = decode_depth(request.depth, depth_scale, "depth", expect)
-    check_jpeg(request.color, "color", expect)  # its declared size, before decoding
     color = decode_color(request.color, "color", expect)
     k = session_k
     if request.HasField("intrinsics"):

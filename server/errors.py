@@ -46,10 +46,6 @@ class StartupError(OSError):
     """
 
 
-class LimitHit(Exception):
-    """A per-principal limit a request went over (ends the call RESOURCE_EXHAUSTED)."""
-
-
 class SnapshotRefused(ValueError):
     """A stored snapshot this server will not resume. ``principal``: the owner its header
     names, where the checksum vouches for the header (None: it cannot be told); a caller

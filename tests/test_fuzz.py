@@ -24,10 +24,10 @@ from _replicas import is_serving, start_replica, stop, wait_ready
 
 from fapc.client import frame_request, session_config
 from fapc.data.synthetic import SyntheticScan
-from fapc.server.guards import jpeg_size
 from fapc.v1 import service_pb2 as pb
 from fapc.v1 import service_pb2_grpc as pb_grpc
 from fapc.v1 import types_pb2 as tpb
+from fapc.wire import jpeg_size
 
 W, H = 80, 60
 HEADER = "x-fapc-session"
