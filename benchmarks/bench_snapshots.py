@@ -34,8 +34,8 @@ from fapc.data.synthetic import SyntheticScan
 from fapc.pipeline import OnlineSegmenter, SegmenterConfig
 from fapc.server.app import load_model
 from fapc.server.config import ModelSettings
-from fapc.server.session_snapshot import restored_session, snapshot_of
-from fapc.server.sessions import Session
+from fapc.server.resume import restored_session
+from fapc.server.session import Session
 from fapc.server.snapshot_redis import RedisStore
 from fapc.server.snapshots import LocalDirStore, decode_snapshot, encode_snapshot
 from fapc.v1 import service_pb2 as pb
@@ -106,8 +106,8 @@ def main() -> None:
             if done not in checkpoints:
                 continue
             step = min(steps[-3:])  # best of the last 3 frames (the first ones compile)
-            blob = encode_snapshot(snapshot_of(session))
-            take = best_ms(lambda: encode_snapshot(snapshot_of(session)))
+            blob = encode_snapshot(session.state_snapshot())
+            take = best_ms(lambda: encode_snapshot(session.state_snapshot()))
             put = best_ms(lambda b=blob: local.put("bench", b, epoch))
             rput = (best_ms(lambda b=blob: redis.put("bench", b, redis_epoch)) if redis
                     else float("nan"))

@@ -5,11 +5,13 @@ from __future__ import annotations
 from collections.abc import Iterator
 from typing import NamedTuple
 
+import grpc
 import numpy as np
 
 from fapc.data.frame import Frame, Intrinsics
 from fapc.data.labels import CLASS_NAMES, PALETTE, SCANNET20_NYU40_IDS
 from fapc.pipeline import FrameOutput, MapPoints
+from fapc.server.errors import ServiceError
 from fapc.v1 import service_pb2 as pb
 from fapc.wire import (
     WireError,
@@ -42,6 +44,26 @@ def result_bytes_bound(points_per_frame: int, points: bool, width: int, height: 
         raw = (width + 1) * height
         size += raw + raw // 512 + 1024
     return size
+
+
+def result_bytes(cfg: pb.SessionConfig, k: Intrinsics, label_image: bool) -> int:
+    """The most bytes one frame's result of a session ``cfg`` (camera ``k``) can take."""
+    return result_bytes_bound(int(cfg.points_per_frame), cfg.results.points, k.width,
+                              k.height, label_image)
+
+
+def check_result_size(cfg: pb.SessionConfig, k: Intrinsics, max_message_bytes: int,
+                      label_image: bool) -> None:
+    """``INVALID_ARGUMENT`` when a frame's result could exceed the message limit: the frame
+    would be fused and its answer never delivered."""
+    need = result_bytes(cfg, k, label_image)
+    if need > max_message_bytes:
+        what = "points_per_frame and the label image" if label_image else "points_per_frame"
+        raise ServiceError(
+            grpc.StatusCode.INVALID_ARGUMENT,
+            f"{what}: a result could take {need} bytes, over the server's max_message_bytes "
+            f"{max_message_bytes}; ask for fewer points per frame"
+            + (", no label image" if label_image else "") + " or results without points")
 
 
 class DecodedFrame(NamedTuple):

@@ -1,16 +1,15 @@
-"""Taking and restoring session snapshots: when, how, and into which store.
+"""Taking and restoring session snapshots: when, into which store, and back.
 
-:class:`Snapshotter` is the server's side of :mod:`fapc.server.snapshots`: it decides when
-a session is due (every ``every_frames`` frames or ``every_s`` seconds), encodes the
-session between two frames (under its locks, in a worker thread) and writes the blob to
-the store; :func:`~fapc.server.session_snapshot.restored_session` turns a snapshot back
-into a :class:`Session` with the same id, counters and map. Callers hold the session's
-asyncio ``lock`` while taking a snapshot, so the state is the one after a whole frame,
-never in the middle of one.
+:class:`Snapshotter` is the server's side of :mod:`fapc.server.snapshots`: it says when a
+session is due (every ``every_frames`` frames or ``every_s`` seconds) and writes the blobs a
+session's actor takes between two frames (:meth:`Session.state_snapshot`);
+:func:`restored_session` turns a snapshot back into a :class:`Session` with the same id,
+counters and map.
 
 Fencing: a session created or resumed here claims the next ownership epoch in the store
 (:func:`claim_new`, :func:`resume_from_store`) and every write passes it; a refused one
-raises :class:`SessionFenced`, and the servicer drops the session (docs/sessions.md).
+drops the session here (its actor does), and :func:`stale_many` finds sessions another
+replica claimed since, for calls on them (docs/sessions.md).
 """
 
 from __future__ import annotations
@@ -23,6 +22,8 @@ from concurrent.futures import ThreadPoolExecutor
 
 import grpc
 
+from fapc.model import FAPCNet
+from fapc.pipeline import OnlineSegmenter
 from fapc.server.config import SnapshotConfig
 from fapc.server.errors import (
     ServiceError,
@@ -33,15 +34,9 @@ from fapc.server.errors import (
     SnapshotStoreError,
 )
 from fapc.server.metrics import Metrics
+from fapc.server.session import Session, progress
 from fapc.server.session_config import check_resumed_limits
-from fapc.server.session_snapshot import (
-    check_model,
-    progress,
-    restored_session,
-    snapshot_of,
-    snapshot_progress,
-)
-from fapc.server.sessions import Session, SessionManager, shown_id
+from fapc.server.sessions import SessionManager, shown_id
 from fapc.server.snapshot_redis import RedisStore
 from fapc.server.snapshots import (
     HEAD_BYTES,
@@ -55,6 +50,7 @@ from fapc.server.snapshots import (
     header_owner,
 )
 from fapc.v1 import service_pb2 as pb
+from fapc.wire import WireError, intrinsics_from_pb
 
 log = logging.getLogger(__name__)
 
@@ -149,54 +145,28 @@ class Snapshotter:
             return await asyncio.to_thread(self.store.currents, list(session_ids))
         return await self._run(self.store.currents, list(session_ids))
 
-    def fenced(self, session: Session, refused: SnapshotFenced, why: str) -> SessionFenced:
-        """Count and log a refused write or a failed epoch check; the error to end the
-        session's calls with. A session already found lost is counted once: two detections
-        in flight together (a stream check and a read) return the first one's error."""
-        if session.fenced is not None:
-            return session.fenced
-        error = SessionFenced(session.id, refused.epoch, refused.current)
-        session.fenced = error
-        if self.metrics is not None:
-            self.metrics.snapshots_fenced.labels(why).inc()
-        log.warning("snapshot fenced", extra={
-            "session": session.id, "why": why, "epoch": refused.epoch,
-            "current_epoch": refused.current, "store": self.store.describe(),
-            "detail": "another replica claimed the session: dropped here"})
-        return error
-
-    async def take(self, session: Session, why: str) -> bool:
-        """Snapshot ``session`` (the caller holds its lock) unless nothing changed since the
-        last one. True when the store now holds its state (written, or unchanged since);
-        a failed write is logged and returns False (the session goes on); a fenced one
-        raises :class:`SessionFenced` (the caller drops the session)."""
-        if session.fenced is not None:
-            raise session.fenced
-        if session.segmenter is None or session.snapshot_mark == progress(session) \
-                or session.epoch == 0:  # 0: CreateSession has not claimed it yet
-            return True
+    async def write(self, snap: SessionSnapshot, why: str) -> bool:
+        """Write ``snap`` (a session's actor took it between two frames) under its epoch.
+        True when written; a failed write is logged and returns False (the session goes
+        on); a refused one raises :class:`SnapshotFenced` (another replica owns it)."""
         t0 = time.perf_counter()
-        snap = await self._run(snapshot_of, session, self.model_digest)
         data = await self._run(encode_snapshot, snap)  # a SHA-256 over the whole map
         try:
-            await self._run(self.store.put, session.id, data, session.epoch)
-        except SnapshotFenced as e:
+            await self._run(self.store.put, snap.session_id, data, snap.epoch)
+        except SnapshotFenced:
             self._count(why, "fenced")
-            raise self.fenced(session, e, why) from None
+            raise
         except (SnapshotStoreError, ValueError) as e:
             self.failed += 1
             self._count(why, "failed")
-            log.error("snapshot failed", extra={"session": session.id, "why": why,
+            log.error("snapshot failed", extra={"session": snap.session_id, "why": why,
                                                 "error": str(e)})
             return False
         self.written += 1
         self._count(why, "written", time.perf_counter() - t0)
-        session.snapshot_index = snap.last_index
-        session.snapshot_mark = snapshot_progress(snap)
-        session.snapshot_at = time.monotonic()
         log.info("snapshot written", extra={
-            "session": session.id, "why": why, "last_index": snap.last_index,
-            "epoch": session.epoch, "bytes": len(data),
+            "session": snap.session_id, "why": why, "last_index": snap.last_index,
+            "epoch": snap.epoch, "bytes": len(data),
             "ms": round((time.perf_counter() - t0) * 1000.0, 2),
             "store": self.store.describe()})
         return True
@@ -221,17 +191,15 @@ class Snapshotter:
                                   principal=snap.principal)
         return snap
 
-    async def forget(self, session: Session) -> None:
-        """Delete the session's snapshot and epoch (a closed session that is not to be
-        kept); :class:`SessionFenced` when another replica owns it now."""
-        if session.fenced is not None:
-            raise session.fenced
+    async def forget(self, session_id: str, epoch: int) -> None:
+        """Delete a closed session's snapshot and epoch (a failure is logged);
+        :class:`SnapshotFenced` when another replica owns it now."""
         try:
-            await self._run(self.store.delete, session.id, session.epoch)
-        except SnapshotFenced as e:
-            raise self.fenced(session, e, "close") from None
+            await self._run(self.store.delete, session_id, epoch)
+        except SnapshotFenced:
+            raise
         except (SnapshotStoreError, ValueError) as e:
-            log.error("snapshot delete failed", extra={"session": session.id, "error": str(e)})
+            log.error("snapshot delete failed", extra={"session": session_id, "error": str(e)})
 
 
 async def claim_new(snapshots: Snapshotter | None, manager: SessionManager,
@@ -253,14 +221,15 @@ async def claim_new(snapshots: Snapshotter | None, manager: SessionManager,
                            f"snapshot store {snapshots.store.describe()}: no unused session "
                            f"id in {ID_TRIES} tries")
     except ServiceError:
-        manager.close(session, "not created: the snapshot store is unreachable")
+        await session.close("not created: the snapshot store is unreachable")
         raise
 
 
 async def stale_many(snapshots: Snapshotter | None, sessions: Sequence[Session], why: str,
                      background: bool = False) -> list[SessionFenced | None]:
-    """For calls on sessions open here (``why``: resume, read, stream, attached): the
-    error to drop each with when another replica claimed it since, else None (an
+    """For calls on sessions open here (``why``: resume, read, stream, attached, close,
+    for the log): the error to drop each with when another replica claimed it since, else
+    None (an
     unreachable store or a damaged record: None, this replica keeps it). One store request
     for all; ``background``: see :meth:`Snapshotter.owner_epochs`."""
     claimed = [s for s in sessions if s.epoch != 0] if snapshots is not None else []
@@ -286,8 +255,7 @@ async def stale_many(snapshots: Snapshotter | None, sessions: Sequence[Session],
         if epoch is None or epoch == session.epoch:  # unknown or still ours
             out.append(session.fenced)
         else:
-            out.append(snapshots.fenced(session, SnapshotFenced(
-                snapshots.store.describe(), session.id, session.epoch, epoch), why))
+            out.append(session.fenced or SessionFenced(session.id, session.epoch, epoch))
     return out
 
 
@@ -375,3 +343,48 @@ async def _restored(snapshots: Snapshotter, manager: SessionManager,
     """:func:`restored_session` with this server's model, on a worker thread."""
     return await snapshots._run(restored_session, snap, manager.model, manager.model_name,
                                 manager.model_digest)
+
+
+def check_model(snap: SessionSnapshot, model_name: str, model_digest: str = "") -> None:
+    """FAILED_PRECONDITION when the snapshot was made with another model than this one:
+    another name, or other weights (``model_digest``; not checked where either side has
+    none: a snapshot written before digests)."""
+    model = pb.SessionConfig.FromString(snap.config).model
+    if model != model_name:
+        raise ServiceError(grpc.StatusCode.FAILED_PRECONDITION,
+                           f"session {snap.session_id}: its snapshot was made with model "
+                           f"{model!r}; this server runs {model_name!r}")
+    if snap.model_digest and model_digest and snap.model_digest != model_digest:
+        raise ServiceError(grpc.StatusCode.FAILED_PRECONDITION,
+                           f"session {snap.session_id}: its snapshot was made with other "
+                           f"weights of model {model!r} (sha256 {snap.model_digest[:12]}..., "
+                           f"this server's {model_digest[:12]}...): the map's stored "
+                           f"features need the writer's weights; resume it on a replica "
+                           f"that runs them")
+
+
+def restored_session(snap: SessionSnapshot, model: FAPCNet, model_name: str,
+                     model_digest: str = "") -> Session:
+    """Worker thread: the :class:`Session` a snapshot describes, its segmenter restored.
+
+    ``ServiceError(FAILED_PRECONDITION)`` when this server cannot continue it (another
+    model or weights, a state its pipeline cannot read).
+    """
+    check_model(snap, model_name, model_digest)
+    cfg = pb.SessionConfig.FromString(snap.config)
+    try:
+        k = intrinsics_from_pb(cfg.intrinsics, "intrinsics")
+        seg = OnlineSegmenter.from_state_bytes(snap.state, model=model)
+    except (WireError, ValueError) as e:
+        raise ServiceError(grpc.StatusCode.FAILED_PRECONDITION,
+                           f"session {snap.session_id}: its snapshot cannot be restored "
+                           f"here: {e}") from None
+    session = Session(
+        id=snap.session_id, config=cfg, intrinsics=k, segmenter=seg,
+        created_unix=snap.created_unix, frames_processed=snap.frames_processed,
+        frames_dropped=snap.frames_dropped, frames_rejected=snap.frames_rejected,
+        frames_skipped=snap.frames_skipped, last_index=snap.last_index,
+        principal=snap.principal)
+    session.snapshot_index = snap.last_index
+    session.snapshot_mark = progress(session)
+    return session

@@ -67,7 +67,7 @@ def effective_config(request: pb.SessionConfig, config: ServerConfig, model_name
     out.frame_errors = request.frame_errors or pb.FRAME_ERROR_POLICY_END_STREAM
     out.results.points = request.results.points if request.results.HasField("points") else True
     out.results.label_image = request.results.label_image
-    check_result_size(out, k, lim.max_message_bytes, out.results.label_image)
+    codec.check_result_size(out, k, lim.max_message_bytes, out.results.label_image)
     _world_conventions(request, out)
     return out, k
 
@@ -91,26 +91,6 @@ def _world_conventions(request: pb.SessionConfig, out: pb.SessionConfig) -> None
                            f"got {request.floor_height}")
 
 
-def check_result_size(cfg: pb.SessionConfig, k: Intrinsics, max_message_bytes: int,
-                      label_image: bool) -> None:
-    """``INVALID_ARGUMENT`` when a frame's result could exceed the message limit: the frame
-    would be fused and its answer never delivered."""
-    need = result_bytes(cfg, k, label_image)
-    if need > max_message_bytes:
-        what = "points_per_frame and the label image" if label_image else "points_per_frame"
-        raise ServiceError(
-            grpc.StatusCode.INVALID_ARGUMENT,
-            f"{what}: a result could take {need} bytes, over the server's max_message_bytes "
-            f"{max_message_bytes}; ask for fewer points per frame"
-            + (", no label image" if label_image else "") + " or results without points")
-
-
-def result_bytes(cfg: pb.SessionConfig, k: Intrinsics, label_image: bool) -> int:
-    """The most bytes one frame's result of a session ``cfg`` (camera ``k``) can take."""
-    return codec.result_bytes_bound(int(cfg.points_per_frame), cfg.results.points, k.width,
-                                    k.height, label_image)
-
-
 def check_resumed_limits(cfg: pb.SessionConfig, config: ServerConfig) -> None:
     """``FAILED_PRECONDITION`` when a snapshot's session (``cfg``, as its writer accepted
     it) asks for more than this server's limits allow: replicas whose limits differ (a
@@ -130,7 +110,7 @@ def check_resumed_limits(cfg: pb.SessionConfig, config: ServerConfig) -> None:
     if k is not None and k.width * k.height > lim.max_frame_pixels:
         over.append(f"{k.width}x{k.height} pixels > limits.max_frame_pixels "
                     f"{lim.max_frame_pixels}")
-    need = 0 if k is None else result_bytes(cfg, k, cfg.results.label_image)
+    need = 0 if k is None else codec.result_bytes(cfg, k, cfg.results.label_image)
     if need > lim.max_message_bytes:
         over.append(f"results of up to {need} bytes > limits.max_message_bytes "
                     f"{lim.max_message_bytes}")

@@ -1,111 +1,34 @@
-"""Sessions: one :class:`OnlineSegmenter` per scan, sharing one model, and their registry.
+"""The open sessions of one server: their ids, their owners, the room the limits leave.
 
-A session's state changes only under its ``lock`` (an ``asyncio.Lock``), held across
-the worker-thread step: frames, GetMap and close are serialised per session while
-different sessions run in parallel on the worker pool.
+A :class:`~fapc.server.session.Session` is created or resumed here and opened with the
+server's :class:`~fapc.server.session.Runtime`; its actor calls :meth:`SessionManager.forget`
+when it closes. Everything else about a session is its own.
 """
 
 from __future__ import annotations
 
-import asyncio
 import contextlib
-import functools
 import logging
 import math
 import re
 import secrets
-import threading
-import time
 from collections import Counter, OrderedDict
 from collections.abc import Iterator
-from dataclasses import dataclass, field
 
 import grpc
 
-from fapc.data.frame import Intrinsics
 from fapc.model import FAPCNet, weights_digest
-from fapc.pipeline import MapPoints, OnlineSegmenter, SegmenterConfig
+from fapc.pipeline import OnlineSegmenter
 from fapc.server.config import ServerConfig, physical_memory_bytes
-from fapc.server.errors import ServiceError, SessionFenced
+from fapc.server.errors import ServiceError
+from fapc.server.session import Runtime, Session
 from fapc.server.session_config import effective_config, segmenter_config
 from fapc.v1 import service_pb2 as pb
-from fapc.wire import world_to_pb
 
 log = logging.getLogger(__name__)
 
 GONE_REMEMBERED = 1024  # closed session ids kept to tell "closed" from "unknown"
 PROPOSED_ID = re.compile(r"[0-9a-f]{32}")  # a client-proposed id: 128 random bits, hex
-
-
-@dataclass
-class Session:
-    """One scan's state on the server."""
-
-    id: str
-    config: pb.SessionConfig  # effective (defaults filled in)
-    intrinsics: Intrinsics
-    segmenter: OnlineSegmenter | None  # None once closed (memory released)
-    created_unix: float = field(default_factory=time.time)
-    last_active: float = field(default_factory=time.monotonic)  # for the idle timeout
-    last_active_unix: float = field(default_factory=time.time)
-    frames_processed: int = 0
-    frames_dropped: int = 0
-    frames_rejected: int = 0
-    frames_skipped: int = 0
-    last_index: int = -1  # highest index fused, skipped or dropped; next must exceed it
-    stream: object | None = None  # the attached stream's token (at most one)
-    principal: str = ""  # who created it (auth on); only they can reach it
-    closed_reason: str = ""
-    final: tuple[int, int] = (0, 0)  # map points and memory bytes at the close
-    snapshot_index: int | None = None  # last index the latest snapshot covers (None: none)
-    snapshot_mark: tuple[int, ...] | None = None  # session_snapshot.progress() at it; None: never
-    snapshot_at: float = field(default_factory=time.monotonic)  # when (every_s policy)
-    epoch: int = 0  # ownership epoch claimed in the snapshot store (0: none, or no store)
-    fenced: SessionFenced | None = None  # set when a write found the claim stale
-    lock: asyncio.Lock = field(default_factory=asyncio.Lock)  # orders frames, GetMap, close
-    step_lock: threading.Lock = field(default_factory=threading.Lock)  # worker-thread side
-
-    def touch(self) -> None:
-        self.last_active = time.monotonic()
-        self.last_active_unix = time.time()
-
-    @property
-    def map_points(self) -> int:
-        return self.segmenter.num_points if self.segmenter is not None else self.final[0]
-
-    def wait_for_step(self) -> None:
-        """Worker thread: return once no frame of this session is being stepped."""
-        with self.step_lock:
-            pass
-
-    def map_snapshot(self) -> MapPoints:
-        """Worker thread: a copy of every map point, taken between two frames."""
-        with self.step_lock:
-            if self.segmenter is None:
-                raise ServiceError(grpc.StatusCode.NOT_FOUND,
-                                   f"session {self.id} was {self.closed_reason}")
-            return self.segmenter.map_points()
-
-    def memory_bytes(self) -> int:
-        seg = self.segmenter
-        return int(seg.bytes_per_point() * seg.num_points) if seg is not None else self.final[1]
-
-    def info(self) -> pb.SessionInfo:
-        info = pb.SessionInfo(
-            session_id=self.id, name=self.config.name, config=self.config,
-            created_unix=self.created_unix, last_active_unix=self.last_active_unix,
-            frames_processed=self.frames_processed, frames_dropped=self.frames_dropped,
-            frames_rejected=self.frames_rejected, frames_skipped=self.frames_skipped,
-            map_points=self.map_points, last_frame_index=self.last_index,
-            streaming=self.stream is not None, memory_bytes=self.memory_bytes(),
-        )
-        if self.snapshot_index is not None:
-            info.snapshot_index = self.snapshot_index
-        if self.segmenter is not None:
-            info.world.CopyFrom(world_to_pb(self.segmenter.world_info))
-        return info
-
-
 SHOWN_ID_CHARS = 64  # ids are 32 hex digits; a longer one is shown cut to this
 
 
@@ -118,13 +41,17 @@ def shown_id(session_id: str) -> str:
 
 
 class SessionManager:
-    """The open sessions of one server: create, look up, close, expire."""
+    """The open sessions of one server: create, look up, adopt, forget, expire."""
 
-    def __init__(self, config: ServerConfig, model: FAPCNet, model_name: str):
+    def __init__(self, config: ServerConfig, model: FAPCNet, model_name: str,
+                 runtime: Runtime, point_row_bytes: int):
         self.config = config
         self.model = model
         self.model_name = model_name
         self.model_digest = weights_digest(model)  # in snapshots: same name, other weights
+        self.runtime = runtime
+        runtime.forget = self.forget
+        self.point_row_bytes = point_row_bytes  # one map point's arrays, at the least
         self._open: dict[str, Session] = {}
         self._resuming: Counter[str] = Counter()  # principal -> resumes in flight (room held)
         self._points_resuming = 0  # map points held for resumes in flight (max_points_total)
@@ -134,46 +61,28 @@ class SessionManager:
     def __len__(self) -> int:
         return len(self._open)
 
-    @functools.cached_property
-    def point_row_bytes(self) -> int:
-        """Bytes of one map point's row with this server's model and feature dtype: what
-        every point costs at the least, in memory and in a snapshot (one probe, at the
-        first use: both start-up checks read it)."""
-        probe = OnlineSegmenter(SegmenterConfig(
-            feature_dtype=self.config.segmenter.feature_dtype, device="auto"), model=self.model)
-        return probe.tree.row_bytes(include_slots=True)
-
-    def warn_if_maps_can_outgrow_memory(self) -> None:
-        """Log a warning when the limits let the maps need more than this machine's memory
-        (at the least: every point's row of the per-point arrays, features included)."""
-        lim = self.config.limits
+    def warn_of_outgrowing(self, max_blob_bytes: int | None, setting: str) -> None:
+        """Start-up warnings, at ``point_row_bytes`` a point: the limits let the maps need
+        more than this machine's memory; or a session outgrow the largest snapshot the
+        store takes (``max_blob_bytes``, ``setting``; None: no bound), after which it goes
+        on unsnapshotted and a drain loses what it fused since."""
+        lim, row = self.config.limits, self.point_row_bytes
         points = lim.max_points_total or lim.max_sessions * lim.max_points_per_session
-        need = points * self.point_row_bytes
-        have = physical_memory_bytes()
+        need, have = points * row, physical_memory_bytes()
         if need > have:
             log.warning("the limits let the maps outgrow this machine's memory", extra={
                 "points": points, "gib_at_least": round(need / 2**30, 1),
                 "gib_memory": round(have / 2**30, 1),
                 "fix": "set limits.max_points_total, or lower limits.max_sessions or "
                        "limits.max_points_per_session"})
-
-    def warn_if_snapshots_can_outgrow(self, max_blob_bytes: int | None, setting: str) -> None:
-        """Log a warning when a session the limits allow can outgrow the largest snapshot
-        the store takes (``max_blob_bytes``; None: no bound): such a session goes on but is
-        never snapshotted again, and a drain loses what it fused since its last snapshot."""
-        if max_blob_bytes is None:
-            return
-        lim = self.config.limits
         allowed = min(lim.max_points_per_session, lim.max_points_total or math.inf)
-        row = self.point_row_bytes  # a snapshot holds at least this per point
-        fits = max_blob_bytes // row
-        if allowed > fits:
+        if max_blob_bytes is not None and allowed * row > max_blob_bytes:
+            fits = max_blob_bytes // row
             log.warning("a session's snapshot can outgrow the store's largest value", extra={
-                "max_points_per_session": allowed,
-                "points_at_most": fits, "bytes_per_point_at_least": row,
-                setting.replace("-", "_"): max_blob_bytes,
-                "fix": f"set limits.max_points_per_session to {int(fits * 0.85)} or below "
-                       f"(snapshots measured about 10% above the rows), or raise {setting}"})
+                "max_points_per_session": allowed, "points_at_most": fits,
+                "bytes_per_point_at_least": row, setting.replace("-", "_"): max_blob_bytes,
+                "fix": f"set limits.max_points_per_session below {fits} (a snapshot takes "
+                       f"{row} bytes a point and more), or raise {setting}"})
 
     def sessions(self) -> list[Session]:
         return sorted(self._open.values(), key=lambda s: s.created_unix)
@@ -194,7 +103,7 @@ class SessionManager:
         except ValueError as e:
             raise ServiceError(grpc.StatusCode.INVALID_ARGUMENT, str(e)) from None
         session = Session(id=self._new_id(proposed_id), config=cfg, intrinsics=k,
-                          segmenter=seg, principal=principal)
+                          segmenter=seg, principal=principal, runtime=self.runtime)
         self._open[session.id] = session
         log.info("session created", extra={"session": session.id, "session_name": cfg.name,
                                            "resolution": f"{k.width}x{k.height}",
@@ -246,18 +155,17 @@ class SessionManager:
             raise ServiceError(grpc.StatusCode.NOT_FOUND, f"session {session_id} was {why}")
         raise ServiceError(grpc.StatusCode.NOT_FOUND, f"session {shown_id(session_id)} is unknown")
 
-    def close(self, session: Session, reason: str) -> None:
-        """Forget the session and release its segmenter (call under its lock)."""
-        if self._open.pop(session.id, None) is None:
+    def forget(self, session: Session) -> None:
+        """A session closed itself: no longer open here, its id remembered as closed."""
+        if self._open.get(session.id) is not session:
             return
-        session.closed_reason = reason
-        session.final = (session.map_points, session.memory_bytes())  # CloseSession's answer
-        session.segmenter = None  # a step still running in a worker keeps its own reference
-        self._gone[session.id] = reason
+        del self._open[session.id]
+        self._gone[session.id] = session.closed_reason
         self._gone_owner[session.id] = session.principal
         while len(self._gone) > GONE_REMEMBERED:
             self._gone_owner.pop(self._gone.popitem(last=False)[0], None)
-        log.info("session closed", extra={"session": session.id, "reason": reason,
+        log.info("session closed", extra={"session": session.id,
+                                          "reason": session.closed_reason,
                                           "frames": session.frames_processed,
                                           "map_points": session.final[0]})
 
@@ -271,6 +179,7 @@ class SessionManager:
             return current
         self.check_room(session.id, max(0, self._resuming.total() - 1))  # less its own
         self.check_points_room(int(session.config.max_points), session.id, held_points)
+        session.runtime = self.runtime
         self._open[session.id] = session
         self._gone.pop(session.id, None)
         log.info("session resumed", extra={"session": session.id,
@@ -342,13 +251,12 @@ class SessionManager:
             raise ServiceError(grpc.StatusCode.RESOURCE_EXHAUSTED,
                                f"max_sessions: {limit} sessions are open; {then}")
 
-    def idle(self, now: float | None = None) -> list[Session]:
-        """Open sessions without activity for longer than the idle timeout (a session whose
-        lock is held — a frame or GetMap in progress — is busy, not idle)."""
-        return [s for s in list(self._open.values())
-                if self.is_idle(s, now) and not s.lock.locked()]
+    def idle(self) -> list[Session]:
+        """Open sessions without activity for longer than the idle timeout (one whose actor
+        is at work, a frame or a GetMap in progress, is busy, not idle)."""
+        return [s for s in list(self._open.values()) if s.idle() and not s.busy]
 
-    def is_idle(self, session: Session, now: float | None = None) -> bool:
-        """No activity on ``session`` for longer than the idle timeout."""
-        now = time.monotonic() if now is None else now
-        return now - session.last_active > self.config.limits.idle_timeout_s
+    def stop(self) -> None:
+        """The server stops: every session's actor ends."""
+        for session in list(self._open.values()):
+            session.stop()

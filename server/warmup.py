@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import time
+from typing import NamedTuple
 
 import numpy as np
 
@@ -30,14 +31,19 @@ log = logging.getLogger(__name__)
 
 WIDTH, HEIGHT = 160, 120  # the synthetic frames: more valid pixels than points_per_frame
 K = Intrinsics(140.0, 140.0, (WIDTH - 1) / 2, (HEIGHT - 1) / 2, WIDTH, HEIGHT)
-_warmed: set[str] = set()  # what this process has warmed up already (kernels are per process)
+_warmed: dict[str, int] = {}  # warmed up in this process (kernels are per process): row bytes
 
 
-def warm_up(model: FAPCNet, config: ServerConfig) -> float:
-    """Step the synthetic frames; returns the seconds it took (0.0 when warm already)."""
+class WarmUp(NamedTuple):
+    seconds: float  # 0.0 when this process was warm already
+    point_row_bytes: int  # one map point's per-point arrays with this model and settings
+
+
+def warm_up(model: FAPCNet, config: ServerConfig) -> WarmUp:
+    """Step the synthetic frames; what it took, and what a map point takes at the least."""
     key = f"{model.config.to_dict()}|{model.device}|{config.segmenter}"
     if key in _warmed:
-        return 0.0
+        return WarmUp(0.0, _warmed[key])
     log.info("warming up: two synthetic frames through the pipeline (the first start on a "
              "machine compiles the numba kernels, later ones load them from numba's cache)",
              extra={"device": str(model.device)})
@@ -59,9 +65,9 @@ def warm_up(model: FAPCNet, config: ServerConfig) -> float:
     lo, hi = seg.tree.xyz.min(axis=0), seg.tree.xyz.max(axis=0)
     seg.tree.points_in_box(lo, hi, method="cells")  # the label vote's way in a big map
     seconds = time.perf_counter() - t0
-    _warmed.add(key)
+    _warmed[key] = seg.tree.row_bytes(include_slots=True)
     log.info("warm-up done", extra={"seconds": round(seconds, 2)})
-    return seconds
+    return WarmUp(seconds, _warmed[key])
 
 
 def _request(index: int, near: float, far: float, scale: float) -> pb.FrameRequest:

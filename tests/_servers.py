@@ -111,6 +111,42 @@ class ThreadServer:
         self._thread.join(30)
 
 
+@contextlib.asynccontextmanager
+async def actor_held(session):
+    """The session's actor kept at work between two frames, as a long frame step keeps it
+    (a job of its own mailbox that waits): frames pile up in its mailbox meanwhile."""
+    gate = asyncio.Event()
+    held = asyncio.ensure_future(session.ask(gate.wait))
+    while not session.busy:
+        await asyncio.sleep(0.01)
+    try:
+        yield
+    finally:
+        gate.set()
+        await held
+
+
+class WorkersHeld:
+    """Every worker thread of a server's pool busy (as with other sessions' long steps),
+    until :meth:`release`: a frame's step waits in the pool for one."""
+
+    def __init__(self, servicer):
+        self._release = threading.Event()
+        started = threading.Semaphore(0)
+
+        def hold():
+            started.release()
+            self._release.wait()
+        self._held = [servicer.pool.submit(hold) for _ in range(servicer.workers)]
+        for _ in self._held:
+            started.acquire()
+
+    def release(self):
+        self._release.set()
+        for future in self._held:
+            future.result()
+
+
 @contextlib.contextmanager
 def store_lock_held(folder, sid):
     """The folder store's lock of ``sid`` held, as another replica's claim or write holds

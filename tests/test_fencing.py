@@ -599,9 +599,10 @@ async def test_two_detections_in_flight_together_count_the_lost_session_once(
     async with serving(model, config) as a, serving(model, config) as b:
         sid, on_a, _ = await a_then_b(a, b, scan, frames)
         session = a.server.servicer.sessions.get(sid)
-        fence = a.server.servicer.fence
-        kept = await asyncio.gather(fence.check_many([session], "attached", background=True),
-                                    fence.check_many([session], "read"))
+        servicer = a.server.servicer
+        kept = await asyncio.gather(
+            servicer.check_many([session], "attached", background=True),
+            servicer.check_many([session], "read"))
         assert kept == [[False], [False]]
         assert (fenced_count(a, "attached") or 0) + (fenced_count(a, "read") or 0) == 1
         assert (await on_a.status())[0] == grpc.StatusCode.FAILED_PRECONDITION

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from _servers import (
     HEADER,
+    actor_held,
     get_map,
     make_config,
     new_session,
@@ -76,7 +77,7 @@ async def test_an_index_over_int32_is_refused_before_a_skip_or_drop_records_it(
         bad = [indexed(frames[0], sid, i, pose_invalid=n % 2 == 0)
                for n, i in enumerate(OVER_INT32)]
         session = s.server.servicer.sessions.get(sid)
-        async with session.lock:  # frames pile up: under latest, all but the last dropped
+        async with actor_held(session):  # frames pile up: under latest, all but the last dropped
             call = s.stub.StreamFrames(iter([*bad, indexed(frames[1], sid, 5)]),
                                        metadata=((HEADER, sid),))
             await asyncio.sleep(0.5)

@@ -14,13 +14,23 @@ from dataclasses import replace
 import grpc
 import numpy as np
 import pytest
-from _servers import HEADER, POINTS, get_map, make_config, new_session, request, serving, stream
+from _servers import (
+    HEADER,
+    POINTS,
+    WorkersHeld,
+    actor_held,
+    get_map,
+    make_config,
+    new_session,
+    request,
+    serving,
+    stream,
+)
 
 from fapc.client import session_config
 from fapc.data.synthetic import SyntheticScan
 from fapc.pipeline import OnlineSegmenter, SegmenterConfig
 from fapc.server import LimitsConfig, codec
-from fapc.server.backlog import Dropped
 from fapc.v1 import service_pb2 as pb
 from fapc.wire import decode_color, decode_depth, decode_label_image, encode_label_image
 
@@ -331,12 +341,23 @@ async def test_a_dropped_frame_out_of_order_is_refused_not_dropped(model, scan, 
         sid = await new_session(s.stub, scan, backlog="latest", frame_errors="report")
         results, _ = await stream(s.stub, sid, [request(frames[3], sid)])
         assert results[0].status == pb.FRAME_STATUS_PROCESSED
-        server = s.server.servicer
-        session = server.sessions.get(sid)
-        stale = server.frames.dropped(session, Dropped(2, 0.0))
-        fresh = server.frames.dropped(session, Dropped(4, 0.0))
-    assert stale.status == pb.FRAME_STATUS_REJECTED and "not after" in stale.error.message
-    assert fresh.status == pb.FRAME_STATUS_DROPPED and session.last_index == 4
+        session = s.server.servicer.sessions.get(sid)
+        async with actor_held(session):  # 4 and 2 are replaced before they start
+            call = s.stub.StreamFrames(iter([indexed(frames[4], sid, 4),
+                                             indexed(frames[2], sid, 2),
+                                             indexed(frames[5], sid, 6)]),
+                                       metadata=((HEADER, sid),))
+            while session.waiting() < 3:
+                await asyncio.sleep(0.01)
+        results = [r async for r in call]
+    assert [(r.index, pb.FrameStatus.Name(r.status)[13:]) for r in results] == [
+        (4, "DROPPED"), (2, "REJECTED"), (6, "PROCESSED")]
+    assert "not after" in results[1].error.message
+    assert (session.last_index, session.frames_dropped) == (6, 1)
+
+
+def indexed(frame, sid, index):
+    return request(replace(frame, index=index), sid)
 
 
 @pytest.mark.parametrize("index", [1, 0])  # duplicate, out of order
@@ -358,44 +379,40 @@ async def test_duplicate_or_out_of_order_index(model, scan, frames, index):
         assert error.code() == grpc.StatusCode.FAILED_PRECONDITION
 
 
-async def _until(condition, timeout_s: float = 30.0) -> None:
-    for _ in range(int(timeout_s / 0.01)):
-        if condition():
-            return
-        await asyncio.sleep(0.01)
-    raise AssertionError("condition not reached")
-
-
-async def _cancel_while_stepping(s, sid: str, frame) -> object:
-    """Send ``frame`` and cancel its stream while a worker steps it; returns the session,
-    whose step lock the caller must release (until then the frame waits in the worker)."""
-    session = s.server.servicer.sessions.get(sid)
-    session.step_lock.acquire()
+async def _cancel_while_stepping(s, sid: str, frame) -> WorkersHeld:
+    """Send ``frame`` and cancel its stream once its step was handed to the worker pool,
+    whose workers are all held (the step waits for one); the caller releases them."""
+    held = WorkersHeld(s.server.servicer)
     call = s.stub.StreamFrames(iter([request(frame, sid)]), metadata=((HEADER, sid),))
     reader = asyncio.ensure_future(call.read())
-    await _until(lambda: s.server.servicer.frames.busy == 1)  # in the worker, waiting
+
+    async def stepping():
+        info = await s.stub.GetServerInfo(pb.GetServerInfoRequest())
+        return info.load.busy_workers == 1
+    while not await stepping():
+        await asyncio.sleep(0.01)
     call.cancel()
     with contextlib.suppress(asyncio.CancelledError, grpc.aio.AioRpcError):
         await reader
-    return session
+    return held
 
 
 @pytest.mark.parametrize("then", ["resume", "re-send"])
 async def test_a_frame_stepped_when_its_stream_is_cancelled_is_fused_once(model, scan, frames,
                                                                         then):
-    """The cancelled call lets the session's asyncio lock go while the worker still steps
-    its frame: a resume must count that frame, and a re-send of it must be refused."""
+    """A cancelled call does not stop the step its frame began: a resume must count that
+    frame, and a re-send of it must be refused."""
     async with serving(model) as s:
         sid = await new_session(s.stub, scan)
         await stream(s.stub, sid, [request(f, sid) for f in frames[:2]])
-        session = await _cancel_while_stepping(s, sid, frames[2])
+        held = await _cancel_while_stepping(s, sid, frames[2])
         if then == "resume":
             pending = asyncio.ensure_future(s.stub.ResumeSession(pb.SessionRef(session_id=sid)))
         else:
             pending = asyncio.ensure_future(stream(s.stub, sid, [request(frames[2], sid)]))
         await asyncio.sleep(0.3)
         done_early = pending.done()
-        session.step_lock.release()
+        held.release()
         answer = await pending
         assert not done_early  # it waited for the frame in the worker
         if then == "resume":

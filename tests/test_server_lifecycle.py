@@ -15,7 +15,7 @@ from dataclasses import replace
 
 import grpc
 import pytest
-from _servers import HEADER, make_config, new_session, request, serving, stream
+from _servers import HEADER, actor_held, make_config, new_session, request, serving, stream
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
@@ -126,7 +126,7 @@ async def test_a_session_busy_with_a_frame_is_not_idle(model, scan):
     async with serving(model, make_config(idle_timeout_s=0.2)) as s:
         sid = await new_session(s.stub, scan)
         session = s.server.servicer.sessions.get(sid)
-        async with session.lock:  # what a long frame step holds
+        async with actor_held(session):  # what a long frame step holds
             await asyncio.sleep(0.5)
             assert await s.server.servicer.expire_idle() == 0
             assert session.segmenter is not None
@@ -140,15 +140,14 @@ async def test_latest_backlog_replaces_frames_not_started(model, scan, frames):
     async with serving(model) as s:
         sid = await new_session(s.stub, scan, backlog="latest")
         session = s.server.servicer.sessions.get(sid)
-        await session.lock.acquire()  # the worker cannot start a frame: frames pile up
-        call = s.stub.StreamFrames(iter([request(f, sid) for f in frames]),
-                                   metadata=((HEADER, sid),))
+        async with actor_held(session):  # no frame can start: frames pile up
+            call = s.stub.StreamFrames(iter([request(f, sid) for f in frames]),
+                                       metadata=((HEADER, sid),))
 
-        async def all_read():
-            backlog = s.server.servicer._backlogs.get(sid)
-            return backlog is not None and backlog.dropped >= len(frames) - 2
-        await wait_for(all_read, what="the reader to take every frame")
-        session.lock.release()
+            async def all_read():
+                return session.waiting() == len(frames)
+            await wait_for(all_read, what="the reader to take every frame")
+            assert session.queued() == 1  # the newest; the others will be DROPPED
         results = [r async for r in call]
         assert [r.index for r in results] == list(range(len(frames)))
         dropped = [r.index for r in results if r.status == pb.FRAME_STATUS_DROPPED]
@@ -162,17 +161,18 @@ async def test_all_backlog_is_bounded_and_loses_nothing(model, scan, frames):
     async with serving(model, make_config(max_queued_frames=2)) as s:
         sid = await new_session(s.stub, scan)
         session = s.server.servicer.sessions.get(sid)
-        await session.lock.acquire()
-        call = s.stub.StreamFrames(iter([request(f, sid) for f in frames]),
-                                   metadata=((HEADER, sid),))
 
-        async def full():
-            backlog = s.server.servicer._backlogs.get(sid)
-            return backlog is not None and backlog.qsize() == 2
-        await wait_for(full, what="the queue to fill")
-        await asyncio.sleep(0.3)  # the reader keeps trying; the queue must not grow
-        assert s.server.servicer._backlogs[sid].qsize() == 2
-        session.lock.release()
+        async def queued() -> int:
+            return (await s.stub.GetServerInfo(pb.GetServerInfoRequest())).load.queued_frames
+        async with actor_held(session):
+            call = s.stub.StreamFrames(iter([request(f, sid) for f in frames]),
+                                       metadata=((HEADER, sid),))
+
+            async def full():
+                return await queued() == 2
+            await wait_for(full, what="the queue to fill")
+            await asyncio.sleep(0.3)  # the reader keeps trying; the queue must not grow
+            assert await queued() == 2
         results = [r async for r in call]
         assert [r.index for r in results] == list(range(len(frames)))
         assert all(r.status == pb.FRAME_STATUS_PROCESSED for r in results)

@@ -19,6 +19,7 @@ from _redis import redis_binary, start_redis
 from _replicas import free_port
 from _servers import (
     HEADER,
+    WorkersHeld,
     get_map,
     make_config,
     new_session,
@@ -35,9 +36,8 @@ from fapc.pipeline import OnlineSegmenter, SegmenterConfig
 from fapc.server import create_server
 from fapc.server.config import SnapshotConfig
 from fapc.server.errors import SnapshotCorrupt, SnapshotStoreError
-from fapc.server.resume import Snapshotter
-from fapc.server.session_snapshot import progress, restored_session, snapshot_of
-from fapc.server.sessions import Session
+from fapc.server.resume import Snapshotter, restored_session
+from fapc.server.session import Session, progress
 from fapc.server.snapshot_redis import RedisStore
 from fapc.server.snapshots import (
     HEAD_BYTES,
@@ -104,7 +104,7 @@ def test_snapshot_restores_the_session_exactly_and_the_scan_continues_identicall
     session = session_with(seg, scan, last_index=3)
     store = LocalDirStore(tmp_path / "snaps")
     session.epoch = store.claim(session.id)
-    store.put(session.id, encode_snapshot(snapshot_of(session)), session.epoch)
+    store.put(session.id, encode_snapshot(session.state_snapshot()), session.epoch)
     snap = decode_snapshot(store.get(session.id), "test")
     back = restored_session(snap, model, "untrained")
     assert (back.id, back.principal, back.last_index, back.frames_processed,
@@ -162,7 +162,7 @@ def test_redis_store_round_trip_is_exact(redis_url, model, scan, frames):
     seg = segmenter(model, scan)
     for f in frames[:3]:
         seg.step(decoded(f))
-    blob = encode_snapshot(snapshot_of(session_with(seg, scan, last_index=2)))
+    blob = encode_snapshot(session_with(seg, scan, last_index=2).state_snapshot())
     store = RedisStore(redis_url, prefix=f"fapc:test:{os.getpid()}:")
     epoch = store.claim("s" * 24)
     store.put("s" * 24, blob, epoch)
@@ -472,11 +472,11 @@ async def test_a_resume_waiting_for_an_idle_close_resumes_the_closed_session_fro
         servicer.sessions.get(sid).last_active -= 10**6
         with store_lock_held(folder, sid):  # the final snapshot's write waits for it
             reaping = asyncio.create_task(servicer.expire_idle())
-            while not servicer.sessions.get(sid).lock.locked():
+            while not servicer.sessions.get(sid).busy:  # its actor writes the final snapshot
                 await asyncio.sleep(0.01)
             resuming = asyncio.ensure_future(
                 s.stub.ResumeSession(pb.SessionRef(session_id=sid)))
-            await asyncio.sleep(0.5)  # the resume now waits for the session's lock
+            await asyncio.sleep(0.5)  # the resume now waits for the close in progress
         assert await reaping == 1
         resumed = await resuming
         assert (resumed.last_frame_index, resumed.resumed) == (1, True)
@@ -516,14 +516,10 @@ async def test_a_stream_attaching_while_the_drain_begins_fuses_nothing_after_it(
                      workers=replace(make_config().workers, workers=1))
     async with serving(model, config) as s:
         servicer = s.server.servicer
-        sid, busy = await new_session(s.stub, scan), await new_session(s.stub, scan)
+        sid = await new_session(s.stub, scan)
         await stream(s.stub, sid, [request(frames[0], sid)])
-        held = servicer.sessions.get(busy).step_lock
-        held.acquire()  # the one worker steps another session's frame
+        held = WorkersHeld(servicer)  # the one worker busy, as with another session's step
         try:
-            other = asyncio.ensure_future(stream(s.stub, busy, [request(frames[0], busy)]))
-            while servicer.frames.busy == 0:
-                await asyncio.sleep(0.01)
             attaching = asyncio.ensure_future(
                 stream(s.stub, sid, [request(f, sid) for f in frames[1:4]]))
             await asyncio.sleep(0.5)  # its epoch check waits behind the busy worker
@@ -533,7 +529,6 @@ async def test_a_stream_attaching_while_the_drain_begins_fuses_nothing_after_it(
             held.release()
         await draining
         results, error = await attaching
-        await other
         snap = decode_snapshot((tmp_path / "snaps" / f"{sid}.snap").read_bytes(), "t")
         acknowledged = [r.index for r in results]
         assert all(i <= snap.last_index for i in acknowledged), (acknowledged, snap.last_index)
@@ -584,7 +579,7 @@ async def test_a_session_active_again_while_the_reaper_works_is_not_closed_as_id
             servicer.sessions.get(sid).last_active -= 10**6
         with store_lock_held(folder, first):  # the first one's final snapshot waits
             reaping = asyncio.create_task(servicer.expire_idle())
-            while not servicer.sessions.get(first).lock.locked():
+            while not servicer.sessions.get(first).busy:
                 await asyncio.sleep(0.01)
             results, error = await stream(s.stub, second,
                                           [request(f, second) for f in frames[1:3]])
