@@ -1,10 +1,10 @@
 """TLS of the gRPC port: server certificate, optionally verified client certificates (mTLS).
 
-The files are checked when the server starts, with the standard library's ``ssl``
-(OpenSSL): the chain parses, the key parses and is the key of the chain's first
-certificate, the client CA bundle holds certificates; then with gRPC itself, whose
-BoringSSL takes fewer key types. A mistake is a ``ValueError`` naming the setting, not a
-port that fails to bind or fails every handshake.
+The files are checked when the server starts, and at each reload, with ``cryptography``:
+the chain parses and has not expired, the key parses, is unencrypted and is the key of the
+chain's first certificate, and is of a type gRPC's TLS library (BoringSSL) serves; the
+client CA bundle holds certificates. A mistake is a ``ValueError`` naming the setting, not
+a port that fails to bind or fails every handshake.
 
 The port re-reads the files when they change (:class:`ReloadingCredentials`, polled by the
 server): a renewed certificate is served from the next connection on, without a restart. A
@@ -15,40 +15,34 @@ certificate stays.
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import datetime
 import errno
 import logging
 import os
 import re
 import socket
-import ssl
-import sys
-import tempfile
 import threading
 import time
-import uuid
-from collections.abc import Callable, Iterator
-from concurrent.futures import ThreadPoolExecutor
+from collections.abc import Callable
 from pathlib import Path
 from typing import NamedTuple
 
 import grpc
+from cryptography import x509
+from cryptography.exceptions import UnsupportedAlgorithm
+from cryptography.hazmat.primitives import serialization
+from cryptography.hazmat.primitives.asymmetric import ec, ed25519, rsa
 
-from fapc.server._x509 import chain_not_after, check_dates
 from fapc.server.config import TlsConfig
 
 log = logging.getLogger(__name__)
 
 CERT_MARK = b"-----BEGIN CERTIFICATE-----"
 KEY_MARK = b"PRIVATE KEY-----"  # BEGIN PRIVATE KEY, BEGIN EC/RSA PRIVATE KEY, ...
-_KEY_BEGIN = re.compile(rb"-----BEGIN [A-Z ]*PRIVATE KEY-----")
-# OpenSSL's reasons for a key that is not the certificate's, and what to add: another key
-# of its type, or a key of another type (OpenSSL puts it in the slot of its type, which
-# holds no certificate)
-_NOT_ITS_KEY = {"KEY_VALUES_MISMATCH": "",
-                "NO_CERTIFICATE_ASSIGNED": " (nor of its type, e.g. an EC key beside an RSA "
-                                           "certificate)"}
+_KEY_BLOCK = re.compile(rb"-----BEGIN ([A-Z ]*)PRIVATE KEY-----.+?-----END \1PRIVATE KEY-----",
+                        re.S)
+# what BoringSSL serves: RSA, ECDSA on these curves, Ed25519 (not Ed448, DSA, brainpool...)
+GRPC_CURVES = ("secp256r1", "secp384r1", "secp521r1")
 EXPIRY_WARNING = datetime.timedelta(days=14)  # a certificate this close to notAfter is logged
 # why a file cannot be read that is the file's (fixed by changing it, which a poll sees);
 # any other (no file descriptor left, no memory, an I/O error) is this host's, for a while
@@ -69,103 +63,92 @@ def _read(path: str, field: str) -> bytes:
     return data
 
 
-def _no_password() -> bytes:
-    return b""  # never prompt on the terminal: an encrypted key is refused before this
-
-
-def _check_certificates(pem: bytes, field: str, path: str) -> None:
-    """``ValueError`` unless ``pem`` holds certificates that OpenSSL parses."""
+def _certificates(pem: bytes, field: str, path: str) -> list[x509.Certificate]:
+    """The certificates of ``pem``; ``ValueError`` naming ``tls.<field>`` when it has none
+    or one does not parse."""
     if CERT_MARK not in pem:
         hint = " (it holds a private key: is it tls.key_file?)" if KEY_MARK in pem else ""
         raise ValueError(f"tls.{field}: {path!r} holds no certificate "
                          f"({CERT_MARK.decode()}){hint}")
     try:
-        ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER).load_verify_locations(
-            cadata=pem.decode("latin-1"))
-    except (ssl.SSLError, ValueError) as e:
+        return x509.load_pem_x509_certificates(pem)
+    except ValueError as e:
         raise ValueError(f"tls.{field}: {path!r}: a certificate does not parse ({e})") from None
 
 
-@contextlib.contextmanager
-def _file_of(data: bytes) -> Iterator[str]:
-    """A path OpenSSL can open that holds ``data``: a file in memory on Linux (a private key
-    never reaches a disk), else one in a private temporary folder; removed after."""
-    fd = None
-    if hasattr(os, "memfd_create") and os.path.isdir("/proc/self/fd"):
-        with contextlib.suppress(OSError):  # a sandbox may forbid it: the folder then
-            fd = os.memfd_create("fapc-tls")
-    if fd is not None:
-        try:
-            with open(fd, "wb", closefd=False) as f:
-                f.write(data)
-            yield f"/proc/self/fd/{fd}"
-        finally:
-            os.close(fd)
-        return
-    with tempfile.TemporaryDirectory(prefix="fapc-tls-") as folder:  # mode 0700
-        path = os.path.join(folder, "pem")
-        with open(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600), "wb") as f:
-            f.write(data)
-        yield path
+def check_dates(pem: bytes, path: str, now: datetime.datetime | None = None) -> None:
+    """Refuse (``ValueError`` naming ``tls.cert_file``) a chain with an expired
+    certificate; log a warning for one not yet valid (clock skew heals by itself)."""
+    now = now or datetime.datetime.now(datetime.UTC)
+    for i, cert in enumerate(_certificates(pem, "cert_file", path)):
+        which = "the certificate" if i == 0 else f"certificate {i + 1} of the chain"
+        start, end = cert.not_valid_before_utc, cert.not_valid_after_utc
+        if end < now:
+            raise ValueError(f"tls.cert_file: {path!r}: {which} expired on {_date(end)} "
+                             f"(valid from {start:%Y-%m-%d %H:%M:%S}; now {_date(now)}); "
+                             "every handshake would fail")
+        if start > now:
+            log.warning("tls.cert_file: %r: %s is not valid before %s (now %s): clients "
+                        "refuse it until then, or this host's clock is behind",
+                        path, which, _date(start), _date(now))
+
+
+def _kind(key: object) -> str:
+    """A public key's type as gRPC's TLS library tells them apart."""
+    if isinstance(key, ec.EllipticCurvePublicKey):
+        return f"EC {key.curve.name}"
+    if isinstance(key, rsa.RSAPublicKey):
+        return "RSA"
+    return "Ed25519" if isinstance(key, ed25519.Ed25519PublicKey) else type(key).__name__
+
+
+def _private_key(key: bytes, path: str) -> object:
+    """The first private key of ``key`` (the one OpenSSL and gRPC use)."""
+    if KEY_MARK not in key:
+        hint = " (it holds a certificate: is it tls.cert_file?)" if CERT_MARK in key else ""
+        raise ValueError(f"tls.key_file: {path!r} holds no private key "
+                         f"(-----BEGIN ... {KEY_MARK.decode()}){hint}")
+    if b"ENCRYPTED" in key:
+        raise ValueError(f"tls.key_file: {path!r} is encrypted; gRPC needs the key "
+                         "unencrypted (openssl pkey -in KEY -out KEY.plain)")
+    block = _KEY_BLOCK.search(key)
+    try:
+        return serialization.load_pem_private_key(block.group(0) if block else key, None)
+    except (ValueError, TypeError, UnsupportedAlgorithm) as e:
+        raise ValueError(f"tls.key_file: {path!r}: not a private key OpenSSL can use "
+                         f"({e})") from None
 
 
 def check_files(config: TlsConfig, key: bytes, chain: bytes, ca: bytes | None) -> None:
     """``ValueError`` naming the setting unless the files' contents ``key``, ``chain`` and
     ``ca`` make a working TLS port."""
-    _check_certificates(chain, "cert_file", config.cert_file)
     check_dates(chain, config.cert_file)
-    if KEY_MARK not in key:
-        hint = " (it holds a certificate: is it tls.cert_file?)" if CERT_MARK in key else ""
-        raise ValueError(f"tls.key_file: {config.key_file!r} holds no private key "
-                         f"(-----BEGIN ... {KEY_MARK.decode()}){hint}")
-    if b"ENCRYPTED" in key:
-        raise ValueError(f"tls.key_file: {config.key_file!r} is encrypted; gRPC needs the key "
-                         "unencrypted (openssl pkey -in KEY -out KEY.plain)")
-    try:  # the bytes gRPC is given, not the files again: they may have changed since
-        with _file_of(chain) as chain_path, _file_of(key) as key_path:
-            ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER).load_cert_chain(
-                chain_path, key_path, password=_no_password)
-    except ssl.SSLError as e:
-        if e.reason in _NOT_ITS_KEY:
-            keys = len(_KEY_BEGIN.findall(key))
-            first = f" (it holds {keys} private keys; the first is used)" if keys > 1 else ""
-            raise ValueError(f"tls.key_file: {config.key_file!r} is not the key of the "
-                             f"certificate in tls.cert_file {config.cert_file!r}"
-                             f"{_NOT_ITS_KEY[e.reason]}{first}") from None
-        raise ValueError(f"tls.key_file: {config.key_file!r}: not a private key OpenSSL "
-                         f"can use ({e})") from None
-    if ca is not None:
-        _check_certificates(ca, "client_ca_file", config.client_ca_file)
-    _check_grpc_serves(config, key, chain, ca)
-
-
-def _check_grpc_serves(config: TlsConfig, key: bytes, chain: bytes, ca: bytes | None) -> None:
-    """``ValueError`` unless gRPC itself makes a TLS port of the set. Its TLS library
-    (BoringSSL) takes fewer key types and curves than the OpenSSL of the checks above
-    (not Ed448, DSA, brainpool or secp256k1): such a set made a port that 'cannot listen'
-    at start, and at a reload gRPC kept the old certificate while this one was reported
-    served. Checked on a port nobody can reach (an abstract unix socket on Linux: no file,
-    no folder, nothing to write; else a free loopback port), started and stopped at once:
-    a port that is only bound keeps its socket open after ``stop``."""
-    credentials = grpc.ssl_server_credentials([(key, chain)], root_certificates=ca,
-                                              require_client_auth=ca is not None)
-    address = (f"unix-abstract:fapc-tls-check-{uuid.uuid4().hex}"
-               if sys.platform.startswith("linux") else "127.0.0.1:0")
-    with ThreadPoolExecutor(max_workers=1) as pool:
-        server = grpc.server(pool)
-        try:
-            bound = server.add_secure_port(address, credentials)
-        except RuntimeError:  # "Failed to bind": gRPC logged why on stderr
-            bound = 0
-        if bound:
-            server.start()
-        server.stop(None).wait()
-    if not bound:
+    served = _certificates(chain, "cert_file", config.cert_file)[0].public_key()
+    own = _private_key(key, config.key_file).public_key()
+    der = serialization.Encoding.DER, serialization.PublicFormat.SubjectPublicKeyInfo
+    if own.public_bytes(*der) != served.public_bytes(*der):
+        keys = len(_KEY_BLOCK.findall(key))
+        raise ValueError(
+            f"tls.key_file: {config.key_file!r} is not the key of the certificate in "
+            f"tls.cert_file {config.cert_file!r}"
+            + (f" (nor of its type: {_kind(own)}, the certificate's {_kind(served)})"
+               if _kind(own) != _kind(served) else "")
+            + (f" (it holds {keys} private keys; the first is used)" if keys > 1 else ""))
+    if _kind(served) not in ("RSA", "Ed25519", *(f"EC {c}" for c in GRPC_CURVES)):
         what = "tls.cert_file, tls.key_file" + (", tls.client_ca_file" if ca else "")
         raise ValueError(f"{what}: gRPC cannot serve {config.cert_file!r} with "
-                         f"{config.key_file!r}: its TLS library (BoringSSL) takes RSA, "
-                         "ECDSA P-256/P-384/P-521 and Ed25519 keys and certificates, "
-                         "not Ed448, DSA, brainpool or secp256k1")
+                         f"{config.key_file!r} ({_kind(served)}): its TLS library "
+                         "(BoringSSL) takes RSA, ECDSA P-256/P-384/P-521 and Ed25519 keys "
+                         "and certificates, not Ed448, DSA, brainpool or secp256k1")
+    if ca is not None:
+        _certificates(ca, "client_ca_file", config.client_ca_file)
+
+
+def chain_not_after(chain: bytes) -> datetime.datetime | None:
+    """The earliest notAfter of a PEM chain's certificates, the server's or an intermediate
+    CA's: handshakes fail from then on (None: no certificate)."""
+    return min((c.not_valid_after_utc for c in x509.load_pem_x509_certificates(chain)),
+               default=None)
 
 
 class _Material(NamedTuple):
@@ -174,7 +157,7 @@ class _Material(NamedTuple):
     key: bytes
     chain: bytes
     ca: bytes | None
-    not_after: datetime.datetime | None  # the chain's earliest (chain_not_after); None: unread
+    not_after: datetime.datetime | None  # the chain's earliest (chain_not_after)
     ca_not_after: datetime.datetime | None  # the client CA bundle's earliest; None: none
 
 

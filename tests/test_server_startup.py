@@ -23,13 +23,13 @@ import torch
 from _pki import CA
 from cryptography import x509
 from cryptography.hazmat.primitives import hashes, serialization
-from cryptography.hazmat.primitives.asymmetric import ec, rsa
+from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import NameOID
 
 from fapc.server import MetricsConfig, ServerConfig, WorkersConfig, create_server
-from fapc.server._x509 import check_dates, validity
 from fapc.server.config import AuthConfig, SnapshotConfig, TlsConfig
 from fapc.server.errors import StartupError
+from fapc.server.tls import check_dates
 
 NOW = datetime.datetime.now(datetime.UTC).replace(microsecond=0)
 DAY = datetime.timedelta(days=1)
@@ -279,31 +279,6 @@ async def test_principals_errors_name_the_file_setting(model, tmp_path):
 
 
 # ---------------------------------------------------------------- certificate dates
-
-@pytest.mark.parametrize("not_before, not_after", [
-    (NOW - DAY, NOW + DAY),  # UTCTime both
-    (datetime.datetime(1950, 1, 1, tzinfo=datetime.UTC),  # UTCTime's first year ...
-     datetime.datetime(2049, 12, 31, 23, 59, 59, tzinfo=datetime.UTC)),  # ... and last
-    (datetime.datetime(2050, 1, 1, tzinfo=datetime.UTC),  # GeneralizedTime both
-     datetime.datetime(2100, 2, 28, 12, 30, 1, tzinfo=datetime.UTC)),
-    (NOW, datetime.datetime(9999, 12, 31, 23, 59, 59, tzinfo=datetime.UTC)),  # "no expiry"
-])
-@pytest.mark.parametrize("shape", ["ec", "rsa", "long serial and name"])
-def test_validity_reads_what_cryptography_reads(not_before, not_after, shape):
-    """The stdlib-only DER reader against cryptography's parser: both time encodings, the
-    years where they switch, RSA and EC keys, two-byte DER lengths (a 300-byte name)."""
-    if shape == "rsa":
-        cert, _ = dated(not_before, not_after, key=rsa.generate_private_key(65537, 2048))
-    elif shape == "ec":
-        cert, _ = dated(not_before, not_after)
-    else:
-        cert, _ = dated(not_before, not_after, serial=2**159 - 1, long_name=True)
-        assert len(cert.issuer.public_bytes()) > 255
-    got = validity(cert.public_bytes(serialization.Encoding.DER))
-    assert got == (cert.not_valid_before_utc, cert.not_valid_after_utc)
-    with pytest.raises(ValueError, match="cannot read the validity dates"):
-        validity(cert.public_bytes(serialization.Encoding.DER)[:40])
-
 
 def test_an_expired_certificate_anywhere_in_the_chain_is_refused(caplog):
     leaf, _ = dated(NOW - DAY, NOW + DAY)
