@@ -1,7 +1,9 @@
-"""Server side of the wire: ``FrameRequest`` -> :class:`Frame`, pipeline output -> messages."""
+"""Server side of the wire: ``FrameRequest`` -> :class:`Frame` -> the pipeline's step ->
+``FrameResult``; the map as ``MapChunk``s; the bounds on a result's size."""
 
 from __future__ import annotations
 
+import time
 from collections.abc import Iterator
 from typing import NamedTuple
 
@@ -10,7 +12,7 @@ import numpy as np
 
 from fapc.data.frame import Frame, Intrinsics
 from fapc.data.labels import CLASS_NAMES, PALETTE, SCANNET20_NYU40_IDS
-from fapc.pipeline import FrameOutput, MapPoints
+from fapc.pipeline import FrameError, FrameOutput, MapPoints, OnlineSegmenter
 from fapc.server.errors import ServiceError
 from fapc.v1 import service_pb2 as pb
 from fapc.wire import (
@@ -125,6 +127,40 @@ def frame_result(
         msg.confidence.CopyFrom(array_to_pb(out.confidence.astype(np.float32, copy=False)))
     if out.label_image is not None:
         msg.label_image.CopyFrom(encode_label_image(out.label_image))
+    return msg
+
+
+def step_frame(seg: OnlineSegmenter, request: pb.FrameRequest, cfg: pb.SessionConfig,
+               k: Intrinsics, max_message_bytes: int, frames_dropped: int
+               ) -> pb.FrameResult | None:
+    """Worker thread: decode ``request`` (a frame of the session ``cfg``, camera ``k``),
+    fuse it into ``seg`` and encode its result; None when its pose is marked invalid. A bad
+    frame raises ServiceError naming the field, the map unchanged."""
+    t0 = time.perf_counter()
+    try:
+        decoded = decode_frame(request, k, cfg.depth_scale)
+    except WireError as e:
+        raise ServiceError(grpc.StatusCode.INVALID_ARGUMENT,
+                           f"frame {request.index}: {e}") from None
+    decode_ms = (time.perf_counter() - t0) * 1000.0
+    if decoded.pose_invalid:
+        return None
+    if request.want_label_image and not cfg.results.label_image:  # this frame's own ask
+        try:
+            check_result_size(cfg, k, max_message_bytes, True)
+        except ServiceError as e:
+            raise ServiceError(e.code, f"frame {request.index}: want_label_image: "
+                               f"{e.message}") from None
+    try:
+        out = seg.step(decoded.frame,
+                       label_image=request.want_label_image or cfg.results.label_image)
+    except FrameError as e:
+        raise ServiceError(grpc.StatusCode.INVALID_ARGUMENT, str(e)) from None
+    t1 = time.perf_counter()
+    msg = frame_result(request, out, points=cfg.results.points, frames_dropped=frames_dropped)
+    msg.timings_ms.update(out.timings_ms)
+    msg.timings_ms["wire_decode"] = decode_ms
+    msg.timings_ms["result_encode"] = (time.perf_counter() - t1) * 1000.0
     return msg
 
 

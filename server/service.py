@@ -66,7 +66,8 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
                                                  self.metrics)  # None: snapshots off
         lim = config.limits
         self.runtime = Runtime(self.pool, self.metrics, lim.max_message_bytes,
-                               lim.max_queued_frames, lim.idle_timeout_s, self.snapshots)
+                               lim.max_queued_frames, lim.idle_timeout_s, self.snapshots,
+                               self.workers)
 
     def load(self, model: FAPCNet, model_name: str, point_row_bytes: int) -> None:
         """Serve sessions with ``model`` (shared by all of them); ``point_row_bytes``: what

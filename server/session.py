@@ -35,14 +35,14 @@ from typing import Any, Protocol, TypeVar
 import grpc
 
 from fapc.data.frame import Intrinsics
-from fapc.pipeline import FrameError, MapPoints, OnlineSegmenter
+from fapc.pipeline import MapPoints, OnlineSegmenter
 from fapc.server import codec
 from fapc.server.config import SnapshotConfig
 from fapc.server.errors import ServiceError, SessionFenced, SnapshotFenced
 from fapc.server.metrics import Metrics
 from fapc.server.snapshots import SessionSnapshot
 from fapc.v1 import service_pb2 as pb
-from fapc.wire import MAX_FRAME_INDEX, WireError, world_to_pb
+from fapc.wire import MAX_FRAME_INDEX, world_to_pb
 
 log = logging.getLogger(__name__)
 
@@ -74,9 +74,38 @@ class Runtime:
     max_queued_frames: int  # backlog "all": frames waiting before flow control holds
     idle_timeout_s: float
     snapshots: Snapshots | None  # None: no snapshot store
+    workers: int = 1  # steps at once (the pool's size)
     forget: Callable[[Session], None] = lambda session: None  # the registry's, at the close
-    busy: int = 0  # steps on the pool now (ServerLoad.busy_workers)
+    busy: int = 0  # workers stepping a frame now (ServerLoad.busy_workers)
     frames_processed: int = 0  # frames fused since the server started
+    _waiting: collections.deque = field(default_factory=collections.deque, repr=False)
+
+    def take_worker(self, session: Session) -> bool:
+        """A worker for ``session``'s next step, in the order sessions asked for one: True
+        (taken), or False (it waits in line, woken when a worker frees; its frame stays in
+        its mailbox meanwhile, so ``latest`` steps the newest frame when its turn comes)."""
+        if session not in self._waiting:
+            self._waiting.append(session)
+        if self.busy >= self.workers or self._waiting[0] is not session:
+            return False
+        self._waiting.popleft()
+        self.busy += 1
+        self._wake_next()
+        return True
+
+    def free_worker(self) -> None:
+        self.busy -= 1
+        self._wake_next()
+
+    def leave(self, session: Session) -> None:
+        """``session`` needs no worker now (a job, no frame, no room for its result)."""
+        if session in self._waiting:
+            self._waiting.remove(session)
+            self._wake_next()
+
+    def _wake_next(self) -> None:
+        if self._waiting and self.busy < self.workers:
+            self._waiting[0]._wake()
 
 
 class Stream:
@@ -119,6 +148,7 @@ class Incoming:
     timestamp: float
     request: pb.FrameRequest | None
     received: float = field(default_factory=time.perf_counter)  # for the queue timing
+    refusal: ServiceError | None = None  # set when its turn comes: its index is refused
 
 
 @dataclass(eq=False)
@@ -135,12 +165,6 @@ def progress(session: Session) -> tuple[int, int, int, int, int]:
     report them as its writer did)."""
     return (session.frames_processed, session.frames_dropped, session.frames_skipped,
             session.last_index, session.frames_rejected)
-
-
-def snapshot_progress(snap: SessionSnapshot) -> tuple[int, int, int, int, int]:
-    """:func:`progress` of the session ``snap`` was taken of, when it was taken."""
-    return (snap.frames_processed, snap.frames_dropped, snap.frames_skipped,
-            snap.last_index, snap.frames_rejected)
 
 
 @dataclass(eq=False)
@@ -320,27 +344,38 @@ class Session:
             self._refuse_the_rest()
 
     async def _next(self) -> tuple | Incoming | StreamEnd:
-        """The next job, else the next item of the attached stream: a frame to step only
-        while the stream has room for its result. Items of an ended or replaced stream are
-        discarded unstarted."""
+        """The next job, else the next item of the attached stream. A frame to step waits,
+        in the mailbox, for room for its result and for a worker; items of an ended or
+        replaced stream are discarded unstarted."""
         while True:
             if self._jobs:
+                self.runtime.leave(self)  # a job needs no worker: others go first
                 return self._jobs.popleft()
             while self._items and (self._items[0].stream is not self.stream
                                    or self.stream.ended):
                 self._items.popleft()
                 self._room.set()
-            if self._items:
-                item = self._items[0]
-                if not isinstance(item, Incoming) or item.request is None \
-                        or item.stream.has_room():
-                    self._items.popleft()
-                    self._room.set()
-                    if item is self._newest:
-                        self._newest = None
-                    return item
+            item = self._items[0] if self._items else None
+            if isinstance(item, Incoming):
+                item.refusal = self._refusal(item.index)
+                steps = item.request is not None and item.refusal is None
+                if not steps or (item.stream.has_room() and self.runtime.take_worker(self)):
+                    return self._pop()
+                if not item.stream.has_room():
+                    self.runtime.leave(self)
+            elif item is not None:
+                return self._pop()
+            else:
+                self.runtime.leave(self)
             self._changed.clear()
             await self._changed.wait()
+
+    def _pop(self) -> Incoming | StreamEnd:
+        item = self._items.popleft()
+        self._room.set()
+        if item is self._newest:
+            self._newest = None
+        return item
 
     async def _job(self, job: Callable[[], Awaitable[Any]], future: asyncio.Future | None
                    ) -> None:
@@ -367,6 +402,7 @@ class Session:
         self._jobs.clear()
         self._items.clear()
         self._room.set()
+        self.runtime.leave(self)
 
     def stop(self) -> None:
         """The server stops: end the actor (a step in progress is waited for)."""
@@ -386,33 +422,35 @@ class Session:
     # ------------------------------------------------------------ frames
 
     async def _frame(self, item: Incoming) -> None:
-        try:
-            self._admit(item.index)
-            if item.request is None:
-                self._dropped(item)
-            else:
+        if item.refusal is not None:
+            self._reject(item, item.refusal)
+        elif item.request is None:
+            self._dropped(item)
+        else:
+            try:
                 await self._step_frame(item)
-        except SessionFenced:
-            pass  # dropped after the frame was fused here: its stream ended with the error
-        except ServiceError as e:
-            self._reject(item, e)
-        except Exception as e:  # a bug, not the frame: this stream ends, the session stays
-            log.exception("frame failed", extra={"session": self.id, "index": item.index})
-            item.stream.end(ServiceError(grpc.StatusCode.UNKNOWN,
-                                         f"frame {item.index}: {type(e).__name__}: {e}"))
+            except SessionFenced:
+                pass  # dropped after the frame was fused here: its stream ended with the error
+            except ServiceError as e:
+                self._reject(item, e)
+            except Exception as e:  # a bug, not the frame: this stream ends, the session stays
+                log.exception("frame failed", extra={"session": self.id, "index": item.index})
+                item.stream.end(ServiceError(grpc.StatusCode.UNKNOWN,
+                                             f"frame {item.index}: {type(e).__name__}: {e}"))
 
-    def _admit(self, index: int) -> None:
+    def _refusal(self, index: int) -> ServiceError | None:
         """The one check of a frame's index, when its turn comes: at most MAX_FRAME_INDEX
         (the map records frames as int32), and after the last frame fused, skipped or
         dropped (a rejected frame consumes none, so its corrected re-send is taken)."""
         if index > MAX_FRAME_INDEX:
-            raise ServiceError(grpc.StatusCode.INVALID_ARGUMENT,
-                               f"index: frame {index} is over {MAX_FRAME_INDEX} (2^31 - 1), "
-                               "the largest index")
+            return ServiceError(grpc.StatusCode.INVALID_ARGUMENT,
+                                f"index: frame {index} is over {MAX_FRAME_INDEX} (2^31 - 1), "
+                                "the largest index")
         if index <= self.last_index:
-            raise ServiceError(grpc.StatusCode.FAILED_PRECONDITION,
-                               f"index: frame {index} is not after the session's last "
-                               f"frame {self.last_index} (duplicate or out of order)")
+            return ServiceError(grpc.StatusCode.FAILED_PRECONDITION,
+                                f"index: frame {index} is not after the session's last "
+                                f"frame {self.last_index} (duplicate or out of order)")
+        return None
 
     def _status(self, item: Incoming, status: int, error: ServiceError | None = None
                 ) -> pb.FrameResult:
@@ -445,11 +483,12 @@ class Session:
     async def _step_frame(self, item: Incoming) -> None:
         runtime = self.runtime
         queue_ms = (time.perf_counter() - item.received) * 1000.0
-        runtime.busy += 1
-        try:
-            result = await self._on_pool(self._step, item.request)
+        try:  # with the worker _next took for it
+            result = await self._on_pool(codec.step_frame, self.segmenter, item.request,
+                                         self.config, self.intrinsics,
+                                         runtime.max_message_bytes, self.frames_dropped)
         finally:
-            runtime.busy -= 1
+            runtime.free_worker()
             self.touch()  # a long step is activity, not idleness
         self.last_index = item.index
         if result is None:  # the client marked the pose invalid: nothing fused
@@ -464,39 +503,6 @@ class Session:
         runtime.metrics.observe_timings(dict(result.timings_ms))
         runtime.metrics.frames.labels("processed").inc()
         await self._fused(item.stream, result)
-
-    def _step(self, request: pb.FrameRequest) -> pb.FrameResult | None:
-        """Worker thread: decode, fuse, encode the result (None: the pose is marked
-        invalid). A bad frame raises ServiceError naming the field, the map unchanged."""
-        t0 = time.perf_counter()
-        try:
-            decoded = codec.decode_frame(request, self.intrinsics, self.config.depth_scale)
-        except WireError as e:
-            raise ServiceError(grpc.StatusCode.INVALID_ARGUMENT,
-                               f"frame {request.index}: {e}") from None
-        decode_ms = (time.perf_counter() - t0) * 1000.0
-        if decoded.pose_invalid:
-            return None
-        results = self.config.results
-        if request.want_label_image and not results.label_image:  # this frame's own ask
-            try:
-                codec.check_result_size(self.config, self.intrinsics,
-                                        self.runtime.max_message_bytes, True)
-            except ServiceError as e:
-                raise ServiceError(e.code, f"frame {request.index}: want_label_image: "
-                                   f"{e.message}") from None
-        try:
-            out = self.segmenter.step(decoded.frame,
-                                      label_image=request.want_label_image or results.label_image)
-        except FrameError as e:
-            raise ServiceError(grpc.StatusCode.INVALID_ARGUMENT, str(e)) from None
-        t1 = time.perf_counter()
-        msg = codec.frame_result(request, out, points=results.points,
-                                 frames_dropped=self.frames_dropped)
-        msg.timings_ms.update(out.timings_ms)
-        msg.timings_ms["wire_decode"] = decode_ms
-        msg.timings_ms["result_encode"] = (time.perf_counter() - t1) * 1000.0
-        return msg
 
     async def _fused(self, stream: Stream, result: pb.FrameResult) -> None:
         """After a frame is fused: the one place every fused frame's result passes, with
@@ -528,7 +534,7 @@ class Session:
             raise self._drop(SessionFenced(self.id, e.epoch, e.current), why) from None
         if written:
             self.snapshot_index = snap.last_index
-            self.snapshot_mark = snapshot_progress(snap)
+            self.snapshot_mark = progress(self)  # nothing changed while it was written
             self.snapshot_at = time.monotonic()
         return written
 
@@ -554,6 +560,7 @@ class Session:
         self.final = (self.map_points, self.memory_bytes())
         self.segmenter = None
         self._end_stream(error or self.gone())
+        self.runtime.leave(self)
         self.runtime.forget(self)
 
     def _end_stream(self, error: ServiceError) -> None:

@@ -56,11 +56,11 @@ def warm_up(model: FAPCNet, config: ServerConfig) -> WarmUp:
                            camera_axes=tpb.CAMERA_AXES_OPENCV)  # world up: estimated
     seg = OnlineSegmenter(segmenter_config(cfg, K, config), model=model)
     scale = max(0.001, s.max_depth / 60000)  # metres per depth unit: max_depth fits uint16
+    cfg.depth_scale, cfg.results.points = scale, True
     for index in range(2):
+        cfg.results.label_image = index == 1  # the second with a label image
         request = _request(index, s.min_depth, s.max_depth, scale)
-        frame = codec.decode_frame(request, K, scale).frame
-        out = seg.step(frame, label_image=index == 1)
-        codec.frame_result(request, out, points=True, frames_dropped=0)
+        codec.step_frame(seg, request, cfg, K, config.limits.max_message_bytes, 0)
     list(codec.map_chunks(seg.map_points(), 1 << 16))
     lo, hi = seg.tree.xyz.min(axis=0), seg.tree.xyz.max(axis=0)
     seg.tree.points_in_box(lo, hi, method="cells")  # the label vote's way in a big map

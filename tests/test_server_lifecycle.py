@@ -15,12 +15,21 @@ from dataclasses import replace
 
 import grpc
 import pytest
-from _servers import HEADER, actor_held, make_config, new_session, request, serving, stream
+from _servers import (
+    HEADER,
+    WorkersHeld,
+    actor_held,
+    make_config,
+    new_session,
+    request,
+    serving,
+    stream,
+)
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
 from fapc.data.synthetic import SyntheticScan
-from fapc.server import MetricsConfig
+from fapc.server import MetricsConfig, WorkersConfig
 from fapc.v1 import service_pb2 as pb
 
 SERVICE = "fapc.v1.SegmentationService"
@@ -155,6 +164,37 @@ async def test_latest_backlog_replaces_frames_not_started(model, scan, frames):
         assert len(dropped) >= len(frames) - 2 and processed[-1] == len(frames) - 1
         assert results[-1].frames_dropped == len(dropped) == session.frames_dropped
         assert all(r.num_points == 0 for r in results if r.status == pb.FRAME_STATUS_DROPPED)
+
+
+async def test_latest_steps_the_newest_frame_once_a_worker_is_free(model, scan, frames):
+    """With the one worker stepping another session's frame, a latest session's frames
+    wait in its mailbox, replaceable (each replaced one answered DROPPED at once): the one
+    stepped when the worker frees is the newest. Before, its first frame was handed to the
+    pool's queue at once and stepped, stale, after the others."""
+    config = replace(make_config(), workers=WorkersConfig(workers=1, torch_threads=1))
+    async with serving(model, config) as s:
+        busy = await new_session(s.stub, scan)
+        live = await new_session(s.stub, scan, backlog="latest")
+        held = WorkersHeld(s.server.servicer)
+        other = asyncio.ensure_future(stream(s.stub, busy, [request(frames[0], busy)]))
+
+        async def stepping():
+            info = await s.stub.GetServerInfo(pb.GetServerInfoRequest())
+            return info.load.busy_workers == 1
+        await wait_for(stepping, what="the other session's step")
+        call = s.stub.StreamFrames(iter([request(f, live) for f in frames[:5]]),
+                                   metadata=((HEADER, live),))
+        session = s.server.servicer.sessions.get(live)
+
+        async def replaced():  # answered DROPPED while the newest waits for the worker
+            return session.frames_dropped == 4
+        await wait_for(replaced, what="four frames to be replaced")
+        assert session.queued() == 1
+        held.release()
+        results = [r async for r in call]
+        assert (await other)[1] is None
+    assert [pb.FrameStatus.Name(r.status)[13:] for r in results] == [
+        "DROPPED", "DROPPED", "DROPPED", "DROPPED", "PROCESSED"]
 
 
 async def test_all_backlog_is_bounded_and_loses_nothing(model, scan, frames):
