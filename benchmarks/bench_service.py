@@ -16,9 +16,15 @@
    the server's own pipeline time for that frame. Target: <= 10 % of the frame time.
 2. Scaling. 1, 2, 4, 8 concurrent sessions as fast as they go (backlog ``all``, two
    frames in flight per session): aggregate FPS and p99 latency.
-3. Dropping. Backlog ``latest``, every session paced at half the single-session
-   throughput of (2), 1, 2, 4, 8 sessions: offered vs processed FPS and the dropped
-   share; the first load that drops frames is reported.
+3. Overload. Backlog ``latest``, every session paced at half the single-session
+   throughput of (2), 1, 2, 4, 8 and 16 sessions: offered and processed (answered with
+   labels) FPS, the ratio to the best processed FPS of the sweep, the dropped share, and
+   the cores the load generator itself took. Its frames are encoded once, before the
+   run, and shared by every session: encoding a 320x240 frame takes the client ~5-9 ms,
+   and on the server's 2 cores an encode of every offered frame (most of them dropped)
+   took more of the cores as sessions were added than the server's whole handling of the
+   dropped ones (~0.5 ms each). ``--rounds N`` repeats the sweep (ascending, then
+   descending) and reports each count's median round.
 """
 
 from __future__ import annotations
@@ -32,9 +38,11 @@ from collections.abc import AsyncIterator
 from pathlib import Path
 from typing import Any
 
+import grpc
 import numpy as np
 import torch
 
+from fapc.client import frame_request, session_config
 from fapc.client._aio import AsyncClient
 from fapc.client._embedded import EmbeddedServer, embedded_config, shipped_weights_present
 from fapc.client._report import write_json
@@ -43,9 +51,13 @@ from fapc.data.frame import Frame
 from fapc.pipeline import OnlineSegmenter, SegmenterConfig
 from fapc.server.app import load_model
 from fapc.server.config import ServerConfig
+from fapc.v1 import service_pb2 as pb
+from fapc.v1 import service_pb2_grpc as pb_grpc
+from fapc.wire import SESSION_HEADER
 
 WIDTH, HEIGHT = 320, 240
 SESSIONS = (1, 2, 4, 8)
+OVERLOAD_SESSIONS = (1, 2, 4, 8, 16)
 
 
 ENCODINGS = (("jpeg", "png"), ("jpeg", "raw"))  # (colour, depth): the target's, then raw depth
@@ -136,16 +148,62 @@ def scaling(target: str, frames: list[Frame], warmup: int) -> list[dict[str, Any
     return rows
 
 
-def dropping(target: str, frames: list[Frame], warmup: int, fps: float) -> list[dict[str, Any]]:
-    rows = []
-    for n in SESSIONS:
-        config = LoadConfig(sessions=n, frames=len(frames), warmup=warmup, fps=fps,
-                            policy="latest", progress=False)
-        agg = asyncio.run(run_load(target, config, frames))["aggregate"]
-        rows.append({"sessions": n, "offered_fps": n * fps, "fps": agg["fps"],
-                     "dropped": agg["dropped"], "measured": agg["measured"],
-                     "drop_fraction": agg["drop_fraction"], "p99_ms": agg["latency_ms"]["p99"],
-                     "errors": agg["errors"]})
+async def _paced_session(stub: Any, requests: list[Any], intrinsics: Any, fps: float
+                         ) -> list[tuple[float, int, float]]:
+    """One ``latest`` session sent the shared pre-encoded ``requests`` on a fixed schedule
+    (frame i due at start + i/fps); per result (read time, status, its frame's due time)."""
+    created = await stub.CreateSession(session_config(intrinsics, backlog="latest"))
+    t0 = time.perf_counter() + 0.05
+
+    async def paced() -> AsyncIterator[Any]:
+        for i, request in enumerate(requests):
+            await asyncio.sleep(max(0.0, t0 + i / fps - time.perf_counter()))
+            yield request
+    out = []
+    async for r in stub.StreamFrames(paced(), metadata=((SESSION_HEADER, created.session_id),)):
+        out.append((time.perf_counter(), r.status, t0 + r.index / fps))
+    await stub.CloseSession(pb.SessionRef(session_id=created.session_id))
+    return out
+
+
+async def _overload_run(target: str, requests: list[Any], intrinsics: Any, sessions: int,
+                        fps: float, warmup: int) -> dict[str, Any]:
+    channels = [grpc.aio.insecure_channel(target) for _ in range(sessions)]
+    cpu0, wall0 = time.process_time(), time.perf_counter()
+    try:
+        logs = await asyncio.gather(*(_paced_session(
+            pb_grpc.SegmentationServiceStub(c), requests, intrinsics, fps) for c in channels))
+    finally:
+        for c in channels:
+            await c.close()
+    cores = (time.process_time() - cpu0) / (time.perf_counter() - wall0)
+    measured = [r for log in logs for r in log[warmup:]]
+    start = min(log[warmup - 1][0] for log in logs)  # the union window, as the report's
+    end = max(log[-1][0] for log in logs)
+    done = [r for r in measured if r[1] == pb.FRAME_STATUS_PROCESSED]
+    latency = [(t - due) * 1000.0 for t, _, due in done]
+    return {"sessions": sessions, "offered_fps": sessions * fps,
+            "fps": len(done) / (end - start),
+            "drop_fraction": 1 - len(done) / len(measured),
+            "p99_ms": float(np.percentile(latency, 99)) if latency else float("nan"),
+            "client_cores": cores}
+
+
+def overload(target: str, frames: list[Frame], warmup: int, fps: float, rounds: int
+             ) -> list[dict[str, Any]]:
+    """Paced ``latest`` sessions, :data:`OVERLOAD_SESSIONS`, the counts interleaved over
+    ``rounds``; each count's median round, with its ratio to the best."""
+    requests = [frame_request(f) for f in frames]  # encoded once, shared by all sessions
+    runs: dict[int, list[dict[str, Any]]] = {n: [] for n in OVERLOAD_SESSIONS}
+    for k in range(rounds):  # ascending, then descending: a drifting load hits all alike
+        for n in OVERLOAD_SESSIONS[::-1] if k % 2 else OVERLOAD_SESSIONS:
+            runs[n].append(asyncio.run(_overload_run(target, requests, frames[0].intrinsics,
+                                                     n, fps, max(1, warmup))))
+    rows = [sorted(r, key=lambda x: x["fps"])[(len(r) - 1) // 2] for r in runs.values()]
+    best = max(r["fps"] for r in rows)
+    for r, n in zip(rows, OVERLOAD_SESSIONS, strict=True):
+        r["vs_best"] = r["fps"] / best
+        r["fps_rounds"] = [x["fps"] for x in runs[n]]
     return rows
 
 
@@ -187,16 +245,14 @@ def _fmt_table(result: dict[str, Any]) -> str:
                      f"{r['p50_ms']:>8.0f} {r['p99_ms']:>8.0f}"
                      + (f"  errors {r['errors']}" if r["errors"] else ""))
     per = result["drop_fps_per_session"]
-    lines += ["", f"3. backlog latest, each session paced at {per:.1f} FPS",
-              f"   {'sessions':>8} {'offered':>8} {'done FPS':>8} {'dropped':>8} "
-              f"{'p99 ms':>8}"]
-    for r in result["dropping"]:
+    lines += ["", f"3. overload: backlog latest, each session paced at {per:.1f} FPS, frames "
+              f"encoded once (median of {result['rounds']} rounds)",
+              f"   {'sessions':>8} {'offered':>8} {'done FPS':>8} {'vs best':>7} "
+              f"{'dropped':>8} {'p99 ms':>8} {'client cores':>12}"]
+    for r in result["overload"]:
         lines.append(f"   {r['sessions']:>8} {r['offered_fps']:>8.1f} {r['fps']:>8.1f} "
-                     f"{100 * r['drop_fraction']:>7.1f}% {r['p99_ms']:>8.0f}")
-    first = next((r for r in result["dropping"] if r["dropped"] > 0), None)
-    lines.append("   frames start to drop at " + (
-        f"{first['sessions']} sessions ({first['offered_fps']:.1f} FPS offered)" if first
-        else f"no load up to {SESSIONS[-1]} sessions"))
+                     f"{r['vs_best']:>7.2f} {100 * r['drop_fraction']:>7.1f}% "
+                     f"{r['p99_ms']:>8.0f} {r['client_cores']:>12.2f}")
     return "\n".join(lines)
 
 
@@ -215,6 +271,8 @@ def main() -> None:
     parser.add_argument("--weights", default=None,
                         help="weights file or 'untrained' (default: shipped, else untrained)")
     parser.add_argument("--machine", default=None, help="how to describe the machine")
+    parser.add_argument("--rounds", type=int, default=1,
+                        help="repeat the overload sweep, counts interleaved; median reported")
     args = parser.parse_args()
     frames_n = args.frames or (12 if args.quick else 30)
     warmup = 2 if args.quick else 5
@@ -234,7 +292,8 @@ def main() -> None:
         result["scaling"] = scaling(server.target, frames, warmup)
         per_session = max(1.0, round(result["scaling"][0]["fps"] / 2, 1))
         result["drop_fps_per_session"] = per_session
-        result["dropping"] = dropping(server.target, frames, warmup, per_session)
+        result["rounds"] = args.rounds
+        result["overload"] = overload(server.target, frames, warmup, per_session, args.rounds)
     result["machine"]["load_average_after"] = list(os.getloadavg())
     print(_fmt_table(result))
     if args.json:

@@ -4,12 +4,10 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
-from typing import TYPE_CHECKING
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, start_http_server
 
-if TYPE_CHECKING:
-    from fapc.server.tls import ReloadingCredentials
+from fapc.server.tls import ReloadingCredentials
 
 log = logging.getLogger(__name__)
 

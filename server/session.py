@@ -29,7 +29,6 @@ import time
 from collections.abc import AsyncIterator, Awaitable, Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from functools import partial
 from typing import Any, Protocol, TypeVar
 
 import grpc
@@ -233,6 +232,10 @@ class Session:
         return ServiceError(grpc.StatusCode.NOT_FOUND, f"session {self.id} was "
                             f"{self.closed_reason}")
 
+    def _taken_over(self) -> ServiceError:
+        return ServiceError(grpc.StatusCode.ABORTED,
+                            f"session {self.id} was taken over by a newer stream")
+
     def info(self) -> pb.SessionInfo:
         info = pb.SessionInfo(
             session_id=self.id, name=self.config.name, config=self.config,
@@ -287,8 +290,7 @@ class Session:
         stream.sent = self._wake
 
         async def attach() -> None:
-            self._end_stream(ServiceError(grpc.StatusCode.ABORTED,
-                                          f"session {self.id} was taken over by a newer stream"))
+            self._end_stream(self._taken_over())
             self.stream = stream
         self._post(attach, reply=False)
 
@@ -599,8 +601,7 @@ class Session:
         """End the attached stream ABORTED after its frame in progress (a ResumeSession
         replaces it); the last frame index, that frame counted."""
         async def take_over() -> int:
-            self._end_stream(ServiceError(grpc.StatusCode.ABORTED,
-                                          f"session {self.id} was taken over by a newer stream"))
+            self._end_stream(self._taken_over())
             return self.last_index
         return await self.ask(take_over)
 
@@ -623,7 +624,6 @@ class Session:
 
     async def drop(self, error: SessionFenced, why: str) -> None:
         """Another replica claimed the session (found by an epoch check): drop it here."""
-        await self.ask(partial(self._drop_job, error, why))
-
-    async def _drop_job(self, error: SessionFenced, why: str) -> None:
-        self._drop(error, why)
+        async def drop() -> None:
+            self._drop(error, why)
+        await self.ask(drop)
