@@ -14,12 +14,15 @@ import logging
 import sys
 from collections.abc import Sequence
 
+from fapc._malloc import keep_freed_memory
+
 # (command words, module, one-line help)
 COMMANDS: tuple[tuple[str, str, str], ...] = (
     ("data info", "fapc.data.info", "detect a dataset's format and describe it"),
     ("data synth", "fapc.data.synthetic.cli", "render labelled synthetic scans (ScanNet layout)"),
     ("train", "fapc.train", "train the networks on synthetic scans or ScanNet exports"),
     ("evaluate", "fapc.eval_cli", "evaluate a model on held-out scans (mIoU, ablations)"),
+    ("calibrate", "fapc.calibrate", "fit the temperature of a model's confidences on scans"),
     ("demo", "fapc.client.demo", "stream a scan through an embedded server and report"),
 )
 
@@ -67,6 +70,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         level=logging.DEBUG if verbose else logging.INFO,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
     )
+    keep_freed_memory()  # the frames' tensors reuse the heap (fapc/_malloc.py)
     return int(module.run(args) or 0)
 
 
