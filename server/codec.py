@@ -131,11 +131,12 @@ def frame_result(
 
 
 def step_frame(seg: OnlineSegmenter, request: pb.FrameRequest, cfg: pb.SessionConfig,
-               k: Intrinsics, max_message_bytes: int, frames_dropped: int
-               ) -> pb.FrameResult | None:
+               k: Intrinsics, max_message_bytes: int, frames_dropped: int,
+               points: bool) -> pb.FrameResult | None:
     """Worker thread: decode ``request`` (a frame of the session ``cfg``, camera ``k``),
-    fuse it into ``seg`` and encode its result; None when its pose is marked invalid. A bad
-    frame raises ServiceError naming the field, the map unchanged."""
+    fuse it into ``seg`` and encode its result (with the touched points when ``points``);
+    None when its pose is marked invalid. A bad frame raises ServiceError naming the
+    field, the map unchanged."""
     t0 = time.perf_counter()
     try:
         decoded = decode_frame(request, k, cfg.depth_scale)
@@ -157,7 +158,7 @@ def step_frame(seg: OnlineSegmenter, request: pb.FrameRequest, cfg: pb.SessionCo
     except FrameError as e:
         raise ServiceError(grpc.StatusCode.INVALID_ARGUMENT, str(e)) from None
     t1 = time.perf_counter()
-    msg = frame_result(request, out, points=cfg.results.points, frames_dropped=frames_dropped)
+    msg = frame_result(request, out, points=points, frames_dropped=frames_dropped)
     msg.timings_ms.update(out.timings_ms)
     msg.timings_ms["wire_decode"] = decode_ms
     msg.timings_ms["result_encode"] = (time.perf_counter() - t1) * 1000.0

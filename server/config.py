@@ -51,6 +51,8 @@ class LimitsConfig:
     # a session's camera width x height at most, pixels: what one frame may take to decode
     # (images are checked against it first); 1920 x 1440 by default
     max_frame_pixels: int = 1920 * 1440
+    max_observers_per_session: int = 8  # WatchSession calls on one session at most (0: none)
+    max_observers: int = 64  # WatchSession calls on the server at most (0: none)
 
 
 @dataclass(frozen=True)
@@ -260,6 +262,10 @@ def _check_limits(lim: LimitsConfig) -> None:
                          f"(2 GiB - 1, gRPC's limit), got {lim.max_message_bytes}")
     if lim.idle_timeout_s <= 0:
         raise ValueError(f"limits.idle_timeout_s must be > 0, got {lim.idle_timeout_s}")
+    for name in ("max_observers_per_session", "max_observers"):
+        if getattr(lim, name) < 0:
+            raise ValueError(f"limits.{name} must be >= 0 (0: no observers), got "
+                             f"{getattr(lim, name)}")
     if lim.max_points_total < 0:
         raise ValueError(f"limits.max_points_total must be >= 0 (0: no bound), got "
                          f"{lim.max_points_total}")

@@ -31,6 +31,7 @@ from fapc.server.metrics import Metrics
 from fapc.server.resume import Snapshotter, claim_new, resume_from_store, stale_many
 from fapc.server.session import Runtime, Session, Stream
 from fapc.server.sessions import SessionManager, shown_id
+from fapc.server.watch import Observer
 from fapc.v1 import service_pb2 as pb
 from fapc.v1 import service_pb2_grpc as pb_grpc
 from fapc.wire import SESSION_HEADER
@@ -113,6 +114,8 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
             max_points_per_frame=lim.max_points_per_frame,
             max_queued_frames=lim.max_queued_frames, max_points_total=lim.max_points_total,
             max_frame_pixels=lim.max_frame_pixels,
+            max_observers_per_session=lim.max_observers_per_session,
+            max_observers=lim.max_observers,
         )
 
     def _lookup(self, session_id: str, *, touch: bool = True) -> Session:
@@ -262,6 +265,7 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
             queued_frames=sum(s.queued() for s in open_sessions),
             busy_workers=self.runtime.busy, frames_processed=self.runtime.frames_processed,
             map_points=manager.total_points() if manager is not None else 0,
+            observers=self.runtime.observers,
         )
         return pb.ServerInfo(
             version=fapc.__version__, model=manager.model_name if manager is not None else "",
@@ -284,6 +288,32 @@ class SegmentationServicer(pb_grpc.SegmentationServiceServicer):
                                            request.max_points_per_chunk)
         for chunk in codec.map_chunks(points, per_chunk):
             yield chunk
+
+    async def WatchSession(self, request: pb.WatchRequest,
+                           context: grpc.aio.ServicerContext) -> AsyncIterator[pb.SessionUpdate]:
+        """The map so far, then the session's frame updates (server/watch.py)."""
+        observer, session = Observer(request.color), None
+        try:
+            try:
+                self._refuse_if_draining("watch the session on the replica that resumes it")
+                session = self._lookup(request.session_id, touch=False)  # watching is not use
+                await self._check(session, "read")  # not a stale copy's map
+                lim = self.config.limits
+                points = await session.watch(observer, lim.max_observers_per_session,
+                                             lim.max_observers, request.map or
+                                             not request.HasField("map"))
+                if points is not None:
+                    per_chunk = codec.map_chunk_points(lim.max_message_bytes,
+                                                       request.max_points_per_chunk)
+                    for chunk in codec.map_chunks(points, per_chunk):
+                        yield pb.SessionUpdate(map=chunk)
+                async for update in observer.updates():
+                    yield update
+            except ServiceError as e:
+                await self._abort(context, "WatchSession", e)
+        finally:
+            if session is not None:
+                session.unwatch(observer)
 
     # ------------------------------------------------------------ the stream
 

@@ -40,6 +40,7 @@ from fapc.server.config import SnapshotConfig
 from fapc.server.errors import ServiceError, SessionFenced, SnapshotFenced
 from fapc.server.metrics import Metrics
 from fapc.server.snapshots import SessionSnapshot
+from fapc.server.watch import Observer, publish, strip_points
 from fapc.v1 import service_pb2 as pb
 from fapc.wire import MAX_FRAME_INDEX, world_to_pb
 
@@ -77,6 +78,7 @@ class Runtime:
     forget: Callable[[Session], None] = lambda session: None  # the registry's, at the close
     busy: int = 0  # workers stepping a frame now (ServerLoad.busy_workers)
     frames_processed: int = 0  # frames fused since the server started
+    observers: int = 0  # WatchSession calls attached to the sessions (ServerLimits.max_observers)
     _waiting: collections.deque = field(default_factory=collections.deque, repr=False)
 
     def take_worker(self, session: Session) -> bool:
@@ -192,6 +194,7 @@ class Session:
     epoch: int = 0  # ownership epoch claimed in the snapshot store (0: none, or no store)
     fenced: SessionFenced | None = None  # set when another replica was found to own it
     stream: Stream | None = None  # the attached stream (at most one)
+    observers: list[Observer] = field(default_factory=list)  # its WatchSession calls
     runtime: Runtime | None = None  # set when the registry opens it
     busy: bool = False  # the actor is at work (a frame, a job): not idle
     _jobs: collections.deque = field(default_factory=collections.deque, repr=False)
@@ -244,6 +247,7 @@ class Session:
             frames_rejected=self.frames_rejected, frames_skipped=self.frames_skipped,
             map_points=self.map_points, last_frame_index=self.last_index,
             streaming=self.stream is not None, memory_bytes=self.memory_bytes(),
+            observers=len(self.observers),
         )
         if self.snapshot_index is not None:
             info.snapshot_index = self.snapshot_index
@@ -401,6 +405,7 @@ class Session:
                 future.set_exception(error)
         for item in self._items:
             item.stream.end(error)
+        self._end_observers(error)
         self._jobs.clear()
         self._items.clear()
         self._room.set()
@@ -468,7 +473,7 @@ class Session:
         metrics = self.runtime.metrics
         metrics.dropped.inc()
         metrics.frames.labels("dropped").inc()
-        self._answer(item.stream, self._status(item, pb.FRAME_STATUS_DROPPED))
+        self._answer(item, self._status(item, pb.FRAME_STATUS_DROPPED))
 
     def _reject(self, item: Incoming, error: ServiceError) -> None:
         """A bad frame: REJECTED (``frame_errors=report``) or the end of its stream; the
@@ -480,15 +485,17 @@ class Session:
             item.stream.end(error)
             return
         metrics.errors.labels("StreamFrames", error.code.name).inc()
-        self._answer(item.stream, self._status(item, pb.FRAME_STATUS_REJECTED, error))
+        self._answer(item, self._status(item, pb.FRAME_STATUS_REJECTED, error))
 
     async def _step_frame(self, item: Incoming) -> None:
         runtime = self.runtime
         queue_ms = (time.perf_counter() - item.received) * 1000.0
+        points = self.config.results.points or bool(self.observers)  # observers get them
         try:  # with the worker _next took for it
             result = await self._on_pool(codec.step_frame, self.segmenter, item.request,
                                          self.config, self.intrinsics,
-                                         runtime.max_message_bytes, self.frames_dropped)
+                                         runtime.max_message_bytes, self.frames_dropped,
+                                         points)
         finally:
             runtime.free_worker()
             self.touch()  # a long step is activity, not idleness
@@ -496,7 +503,7 @@ class Session:
         if result is None:  # the client marked the pose invalid: nothing fused
             self.frames_skipped += 1
             runtime.metrics.frames.labels("skipped").inc()
-            self._answer(item.stream, self._status(item, pb.FRAME_STATUS_SKIPPED))
+            self._answer(item, self._status(item, pb.FRAME_STATUS_SKIPPED))
             return
         self.frames_processed += 1
         runtime.frames_processed += 1
@@ -504,21 +511,61 @@ class Session:
         result.timings_ms["server_total"] = (time.perf_counter() - item.received) * 1000.0
         runtime.metrics.observe_timings(dict(result.timings_ms))
         runtime.metrics.frames.labels("processed").inc()
-        await self._fused(item.stream, result)
+        await self._fused(item, result)
 
-    async def _fused(self, stream: Stream, result: pb.FrameResult) -> None:
+    async def _fused(self, item: Incoming, result: pb.FrameResult) -> None:
         """After a frame is fused: the one place every fused frame's result passes, with
-        the map as the frame left it (the periodic snapshot; next, observers of the
-        session). SessionFenced when its snapshot finds another replica owns the session."""
+        the map as the frame left it (the periodic snapshot). SessionFenced when its
+        snapshot finds another replica owns the session."""
         snapshots = self.runtime.snapshots
         if snapshots is not None and snapshots.due(self):
             await self._snapshot("periodic")
-        self._answer(stream, result)
+        self._answer(item, result)
 
-    def _answer(self, stream: Stream, result: pb.FrameResult) -> None:
+    def _answer(self, item: Incoming, result: pb.FrameResult) -> None:
+        """Every answer of a frame: to its stream and, as a FrameUpdate, to the observers
+        (never waiting for them)."""
         if self.snapshot_index is not None:
             result.snapshot_index = self.snapshot_index
-        stream.answer(result)
+        if self.observers:
+            publish(self.observers, result, item.request)
+        if not self.config.results.points:  # stepped with them for observers
+            strip_points(result)
+        item.stream.answer(result)
+
+    # ------------------------------------------------------------ observers
+
+    async def watch(self, observer: Observer, per_session: int, in_all: int,
+                    with_map: bool) -> MapPoints | None:
+        """Attach ``observer`` between two frames and return a copy of the map then
+        (``with_map``), so its updates start with the next frame. RESOURCE_EXHAUSTED
+        beyond ``per_session`` observers of this session or ``in_all`` of the server."""
+        async def watch() -> MapPoints | None:
+            runtime = self.runtime
+            if len(self.observers) >= per_session:
+                raise ServiceError(grpc.StatusCode.RESOURCE_EXHAUSTED,
+                                   f"session {self.id} has {len(self.observers)} observers, "
+                                   f"the server's max_observers_per_session {per_session}")
+            if runtime.observers >= in_all:
+                raise ServiceError(grpc.StatusCode.RESOURCE_EXHAUSTED,
+                                   f"the server has {runtime.observers} observers, its "
+                                   f"max_observers {in_all}")
+            self.observers.append(observer)
+            runtime.observers += 1
+            return await self._on_pool(self.segmenter.map_points) if with_map else None
+        return await self.ask(watch)
+
+    def unwatch(self, observer: Observer) -> None:
+        """``observer``'s call is over (or never began): it is sent nothing more."""
+        if observer in self.observers:
+            self.observers.remove(observer)
+            self.runtime.observers -= 1
+
+    def _end_observers(self, error: ServiceError) -> None:
+        for observer in self.observers:
+            observer.end(error)
+        self.runtime.observers -= len(self.observers)
+        self.observers.clear()
 
     # ------------------------------------------------------------ snapshots and the close
 
@@ -620,6 +667,9 @@ class Session:
             self._end_stream(ServiceError(
                 grpc.StatusCode.UNAVAILABLE,
                 "server is draining: reconnect and resume the session", RESUME_TRAILER))
+            self._end_observers(ServiceError(
+                grpc.StatusCode.UNAVAILABLE,
+                "server is draining: watch the session again where it is resumed"))
         await self.ask(drain)
 
     async def drop(self, error: SessionFenced, why: str) -> None:

@@ -60,7 +60,8 @@ def warm_up(model: FAPCNet, config: ServerConfig) -> WarmUp:
     for index in range(2):
         cfg.results.label_image = index == 1  # the second with a label image
         request = _request(index, s.min_depth, s.max_depth, scale)
-        codec.step_frame(seg, request, cfg, K, config.limits.max_message_bytes, 0)
+        codec.step_frame(seg, request, cfg, K, config.limits.max_message_bytes, 0,
+                         cfg.results.points)
     list(codec.map_chunks(seg.map_points(), 1 << 16))
     lo, hi = seg.tree.xyz.min(axis=0), seg.tree.xyz.max(axis=0)
     seg.tree.points_in_box(lo, hi, method="cells")  # the label vote's way in a big map

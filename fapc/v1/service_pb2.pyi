@@ -233,7 +233,7 @@ class MapChunk(_message.Message):
     def __init__(self, offset: _Optional[int] = ..., num_points: _Optional[int] = ..., total_points: _Optional[int] = ..., xyz: _Optional[_Union[_types_pb2.Array, _Mapping]] = ..., color: _Optional[_Union[_types_pb2.Array, _Mapping]] = ..., labels: _Optional[_Union[_types_pb2.Array, _Mapping]] = ..., confidence: _Optional[_Union[_types_pb2.Array, _Mapping]] = ..., observations: _Optional[_Union[_types_pb2.Array, _Mapping]] = ..., frames_observed: _Optional[_Union[_types_pb2.Array, _Mapping]] = ..., point_ids: _Optional[_Union[_types_pb2.Array, _Mapping]] = ...) -> None: ...
 
 class SessionInfo(_message.Message):
-    __slots__ = ("session_id", "name", "config", "created_unix", "last_active_unix", "frames_processed", "frames_dropped", "frames_rejected", "frames_skipped", "map_points", "last_frame_index", "streaming", "memory_bytes", "snapshot_index", "world")
+    __slots__ = ("session_id", "name", "config", "created_unix", "last_active_unix", "frames_processed", "frames_dropped", "frames_rejected", "frames_skipped", "map_points", "last_frame_index", "streaming", "memory_bytes", "snapshot_index", "world", "observers")
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     NAME_FIELD_NUMBER: _ClassVar[int]
     CONFIG_FIELD_NUMBER: _ClassVar[int]
@@ -249,6 +249,7 @@ class SessionInfo(_message.Message):
     MEMORY_BYTES_FIELD_NUMBER: _ClassVar[int]
     SNAPSHOT_INDEX_FIELD_NUMBER: _ClassVar[int]
     WORLD_FIELD_NUMBER: _ClassVar[int]
+    OBSERVERS_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     name: str
     config: SessionConfig
@@ -264,7 +265,8 @@ class SessionInfo(_message.Message):
     memory_bytes: int
     snapshot_index: int
     world: _types_pb2.WorldFrame
-    def __init__(self, session_id: _Optional[str] = ..., name: _Optional[str] = ..., config: _Optional[_Union[SessionConfig, _Mapping]] = ..., created_unix: _Optional[float] = ..., last_active_unix: _Optional[float] = ..., frames_processed: _Optional[int] = ..., frames_dropped: _Optional[int] = ..., frames_rejected: _Optional[int] = ..., frames_skipped: _Optional[int] = ..., map_points: _Optional[int] = ..., last_frame_index: _Optional[int] = ..., streaming: _Optional[bool] = ..., memory_bytes: _Optional[int] = ..., snapshot_index: _Optional[int] = ..., world: _Optional[_Union[_types_pb2.WorldFrame, _Mapping]] = ...) -> None: ...
+    observers: int
+    def __init__(self, session_id: _Optional[str] = ..., name: _Optional[str] = ..., config: _Optional[_Union[SessionConfig, _Mapping]] = ..., created_unix: _Optional[float] = ..., last_active_unix: _Optional[float] = ..., frames_processed: _Optional[int] = ..., frames_dropped: _Optional[int] = ..., frames_rejected: _Optional[int] = ..., frames_skipped: _Optional[int] = ..., map_points: _Optional[int] = ..., last_frame_index: _Optional[int] = ..., streaming: _Optional[bool] = ..., memory_bytes: _Optional[int] = ..., snapshot_index: _Optional[int] = ..., world: _Optional[_Union[_types_pb2.WorldFrame, _Mapping]] = ..., observers: _Optional[int] = ...) -> None: ...
 
 class ListSessionsRequest(_message.Message):
     __slots__ = ()
@@ -281,20 +283,22 @@ class GetServerInfoRequest(_message.Message):
     def __init__(self) -> None: ...
 
 class ServerLoad(_message.Message):
-    __slots__ = ("sessions", "streaming_sessions", "queued_frames", "busy_workers", "frames_processed", "map_points")
+    __slots__ = ("sessions", "streaming_sessions", "queued_frames", "busy_workers", "frames_processed", "map_points", "observers")
     SESSIONS_FIELD_NUMBER: _ClassVar[int]
     STREAMING_SESSIONS_FIELD_NUMBER: _ClassVar[int]
     QUEUED_FRAMES_FIELD_NUMBER: _ClassVar[int]
     BUSY_WORKERS_FIELD_NUMBER: _ClassVar[int]
     FRAMES_PROCESSED_FIELD_NUMBER: _ClassVar[int]
     MAP_POINTS_FIELD_NUMBER: _ClassVar[int]
+    OBSERVERS_FIELD_NUMBER: _ClassVar[int]
     sessions: int
     streaming_sessions: int
     queued_frames: int
     busy_workers: int
     frames_processed: int
     map_points: int
-    def __init__(self, sessions: _Optional[int] = ..., streaming_sessions: _Optional[int] = ..., queued_frames: _Optional[int] = ..., busy_workers: _Optional[int] = ..., frames_processed: _Optional[int] = ..., map_points: _Optional[int] = ...) -> None: ...
+    observers: int
+    def __init__(self, sessions: _Optional[int] = ..., streaming_sessions: _Optional[int] = ..., queued_frames: _Optional[int] = ..., busy_workers: _Optional[int] = ..., frames_processed: _Optional[int] = ..., map_points: _Optional[int] = ..., observers: _Optional[int] = ...) -> None: ...
 
 class ServerInfo(_message.Message):
     __slots__ = ("version", "model", "device", "limits", "load", "workers", "torch_threads", "uptime_s", "serving", "classes", "no_label")
