@@ -42,6 +42,7 @@ from fapc.client._errors import (
     SnapshotCorrupt,
 )
 from fapc.client._resume import ReconnectPolicy, Recovery, ResilientStream
+from fapc.client._watch import FrameUpdate
 from fapc.client.ply import read_ply, write_ply
 
 __all__ = [
@@ -53,6 +54,7 @@ __all__ = [
     "DeadlineExceeded",
     "FapcError",
     "FrameResult",
+    "FrameUpdate",
     "InvalidFrame",
     "Limits",
     "MapData",

@@ -23,6 +23,7 @@ from fapc.client._client import (
 )
 from fapc.client._errors import ServerUnavailable, closed_by_client, from_rpc_error
 from fapc.client._resume import ReconnectPolicy
+from fapc.client._watch import FrameUpdate, WatchReader, watch_request
 from fapc.client.replay import (
     Encoding,
     Pacer,
@@ -137,6 +138,28 @@ class AsyncClient(Connection):
                 raise
             raise closed from None
         return codec.map_data(chunks)
+
+    async def watch(self, session: SessionLike, *, map: bool = True, color: bool = False,
+                    max_points_per_chunk: int = 0, timeout: float | None = None
+                    ) -> AsyncIterator[codec.MapData | FrameUpdate]:
+        """As :meth:`Client.watch`: ``async for update in client.watch(session)``."""
+        sid = session_id(session)
+        request = watch_request(sid, map=map, color=color, max_points_per_chunk=map_chunk_points(
+            self.max_message_bytes, max_points_per_chunk))
+        call = self._stub.WatchSession(request, timeout=timeout, metadata=self._metadata_for(sid))
+        reader = WatchReader()
+        try:
+            async for msg in call:
+                if (update := reader.read(msg)) is not None:
+                    yield update
+        except grpc.RpcError as e:
+            raise from_rpc_error(e) from None
+        except asyncio.CancelledError:
+            if (closed := closed_by_client(f"session {sid}")) is None:
+                raise
+            raise closed from None
+        finally:
+            call.cancel()
 
     def stream(
         self,

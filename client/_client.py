@@ -18,6 +18,7 @@ from fapc.client._channel import (
 )
 from fapc.client._errors import ServerUnavailable, from_rpc_error
 from fapc.client._resume import ReconnectPolicy, Recovery, ResilientStream
+from fapc.client._watch import FrameUpdate, WatchReader, watch_request
 from fapc.client.replay import (
     Encoding,
     Pacer,
@@ -191,6 +192,28 @@ class Client(Connection):
         except grpc.RpcError as e:
             raise from_rpc_error(e) from None
         return codec.map_data(chunks)
+
+    def watch(self, session: SessionLike, *, map: bool = True, color: bool = False,
+              max_points_per_chunk: int = 0, timeout: float | None = None
+              ) -> Iterator[codec.MapData | FrameUpdate]:
+        """Follow a session another call streams: the map so far (one :class:`MapData`,
+        unless ``map`` is false), then one :class:`FrameUpdate` per frame it answers
+        (its colour image too with ``color``), until the session closes
+        (:class:`SessionNotFound`) or the server drains (:class:`ServerUnavailable`).
+        Leaving the loop cancels the call; nothing waits for a slow reader."""
+        sid = session_id(session)
+        request = watch_request(sid, map=map, color=color, max_points_per_chunk=map_chunk_points(
+            self.max_message_bytes, max_points_per_chunk))
+        call = self._stub.WatchSession(request, timeout=timeout, metadata=self._metadata_for(sid))
+        reader = WatchReader()
+        try:
+            for msg in call:
+                if (update := reader.read(msg)) is not None:
+                    yield update
+        except grpc.RpcError as e:
+            raise from_rpc_error(e) from None
+        finally:
+            call.cancel()
 
     # ------------------------------------------------------------ frames
 

@@ -104,6 +104,8 @@ class Limits:
     max_queued_frames: int
     max_points_total: int = 0  # all sessions' maps together; 0 = no bound
     max_frame_pixels: int = 0  # a session's camera width x height at most; 0 = not said
+    max_observers_per_session: int = 0  # WatchSession calls on one session at most
+    max_observers: int = 0  # WatchSession calls on the server at most
 
 
 @dataclass(frozen=True)
@@ -140,6 +142,7 @@ class SessionInfo:
     memory_bytes: int
     snapshot_index: int | None = None  # last index the latest snapshot covers; None: none
     world: WorldInfo | None = None  # world up and floor, given or estimated; None: closed
+    observers: int = 0  # WatchSession calls attached now
 
 
 @dataclass(frozen=True)
@@ -312,6 +315,8 @@ def limits(msg: pb.ServerLimits) -> Limits:
         max_points_per_frame=msg.max_points_per_frame,
         max_queued_frames=msg.max_queued_frames, max_points_total=msg.max_points_total,
         max_frame_pixels=msg.max_frame_pixels,
+        max_observers_per_session=msg.max_observers_per_session,
+        max_observers=msg.max_observers,
     )
 
 
@@ -336,6 +341,7 @@ def session_info(msg: pb.SessionInfo) -> SessionInfo:
         memory_bytes=msg.memory_bytes,
         snapshot_index=int(msg.snapshot_index) if msg.HasField("snapshot_index") else None,
         world=world_from_pb(msg.world) if msg.HasField("world") else None,
+        observers=msg.observers,
     )
 
 

@@ -253,6 +253,7 @@ async def test_another_principals_session_is_not_found_like_an_unknown_id(model,
         calls = {
             "get": lambda c, s: c.get_session(s),
             "map": lambda c, s: c.get_map(s),
+            "watch": lambda c, s: anext(c.watch(s)),
             "stream": lambda c, s: sync_stream(target, BOB, s, frames[2:]),
             "close": lambda c, s: c.close_session(s),
         }
