@@ -143,6 +143,7 @@ class SessionInfo:
     snapshot_index: int | None = None  # last index the latest snapshot covers; None: none
     world: WorldInfo | None = None  # world up and floor, given or estimated; None: closed
     observers: int = 0  # WatchSession calls attached now
+    config: pb.SessionConfig | None = None  # the effective config (camera, conventions)
 
 
 @dataclass(frozen=True)
@@ -342,6 +343,7 @@ def session_info(msg: pb.SessionInfo) -> SessionInfo:
         snapshot_index=int(msg.snapshot_index) if msg.HasField("snapshot_index") else None,
         world=world_from_pb(msg.world) if msg.HasField("world") else None,
         observers=msg.observers,
+        config=msg.config,
     )
 
 

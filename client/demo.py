@@ -39,6 +39,7 @@ from fapc.client._codec import COLOR_ENCODINGS, MapData, Session
 from fapc.client._demo_report import StreamStats, figures, miou_lines, summary_lines
 from fapc.client._errors import FapcError
 from fapc.client._topview import ground_truth_points, write_picture
+from fapc.client.follow import Follower, RerunSink, add_sink_arguments, sink_from_args
 from fapc.data.frame import Frame
 
 DEFAULT_OUT = "fapc-demo"
@@ -67,6 +68,7 @@ class DemoConfig:
     out: str = DEFAULT_OUT  # output folder
     cut_height: float = 1.8  # top view: points higher than this above the floor are cut
     progress: bool = True
+    rerun: RerunSink | None = None  # also log the scan to Rerun, as an observer (fapc view)
 
     def __post_init__(self) -> None:
         if self.frames < 1 or self.stride < 1:
@@ -211,11 +213,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.add_argument("--target", metavar="HOST:PORT",
                         help="a running server (default: start an embedded one)")
+    parser.add_argument("--rerun", action="store_true",
+                        help="also log the scan to Rerun as it runs (the options below)")
+    add_sink_arguments(parser)
     _cli.add_connection_arguments(parser)
 
 
 def config_from_args(args: argparse.Namespace) -> DemoConfig:
     width, height, resize = 320, 240, False
+    if not args.rerun and (args.save or args.spawn or args.web):
+        raise ValueError("--save, --spawn, --web: with --rerun")
     if args.size:
         (width, height), resize = _cli.parse_size(args.size), args.data is not None
     return DemoConfig(
@@ -225,6 +232,7 @@ def config_from_args(args: argparse.Namespace) -> DemoConfig:
         points_per_frame=args.points_per_frame, weights=args.weights,
         out=args.out or unused_folder(DEFAULT_OUT),
         cut_height=args.cut_height, progress=not args.no_progress, target=args.target,
+        rerun=sink_from_args(args) if args.rerun else None,
     )
 
 
@@ -298,9 +306,12 @@ def _stream_on(client: Client, frames: Sequence[Frame], config: DemoConfig,
     warning = " (UNTRAINED: labels are meaningless)" if model == "untrained" else ""
     print(f"server   {client.target}: model {model}{warning} on {info.device}, "
           f"{info.workers} workers x {info.torch_threads} torch threads")
+    follower = Follower(client, session.id, config.rerun) if config.rerun else None
     stats = stream_scan(client, session, frames, config)
     map_data = client.get_map(session)
     client.close_session(session)
+    if follower is not None:  # its watch ended with the close
+        print(follower.join())
     return Served(stats, map_data, {"model": model, "device": info.device, "workers": info.workers,
                                     "torch_threads": info.torch_threads, "start_s": start_s,
                                     "warmup_s": warm_s, "kernels_compiled": compiled})
@@ -390,6 +401,13 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as e:
         print(f"fapc demo: {e}")
         return 2
+    if config.rerun is not None:
+        from fapc.client.view import rerun_module
+        try:
+            rerun_module()
+        except ImportError as e:  # found out before the scan streams
+            print(f"fapc demo: --rerun: {e}")
+            return 2
     try:
         check_output_folder(Path(config.out))
     except OSError as e:  # found out before the scan streams, not after

@@ -24,6 +24,7 @@ COMMANDS: tuple[tuple[str, str, str], ...] = (
     ("evaluate", "fapc.eval_cli", "evaluate a model on held-out scans (mIoU, ablations)"),
     ("calibrate", "fapc.calibrate", "fit the temperature of a model's confidences on scans"),
     ("demo", "fapc.client.demo", "stream a scan through an embedded server and report"),
+    ("view", "fapc.client.follow", "follow a session on a server, live, in Rerun"),
 )
 
 
