@@ -137,7 +137,10 @@ class RerunView:
                                   contents=["world/camera/image"]),
                 rrb.Spatial2DView(name="label image", origin="world/camera",
                                   contents=["world/camera/labels"]),
-                rrb.TimeSeriesView(name="speed", origin="stats")),
+                rrb.Vertical(  # ~200 ms against ~10 FPS: one axis would flatten the FPS
+                    rrb.TimeSeriesView(name="server ms", contents=["stats/latency_ms"]),
+                    rrb.TimeSeriesView(name="FPS, missed",
+                                       contents=["stats/fps", "stats/missed"]))),
             row_shares=[3, 2]), collapse_panels=True)
 
     # ---- what arrives --------------------------------------------------------------------
