@@ -36,13 +36,13 @@ import numpy as np
 import torch
 
 from fapc.client._aio import AsyncClient
-from fapc.client._embedded import EmbeddedServer, embedded_config, shipped_weights_present
 from fapc.client._report import write_json
 from fapc.client.loadtest import LoadConfig, load_frames, run_load
 from fapc.data.frame import Frame
 from fapc.pipeline import OnlineSegmenter, SegmenterConfig
 from fapc.server.app import load_model
 from fapc.server.config import ServerConfig
+from fapc.server.embedded import EmbeddedServer, embedded_config, shipped_weights_present
 
 WIDTH, HEIGHT = 320, 240
 SESSIONS = (1, 2, 4, 8)

@@ -29,11 +29,11 @@ from pathlib import Path
 
 import torch
 
-from fapc.client._embedded import shipped_weights_present
 from fapc.data.synthetic import SyntheticScan
 from fapc.pipeline import OnlineSegmenter, SegmenterConfig
 from fapc.server.app import load_model
 from fapc.server.config import ModelSettings
+from fapc.server.embedded import shipped_weights_present
 from fapc.server.session_snapshot import restored_session, snapshot_of
 from fapc.server.sessions import Session
 from fapc.server.snapshot_redis import RedisStore

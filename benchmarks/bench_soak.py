@@ -36,8 +36,8 @@ from pathlib import Path
 import numpy as np
 
 from fapc.client import AsyncClient, FapcError
-from fapc.client._embedded import shipped_weights_present
 from fapc.data.synthetic import SyntheticScan
+from fapc.server.embedded import shipped_weights_present
 
 
 @dataclass

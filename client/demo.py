@@ -318,7 +318,7 @@ def serve_and_stream(frames: Sequence[Frame], config: DemoConfig,
             served = _stream_on(client, frames, config)
         served.server.update(target=config.target, **_cli.describe(options))
         return served
-    from fapc.client._embedded import EmbeddedServer, embedded_config
+    from fapc.server.embedded import EmbeddedServer, embedded_config
 
     print(f"start-up starting the server, then {WARMUP_FRAMES} warm-up frames (a first run "
           "compiles the numba kernels here, ~15-30 s, once: they are cached) ...", flush=True)

@@ -348,7 +348,7 @@ def _run(args: argparse.Namespace, config: LoadConfig, options: dict[str, Any]
     frames = load_frames(config)
     if args.target:
         return asyncio.run(run_load(args.target, config, frames, client_options=options))
-    from fapc.client._embedded import EmbeddedServer, embedded_config
+    from fapc.server.embedded import EmbeddedServer, embedded_config
 
     server_config = embedded_config(weights=args.weights, workers=args.workers or 0,
                                     max_sessions=max(16, config.sessions))

@@ -17,7 +17,6 @@ import grpc
 import numpy as np
 import pytest
 
-from fapc.client._embedded import EMBEDDED_BYTES_PER_POINT, EmbeddedServer, embedded_config
 from fapc.client._report import (
     MESSAGE_CHARS,
     Sample,
@@ -42,6 +41,7 @@ from fapc.client.loadtest import (
 from fapc.data import open_source
 from fapc.data.synthetic import SyntheticScan
 from fapc.server.config import physical_memory_bytes
+from fapc.server.embedded import EMBEDDED_BYTES_PER_POINT, EmbeddedServer, embedded_config
 from fapc.v1 import service_pb2 as pb
 from fapc.v1 import service_pb2_grpc as pb_grpc
 
