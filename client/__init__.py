@@ -16,9 +16,9 @@ Unity and ROS sources: :mod:`fapc.client.poses` (docs/frames.md).
 """
 
 from fapc.client import poses
-from fapc.client._aio import AsyncClient
-from fapc.client._aresume import AsyncResilientStream
-from fapc.client._client import SESSION_HEADER, Client, Replay, channel_options
+from fapc.client._aio import AsyncClient, AsyncResilientStream
+from fapc.client._channel import channel_options
+from fapc.client._client import Client, Replay, ResilientStream
 from fapc.client._codec import (
     FrameResult,
     Limits,
@@ -41,8 +41,9 @@ from fapc.client._errors import (
     SessionNotFound,
     SnapshotCorrupt,
 )
-from fapc.client._resume import ReconnectPolicy, Recovery, ResilientStream
+from fapc.client._stream import ReconnectPolicy, Recovery
 from fapc.client.ply import read_ply, write_ply
+from fapc.wire import SESSION_HEADER
 
 __all__ = [
     "SESSION_HEADER",

@@ -1,23 +1,22 @@
 """How both clients reach their server: every connection option, in one place.
 
-:meth:`ChannelSpec.build` turns the clients' keyword arguments (message size, TLS PEMs or
-credentials, the name TLS checks, metadata, a bearer token) into channel options,
-credentials and call metadata, and :meth:`ChannelSpec.open` opens a ``grpc`` or
-``grpc.aio`` channel from them. :class:`Connection` is the constructor that
-:class:`~fapc.client.Client` and :class:`~fapc.client.AsyncClient` share: a new connection
-option is one keyword there and one in :meth:`ChannelSpec.build`.
+:class:`Connection` is the constructor that :class:`~fapc.client.Client` and
+:class:`~fapc.client.AsyncClient` share: it turns their keyword arguments (message size,
+TLS PEMs or credentials, the name TLS checks, metadata, a bearer token) into a ``grpc`` or
+``grpc.aio`` channel, its stub and every call's metadata. A new connection option is one
+keyword there.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
 from types import ModuleType
 from typing import Any, ClassVar
 
 import grpc
 
 from fapc.client._auth import PemLike, call_metadata, channel_credentials
+from fapc.client._calls import Unary
 from fapc.client._errors import Cancelled
 from fapc.v1 import service_pb2_grpc as pb_grpc
 from fapc.wire import SESSION_HEADER
@@ -62,47 +61,6 @@ def server_name_options(server_name: str | None, tls: bool) -> list[tuple[str, s
             ("grpc.default_authority", server_name)]
 
 
-@dataclass(frozen=True)
-class ChannelSpec:
-    """Everything a client's channel and calls are made from."""
-
-    target: str  # host:port (or any gRPC target)
-    options: tuple[tuple[str, Any], ...]  # channel options: sizes, keepalive, TLS name
-    credentials: grpc.ChannelCredentials | None  # None = plaintext
-    metadata: Metadata  # on every call (the bearer token among it)
-
-    @property
-    def tls(self) -> bool:
-        return self.credentials is not None
-
-    @classmethod
-    def build(
-        cls,
-        target: str,
-        *,
-        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
-        credentials: grpc.ChannelCredentials | None = None,
-        metadata: Sequence[tuple[str, str]] = (),
-        token: str | None = None,
-        root_certificates: PemLike | None = None,
-        certificate_chain: PemLike | None = None,
-        private_key: PemLike | None = None,
-        server_name: str | None = None,
-    ) -> ChannelSpec:
-        """The spec of :class:`Connection`'s arguments; ``ValueError`` naming a bad one."""
-        creds = channel_credentials(credentials, root_certificates, certificate_chain,
-                                    private_key)
-        tls = creds is not None
-        options = channel_options(max_message_bytes) + server_name_options(server_name, tls)
-        return cls(target, tuple(options), creds, call_metadata(metadata, token, tls, target))
-
-    def open(self, transport: ModuleType) -> Any:
-        """A new channel of ``transport``: ``grpc`` or ``grpc.aio`` (the same factories)."""
-        if self.credentials is None:
-            return transport.insecure_channel(self.target, options=self.options)
-        return transport.secure_channel(self.target, self.credentials, options=self.options)
-
-
 class Connection:
     """The constructor both clients share: the channel (of the subclass's ``transport``),
     the stub and every call's metadata. Arguments: :class:`fapc.client.Client`."""
@@ -123,19 +81,31 @@ class Connection:
         private_key: PemLike | None = None,
         server_name: str | None = None,
     ):
-        spec = ChannelSpec.build(
-            target, max_message_bytes=max_message_bytes, credentials=credentials,
-            metadata=metadata, token=token, root_certificates=root_certificates,
-            certificate_chain=certificate_chain, private_key=private_key,
-            server_name=server_name)
-        self._channel = spec.open(self.transport)
+        creds = channel_credentials(credentials, root_certificates, certificate_chain,
+                                    private_key)
+        tls = creds is not None
+        options = channel_options(max_message_bytes) + server_name_options(server_name, tls)
+        self._metadata = call_metadata(metadata, token, tls, target)  # the token among it
+        self._channel = (self.transport.insecure_channel(target, options=options) if not tls
+                         else self.transport.secure_channel(target, creds, options=options))
         self._stub = pb_grpc.SegmentationServiceStub(self._channel)
         self.target = target
         self.timeout = timeout
         self.max_message_bytes = max_message_bytes
         self.server_name = server_name
-        self._metadata = spec.metadata
         self._closed = False  # set by close(): no call may start after it
+
+    def _start(self, call: Unary) -> Any:
+        """``call`` started on this channel: grpc's answer (a grpc.aio awaitable, a stream
+        of chunks for :attr:`Unary.chunks`)."""
+        method = getattr(self._stub, call.method)
+        return method(call.request, timeout=call.timeout or self.timeout,
+                      metadata=self._metadata_for(call.sid))
+
+    def _start_stream(self, sid: str, timeout: float | None, requests: Any) -> Any:
+        """A ``StreamFrames`` call of session ``sid`` sending ``requests``."""
+        return self._stub.StreamFrames(requests, timeout=timeout,
+                                       metadata=self._metadata_for(sid))
 
     def _metadata_for(self, sid: str = "") -> Metadata:
         """Every call's metadata, plus the session header a proxy routes on (``sid``);

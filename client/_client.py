@@ -1,58 +1,53 @@
-"""The synchronous client: a context manager that owns its gRPC channel."""
+"""The synchronous client: a context manager that owns its gRPC channel, and the driver
+of its streams (what they decide: :mod:`fapc.client._stream`)."""
 
 from __future__ import annotations
 
-import logging
+import functools
+import itertools
+import threading
 import time
-from collections.abc import Callable, Generator, Iterable, Iterator
-from typing import Any
+import weakref
+from collections.abc import Callable, Iterable, Iterator
+from typing import Any, Self
 
 import grpc
 
+from fapc.client import _calls as calls
 from fapc.client import _codec as codec
-from fapc.client._auth import proposed_session_id
-from fapc.client._channel import (
-    SESSION_HEADER,
-    Connection,
-    channel_options,  # noqa: F401 (fapc.client exports it)
-)
-from fapc.client._errors import ServerUnavailable, from_rpc_error
-from fapc.client._resume import ReconnectPolicy, Recovery, ResilientStream
-from fapc.client.replay import (
-    Encoding,
-    Pacer,
-    SendClock,
-    SourceFailure,
-    open_frames,
-    requests,
-    with_camera,
-)
+from fapc.client._calls import SessionLike, session_id
+from fapc.client._channel import Connection
+from fapc.client._errors import ServerUnavailable
+from fapc.client._stream import CallState, ReconnectPolicy, Recovery, ResumingHandle, StreamCore
+from fapc.client.replay import Encoding, Pacer, open_frames, with_camera
 from fapc.data.frame import Frame, Intrinsics
 from fapc.data.source import pose_conventions
 from fapc.v1 import service_pb2 as pb
 
-logger = logging.getLogger(__name__)
-
-MAP_TIMEOUT_S = 600.0  # deadline of GetMap (a big map is many chunks)
-RETRY_ATTEMPTS = 3  # tries of an idempotent call that met UNAVAILABLE
-RETRY_BACKOFF_S = 0.2  # first wait between tries, doubled each time
-MAP_POINT_BYTES = 32  # upper bound of one map point in a MapChunk (24 bytes of arrays)
+Results = Iterator[codec.FrameResult]  # what stream() returns (a ResilientStream with
+#                                        reconnect)
 
 
-def map_chunk_points(max_message_bytes: int, requested: int) -> int:
-    """Points per GetMap chunk that this channel can receive (``requested`` 0 = as many)."""
-    fit = max(1, (max_message_bytes - 64 * 1024) // MAP_POINT_BYTES)
-    return min(fit, requested) if requested > 0 else fit
+class _Closable(Iterator[codec.FrameResult]):
+    """Results that ``close()`` or the end of a ``with`` block ends."""
 
-SessionLike = str | codec.Session  # a session id or the Session create_session returned
-Results = Generator[codec.FrameResult, None, None] | ResilientStream  # what stream() returns
+    _results: Results
+
+    def __next__(self) -> codec.FrameResult:
+        return next(self._results)
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Cancel the stream's call now (leaving a loop early does when this is freed)."""
+        self._results.close()  # type: ignore[attr-defined]
 
 
-def session_id(session: SessionLike) -> str:
-    return session.id if isinstance(session, codec.Session) else str(session)
-
-
-class Replay(Iterator[codec.FrameResult]):
+class Replay(_Closable):
     """An iterator of results that also knows its session (for get_map afterwards).
 
     ``session`` is the :class:`Session` (``None`` when replay was given a bare id);
@@ -63,19 +58,6 @@ class Replay(Iterator[codec.FrameResult]):
         self.session = session if isinstance(session, codec.Session) else None
         self.session_id = session_id(session)
         self._results = results
-
-    def __next__(self) -> codec.FrameResult:
-        return next(self._results)
-
-    def __enter__(self) -> Replay:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-    def close(self) -> None:
-        """Cancel the stream's call now (leaving a loop early does when this is freed)."""
-        self._results.close()
 
     @property
     def recovery(self) -> Recovery | None:
@@ -119,94 +101,53 @@ class Client(Connection):
         self._closed = True
         self._channel.close()
 
-    def _call(
-        self, method: Callable[..., Any], request: Any, *, idempotent: bool, sid: str = ""
-    ) -> Any:
-        """One unary call: deadline, metadata, retries on UNAVAILABLE, errors mapped."""
-        metadata = self._metadata_for(sid)
-        attempts = RETRY_ATTEMPTS if idempotent else 1
-        for attempt in range(attempts):
+    def _unary(self, call: calls.Unary) -> Any:
+        """One call: deadline, metadata, retries on UNAVAILABLE, errors mapped."""
+        for attempt in itertools.count():
             try:
-                return method(request, timeout=self.timeout, metadata=metadata)
+                answer = self._start(call)
+                return call.read(list(answer) if call.chunks else answer)
             except grpc.RpcError as e:
-                error = from_rpc_error(e)
-            if not isinstance(error, ServerUnavailable) or attempt + 1 == attempts:
-                raise error from None
-            wait = RETRY_BACKOFF_S * 2**attempt
-            logger.debug("%s unavailable, retry in %.1f s: %s", self.target, wait, error.details)
+                wait = call.retry_wait(e, attempt, self.target)
             time.sleep(wait)
-        raise AssertionError("unreachable")
 
     # ------------------------------------------------------------ sessions
 
     def create_session(self, intrinsics: Intrinsics, **config: Any) -> codec.Session:
         """Open a session; ``config`` are :func:`fapc.client.session_config`'s keywords."""
-        request = codec.session_config(intrinsics, **config)
-        proposed = proposed_session_id()  # routes the creating call as the later ones
-        msg = self._call(self._stub.CreateSession, request, idempotent=False, sid=proposed)
-        if msg.session_id != proposed:
-            logger.warning("server did not adopt the proposed session id; behind a proxy "
-                           "hashing %s later calls may land on another replica", SESSION_HEADER)
-        return codec.session(msg)
+        return self._unary(calls.create_session(intrinsics, **config))
 
     def get_session(self, session: SessionLike) -> codec.SessionInfo:
-        sid = session_id(session)
-        msg = self._call(self._stub.GetSession, pb.SessionRef(session_id=sid), idempotent=True,
-                         sid=sid)
-        return codec.session_info(msg)
+        return self._unary(calls.get_session(session))
 
     def close_session(self, session: SessionLike) -> codec.SessionInfo:
         """Close a session and release its memory on the server; its final counters."""
-        sid = session_id(session)
-        msg = self._call(self._stub.CloseSession, pb.SessionRef(session_id=sid),
-                         idempotent=False, sid=sid)
-        return codec.session_info(msg)
+        return self._unary(calls.close_session(session))
 
     def resume_session(self, session: SessionLike) -> codec.Session:
         """Continue a session on whichever server answers (see docs/sessions.md): its
         ``last_frame_index`` says which frames to re-send. ``SessionNotFound`` when no
         server has it open and the store has no snapshot of it."""
-        sid = session_id(session)
-        msg = self._call(self._stub.ResumeSession, pb.SessionRef(session_id=sid),
-                         idempotent=False, sid=sid)
-        return codec.session(msg)
+        return self._unary(calls.resume_session(session))
 
     def list_sessions(self) -> list[codec.SessionInfo]:
-        msg = self._call(self._stub.ListSessions, pb.ListSessionsRequest(), idempotent=True)
-        return [codec.session_info(s) for s in msg.sessions]
+        return self._unary(calls.list_sessions())
 
     def server_info(self) -> codec.ServerInfo:
-        msg = self._call(self._stub.GetServerInfo, pb.GetServerInfoRequest(), idempotent=True)
-        return codec.server_info(msg)
+        return self._unary(calls.server_info())
 
     def get_map(self, session: SessionLike, *, max_points_per_chunk: int = 0) -> codec.MapData:
         """The session's whole labelled map (``.write_ply(path)`` writes it); chunks are
         asked no larger than this client's receive limit."""
-        sid = session_id(session)
-        per_chunk = map_chunk_points(self.max_message_bytes, max_points_per_chunk)
-        request = pb.GetMapRequest(session_id=sid, max_points_per_chunk=per_chunk)
-        metadata = self._metadata_for(sid)
-        try:
-            chunks = list(self._stub.GetMap(request, timeout=MAP_TIMEOUT_S, metadata=metadata))
-        except grpc.RpcError as e:
-            raise from_rpc_error(e) from None
-        return codec.map_data(chunks)
+        return self._unary(calls.get_map(session, self.max_message_bytes, max_points_per_chunk))
 
     # ------------------------------------------------------------ frames
 
-    def stream(
-        self,
-        session: SessionLike,
-        frames: Iterable[Frame],
-        *,
-        fps: float | None = None,
-        encoding: str = "jpeg",
-        depth_encoding: str = "png",
-        depth_scale: float = 0.001,
-        want_label_image: bool = False,
-        timeout: float | None = None,
-        reconnect: ReconnectPolicy | None = ReconnectPolicy(),  # noqa: B008 (frozen)
-    ) -> Results:
+    def stream(self, session: SessionLike, frames: Iterable[Frame], *, fps: float | None = None,
+               encoding: str = "jpeg", depth_encoding: str = "png", depth_scale: float = 0.001,
+               want_label_image: bool = False, timeout: float | None = None,
+               reconnect: ReconnectPolicy | None = ReconnectPolicy(),  # noqa: B008 (frozen)
+               ) -> Results:
         """Stream frames; yields one result per frame, in order.
 
         Frames are encoded (colour ``jpeg``/``png``/``raw``, depth ``png``/``raw``) and
@@ -219,44 +160,21 @@ class Client(Connection):
 
         With ``reconnect`` (the default) a stream ended by a draining or lost server
         resumes the session through this client's target and re-sends what the resumed
-        state lacks (:class:`~fapc.client._resume.ResilientStream`; its ``.recovery``
-        counts reconnects, frames lost from the state and frames the state has whose
-        results never came: their index is not yielded); ``reconnect=None`` is one
-        call, and ``ServerUnavailable`` is raised.
+        state lacks (:class:`ResilientStream`; its ``.recovery`` counts reconnects,
+        frames lost from the state and frames the state has whose results never came:
+        their index is not yielded); ``reconnect=None`` is one call, and
+        ``ServerUnavailable`` is raised.
         """
-        sid = session_id(session)
         enc = Encoding(encoding, depth_encoding, depth_scale, want_label_image=want_label_image)
-        if reconnect is not None:
-            return ResilientStream(self, sid, frames, enc, Pacer(fps), timeout, reconnect)
-        return self._stream(sid, frames, enc, Pacer(fps), timeout)
+        core = StreamCore(session_id(session), enc, Pacer(fps), reconnect)
+        start = functools.partial(self._start_stream, core.session_id, timeout)
+        results = _Driver(start, self.resume_session, core, frames).run()
+        return results if reconnect is None else ResilientStream(core, results)
 
-    def _stream(self, sid: str, frames: Iterable[Frame], enc: Encoding, pacer: Pacer,
-                timeout: float | None) -> Generator[codec.FrameResult, None, None]:
-        clock, failure = SendClock(), SourceFailure()
-        metadata = self._metadata_for(sid)
-        call = self._stub.StreamFrames(
-            requests(frames, sid, enc, pacer, clock, failure), timeout=timeout, metadata=metadata
-        )
-        try:
-            for msg in call:
-                yield codec.frame_result(msg, *clock.timing(msg.index))
-        except grpc.RpcError as e:
-            raise from_rpc_error(e) from None
-        finally:
-            call.cancel()
-        failure.reraise()  # the frame source failed: after the results of the frames before
-
-    def replay(
-        self,
-        source: Any,
-        *,
-        session: SessionLike | None = None,
-        fps: float | None = None,
-        encoding: str = "jpeg",
-        depth_encoding: str = "png",
-        reconnect: ReconnectPolicy | None = ReconnectPolicy(),  # noqa: B008 (frozen)
-        **config: Any,
-    ) -> Replay:
+    def replay(self, source: Any, *, session: SessionLike | None = None,
+               fps: float | None = None, encoding: str = "jpeg", depth_encoding: str = "png",
+               reconnect: ReconnectPolicy | None = ReconnectPolicy(),  # noqa: B008 (frozen)
+               **config: Any) -> Replay:
         """Replay a frame source (a dataset path, a reader, a SyntheticScan, frames).
 
         Without ``session`` one is created from the source's camera with ``config``
@@ -272,3 +190,95 @@ class Client(Connection):
         results = self.stream(session, frames, fps=fps, encoding=encoding,
                               depth_encoding=depth_encoding, reconnect=reconnect)
         return Replay(session, results)
+
+
+class ResilientStream(ResumingHandle, _Closable):
+    """One session's results, in order, across reconnects (the sync client); ``recovery``
+    says what they cost. Raises the library's errors (never ``grpc.RpcError``).
+
+    Leaving a ``for`` loop early cancels the call as soon as nothing refers to the stream
+    any more (a loop over ``client.stream(...)`` held the only reference), or at once with
+    :meth:`close` or a ``with`` block.
+    """
+
+    def __init__(self, core: StreamCore, results: Iterator[codec.FrameResult]):
+        # Neither the driver, nor its generator ``results``, nor gRPC's request thread
+        # (which holds the driver's request iterator) refers back to this handle, so it is
+        # freed by reference counting when the caller lets go of it; the finaliser then
+        # closes the generator, whose ``finally`` cancels the call.
+        self._core, self._results = core, results
+        self._close = weakref.finalize(self, results.close)  # type: ignore[attr-defined]
+
+    def close(self) -> None:
+        """Cancel the call (nothing more is sent or yielded); harmless when it is over."""
+        self._close()
+
+
+_END = object()
+
+
+class _Driver:
+    """The I/O of a sync stream: its calls, gRPC's request thread pulling frames from the
+    source, the sleeps, the resumes."""
+
+    def __init__(self, start: Callable[[Any], Any],
+                 resume: Callable[[str], codec.Session], core: StreamCore,
+                 frames: Iterable[Frame]):
+        self._start, self._resume_session = start, resume  # a StreamFrames call, a resume
+        self._core, self._source = core, iter(frames)
+        self._lock = threading.Lock()  # pulling from the source and adding to the window
+
+    def run(self) -> Iterator[codec.FrameResult]:
+        """The results; closing this generator cancels the call in progress."""
+        after = -1
+        while True:
+            call = self._core.open(after)
+            rpc = self._start(self._requests(call))
+            error = None
+            try:
+                for msg in rpc:
+                    if (result := self._core.result(call, msg)) is not None:
+                        yield result
+            except grpc.RpcError as e:
+                error = e
+            finally:
+                call.close()
+                rpc.cancel()
+            if (unavailable := self._core.ended(call, error)) is None:
+                return
+            after = self._resume(unavailable)
+
+    def _requests(self, call: CallState) -> Iterator[pb.FrameRequest]:
+        """Held frames after the call's cursor (a resume), then new ones, paced."""
+        try:
+            while not call.stopped:
+                with self._lock:
+                    request = call.held()
+                    resent = request is not None
+                    if request is None and (request := self._take(call)) is None:
+                        return
+                if (wait := call.pace(request, resent)) > 0:
+                    time.sleep(wait)
+                yield call.send(request)
+        except Exception as e:
+            self._core.end_of_source(call, e)
+
+    def _take(self, call: CallState) -> pb.FrameRequest | None:
+        """The source's next frame, encoded and held; None at its end."""
+        frame = _END if self._core.exhausted else next(self._source, _END)
+        if frame is _END:
+            self._core.end_of_source(call)
+            return None
+        request = self._core.enc.request(frame)
+        self._core.window.add(request, lambda: call.stopped)
+        return request
+
+    def _resume(self, error: ServerUnavailable) -> int:
+        """ResumeSession with backoff: the index to re-send after."""
+        for wait in self._core.resume_waits(error):
+            time.sleep(wait)
+            try:
+                return self._core.resumed(self._resume_session(self._core.session_id))
+            except ServerUnavailable as e:
+                self._core.last_error = e
+        raise self._core.not_resumed()

@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -37,6 +38,7 @@ STATUS_NAMES = {
     pb.FRAME_STATUS_REJECTED: "rejected",
 }
 COLOR_ENCODINGS = ("jpeg", "png", "raw")
+T = TypeVar("T")
 DEPTH_ENCODINGS = ("png", "raw")
 
 
@@ -271,7 +273,7 @@ def frame_result(msg: pb.FrameResult, latency_ms: float | None = None,
         error=error,
         latency_ms=latency_ms,
         send_lag_ms=send_lag_ms,
-        snapshot_index=int(msg.snapshot_index) if msg.HasField("snapshot_index") else None,
+        snapshot_index=_optional_index(msg),
     )
 
 
@@ -303,16 +305,18 @@ def map_data(chunks: list[pb.MapChunk]) -> MapData:
     )
 
 
+def _copied(cls: type[T], msg: Any, **given: Any) -> T:
+    """A ``cls`` record whose fields not in ``given`` are ``msg``'s fields of the same name."""
+    copied = {f.name: getattr(msg, f.name) for f in fields(cls) if f.name not in given}
+    return cls(**copied, **given)
+
+
+def _optional_index(msg: Any) -> int | None:
+    return int(msg.snapshot_index) if msg.HasField("snapshot_index") else None
+
+
 def limits(msg: pb.ServerLimits) -> Limits:
-    return Limits(
-        max_sessions=msg.max_sessions,
-        max_message_bytes=msg.max_message_bytes,
-        idle_timeout_s=msg.idle_timeout_s,
-        max_points_per_session=msg.max_points_per_session,
-        max_points_per_frame=msg.max_points_per_frame,
-        max_queued_frames=msg.max_queued_frames, max_points_total=msg.max_points_total,
-        max_frame_pixels=msg.max_frame_pixels,
-    )
+    return _copied(Limits, msg)
 
 
 def session(msg: pb.Session) -> Session:
@@ -321,36 +325,15 @@ def session(msg: pb.Session) -> Session:
 
 
 def session_info(msg: pb.SessionInfo) -> SessionInfo:
-    return SessionInfo(
-        id=msg.session_id,
-        name=msg.name,
-        created_unix=msg.created_unix,
-        last_active_unix=msg.last_active_unix,
-        frames_processed=msg.frames_processed,
-        frames_dropped=msg.frames_dropped,
-        frames_rejected=msg.frames_rejected,
-        frames_skipped=msg.frames_skipped,
-        map_points=msg.map_points,
-        last_frame_index=msg.last_frame_index,
-        streaming=msg.streaming,
-        memory_bytes=msg.memory_bytes,
-        snapshot_index=int(msg.snapshot_index) if msg.HasField("snapshot_index") else None,
-        world=world_from_pb(msg.world) if msg.HasField("world") else None,
-    )
+    world = world_from_pb(msg.world) if msg.HasField("world") else None
+    return _copied(SessionInfo, msg, id=msg.session_id, snapshot_index=_optional_index(msg),
+                   world=world)
 
 
 def server_info(msg: pb.ServerInfo) -> ServerInfo:
-    load = {f.name: getattr(msg.load, f.name) for f in msg.load.DESCRIPTOR.fields}
-    return ServerInfo(
-        version=msg.version,
-        model=msg.model,
-        device=msg.device,
-        limits=limits(msg.limits),
-        load=load,
-        workers=msg.workers,
-        torch_threads=msg.torch_threads,
-        uptime_s=msg.uptime_s,
-        serving=msg.serving,
+    return _copied(
+        ServerInfo, msg, limits=limits(msg.limits),
+        load={f.name: getattr(msg.load, f.name) for f in msg.load.DESCRIPTOR.fields},
         class_names=tuple(c.name for c in msg.classes),
         palette=np.array([(c.red, c.green, c.blue) for c in msg.classes],
                          np.uint8).reshape(-1, 3),

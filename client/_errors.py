@@ -90,13 +90,13 @@ def from_rpc_error(error: grpc.RpcError) -> FapcError:
     return error_for(code, details or "")
 
 
-def closed_by_client(what: str) -> Cancelled | None:
-    """The error of a grpc.aio call that its client's ``close()`` cancelled: grpc.aio
-    raises ``asyncio.CancelledError`` there, which would pass for a cancellation of the
-    caller's task. ``None`` when the running task is itself being cancelled (then the
-    ``CancelledError`` must go on)."""
+def closed_by_client(what: str, error: asyncio.CancelledError) -> BaseException:
+    """What a grpc.aio call that raised ``error`` (``asyncio.CancelledError``) raises: the
+    library's :class:`Cancelled` when its client's ``close()`` cancelled it (the
+    ``CancelledError`` would pass for a cancellation of the caller's task), ``error``
+    itself when the running task is being cancelled (then it must go on)."""
     task = asyncio.current_task()
     if task is None or task.cancelling():
-        return None
+        return error
     return Cancelled(f"{what}: the client was closed while the call was in progress",
                      grpc.StatusCode.CANCELLED)

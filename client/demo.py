@@ -102,7 +102,7 @@ def load_frames(source: Any, config: DemoConfig) -> list[Frame]:
     """The frames to stream, read or rendered up front so the FPS is the service's."""
     from tqdm import tqdm
 
-    from fapc.client.loadtest import resize_frame
+    from fapc.client._loadconfig import resize_frame
 
     positions = range(0, len(source), config.stride)[: config.frames]
     frames = []
@@ -318,13 +318,13 @@ def serve_and_stream(frames: Sequence[Frame], config: DemoConfig,
             served = _stream_on(client, frames, config)
         served.server.update(target=config.target, **_cli.describe(options))
         return served
-    from fapc.server.embedded import EmbeddedServer, embedded_config
+    from fapc.cli import embedded_server
 
     print(f"start-up starting the server, then {WARMUP_FRAMES} warm-up frames (a first run "
           "compiles the numba kernels here, ~15-30 s, once: they are cached) ...", flush=True)
-    server_config = embedded_config(weights=config.weights, max_sessions=4)
     before = kernels_compiled()
-    with EmbeddedServer(server_config, mode="thread") as server, Client(server.target) as client:
+    local = embedded_server(weights=config.weights, max_sessions=4)
+    with local as server, Client(server.target) as client:
         return _stream_on(client, frames, config, server.start_s, before)
 
 

@@ -348,11 +348,10 @@ def _run(args: argparse.Namespace, config: LoadConfig, options: dict[str, Any]
     frames = load_frames(config)
     if args.target:
         return asyncio.run(run_load(args.target, config, frames, client_options=options))
-    from fapc.server.embedded import EmbeddedServer, embedded_config
+    from fapc.cli import embedded_server
 
-    server_config = embedded_config(weights=args.weights, workers=args.workers or 0,
-                                    max_sessions=max(16, config.sessions))
-    with EmbeddedServer(server_config, mode="process") as server:
+    with embedded_server(mode="process", weights=args.weights, workers=args.workers or 0,
+                         max_sessions=max(16, config.sessions)) as server:
         return asyncio.run(run_load(server.target, config, frames))
 
 

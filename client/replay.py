@@ -3,7 +3,7 @@
 A source is anything of :mod:`fapc.data` (a ScanNet export, a ``.sens`` file, a TUM
 folder — given as a path, opened with :func:`fapc.data.open_source` — a
 :class:`~fapc.data.synthetic.SyntheticScan`) or any iterable of :class:`Frame`.
-Both clients use these pieces; only the sleeping differs (``time`` or ``asyncio``).
+Both clients use these pieces (the streams themselves: :mod:`fapc.client._stream`).
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import asyncio
 import itertools
 import math
 import time
-from collections.abc import AsyncIterable, AsyncIterator, Iterable, Iterator
+from collections.abc import AsyncIterable, AsyncIterator, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -153,17 +153,11 @@ class Encoding:
         if not 0 <= self.jpeg_quality <= 100:
             raise ValueError(f"jpeg_quality must be in 0..100, got {self.jpeg_quality}")
 
-
-def _encode(frame: Frame, session_id: str, first: bool, enc: Encoding) -> pb.FrameRequest:
-    return frame_request(
-        frame,
-        encoding=enc.color,
-        depth_encoding=enc.depth,
-        depth_scale=enc.depth_scale,
-        jpeg_quality=enc.jpeg_quality,
-        want_label_image=enc.want_label_image,
-        session_id=session_id if first else "",
-    )
+    def request(self, frame: Frame) -> pb.FrameRequest:
+        """``frame`` as a request (without the session id, which a call's first carries)."""
+        return frame_request(frame, encoding=self.color, depth_encoding=self.depth,
+                             depth_scale=self.depth_scale, jpeg_quality=self.jpeg_quality,
+                             want_label_image=self.want_label_image)
 
 
 @dataclass
@@ -179,55 +173,10 @@ class SourceFailure:
             raise self.error
 
 
-def requests(
-    frames: Iterable[Frame], session_id: str, enc: Encoding, pacer: Pacer, clock: SendClock,
-    failure: SourceFailure,
-) -> Iterator[pb.FrameRequest]:
-    """Encoded, paced requests; the session id rides in the first one."""
-    try:
-        for i, frame in enumerate(frames):
-            request = _encode(frame, session_id, i == 0, enc)
-            due = pacer.next_due()
-            if (wait := until(due)) > 0:
-                time.sleep(wait)
-            clock.mark(request.index, due)
-            yield request
-    except Exception as e:
-        failure.error = e
-
-
-async def arequests(
-    frames: Iterable[Frame] | AsyncIterable[Frame],
-    session_id: str,
-    enc: Encoding,
-    pacer: Pacer,
-    clock: SendClock,
-    failure: SourceFailure,
-) -> AsyncIterator[pb.FrameRequest]:
-    """:func:`requests` for asyncio; ``frames`` may be a sync or an async iterable.
-
-    Frames are encoded in a worker thread (cv2 releases the GIL), so the event loop —
-    which may also run other sessions, or an embedded server — is not blocked for the
-    milliseconds a JPEG/PNG encode takes.
-    """
-    i = 0
-    try:
-        async for frame in _aiter(frames):
-            request = await asyncio.to_thread(_encode, frame, session_id, i == 0, enc)
-            i += 1
-            due = pacer.next_due()
-            if (wait := until(due)) > 0:
-                await asyncio.sleep(wait)
-            clock.mark(request.index, due)
-            yield request
-    except Exception as e:
-        failure.error = e
-
-
 _END = object()
 
 
-async def _aiter(frames: Iterable[Frame] | AsyncIterable[Frame]) -> AsyncIterator[Frame]:
+async def frames_async(frames: Iterable[Frame] | AsyncIterable[Frame]) -> AsyncIterator[Frame]:
     """An async view of the frames; a sync source (a reader decoding files, a synthetic
     scan rendering) is advanced in a worker thread, one frame at a time."""
     if isinstance(frames, AsyncIterable):

@@ -3,7 +3,9 @@
 Each subcommand lives in its own module, exposing ``add_arguments(parser)`` and
 ``run(args) -> int``; a module is imported only when its command runs, so
 ``fapc --help`` stays fast. This is the composition root of the installed tools:
-``demo`` lives in the client package, the others in :mod:`fapc`.
+``demo`` lives in the client package, the others in :mod:`fapc`; the local server that
+``fapc demo`` and ``fapc-loadtest --embedded`` start is named here too
+(:func:`embedded_server`), so the client package names no server module.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import importlib
 import logging
 import sys
 from collections.abc import Sequence
+from typing import Any
 
 # (command words, module, one-line help)
 COMMANDS: tuple[tuple[str, str, str], ...] = (
@@ -22,6 +25,16 @@ COMMANDS: tuple[tuple[str, str, str], ...] = (
     ("evaluate", "fapc.eval_cli", "evaluate a model on held-out scans (mIoU, ablations)"),
     ("demo", "fapc.client.demo", "stream a scan through an embedded server and report"),
 )
+
+EMBEDDED_SERVER = "fapc.server.embedded"  # the local server of fapc demo and fapc-loadtest
+
+
+def embedded_server(*, mode: str = "thread", **settings: Any) -> Any:
+    """A local server, not yet started (``with embedded_server() as server:``, then
+    ``server.target``): :class:`fapc.server.embedded.EmbeddedServer` ``(mode=mode)`` of
+    :func:`fapc.server.embedded.embedded_config` ``(**settings)``, imported only here."""
+    embedded = importlib.import_module(EMBEDDED_SERVER)
+    return embedded.EmbeddedServer(embedded.embedded_config(**settings), mode=mode)
 
 
 def _usage(group: list[str]) -> str:
