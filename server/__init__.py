@@ -23,7 +23,6 @@ _EXPORTS = {
     "LimitsConfig": "fapc.server.config",
     "MetricsConfig": "fapc.server.config",
     "ModelSettings": "fapc.server.config",
-    "SegmenterDefaults": "fapc.server.config",
     "ServerConfig": "fapc.server.config",
     "WorkersConfig": "fapc.server.config",
     "load_config": "fapc.server.config_load",

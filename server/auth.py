@@ -40,8 +40,8 @@ from typing import Any
 
 import grpc
 
+from fapc.config import read_yaml
 from fapc.server.config import AuthConfig
-from fapc.server.config_load import read_yaml
 
 log = logging.getLogger(__name__)
 

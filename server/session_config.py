@@ -5,6 +5,7 @@ settings they make."""
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import grpc
 
@@ -142,12 +143,10 @@ def check_resumed_limits(cfg: pb.SessionConfig, config: ServerConfig) -> None:
 
 def segmenter_config(cfg: pb.SessionConfig, k: Intrinsics, config: ServerConfig
                      ) -> SegmenterConfig:
-    seg = config.segmenter
-    return SegmenterConfig(
-        points_per_frame=int(cfg.points_per_frame), min_depth=cfg.min_depth,
-        max_depth=cfg.max_depth, neighbourhood=seg.neighbourhood,
-        feature_dtype=seg.feature_dtype, device="auto", max_points=int(cfg.max_points),
-        intrinsics=k, render=seg.label_render, pixel_sampling=seg.pixel_sampling,
+    """The server's segmenter settings with the session's own (``PER_SESSION`` and more)."""
+    return replace(
+        config.segmenter, points_per_frame=int(cfg.points_per_frame), min_depth=cfg.min_depth,
+        max_depth=cfg.max_depth, max_points=int(cfg.max_points), intrinsics=k,
         camera_axes=CAMERA_AXES[cfg.camera_axes],
         world_up=(cfg.world_up.x, cfg.world_up.y, cfg.world_up.z)
         if cfg.HasField("world_up") else None,

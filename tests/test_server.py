@@ -139,7 +139,7 @@ async def test_label_image_and_invalid_pose(model, scan, frames):
 async def test_label_image_is_the_segmenters_render_of_the_configured_kind(model, scan, frames,
                                                                           render):
     config = make_config()
-    config = replace(config, segmenter=replace(config.segmenter, label_render=render))
+    config = replace(config, segmenter=replace(config.segmenter, render=render))
     async with serving(model, config) as s:
         sid = await new_session(s.stub, scan, label_image=True)
         req = request(frames[0], sid)

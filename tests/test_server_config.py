@@ -63,9 +63,13 @@ def test_yaml_then_env_then_overrides(tmp_path):
     ({"limits.max_sessions": "many"}, "limits.max_sessions: cannot read 'many' as int"),
     ({"limits.max_sessions": "0"}, "limits.max_sessions must be >= 1"),
     ({"limits": "3"}, "limits: expected a mapping"),
-    ({"log_format": "xml"}, "log_format must be 'json' or 'text'"),
+    ({"log_format": "xml"}, "log_format must be one of 'json', 'text', got 'xml'"),
     ({"port": "70000"}, "port must be in 0..65535"),
-    ({"segmenter.label_render": "raytrace"}, "segmenter.label_render must be one of"),
+    ({"segmenter.label_render": "raytrace"}, "segmenter.render must be one of 'surface', "),
+    ({"segmenter.render": "raytrace"}, "segmenter.render must be one of 'surface', 'splat'"),
+    ({"segmenter.fusion_f2f": "maybe"}, "segmenter.fusion_f2f: cannot read 'maybe' as bool"),
+    ({"segmenter.intrinsics": "{fx: 1}"}, r"segmenter\.intrinsics: needs fy, cx, cy, width"),
+    ({"segmenter.world_up": "[0, 0, 1]"}, r"segmenter\.world_up: set by each session"),
     ({"segmenter.pixel_sampling": "nearest"}, "segmenter.pixel_sampling must be one of"),
     ({"segmenter.neighbourhood": "knn"}, "segmenter.neighbourhood must be one of"),
     ({"snapshots.store": "redis", "snapshots.ttl_s": "300"},
@@ -95,6 +99,32 @@ def test_yaml_then_env_then_overrides(tmp_path):
 def test_bad_settings_name_the_key(source, match):
     with pytest.raises(ValueError, match=match):
         load_config(env={}, overrides=source)
+
+
+def test_the_segmenter_section_is_the_segmenters_own_config(tmp_path):
+    """Every SegmenterConfig field is a session default (label_render, the name before
+    SegmenterConfig's render, still reads), and it reaches the sessions' segmenters."""
+    from fapc.data.frame import Intrinsics
+    from fapc.pipeline import SegmenterConfig
+    from fapc.server.session_config import segmenter_config
+    from fapc.v1 import service_pb2 as pb
+    from fapc.v1 import types_pb2 as tpb
+
+    path = tmp_path / "server.yaml"
+    path.write_text("segmenter: {label_render: splat, fusion_2d3d: false, seed: 3}\n")
+    config = load_config(path, env={})
+    assert config.segmenter == SegmenterConfig(render="splat", fusion_2d3d=False, seed=3)
+    for name in ("FAPC_SEGMENTER_LABEL_RENDER", "FAPC_SEGMENTER_RENDER"):
+        assert load_config(env={name: "splat"}).segmenter.render == "splat"
+        assert unknown_env({name: "splat"}) == {}
+    session = pb.SessionConfig(points_per_frame=100, min_depth=0.2, max_depth=5, max_points=9,
+                               camera_axes=tpb.CAMERA_AXES_OPENCV)
+    seg = segmenter_config(session, Intrinsics(50, 50, 15.5, 11.5, 32, 24), config)
+    assert (seg.render, seg.fusion_2d3d, seg.seed, seg.points_per_frame) == ("splat", False,
+                                                                             3, 100)
+    with pytest.raises(ValueError, match=r"label_render is the old name of segmenter\.render"):
+        load_config(env={}, overrides={"segmenter.label_render": "splat",
+                                       "segmenter.render": "surface"})
 
 
 def test_every_float_setting_is_checked():
@@ -177,10 +207,10 @@ def test_rules_across_settings_hold_for_the_merged_sources(tmp_path):
 
 
 @pytest.mark.parametrize("text, match", [
-    ("limits:\n  max_sessions: true\n", r"limits\.max_sessions: expected int, got True"),
-    ("grace_s: false\n", r"grace_s: expected float, got False"),
-    ("host: {a: 1}\n", r"host: expected str, got \{'a': 1\}"),
-    ("host: [a, b]\n", r"host: expected str, got \['a', 'b'\]"),
+    ("limits:\n  max_sessions: true\n", r"limits\.max_sessions must be an integer >= 1, got True"),
+    ("grace_s: false\n", r"grace_s must be a finite number >= 0, got False"),
+    ("host: {a: 1}\n", r"host must be a string, got \{'a': 1\}"),
+    ("host: [a, b]\n", r"host must be a string, got \['a', 'b'\]"),
     ("model:\n  weights:\n", r"model\.weights: no value given"),
 ])
 def test_yaml_values_of_the_wrong_kind_are_refused(tmp_path, text, match):

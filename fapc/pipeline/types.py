@@ -2,20 +2,23 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass
-from typing import Any, NamedTuple
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 
+from fapc.config import Positive, PositiveInt, check, choices, load
 from fapc.data.frame import Intrinsics
-from fapc.geometry.frames import CAMERA_AXES, unit_up
+from fapc.geometry.frames import CameraAxes, unit_up
 
-NEIGHBOURHOODS = ("octree", "euclidean")
-FEATURE_DTYPES = ("float16", "float32")
-DEVICES = ("auto", "cpu", "cuda")
-RENDERS = ("surface", "splat")  # label images: see fapc.pipeline.render
-PIXEL_SAMPLINGS = ("bilinear", "depth")  # 2D features at the sampled pixels
+Neighbourhood = Literal["octree", "euclidean"]
+FeatureDtype = Literal["float16", "float32"]
+Device = Literal["auto", "cpu", "cuda"]
+Render = Literal["surface", "splat"]  # label images: see fapc.pipeline.render
+PixelSampling = Literal["bilinear", "depth"]  # 2D features at the sampled pixels
+NEIGHBOURHOODS, FEATURE_DTYPES, DEVICES = choices(Neighbourhood), choices(FeatureDtype), \
+    choices(Device)
+RENDERS, PIXEL_SAMPLINGS = choices(Render), choices(PixelSampling)
 TIMING_KEYS = (
     "decode", "world", "encoder2d", "sampling", "tree_update", "neighbours", "point_conv",
     "memory_update", "total",
@@ -30,93 +33,60 @@ class FrameError(ValueError):
 class SegmenterConfig:
     """One scan's online segmentation settings (the network's own are in ModelConfig)."""
 
-    points_per_frame: int = 4096  # valid-depth pixels sampled per frame (paper train: 4096)
-    min_depth: float = 0.1  # metres; readings at or below are ignored
-    max_depth: float = 10.0  # metres; readings at or above are ignored
-    neighbourhood: str = "octree"  # "octree" (n-ring octants, paper) or "euclidean" (kNN)
+    points_per_frame: PositiveInt = 4096  # valid-depth pixels sampled per frame (paper: 4096)
+    min_depth: float = 0.1  # metres; readings at or below are ignored (0 <= min_depth)
+    max_depth: float = 10.0  # metres; readings at or above are ignored (min_depth < max_depth)
+    neighbourhood: Neighbourhood = "octree"  # "octree" (n-ring octants, paper) or "euclidean"
     fusion_2d3d: bool = True  # False: a point's 2D feature is only its latest observation
     fusion_f2f: bool = True  # False: no max with the stored lowest-uncertainty feature
-    feature_dtype: str = "float16"  # storage of per-point features in the map
-    device: str = "auto"  # "auto" (CUDA when available), "cpu" or "cuda"
+    feature_dtype: FeatureDtype = "float16"  # storage of per-point features in the map
+    device: Device = "auto"  # "auto" (CUDA when available), "cpu" or "cuda"
     seed: int = 0  # pixel sampling is a function of (seed, frame count)
-    max_points: int | None = None  # map point budget; new points beyond it are dropped
+    max_points: PositiveInt | None = None  # map point budget; new points beyond are dropped
     intrinsics: Intrinsics | None = None  # None: taken from the first frame, then enforced
     # global-local tree parameters (the paper's public code's values; docs/gltree.md)
-    interval_half_size: float = 0.035  # metres
-    fuse_threshold: float = 0.04  # metres, L1
-    octant_threshold: float = 0.15  # metres
+    interval_half_size: Positive = 0.035  # metres
+    fuse_threshold: Positive = 0.04  # metres, L1
+    octant_threshold: Positive = 0.15  # metres
     # a sampled pixel's 2D feature: "depth" (bilinear weighted by depth agreement, so
     # pixels beside a depth edge keep their side's features) or "bilinear"
-    pixel_sampling: str = "depth"
+    pixel_sampling: PixelSampling = "depth"
     # label image: "surface" (with the frame's depth, each pixel lifted to 3D takes the
     # vote of its nearest map points) or "splat" (z-buffer and fill in the image; cheaper)
-    render: str = "surface"
-    render_neighbours: int = 8  # "surface": map points voting for a pixel
-    render_radius_m: float = 0.08  # "surface": farthest voting point from the pixel's 3D point
+    render: Render = "surface"
+    render_neighbours: PositiveInt = 8  # "surface": map points voting for a pixel
+    render_radius_m: Positive = 0.08  # "surface": farthest voting point from the pixel's 3D point
     # label image ("splat"): a map point covers this many metres when splatted
-    splat_size_m: float = 0.04
+    splat_size_m: Positive = 0.04
     # label image: a projected point further than this from the frame's depth is occluded
-    occlusion_tolerance_m: float = 0.1
+    occlusion_tolerance_m: Positive = 0.1
     # the client's pose conventions (fapc.geometry.frames, docs/frames.md): camera axes of
     # the camera-to-world poses, "opencv" (x right, y down, z forward) or "opengl" (x right,
     # y up, looking down -z: ARKit, ARCore, WebXR)
-    camera_axes: str = "opencv"
+    camera_axes: CameraAxes = "opencv"
     # world up, a vector in world coordinates (normalised here): (0, 0, 1) for ScanNet,
     # TUM, ROS; (0, 1, 0) for ARKit, ARCore, WebXR; None: estimated from the frames
     world_up: tuple[float, float, float] | None = None
     # the floor's height along world_up, metres from the world origin; None: estimated
     floor_height: float | None = None
     # metres a camera is taken to be above the floor until a floor has been seen
-    camera_height_prior: float = 1.5
+    camera_height_prior: Positive = 1.5
 
     def __post_init__(self) -> None:
-        if not isinstance(self.points_per_frame, int) or self.points_per_frame < 1:
-            raise ValueError(f"points_per_frame must be an int >= 1, got {self.points_per_frame}")
-        if not 0 <= self.min_depth < self.max_depth:
-            raise ValueError(f"need 0 <= min_depth < max_depth, got {self.min_depth}, "
-                             f"{self.max_depth}")
-        for name, allowed in (("neighbourhood", NEIGHBOURHOODS),
-                              ("feature_dtype", FEATURE_DTYPES), ("device", DEVICES),
-                              ("render", RENDERS), ("pixel_sampling", PIXEL_SAMPLINGS)):
-            if getattr(self, name) not in allowed:
-                raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
-        if self.max_points is not None and self.max_points < 1:
-            raise ValueError(f"max_points must be None or >= 1, got {self.max_points}")
-        if self.splat_size_m <= 0 or self.occlusion_tolerance_m <= 0:
-            raise ValueError("splat_size_m and occlusion_tolerance_m must be > 0")
-        if not isinstance(self.render_neighbours, int) or self.render_neighbours < 1:
-            raise ValueError(f"render_neighbours must be an int >= 1, got {self.render_neighbours}")
-        if self.render_radius_m <= 0:
-            raise ValueError(f"render_radius_m must be > 0, got {self.render_radius_m}")
-        self._check_world()
-
-    def _check_world(self) -> None:
-        if self.camera_axes not in CAMERA_AXES:
-            raise ValueError(f"camera_axes must be one of {CAMERA_AXES}, "
-                             f"got {self.camera_axes!r}")
         if self.world_up is not None:  # normalised: frozen, so set through object
             object.__setattr__(self, "world_up", tuple(float(v) for v in unit_up(self.world_up)))
-        if self.floor_height is not None and not math.isfinite(self.floor_height):
-            raise ValueError(f"floor_height must be finite or None, got {self.floor_height}")
-        if not 0 < self.camera_height_prior < math.inf:
-            raise ValueError(f"camera_height_prior must be > 0 metres, "
-                             f"got {self.camera_height_prior}")
+        check(self)
+        if not 0 <= self.min_depth < self.max_depth:
+            raise ValueError(f"min_depth and max_depth: need 0 <= min_depth < max_depth, "
+                             f"got {self.min_depth:g} and {self.max_depth:g}")
 
     def to_dict(self) -> dict[str, Any]:
-        data = asdict(self)
-        if self.intrinsics is not None:
-            data["intrinsics"] = asdict(self.intrinsics)
-        return data
+        return asdict(self)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> SegmenterConfig:
-        data = dict(data)
-        unknown = set(data) - set(cls.__dataclass_fields__)
-        if unknown:
-            raise ValueError(f"unknown segmenter setting(s): {sorted(unknown)}")
-        if isinstance(data.get("intrinsics"), dict):
-            data["intrinsics"] = Intrinsics(**data["intrinsics"])
-        return cls(**data)
+        """Inverse of :meth:`to_dict` (a snapshot's or a weights file's record)."""
+        return load(cls, data, "segmenter.")
 
 
 class FrameOutput(NamedTuple):
