@@ -129,7 +129,10 @@ def describe(kind: Any) -> str:
         args = [a for a in get_args(kind) if a is not Ellipsis]
         count = "" if Ellipsis in get_args(kind) or origin is list else f"{len(args)} "
         item = describe(args[0]) if args else "anything"
-        return f"a list of {count}{item.removeprefix('a ').removeprefix('an ')}s"
+        for one, many in (("an integer", "integers"), ("a finite number", "finite numbers"),
+                          ("a string", "strings")):
+            item = item.replace(one, many, 1)
+        return f"a list of {count}{item}"
     if origin is dict or kind is dict:
         return "a mapping"
     return getattr(kind, "__name__", str(kind))
@@ -177,20 +180,21 @@ def _items_fit(value: Sequence[Any], args: tuple[Any, ...]) -> bool:
     return len(value) == len(args) and all(fits(v, k) for v, k in zip(value, args, strict=True))
 
 
-def check(obj: Any) -> None:
+def check(obj: Any, where: str = "") -> None:
     """``ValueError`` naming the first field of settings dataclass ``obj`` whose value is not
-    of its type: ``points_per_frame must be an integer >= 1, got 0``. A float field must
-    be finite (NaN passes every comparison; no setting has a use for infinity)."""
+    of its type: ``points_per_frame must be >= 1, got 0`` (``where`` before the name: the
+    section a class always stands in). A float field must be finite (NaN passes every
+    comparison; no setting has a use for infinity)."""
     hints = _hints(type(obj))
     for f in fields(obj):
-        value, (kind, extra) = getattr(obj, f.name), _strip(hints[f.name])
+        value, (kind, extra), name = getattr(obj, f.name), _strip(hints[f.name]), where + f.name
         if not _fits_type(value, kind):
             if _is_number(value) and not math.isfinite(value) and _wants_float(kind):
-                raise ValueError(f"{f.name} must be a finite number, got {value}")
-            raise ValueError(f"{f.name} must be {describe(hints[f.name])}, got {value!r}")
+                raise ValueError(f"{name} must be a finite number, got {value}")
+            raise ValueError(f"{name} must be {describe(hints[f.name])}, got {value!r}")
         for limit in _ranges(extra):
             if not limit.holds(value):
-                raise ValueError(f"{f.name} must be {limit}, got {value!r}")
+                raise ValueError(f"{name} must be {limit}, got {value!r}")
 
 
 def _wants_float(kind: Any) -> bool:
@@ -234,8 +238,18 @@ def load(base: T | type[T], data: Mapping[str, Any], where: str = "",
         raise ValueError(f"{where.rstrip('.') or cls.__name__}: needs {', '.join(missing)}")
     try:
         return cls(**values) if isinstance(base, type) else dataclasses.replace(base, **values)
-    except ValueError as e:  # a rule of the section: named from it unless it says where
-        raise ValueError(str(e) if str(e).startswith(where) else f"{where}{e}") from None
+    except ValueError as e:  # a rule of the section: its path before the names it gives
+        raise ValueError(_within(where, str(e))) from None
+
+
+def _within(where: str, message: str) -> str:
+    """``message`` of the section at ``where``, whose names may already start with the
+    section's own name or path (``model.`` + ``encoder.kind ...`` -> ``model.encoder...``)."""
+    parts = where.rstrip(".").split(".") if where else []
+    for k in range(len(parts)):
+        if message.startswith(".".join(parts[k:]) + "."):
+            return ".".join(parts[:k]) + ("." if k else "") + message
+    return where + message
 
 
 def _default(f: dataclasses.Field) -> Any:
