@@ -10,7 +10,8 @@ import cv2
 import numpy as np
 
 from fapc.data.frame import Frame
-from fapc.data.source import FrameSource, detect_format, labels_reason, open_source, scan_paths
+from fapc.data.readers import open_source
+from fapc.data.source import FrameSource, detect_format, labels_reason, scan_paths
 
 
 class Augment(NamedTuple):

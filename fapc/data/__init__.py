@@ -17,12 +17,12 @@ __all__ = [
 ]
 
 # Dataset readers (append-only below this line).
+from fapc.data.readers import open_source
 from fapc.data.source import (
     DatasetError,
     FrameSource,
     detect_format,
     labels_reason,
-    open_source,
     pose_conventions,
     scan_paths,
 )

@@ -8,7 +8,8 @@ import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from fapc.data.source import FrameSource, detect_format, labels_reason, open_source
+from fapc.data.readers import open_source
+from fapc.data.source import FrameSource, detect_format, labels_reason
 
 
 @dataclass(frozen=True)

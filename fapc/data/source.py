@@ -163,25 +163,3 @@ def labels_reason(source: FrameSource) -> str:
     if reason:
         return str(reason)
     return "NYU40 label images" if source.has_labels else "no label images"
-
-
-def open_source(path: str | Path, *, label_map: str | Path | np.ndarray | None = None,
-                **options: Any) -> FrameSource:
-    """Open the scan at ``path`` with the reader of its format; ``options`` go to the reader.
-
-    ``label_map`` is what a ScanNet export's label images hold (``ScanNetReader``: a
-    ``scannetv2-labels.combined.tsv`` path, ``"nyu40"``, or None to find out); the other
-    formats carry no label images, so it is not passed to their readers.
-    """
-    fmt = detect_format(path)
-    if fmt == "scannet":
-        from fapc.data.scannet import ScanNetReader
-
-        return ScanNetReader(path, label_map=label_map, **options)
-    if fmt == "sens":
-        from fapc.data.sens import SensReader
-
-        return SensReader(path, **options)
-    from fapc.data.tum import TumReader
-
-    return TumReader(path, **options)

@@ -44,10 +44,10 @@ def dump(tree) -> bytes:
     return buf.getvalue()
 
 
-def load(data: bytes):
-    """The GLTree held by ``data`` (from ``dump``); ValueError if it is not a snapshot, or
-    one of a layout this code does not read (an array missing, a config field unknown:
-    another release wrote it), naming what differs."""
+def load(data: bytes, tree_class: type):
+    """The ``tree_class`` (GLTree) held by ``data`` (from ``dump``); ValueError if it is
+    not a snapshot, or one of a layout this code does not read (an array missing, a config
+    field unknown: another release wrote it), naming what differs."""
     if not isinstance(data, bytes | bytearray | memoryview) or bytes(data[:8]) != MAGIC:
         raise ValueError("data is not a GLTree snapshot (bad magic)")
     try:
@@ -56,7 +56,7 @@ def load(data: bytes):
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
         raise ValueError(f"GLTree snapshot is not a readable .npz: {e}") from None
     try:
-        return _restore(arrays)
+        return _restore(arrays, tree_class)
     except KeyError as e:
         raise ValueError(f"GLTree snapshot has no {e.args[0]!r} (written by a release with "
                          f"another layout)") from None
@@ -64,13 +64,12 @@ def load(data: bytes):
         raise ValueError(f"GLTree snapshot's config does not fit this release: {e}") from None
 
 
-def _restore(arrays: dict[str, np.ndarray]):
-    """The GLTree of ``load``'s arrays (KeyError, TypeError: another layout)."""
-    from .tree import GLTree
-
+def _restore(arrays: dict[str, np.ndarray], tree_class: type):
+    """The GLTree (of ``tree_class``) of ``load``'s arrays (KeyError, TypeError: another
+    layout)."""
     config = GLTreeConfig(**json.loads(arrays["config"].tobytes()))
     n, cells, refused, frames = (int(v) for v in arrays["counters"])
-    tree = GLTree(dataclasses.replace(config, initial_capacity=max(n, 1)))
+    tree = tree_class(dataclasses.replace(config, initial_capacity=max(n, 1)))
     for name in tree._points.columns:
         tree._points[name][:n] = arrays[f"point/{name}"]
     for meta in json.loads(arrays["slots"].tobytes()):

@@ -21,7 +21,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from . import box, kernels, neighbours
+from . import box, kernels, neighbours, snapshot
 from .config import GLTreeConfig
 from .hashgrid import EMPTY, rehash
 from .intervals import MAX_OFFSET, cell_order, frame_offsets
@@ -344,16 +344,12 @@ class GLTree:
 
     def to_bytes(self) -> bytes:
         """Exact snapshot of the whole structure, slots included (see ``snapshot.py``)."""
-        from .snapshot import dump
-
-        return dump(self)
+        return snapshot.dump(self)
 
     @classmethod
     def from_bytes(cls, data: bytes) -> GLTree:
         """The tree a ``to_bytes`` snapshot holds."""
-        from .snapshot import load
-
-        return load(data)
+        return snapshot.load(data, cls)
 
 
 def _grow_cols(a: np.ndarray, size: int) -> np.ndarray:

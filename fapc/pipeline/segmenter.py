@@ -10,7 +10,7 @@ import torch
 
 from fapc.data.frame import Frame, Intrinsics
 from fapc.geometry import PixelPoints, backproject, valid_pixels
-from fapc.geometry.frames import opencv_pose
+from fapc.geometry.frames import WorldInfo, opencv_pose
 from fapc.gltree import GLTree, GLTreeConfig, Neighbourhood
 from fapc.model import (
     FAPCNet,
@@ -25,7 +25,7 @@ from fapc.pipeline.checks import check_frame
 from fapc.pipeline.fusion import f2f_fuse, fuse_2d3d, gather_neighbourhood, scatter_max
 from fapc.pipeline.render import render_labels
 from fapc.pipeline.types import FrameError, FrameOutput, MapPoints, SegmenterConfig, empty_points
-from fapc.pipeline.world import WorldFrame, WorldInfo, WorldPlan, WorldSettings
+from fapc.pipeline.world import WorldFrame, WorldPlan, WorldSettings
 
 
 class _Step(NamedTuple):
