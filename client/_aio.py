@@ -155,13 +155,6 @@ class AsyncResilientStream(ResumingHandle, AsyncIterator[codec.FrameResult]):
         await self._results.aclose()  # type: ignore[attr-defined]
 
 
-class _End:
-    """The source is exhausted (``error``: it failed)."""
-
-    def __init__(self, error: Exception | None = None):
-        self.error = error
-
-
 class _Driver:
     """The I/O of an asyncio stream: the producer, the calls, the sleeps, the resumes."""
 
@@ -170,7 +163,8 @@ class _Driver:
                  frames: Frames):
         self._start, self._resume_session = start, resume  # a StreamFrames call, a resume
         self._core, self._frames = core, frames
-        self._queue: asyncio.Queue[pb.FrameRequest | _End] | None = None  # made in the loop
+        # the producer's requests, then None (the source's end) or the error it raised
+        self._queue: asyncio.Queue[pb.FrameRequest | Exception | None] | None = None
         self._acked: asyncio.Event | None = None
 
     async def _produce(self) -> None:
@@ -179,14 +173,14 @@ class _Driver:
         try:
             async for frame in frames_async(self._frames):
                 await self._queue.put(await asyncio.to_thread(self._core.enc.request, frame))
-            await self._queue.put(_End())
+            await self._queue.put(None)
         except Exception as e:
-            await self._queue.put(_End(e))
+            await self._queue.put(e)
 
     async def run(self) -> AsyncIterator[codec.FrameResult]:
         """The results; closing this generator cancels the call in progress."""
         after = -1
-        self._queue, self._acked = asyncio.Queue(maxsize=1), asyncio.Event()
+        self._queue, self._acked = asyncio.Queue(maxsize=1), asyncio.Event()  # in the loop
         producer = asyncio.create_task(self._produce())
         try:
             while True:
@@ -240,9 +234,9 @@ class _Driver:
             self._acked.clear()
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(self._acked.wait(), 0.1)
-        item = _End() if self._core.exhausted else await self._queue.get()  # loses nothing
-        if isinstance(item, _End):
-            self._core.end_of_source(call, item.error)
+        item = None if self._core.exhausted else await self._queue.get()  # loses nothing
+        if item is None or isinstance(item, Exception):
+            self._core.end_of_source(call, item)
             return None
         self._core.window.put(item)  # no await in between: held before anything else runs
         return item

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, Literal, TypeVar, get_args
 
 import numpy as np
 
@@ -37,9 +37,10 @@ STATUS_NAMES = {
     pb.FRAME_STATUS_SKIPPED: "skipped",
     pb.FRAME_STATUS_REJECTED: "rejected",
 }
-COLOR_ENCODINGS = ("jpeg", "png", "raw")
+ColorEncoding = Literal["jpeg", "png", "raw"]
+DepthEncoding = Literal["png", "raw"]
+COLOR_ENCODINGS, DEPTH_ENCODINGS = get_args(ColorEncoding), get_args(DepthEncoding)
 T = TypeVar("T")
-DEPTH_ENCODINGS = ("png", "raw")
 
 
 @dataclass(frozen=True)

@@ -3,17 +3,18 @@ session streams (read or rendered once, renumbered 0..M-1, resized)."""
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, replace
-from typing import Any
+from typing import Annotated, Any, Literal
 
 import cv2
 import numpy as np
 
-from fapc.client._codec import COLOR_ENCODINGS, DEPTH_ENCODINGS
+from fapc.client._codec import ColorEncoding, DepthEncoding
+from fapc.config import Between, Count, Positive, PositiveInt, check, choices
 from fapc.data.frame import Frame
 
-POLICIES = ("all", "latest")
+Policy = Literal["all", "latest"]
+POLICIES = choices(Policy)
 UINT32_MAX = 2**32 - 1  # SessionConfig.points_per_frame is a uint32
 DEFAULT_TIMEOUT_S = 60.0  # --timeout: a stalled server ends a session's stream after this
 DEFAULT_IN_FLIGHT = 2  # unpaced runs: a closed loop, as a live client keeps it
@@ -23,55 +24,38 @@ DEFAULT_IN_FLIGHT = 2  # unpaced runs: a closed loop, as a live client keeps it
 class LoadConfig:
     """One load test run."""
 
-    sessions: int = 1  # concurrent sessions, each on its own channel
-    frames: int = 50  # frames streamed per session, warm-up included
-    warmup: int = 5  # first results of each session left out of the figures
-    fps: float | None = None  # target frames per second per session (open loop: latency from
-    #                           each frame's scheduled send time); None = as fast as it can
-    policy: str = "all"  # the sessions' backlog policy: "all" or "latest"
-    encoding: str = "jpeg"  # colour on the wire: jpeg, png, raw
-    depth_encoding: str = "png"  # depth on the wire: png (16-bit), raw
-    in_flight: int | None = None  # frames sent but unanswered at most per session; 0 = no
+    sessions: PositiveInt = 1  # concurrent sessions, each on its own channel
+    frames: PositiveInt = 50  # frames streamed per session, warm-up included
+    warmup: Count = 5  # first results of each session left out of the figures (< frames)
+    fps: Positive | None = None  # target frames per second per session (open loop: latency
+    #                              from each frame's scheduled send time); None = at once
+    policy: Policy = "all"  # the sessions' backlog policy: "all" or "latest"
+    encoding: ColorEncoding = "jpeg"  # colour on the wire: jpeg, png, raw
+    depth_encoding: DepthEncoding = "png"  # depth on the wire: png (16-bit), raw
+    in_flight: Count | None = None  # frames sent but unanswered at most per session; 0 = no
     #   client limit (gRPC flow control and the server's queue only); None = the default:
     #   DEFAULT_IN_FLIGHT unpaced (a closed loop), 0 with fps (an open loop: the server
     #   gets the offered rate, its backlog policy decides what waits)
-    points_per_frame: int = 0  # SessionConfig.points_per_frame; 0 = the server's default
-    timeout: float = DEFAULT_TIMEOUT_S  # seconds a session waits at most for its next result
-    #                                     (and for each unary call); then DEADLINE_EXCEEDED
+    # SessionConfig.points_per_frame; 0 = the server's default
+    points_per_frame: Annotated[int, Between(0, UINT32_MAX)] = 0
+    timeout: Positive = DEFAULT_TIMEOUT_S  # seconds a session waits at most for its next
+    #                                       result (and each unary call); then DEADLINE_EXCEEDED
     data: str | None = None  # a ScanNet export, .sens file or TUM folder; None = synthetic
     seed: int = 0  # synthetic scan seed
-    width: int = 0  # frames resized to width x height (synthetic: rendered); 0 = native
-    height: int = 0
+    width: Count = 0  # frames resized to width x height (synthetic: rendered); 0 = native
+    height: Count = 0
     progress: bool = True  # live progress bar on stderr
 
     def __post_init__(self) -> None:
-        if self.sessions < 1:
-            raise ValueError(f"sessions must be >= 1, got {self.sessions}")
-        if self.frames < 1:
-            raise ValueError(f"frames must be >= 1, got {self.frames}")
-        if not 0 <= self.warmup < self.frames:
-            raise ValueError(f"warmup must be in 0..frames-1, got {self.warmup}")
         if self.in_flight is None:
             object.__setattr__(self, "in_flight", DEFAULT_IN_FLIGHT if self.fps is None else 0)
-        if self.in_flight < 0:
-            raise ValueError(f"in_flight must be >= 0, got {self.in_flight}")
-        if self.fps is not None and not (self.fps > 0 and math.isfinite(self.fps)):
-            raise ValueError(f"fps must be a finite number > 0 or None (as fast as possible), "
-                             f"got {self.fps}")
-        if not 0 <= self.points_per_frame <= UINT32_MAX:
-            raise ValueError(f"points_per_frame must be in 0..{UINT32_MAX} (0 = the server's "
-                             f"default), got {self.points_per_frame}")
-        if not (self.timeout > 0 and math.isfinite(self.timeout)):
-            raise ValueError(f"timeout must be a number of seconds > 0, got {self.timeout}")
+        check(self)
+        if self.warmup >= self.frames:
+            raise ValueError(f"warmup must be in 0..frames-1, got {self.warmup}")
         if self.fps is not None and self.timeout * self.fps <= 1:
             raise ValueError(f"timeout must be longer than a frame interval (1/fps = "
                              f"{1 / self.fps:g} s), got {self.timeout}")
-        for name, value, allowed in (("policy", self.policy, POLICIES),
-                                     ("encoding", self.encoding, COLOR_ENCODINGS),
-                                     ("depth_encoding", self.depth_encoding, DEPTH_ENCODINGS)):
-            if value not in allowed:
-                raise ValueError(f"{name} must be one of {allowed}, got {value!r}")
-        if (self.width == 0) != (self.height == 0) or self.width < 0 or self.height < 0:
+        if (self.width == 0) != (self.height == 0):
             raise ValueError(f"width and height must both be > 0 or both 0, got "
                              f"{self.width}x{self.height}")
 

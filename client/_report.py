@@ -1,5 +1,5 @@
-"""What a load test measured: per-frame samples -> statistics and a JSON report (its text:
-:mod:`fapc.client._report_text`, its picture: :mod:`fapc.client._report_plot`).
+"""What a load test measured: per-frame samples -> statistics and a JSON report (what a
+person sees of it, text and picture: :mod:`fapc.client._report_view`).
 
 Definitions used throughout (docs/loadtest.md repeats them):
 
@@ -42,15 +42,15 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from fapc.client._report_text import (
-    compare_text,  # noqa: F401 (the load tester reads the text from here)
-    one_line,
-    summary_text,  # noqa: F401
-)
-
 REPORT_FORMAT = 2  # bumped when the JSON layout changes (2: latency from the schedule)
 STATUSES = ("processed", "dropped", "skipped", "rejected")
 MESSAGE_CHARS = 500  # an error message is cut here in the report
+
+
+def one_line(text: str, chars: int) -> str:
+    """``text`` on one line, cut to at most ``chars`` characters (ending "...")."""
+    text = " ".join(text.split())
+    return text if len(text) <= chars else text[:chars - 3] + "..."
 
 
 class Percentiles(NamedTuple):

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import sys
 import threading
@@ -31,14 +30,15 @@ import time
 from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 from fapc.client import _cli
 from fapc.client._client import Client
-from fapc.client._codec import COLOR_ENCODINGS, MapData, Session
+from fapc.client._codec import COLOR_ENCODINGS, ColorEncoding, MapData, Session
 from fapc.client._demo_report import StreamStats, figures, miou_lines, summary_lines
 from fapc.client._errors import FapcError
 from fapc.client._topview import ground_truth_points, write_picture
+from fapc.config import Between, Count, Positive, PositiveInt, check
 from fapc.data.frame import Frame
 
 DEFAULT_OUT = "fapc-demo"
@@ -52,16 +52,16 @@ class DemoConfig:
     # what a ScanNet export's label images hold: scannetv2-labels.combined.tsv, "nyu40",
     # or None to find out from the scan (fapc.data.scannet_labels)
     label_map: str | None = None
-    frames: int = 60  # frames streamed at most (synthetic: frames rendered)
-    stride: int = 1  # --data: every stride-th frame
-    width: int = 320  # synthetic render size; --data: resized to it when `resize`
-    height: int = 240
+    frames: PositiveInt = 60  # frames streamed at most (synthetic: frames rendered)
+    stride: PositiveInt = 1  # --data: every stride-th frame
+    width: Annotated[int, Between(8)] = 320  # synthetic render size; --data: resized to it
+    height: Annotated[int, Between(8)] = 240  # when `resize`
     resize: bool = False  # --data: resize frames to width x height
     seed: int = 0  # synthetic scan seed
-    fps: float | None = None  # target FPS; None = as fast as the server answers
-    in_flight: int = 2  # frames sent but unanswered at most (0 = no client limit)
-    encoding: str = "jpeg"  # colour on the wire
-    points_per_frame: int = 0  # 0 = the server's default
+    fps: Positive | None = None  # target FPS; None = as fast as the server answers
+    in_flight: Count = 2  # frames sent but unanswered at most (0 = no client limit)
+    encoding: ColorEncoding = "jpeg"  # colour on the wire
+    points_per_frame: Count = 0  # 0 = the server's default
     weights: str | None = None  # None = the shipped weights (untrained if missing)
     target: str | None = None  # HOST:PORT of a running server; None = start an embedded one
     out: str = DEFAULT_OUT  # output folder
@@ -69,17 +69,7 @@ class DemoConfig:
     progress: bool = True
 
     def __post_init__(self) -> None:
-        if self.frames < 1 or self.stride < 1:
-            raise ValueError(f"frames and stride must be >= 1, got {self.frames}, {self.stride}")
-        if self.width < 8 or self.height < 8:
-            raise ValueError(f"width and height must be >= 8, got {self.width}x{self.height}")
-        if self.in_flight < 0:
-            raise ValueError(f"in_flight must be >= 0, got {self.in_flight}")
-        if self.fps is not None and not (self.fps > 0 and math.isfinite(self.fps)):
-            raise ValueError(f"fps must be a finite number > 0 or None (as fast as the "
-                             f"server answers), got {self.fps}")
-        if self.encoding not in COLOR_ENCODINGS:
-            raise ValueError(f"encoding must be one of {COLOR_ENCODINGS}, got {self.encoding!r}")
+        check(self)
         if self.target is not None and self.weights is not None:
             raise ValueError("weights: for the embedded server only, not with a target")
 

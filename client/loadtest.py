@@ -32,6 +32,7 @@ import numpy as np
 
 from fapc.client import _cli
 from fapc.client import _report as report_mod
+from fapc.client import _report_view as view
 from fapc.client._aio import AsyncClient
 from fapc.client._codec import COLOR_ENCODINGS, DEPTH_ENCODINGS, FrameResult
 from fapc.client._errors import DeadlineExceeded, FapcError
@@ -339,7 +340,7 @@ def _compare(paths: Sequence[str]) -> int:
         print(f"fapc-loadtest: {e}", file=sys.stderr)
         return 2
     print(f"A = {paths[0]}\nB = {paths[1]}\n")
-    print(report_mod.compare_text(a, b))
+    print(view.compare_text(a, b))
     return 0
 
 
@@ -381,13 +382,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (OSError, ValueError) as e:  # the dataset could not be read
         print(f"fapc-loadtest: {e}", file=sys.stderr)
         return 2
-    print(report_mod.summary_text(report))
+    print(view.summary_text(report))
     if args.json:
         print(f"report: {report_mod.write_json(report, args.json)}")
     if args.plot:
-        from fapc.client._report_plot import plot_report
-
-        print(f"plot: {plot_report(report, args.plot)}")
+        print(f"plot: {view.plot_report(report, args.plot)}")
     agg = report["aggregate"]
     return 0 if agg["processed"] > 0 and not agg["errors"] else 1
 

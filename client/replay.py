@@ -9,15 +9,17 @@ Both clients use these pieces (the streams themselves: :mod:`fapc.client._stream
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import itertools
 import math
 import time
 from collections.abc import AsyncIterable, AsyncIterator, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Annotated, Any, NamedTuple
 
-from fapc.client._codec import COLOR_ENCODINGS, DEPTH_ENCODINGS, frame_request
+from fapc.client._codec import ColorEncoding, DepthEncoding, frame_request
+from fapc.config import Between, Positive, check
 from fapc.data.frame import Frame, Intrinsics
 from fapc.v1 import service_pb2 as pb
 
@@ -134,30 +136,20 @@ class SendClock:
 class Encoding:
     """How frames go on the wire."""
 
-    color: str = "jpeg"  # jpeg, png or raw
-    depth: str = "png"  # png (16-bit) or raw uint16
-    depth_scale: float = 0.001  # metres per depth unit
-    jpeg_quality: int = 90
+    encoding: ColorEncoding = "jpeg"  # colour: jpeg, png or raw
+    depth_encoding: DepthEncoding = "png"  # png (16-bit) or raw uint16
+    depth_scale: Positive = 0.001  # metres per depth unit
+    jpeg_quality: Annotated[int, Between(0, 100)] = 90
     want_label_image: bool = False  # ask for every frame's label image
 
     def __post_init__(self) -> None:
         # checked here, before the call starts: an error inside gRPC's request thread
         # would only surface as a cancelled call
-        if self.color not in COLOR_ENCODINGS:
-            raise ValueError(f"encoding must be one of {COLOR_ENCODINGS}, got {self.color!r}")
-        if self.depth not in DEPTH_ENCODINGS:
-            raise ValueError(f"depth_encoding must be one of {DEPTH_ENCODINGS}, got "
-                             f"{self.depth!r}")
-        if not self.depth_scale > 0:
-            raise ValueError(f"depth_scale must be > 0 metres, got {self.depth_scale}")
-        if not 0 <= self.jpeg_quality <= 100:
-            raise ValueError(f"jpeg_quality must be in 0..100, got {self.jpeg_quality}")
+        check(self)
 
     def request(self, frame: Frame) -> pb.FrameRequest:
         """``frame`` as a request (without the session id, which a call's first carries)."""
-        return frame_request(frame, encoding=self.color, depth_encoding=self.depth,
-                             depth_scale=self.depth_scale, jpeg_quality=self.jpeg_quality,
-                             want_label_image=self.want_label_image)
+        return frame_request(frame, **dataclasses.asdict(self))
 
 
 @dataclass

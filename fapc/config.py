@@ -189,7 +189,7 @@ def check(obj: Any, where: str = "") -> None:
     for f in fields(obj):
         value, (kind, extra), name = getattr(obj, f.name), _strip(hints[f.name]), where + f.name
         if not _fits_type(value, kind):
-            if _is_number(value) and not math.isfinite(value) and _wants_float(kind):
+            if _is_number(value) and not math.isfinite(value) and kind is float:
                 raise ValueError(f"{name} must be a finite number, got {value}")
             raise ValueError(f"{name} must be {describe(hints[f.name])}, got {value!r}")
         for limit in _ranges(extra):

@@ -26,9 +26,8 @@ from fapc.client._report import (
     percentiles,
     read_json,
     session_stats,
-    summary_text,
 )
-from fapc.client._report_plot import report_figure
+from fapc.client._report_view import report_figure, summary_text
 from fapc.client.loadtest import (
     LoadConfig,
     build_parser,
