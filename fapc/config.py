@@ -148,28 +148,21 @@ def _ranges(extra: tuple[Any, ...]) -> list[Between]:
     return [c for c in extra if isinstance(c, Between)]
 
 
+_SCALARS = {Any: lambda v: True, float: lambda v: _is_number(v) and math.isfinite(v),
+            int: _is_int, bool: lambda v: isinstance(v, bool), type(None): lambda v: v is None}
+
+
 def _fits_type(value: Any, kind: Any) -> bool:
-    if kind is Any:
-        ok = True
-    elif kind is float:
-        ok = _is_number(value) and math.isfinite(value)
-    elif kind is int:
-        ok = _is_int(value)
-    elif kind is bool:
-        ok = isinstance(value, bool)
-    elif kind is type(None):
-        ok = value is None
-    elif get_origin(kind) is Literal:
-        ok = any(value == c and isinstance(value, type(c)) for c in get_args(kind))
-    elif _is_union(kind):
-        ok = any(fits(value, k) for k in get_args(kind))
-    elif get_origin(kind) in (list, tuple):
-        ok = isinstance(value, list | tuple) and _items_fit(value, get_args(kind))
-    elif get_origin(kind) is dict or kind is dict:
-        ok = isinstance(value, Mapping)
-    else:
-        ok = isinstance(value, kind)
-    return ok
+    origin = get_origin(kind)
+    if kind in _SCALARS:
+        return _SCALARS[kind](value)
+    if origin is Literal:
+        return any(value == c and isinstance(value, type(c)) for c in get_args(kind))
+    if _is_union(kind):
+        return any(fits(value, k) for k in get_args(kind))
+    if origin in (list, tuple):
+        return isinstance(value, list | tuple) and _items_fit(value, get_args(kind))
+    return isinstance(value, Mapping) if dict in (origin, kind) else isinstance(value, kind)
 
 
 def _items_fit(value: Sequence[Any], args: tuple[Any, ...]) -> bool:
@@ -197,14 +190,10 @@ def check(obj: Any, where: str = "") -> None:
                 raise ValueError(f"{name} must be {limit}, got {value!r}")
 
 
-def _wants_float(kind: Any) -> bool:
+def _wants(kind: Any, number: type) -> bool:
+    """Whether ``kind`` (a union: one of its types) is ``number`` (int or float)."""
     kind = _strip(kind)[0]
-    return kind is float or (_is_union(kind) and any(_wants_float(k) for k in get_args(kind)))
-
-
-def _wants_int(kind: Any) -> bool:
-    kind = _strip(kind)[0]
-    return kind is int or (_is_union(kind) and any(_wants_int(k) for k in get_args(kind)))
+    return kind is number or (_is_union(kind) and any(_wants(k, number) for k in get_args(kind)))
 
 
 # ---------------------------------------------------------------- loading mappings
@@ -289,11 +278,11 @@ def _value(value: Any, kind: Any, current: Any, path: str,
         return load(base, value, f"{path}.", renamed)
     if settings and len(options) == 1:
         raise ValueError(f"{path}: expected a mapping of settings, got {value!r}")
-    if _is_int(value) and _wants_float(kind) and not _wants_int(kind):
+    if _is_int(value) and _wants(kind, float) and not _wants(kind, int):
         return float(value)
     if isinstance(value, list) and any(get_origin(_strip(k)[0]) is tuple for k in options):
         return tuple(value)
-    if _wants_int(kind) and isinstance(value, float) and value.is_integer():
+    if _wants(kind, int) and isinstance(value, float) and value.is_integer():
         return int(value)
     return value
 
