@@ -185,14 +185,11 @@ def session_config(
     ``camera_axes`` of the poses ("opencv" or "opengl"), ``world_up`` (a direction in the
     poses' world; None: the server estimates it) and ``floor_height`` (metres along it;
     None: estimated): docs/frames.md says what each source needs."""
-    if backlog not in BACKLOGS:
-        raise ValueError(f"backlog must be one of {sorted(BACKLOGS)}, got {backlog!r}")
-    if frame_errors not in FRAME_ERRORS:
-        choices = sorted(FRAME_ERRORS)
-        raise ValueError(f"frame_errors must be one of {choices}, got {frame_errors!r}")
-    if camera_axes not in CAMERA_AXES:
-        raise ValueError(f"camera_axes must be one of {sorted(CAMERA_AXES)}, "
-                         f"got {camera_axes!r}")
+    for name, value, known in (("backlog", backlog, BACKLOGS),
+                               ("frame_errors", frame_errors, FRAME_ERRORS),
+                               ("camera_axes", camera_axes, CAMERA_AXES)):
+        if value not in known:
+            raise ValueError(f"{name} must be one of {sorted(known)}, got {value!r}")
     return pb.SessionConfig(
         intrinsics=intrinsics_to_pb(intrinsics),
         depth_scale=depth_scale,

@@ -1,28 +1,14 @@
 """What a ``StreamFrames`` stream decides, without its I/O: both clients drive it.
 
-A stream carries one session's frames over one ``StreamFrames`` call, or, with a
-:class:`ReconnectPolicy`, over as many as it takes. When a call ends ``UNAVAILABLE`` — the
-server drains (its trailing metadata says ``x-fapc-resume: 1``) or the connection is lost
-— the driver waits with exponential backoff, calls ``ResumeSession`` through the same
-channel (so any replica behind the target, or the next address of a multi-address target,
-can answer), and re-sends the frames after the session's ``last_frame_index`` from the
-window.
-
-The window holds every frame sent and not yet covered by a durable snapshot
-(``FrameResult.snapshot_index``), at most ``window_frames`` of them: frames not yet
-acknowledged are always kept (sending waits for acknowledgements when the window is full
-of them), acknowledged ones are let go oldest first. After a crash (SIGKILL: no final
-snapshot) the session resumes from its last snapshot; acknowledged frames after it that
-the window still holds are re-sent, the others are lost and counted in
-:class:`Recovery`.
-
-What the caller is given: results in increasing frame index, each index at most once.
-A frame taken from the source whose result is never yielded is, unless the stream
-raised, counted in ``recovery.unanswered_indices``: the server fused it (the resume's
-``last_frame_index`` covers it) but the connection ended before its result arrived, and
-the server keeps no results to fetch again — the map has the frame, the caller never saw
-its labels. A yielded frame may still be missing from the resumed map: that is
-``recovery.lost_indices`` (after a crash, see above). Both are logged as warnings.
+A stream carries one session's frames over one call, or, with a :class:`ReconnectPolicy`,
+over as many as it takes: when a call ends ``UNAVAILABLE`` (a drain, a lost connection)
+the driver waits with backoff, calls ``ResumeSession`` through the same channel and
+re-sends the frames after the session's ``last_frame_index`` from the window: every
+frame sent and not yet in a durable snapshot (``FrameResult.snapshot_index``), at most
+``window_frames``; unacknowledged frames are always kept (sending waits when the window
+is full of them). The caller is given results in increasing frame index, each at most
+once; :class:`Recovery` counts what resumes cost: frames lost from the resumed state and
+frames fused but never answered (docs/sessions.md, "The client", says when each happens).
 
 The drivers (:class:`fapc.client.ResilientStream`, :class:`fapc.client.AsyncResilientStream`)
 only move messages: the calls, the sleeps, taking frames from the source. Everything
