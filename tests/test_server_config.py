@@ -127,6 +127,16 @@ def test_the_segmenter_section_is_the_segmenters_own_config(tmp_path):
                                        "segmenter.render": "surface"})
 
 
+def test_reading_the_config_loads_no_torch():
+    """The segmenter section is SegmenterConfig: its package imported torch (2 s) with it."""
+    code = ("import sys\nfrom fapc.server.config_load import load_config\n"
+            "load_config(env={}, overrides={'segmenter.render': 'splat'})\n"
+            "print('torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout
+    assert out.strip() == "False"
+
+
 def test_every_float_setting_is_checked():
     assert {"limits.idle_timeout_s", "grace_s", "auth.max_fps", "auth.burst_s",
             "snapshots.every_s", "snapshots.fence_check_s", "snapshots.ttl_s",
