@@ -29,6 +29,7 @@ import difflib
 import functools
 import math
 import numbers
+import re
 import types
 import typing
 from collections.abc import Iterator, Mapping, Sequence
@@ -57,13 +58,19 @@ class Between:
             return False
         return self.high is None or value <= self.high
 
-    def __str__(self) -> str:
+    def text(self, numbers: bool = False) -> str:
+        """The range in words: ``>= 1``, ``in 0..65535``; of ``numbers`` (floats): ``a
+        finite number >= 0``, ``a finite number in [0, 1]``."""
         low, high = _number(self.low), _number(self.high)
         if self.low is not None and self.high is not None:
-            return f"in {low}..{high}"
-        if self.low is not None:
-            return f"{'>' if self.above else '>='} {low}"
-        return f"at most {high}"
+            span = f"in [{low}, {high}]" if numbers else f"in {low}..{high}"
+        elif self.low is not None:
+            span = f"{'>' if self.above else '>='} {low}"
+        else:
+            span = f"at most {high}"
+        if numbers:  # a closed interval holds finite numbers only
+            return f"a number {span}" if self.high is not None else f"a finite number {span}"
+        return span
 
 
 def _number(value: float | None) -> str:
@@ -113,23 +120,23 @@ def _is_union(kind: Any) -> bool:
 
 
 def describe(kind: Any) -> str:
-    """What a value of ``kind`` must be, in words ("an integer >= 1", "one of 'a', 'b'")."""
-    kind, extra = _strip(kind)
-    limits = "".join(f" {c}" for c in extra if isinstance(c, Between))
-    words = {float: "a finite number", int: "an integer", bool: "true or false",
-             str: "a string", type(None): "null", Any: "anything"}
+    """What a value of ``kind`` must be, in words ("an integer", "one of ('a', 'b')");
+    its range is :meth:`Between.text`'s."""
+    kind = _strip(kind)[0]
+    words = {float: "a number", int: "an integer", bool: "true or false", str: "a string",
+             type(None): "null", Any: "anything"}
     if kind in words:
-        return words[kind] + limits
+        return words[kind]
     origin = get_origin(kind)
     if origin is Literal:
-        return "one of " + ", ".join(repr(c) for c in get_args(kind))
+        return f"one of {get_args(kind)!r}"
     if _is_union(kind):
         return " or ".join(describe(k) for k in get_args(kind))
     if origin in (list, tuple):
         args = [a for a in get_args(kind) if a is not Ellipsis]
         count = "" if Ellipsis in get_args(kind) or origin is list else f"{len(args)} "
         item = describe(args[0]) if args else "anything"
-        for one, many in (("an integer", "integers"), ("a finite number", "finite numbers"),
+        for one, many in (("an integer", "integers"), ("a number", "numbers"),
                           ("a string", "strings")):
             item = item.replace(one, many, 1)
         return f"a list of {count}{item}"
@@ -139,20 +146,22 @@ def describe(kind: Any) -> str:
 
 
 def fits(value: Any, kind: Any) -> bool:
-    """Whether ``value`` is of ``kind`` (ranges and finiteness included)."""
+    """Whether ``value`` is of ``kind`` (a float finite, ranges included)."""
     kind, extra = _strip(kind)
-    return _fits_type(value, kind) and all(c.holds(value) for c in _ranges(extra))
+    finite = kind is not float or (_is_number(value) and math.isfinite(value))
+    return _fits_type(value, kind) and finite and all(c.holds(value) for c in _ranges(extra))
 
 
 def _ranges(extra: tuple[Any, ...]) -> list[Between]:
     return [c for c in extra if isinstance(c, Between)]
 
 
-_SCALARS = {Any: lambda v: True, float: lambda v: _is_number(v) and math.isfinite(v),
-            int: _is_int, bool: lambda v: isinstance(v, bool), type(None): lambda v: v is None}
+_SCALARS = {Any: lambda v: True, float: _is_number, int: _is_int,
+            bool: lambda v: isinstance(v, bool), type(None): lambda v: v is None}
 
 
 def _fits_type(value: Any, kind: Any) -> bool:
+    """Whether ``value`` is of the kind ``kind`` (a float: any number; no ranges)."""
     origin = get_origin(kind)
     if kind in _SCALARS:
         return _SCALARS[kind](value)
@@ -173,6 +182,26 @@ def _items_fit(value: Sequence[Any], args: tuple[Any, ...]) -> bool:
     return len(value) == len(args) and all(fits(v, k) for v, k in zip(value, args, strict=True))
 
 
+def _problem(value: Any, kind: Any) -> str | None:
+    """What is wrong with ``value`` as a ``kind`` ("must be >= 1"), None when nothing."""
+    base, extra = _strip(kind)
+    if _is_union(base):
+        others = [k for k in get_args(base) if k is not type(None)]
+        if fits(value, base):
+            return None
+        if value is not None and len(others) == 1 and _fits_type(value, _strip(others[0])[0]):
+            return _problem(value, others[0])  # X | None given an X: X's own problem
+        return f"must be {describe(base)}"
+    if not _fits_type(value, base):
+        return f"must be {describe(base)}"
+    numbers = base is float
+    if numbers and not math.isfinite(value):
+        ranges = " and ".join(c.text(numbers) for c in _ranges(extra))
+        return f"must be {ranges or 'a finite number'}"
+    broken = next((c for c in _ranges(extra) if not c.holds(value)), None)
+    return None if broken is None else f"must be {broken.text(numbers)}"
+
+
 def check(obj: Any, where: str = "") -> None:
     """``ValueError`` naming the first field of settings dataclass ``obj`` whose value is not
     of its type: ``points_per_frame must be >= 1, got 0`` (``where`` before the name: the
@@ -180,14 +209,10 @@ def check(obj: Any, where: str = "") -> None:
     comparison; no setting has a use for infinity)."""
     hints = _hints(type(obj))
     for f in fields(obj):
-        value, (kind, extra), name = getattr(obj, f.name), _strip(hints[f.name]), where + f.name
-        if not _fits_type(value, kind):
-            if _is_number(value) and not math.isfinite(value) and kind is float:
-                raise ValueError(f"{name} must be a finite number, got {value}")
-            raise ValueError(f"{name} must be {describe(hints[f.name])}, got {value!r}")
-        for limit in _ranges(extra):
-            if not limit.holds(value):
-                raise ValueError(f"{name} must be {limit}, got {value!r}")
+        value = getattr(obj, f.name)
+        problem = _problem(value, hints[f.name])
+        if problem is not None:
+            raise ValueError(f"{where}{f.name} {problem}, got {value!r}")
 
 
 def _wants(kind: Any, number: type) -> bool:
@@ -209,7 +234,7 @@ def load(base: T | type[T], data: Mapping[str, Any], where: str = "",
     (``where`` first) for an unknown key, a value not of its type or a broken rule;
     ``renamed``: old dotted keys -> their names now (files written before a rename)."""
     if not isinstance(data, Mapping):
-        raise ValueError(f"{where.rstrip('.') or 'settings'}: expected a mapping of settings, "
+        raise ValueError(f"{where.rstrip('.') or 'settings'} must be a mapping of settings, "
                          f"got {data!r}")
     cls = base if isinstance(base, type) else type(base)
     data = _renamed(data, renamed or {}, where)
@@ -271,13 +296,15 @@ def _value(value: Any, kind: Any, current: Any, path: str,
         raise ValueError(f"{path}: no value given (write \"\" for an empty text)")
     if isinstance(value, Text):
         return _from_text(value, kind, path)
+    if isinstance(value, str) and _wants(kind, float) and _YAML12_FLOAT.fullmatch(value):
+        return float(value)  # a number PyYAML's YAML 1.1 reads as text (1e-3, 1.5e3)
     options = get_args(kind) if _is_union(kind) else (kind,)
     settings = [k for k in options if is_dataclass(k)]
     if settings and isinstance(value, Mapping):
         base = current if is_dataclass(current) else settings[0]
         return load(base, value, f"{path}.", renamed)
     if settings and len(options) == 1:
-        raise ValueError(f"{path}: expected a mapping of settings, got {value!r}")
+        raise ValueError(f"{path} must be a mapping of settings, got {value!r}")
     if _is_int(value) and _wants(kind, float) and not _wants(kind, int):
         return float(value)
     if isinstance(value, list) and any(get_origin(_strip(k)[0]) is tuple for k in options):
@@ -288,6 +315,7 @@ def _value(value: Any, kind: Any, current: Any, path: str,
 
 
 _TRUE, _FALSE = ("1", "true", "yes", "on"), ("0", "false", "no", "off")
+_YAML12_FLOAT = re.compile(r"\s*[-+]?(\.[0-9]+|[0-9]+(\.[0-9]*)?)([eE][-+]?[0-9]+)?\s*")
 
 
 def _from_text(text: str, kind: Any, path: str) -> Any:
@@ -350,6 +378,17 @@ def nest(dotted: Mapping[str, Any]) -> dict[str, Any]:
         if isinstance(node.get(leaf), dict):
             raise _section_and_value(key, value)
         node[leaf] = value
+    return out
+
+
+def flatten(data: Mapping[str, Any], where: str = "") -> dict[str, Any]:
+    """Nested settings -> dotted keys (the inverse of :func:`nest`)."""
+    out: dict[str, Any] = {}
+    for key, value in data.items():
+        if isinstance(value, Mapping):
+            out.update(flatten(value, f"{where}{key}."))
+        else:
+            out[f"{where}{key}"] = value
     return out
 
 

@@ -164,10 +164,8 @@ def findings() -> list[str]:
     return out
 
 
-# left to issue 24's server half (branch h24s), which moves these imports to errors.py,
-# and to the training package (after issue 22's changes to train.py and _training.py land)
-NOT_YET = ("ServiceError imported through fapc.server.sessions",
-           "import cycle: fapc._training -> fapc.train")
+# left to issue 24's server half (branch h24s), which moves these imports to errors.py
+NOT_YET = ("ServiceError imported through fapc.server.sessions",)
 
 
 def test_layers_private_names_and_cycles():

@@ -62,11 +62,11 @@ def test_yaml_then_env_then_overrides(tmp_path):
     ({"limits.max_session": "3"}, "unknown setting 'limits.max_session'"),
     ({"limits.max_sessions": "many"}, "limits.max_sessions: cannot read 'many' as int"),
     ({"limits.max_sessions": "0"}, "limits.max_sessions must be >= 1"),
-    ({"limits": "3"}, "limits: expected a mapping"),
-    ({"log_format": "xml"}, "log_format must be one of 'json', 'text', got 'xml'"),
+    ({"limits": "3"}, "limits must be a mapping of settings, got 3"),
+    ({"log_format": "xml"}, r"log_format must be one of \('json', 'text'\), got 'xml'"),
     ({"port": "70000"}, "port must be in 0..65535"),
-    ({"segmenter.label_render": "raytrace"}, "segmenter.render must be one of 'surface', "),
-    ({"segmenter.render": "raytrace"}, "segmenter.render must be one of 'surface', 'splat'"),
+    ({"segmenter.label_render": "raytrace"}, r"segmenter\.render must be one of \('surface', "),
+    ({"segmenter.render": "raytrace"}, r"segmenter\.render must be one of \('surface', 'spl"),
     ({"segmenter.fusion_f2f": "maybe"}, "segmenter.fusion_f2f: cannot read 'maybe' as bool"),
     ({"segmenter.intrinsics": "{fx: 1}"}, r"segmenter\.intrinsics: needs fy, cx, cy, width"),
     ({"segmenter.world_up": "[0, 0, 1]"}, r"segmenter\.world_up: set by each session"),
@@ -94,7 +94,7 @@ def test_yaml_then_env_then_overrides(tmp_path):
     ({"auth.cert_principals": "true"}, r"auth\.cert_principals: needs tls\.client_ca_file"),
     ({"auth.cert_principals": "true", "tls.cert_file": "s.pem", "tls.key_file": "s.key"},
      r"auth\.cert_principals: needs tls\.client_ca_file"),
-    ({"tls.reload_check_s": "-1"}, r"tls\.reload_check_s must be >= 0, got -1"),
+    ({"tls.reload_check_s": "-1"}, r"tls\.reload_check_s must be a finite number >= 0, got -1"),
 ])
 def test_bad_settings_name_the_key(source, match):
     with pytest.raises(ValueError, match=match):
@@ -148,7 +148,8 @@ def test_every_float_setting_is_checked():
 def test_nan_and_infinity_are_refused_by_name(key, value):
     """NaN passed every range check: idle_timeout_s=nan never expired a session,
     auth.max_fps=nan turned the rate limit off."""
-    with pytest.raises(ValueError, match=rf"^{key} must be a finite number, got "):
+    # its range too, if it has one: "limits.idle_timeout_s must be a finite number > 0"
+    with pytest.raises(ValueError, match=rf"^{key} must be a finite number( [>=]+ 0)?, got "):
         load_config(env={}, overrides={key: value})
 
 
@@ -217,8 +218,8 @@ def test_rules_across_settings_hold_for_the_merged_sources(tmp_path):
 
 
 @pytest.mark.parametrize("text, match", [
-    ("limits:\n  max_sessions: true\n", r"limits\.max_sessions must be an integer >= 1, got True"),
-    ("grace_s: false\n", r"grace_s must be a finite number >= 0, got False"),
+    ("limits:\n  max_sessions: true\n", r"limits\.max_sessions must be an integer, got True"),
+    ("grace_s: false\n", r"grace_s must be a number, got False"),
     ("host: {a: 1}\n", r"host must be a string, got \{'a': 1\}"),
     ("host: [a, b]\n", r"host must be a string, got \['a', 'b'\]"),
     ("model:\n  weights:\n", r"model\.weights: no value given"),

@@ -7,16 +7,18 @@ import copy
 import itertools
 import json
 import shutil
+from dataclasses import replace
 
 import numpy as np
 import pytest
 import torch
 import yaml
 
-from fapc._training import Trainer, _plain
+from fapc.config import to_dict
 from fapc.data.synthetic import write_dataset
 from fapc.model import load_weights
 from fapc.train import add_arguments, config_from_args, config_from_dict, run_config
+from fapc.train.trainer import Trainer
 
 TINY_MODEL = {"encoder": {"widths": [8, 8, 16, 16], "out_channels": 8, "input_width": 0,
                           "input_height": 0},
@@ -83,7 +85,7 @@ def test_init_from_keeps_loaded_weights_and_fresh_modules(scans, tmp_path):
     result = Trainer(config, progress=False).fit()
     grown = tiny_config(scans, tmp_path / "b", steps=1)
     grown.model["pointconv"] = {**TINY_MODEL["pointconv"], "center_skip": True}
-    grown.init_from = str(result.final_path)
+    grown = replace(grown, init_from=str(result.final_path))
     trainer = Trainer(grown, progress=False)
     before = load_weights(result.final_path).state_dict()
     fresh = {n for n in trainer.model.state_dict() if n.startswith("point_conv.skip")}
@@ -101,7 +103,8 @@ def test_a_fresh_head_on_a_frozen_encoder(scans, tmp_path):
     source = Trainer(tiny_config(scans, tmp_path / "a", steps=2), progress=False).fit()
     loaded = load_weights(source.final_path).state_dict()
     config = tiny_config(scans, tmp_path / "b", steps=3, freeze_encoder=True)
-    config.init_from, config.init_skip = str(source.final_path), ["point_conv", "classifier"]
+    config = replace(config, init_from=str(source.final_path),
+                     init_skip=["point_conv", "classifier"])
     trainer = Trainer(config, progress=False)
     start = {k: v.clone() for k, v in trainer.model.state_dict().items()}
     for name, value in start.items():
@@ -124,7 +127,7 @@ def test_init_skip_is_checked(scans, tmp_path):
     source = Trainer(tiny_config(scans, tmp_path / "a", steps=1), progress=False).fit()
     config = tiny_config(scans, tmp_path / "b", steps=1)
     for skip in (["no_such_module"], ["point_co"]):  # a module name, not a text prefix
-        config.init_from, config.init_skip = str(source.final_path), skip
+        config = replace(config, init_from=str(source.final_path), init_skip=skip)
         with pytest.raises(ValueError, match="matches no parameter"):
             Trainer(config, progress=False)
 
@@ -151,7 +154,7 @@ def test_the_euclidean_variant_trains_and_is_recorded(scans, tmp_path, monkeypat
 
     seen = segmenter_configs(monkeypatch)
     config = tiny_config(scans, tmp_path / "e", steps=2)
-    config.neighbourhood = "euclidean"
+    config = replace(config, neighbourhood="euclidean")
     result = Trainer(config, progress=False).fit()
     assert seen and {c.neighbourhood for c in seen} == {"euclidean"}
     for path in (result.final_path, result.best_path):
@@ -168,7 +171,7 @@ def test_an_ablation_trains_with_its_fusion_off_and_is_recorded(scans, tmp_path,
 
     seen = segmenter_configs(monkeypatch)
     config = tiny_config(scans, tmp_path / "no2d3d", steps=2)
-    config.fusion_2d3d = False
+    config = replace(config, fusion_2d3d=False)
     result = Trainer(config, progress=False).fit()
     assert seen and {(c.fusion_2d3d, c.fusion_f2f) for c in seen} == {(False, True)}
     for path in (result.final_path, result.best_path):
@@ -203,7 +206,7 @@ def test_pixel_sampling_reaches_the_segmenters_and_is_recorded(scans, tmp_path, 
 
     seen = segmenter_configs(monkeypatch)
     config = tiny_config(scans, tmp_path / "bilinear", steps=2)
-    config.pixel_sampling = "bilinear"
+    config = replace(config, pixel_sampling="bilinear")
     result = Trainer(config, progress=False).fit()
     assert seen and {c.pixel_sampling for c in seen} == {"bilinear"}
     for path in (result.final_path, result.best_path):
@@ -273,8 +276,8 @@ def test_label_map_flag_reads_scannet_ids_and_is_recorded(scans, tmp_path):
         "--data", str(tmp_path / "train"), "--val-data", str(tmp_path / "val"),
         "--label-map", str(tsv), "--out", str(out)]))
     assert config.data.label_map == str(tsv)
-    config.model, config.device = copy.deepcopy(TINY_MODEL), "cpu"
-    config.val.frame_step = 2  # as tiny_config, to compare frame by frame
+    config = replace(config, model=copy.deepcopy(TINY_MODEL), device="cpu",
+                     val=replace(config.val, frame_step=2))  # as tiny_config
     trainer = Trainer(config, progress=False)
     recorded = yaml.safe_load((out / "config.yaml").read_text())
     assert recorded["data"]["label_map"] == str(tsv)
@@ -302,10 +305,10 @@ def test_scan_bank_refuses_sources_without_labels_naming_them(scans, tmp_path, c
     """.sens and TUM sources (no label images) and a ScanNet export whose ids cannot be
     told are refused with the path and the reason, not a TypeError from an option their
     reader does not take; ScanNet exports still get frame_step."""
-    from fapc._train_data import ScanBank
     from fapc.cli import main
     from fapc.data.sens import write_sens
     from fapc.data.synthetic import SyntheticScan
+    from fapc.train.data import ScanBank
 
     sens = tmp_path / "scan.sens"
     write_sens(sens, SyntheticScan(seed=3, num_frames=2, width=32, height=24))
@@ -328,7 +331,7 @@ def test_scan_bank_refuses_sources_without_labels_naming_them(scans, tmp_path, c
 def test_resume_keeps_the_recorded_settings_but_steps_threads_and_device(tmp_path):
     recorded = config_from_dict({"data": {"train": str(tmp_path / "x")}, "out": str(tmp_path),
                                  "schedule": {"steps": 7, "lr": 0.01}, "threads": 1})
-    (tmp_path / "config.yaml").write_text(yaml.safe_dump(_plain(recorded.to_dict())))
+    (tmp_path / "config.yaml").write_text(yaml.safe_dump(to_dict(recorded)))
     parser = argparse.ArgumentParser()
     add_arguments(parser)
 
@@ -348,8 +351,8 @@ def test_resume_keeps_the_recorded_settings_but_steps_threads_and_device(tmp_pat
 def test_a_run_recorded_before_pixel_sampling_resumes_bilinear(tmp_path):
     """Runs recorded before the setting existed sampled bilinearly; resuming one must not
     switch it to the new default halfway through its schedule."""
-    old = _plain(config_from_dict({"data": {"train": str(tmp_path / "x")},
-                                   "out": str(tmp_path)}).to_dict())
+    old = to_dict(config_from_dict({"data": {"train": str(tmp_path / "x")},
+                                   "out": str(tmp_path)}))
     del old["pixel_sampling"]
     (tmp_path / "config.yaml").write_text(yaml.safe_dump(old))
     parser = argparse.ArgumentParser()
@@ -436,7 +439,7 @@ def test_an_old_run_recorded_with_relative_paths_resumes_from_another_folder(sca
     shutil.copytree(scans, started / "synth")
     monkeypatch.chdir(started)
     config = tiny_config(scans, "runs/a", steps=3)
-    config.data.train, config.data.val = "synth/train", "synth/val"
+    config = replace(config, data=replace(config.data, train="synth/train", val="synth/val"))
     Trainer(config, progress=False).fit(stop_after=2)  # checkpoint at 2
     recorded = yaml.safe_load((started / "runs/a/config.yaml").read_text())
     assert recorded["data"]["train"] == str(started / "synth/train")  # recorded absolute now
@@ -515,9 +518,9 @@ def test_without_validation_best_is_the_last_weights_after_a_resume(scans, tmp_p
     from fapc.model import weights_meta
 
     config = tiny_config(scans, tmp_path / "run", steps=2)
-    config.data.val = ""
+    config = replace(config, data=replace(config.data, val=""))
     Trainer(config, progress=False).fit()
-    config.schedule.steps = 4
+    config = replace(config, schedule=replace(config.schedule, steps=4))
     result = Trainer(config, resume=True, progress=False).fit()
     assert weights_meta(result.best_path)["train_steps"] == 4
     best, final = (load_weights(p, "cpu").state_dict() for p in (result.best_path,
@@ -534,7 +537,7 @@ def test_a_folder_holding_a_run_is_refused_unless_resumed_or_forced(scans, tmp_p
 
     run = tmp_path / "run"
     config = tiny_config(scans, run, steps=3)
-    config.data.val = ""
+    config = replace(config, data=replace(config.data, val=""))
     Trainer(config, progress=False).fit()
     before = {p.name: p.read_bytes() for p in run.iterdir()}
     again = tiny_config(scans, run, steps=1)
@@ -623,7 +626,8 @@ def test_a_resumed_runs_config_yaml_retraces_it(scans, tmp_path):
 
     run, replay = tmp_path / "run", tmp_path / "replay"
     config = tiny_config(scans, run, steps=2)
-    config.val.every = 3  # the first run validated at its end (2), the resumed at 3 and 4
+    # the first run validated at its end (2), the resumed at 3 and 4
+    config = replace(config, val=replace(config.val, every=3))
     Trainer(config, progress=False).fit()
     assert main(["train", "--out", str(run), "--resume", "--steps", "4", "--no-progress"]) == 0
     recorded = yaml.safe_load((run / "config.yaml").read_text())
@@ -668,7 +672,7 @@ def test_a_resumed_runs_config_yaml_retraces_it(scans, tmp_path):
     ({"schedule": {"lr": "fast"}}, "schedule.lr must be a number, got 'fast'"),
     ({"init_skip": "classifier", "init_from": "w.pt"}, "init_skip must be a list of strings"),
     ({"data": {"label_map": 3}}, "data.label_map must be a string or null, got 3"),
-    ({"schedule": 5}, "train.schedule must be a mapping of settings, got 5"),
+    ({"schedule": 5}, "schedule must be a mapping of settings, got 5"),
 ])
 def test_settings_out_of_type_or_range_are_refused_by_name(settings, message):
     with pytest.raises(ValueError) as err:
@@ -711,7 +715,7 @@ def test_bad_flags_are_one_line_errors(scans, tmp_path, capsys):
 
 
 def test_uniform_ce_is_the_cross_entropy_to_the_uniform_distribution():
-    from fapc._training import uniform_ce
+    from fapc.train.trainer import uniform_ce
 
     logits = torch.randn(7, 20) * 3
     brute = -(torch.log_softmax(logits, -1) * (1 / 20)).sum(-1).mean()
@@ -764,7 +768,7 @@ def test_outlier_exposure_makes_points_outside_the_classes_unsure(outside_scans,
 
 
 def test_harsh_sensor_share_degrades_whole_sequences_only(scans, tmp_path):
-    from fapc._train_data import Augment, harsh_frame
+    from fapc.train.data import Augment, harsh_frame
 
     trainer = Trainer(tiny_config(scans, tmp_path / "run"), progress=False)
     frames = [trainer.train_bank.frame(0, i) for i in range(3)]
@@ -786,7 +790,7 @@ def test_harsh_sensor_share_degrades_whole_sequences_only(scans, tmp_path):
     assert harsh_frame(frames[0], aug, 0.0) is frames[0]
     # the option reaches the training frames
     config = tiny_config(scans, tmp_path / "harsh")
-    config.augment.harsh_sensor = 1.0
+    config = replace(config, augment=replace(config.augment, harsh_sensor=1.0))
     harsh = Trainer(config, progress=False)
     seq = harsh.train_bank.sample(np.random.default_rng(0), 1, 2, 1)[0]
     plain_frame, harsh_frame_ = trainer._frame(seq, 0), harsh._frame(seq, 0)

@@ -1,7 +1,8 @@
-"""The training loop behind ``fapc train`` (settings in :mod:`fapc.train`)."""
+"""The training loop behind ``fapc train`` (settings: :mod:`fapc.train.config`)."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -15,15 +16,22 @@ import torch
 import torch.nn.functional as F
 import yaml
 
-from fapc._run_folder import first_line, previous_run, read_blob, resume_history, truncate_log
-from fapc._train_data import ScanBank, Sequence, augment, frame_at_size
+from fapc.config import to_dict
 from fapc.data.labels import IGNORE, NUM_CLASSES, is_outside, nyu40_to_class
 from fapc.data.source import pose_conventions
 from fapc.metrics import Confusion, confusion_matrix, scores
 from fapc.model import FAPCNet, ModelConfig, prepare_inputs, resolve_device, save_weights
 from fapc.model.widen import widen_state, widens
 from fapc.pipeline import FrameError, OnlineSegmenter, SegmenterConfig
-from fapc.train import TrainConfig, absolute_paths
+from fapc.train.config import TrainConfig, absolute_paths
+from fapc.train.data import ScanBank, Sequence, augment, frame_at_size
+from fapc.train.run_folder import (
+    first_line,
+    previous_run,
+    read_blob,
+    resume_history,
+    truncate_log,
+)
 
 log = logging.getLogger(__name__)
 
@@ -91,8 +99,8 @@ class Trainer:
                                  f"{self.out} is at update {self.step} already")
             truncate_log(self.out / "log.jsonl", self.step)
             # recorded in config.yaml: which schedule each update was trained under
-            config.resumed = resume_history(self.out, self.step, config.schedule.steps,
-                                            config.resumed)
+            self.config = config = dataclasses.replace(config, resumed=resume_history(
+                self.out, self.step, config.schedule.steps, config.resumed))
             self._log({"resumed_at": self.step, "steps": config.schedule.steps})
         else:
             if config.init_from:
@@ -101,8 +109,7 @@ class Trainer:
                 path.unlink(missing_ok=True)
             (self.out / "log.jsonl").write_text("")
         # the settings in force (a resume may have changed schedule.steps)
-        (self.out / "config.yaml").write_text(yaml.safe_dump(_plain(config.to_dict()),
-                                                             sort_keys=False))
+        (self.out / "config.yaml").write_text(yaml.safe_dump(to_dict(config), sort_keys=False))
 
     def _class_weights(self) -> torch.Tensor | None:
         """(classes,) float32 loss weights from the label frequencies of sampled frames."""
@@ -436,15 +443,6 @@ def _progress(enabled: bool, total: int, initial: int):
     from tqdm import tqdm
 
     return tqdm(total=total, initial=initial, desc="train", unit="upd", dynamic_ncols=True)
-
-
-def _plain(obj):
-    """YAML-safe copy (tuples to lists)."""
-    if isinstance(obj, dict):
-        return {k: _plain(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_plain(v) for v in obj]
-    return obj
 
 
 __all__ = ["FitResult", "StepLoss", "Trainer", "Validation"]

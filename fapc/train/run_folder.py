@@ -1,5 +1,5 @@
 """The files of a ``fapc train`` run folder, apart from the training loop
-(:mod:`fapc._training`): reading torch files with one-line errors, refusing a folder that
+(:mod:`fapc.train.trainer`): reading torch files with one-line errors, refusing a folder that
 holds a run, the resume history and the log a resume rewrites."""
 
 from __future__ import annotations
