@@ -22,8 +22,8 @@ COMMANDS: tuple[tuple[str, str, str], ...] = (
     ("data info", "fapc.data.info", "detect a dataset's format and describe it"),
     ("data synth", "fapc.data.synthetic.cli", "render labelled synthetic scans (ScanNet layout)"),
     ("train", "fapc.train.cli", "train the networks on synthetic scans or ScanNet exports"),
-    ("evaluate", "fapc.eval_cli", "evaluate a model on held-out scans (mIoU, ablations)"),
-    ("calibrate", "fapc.calibrate", "fit the temperature of a model's confidences on scans"),
+    ("evaluate", "fapc.eval.cli", "evaluate a model on held-out scans (mIoU, ablations)"),
+    ("calibrate", "fapc.eval.calibrate", "fit the temperature of a model's confidences on scans"),
     ("demo", "fapc.client.demo", "stream a scan through an embedded server and report"),
 )
 

@@ -12,7 +12,7 @@ import torch
 from _segmenters import make_seg, room_frame, tiny_model
 
 from fapc import cli
-from fapc.calibration import (
+from fapc.eval.calibration import (
     HIST_BINS,
     ConfidenceHistogram,
     Reliability,
@@ -199,8 +199,8 @@ def test_fapc_calibrate_fits_records_and_evaluate_refuses_its_scans(tmp_path, ti
     assert record["init_from"] == str(tiny_weights.resolve())
     # the fit is that of the logits as streamed (the fit itself is tested above; an
     # untrained model's best temperature is the search's upper bound)
-    from fapc.calibrate import stream_logits
-    from fapc.eval_scans import synthetic_specs
+    from fapc.eval.calibrate import stream_logits
+    from fapc.eval.scans import synthetic_specs
 
     specs = synthetic_specs(2, 30000, 3, 64, 48)
     streamed = stream_logits([s.load() for s in specs], load_weights(tiny_weights, "cpu"), 300,

@@ -12,7 +12,7 @@ import pytest
 
 from fapc import cli
 from fapc.data.labels import CLASS_NAMES
-from fapc.eval_geometry import FlipCounter, label_shares, plane_figures, read_regions
+from fapc.eval.geometry import FlipCounter, label_shares, plane_figures, read_regions
 from fapc.geometry import floor_and_desk, horizontal_planes, point_normals, vertical_planes
 from fapc.model import save_weights
 

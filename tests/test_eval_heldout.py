@@ -11,7 +11,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from fapc import cli, eval_heldout
+from fapc import cli
+from fapc.eval import heldout as eval_heldout
 
 TINY = {"model": {"encoder": {"widths": [8, 8, 16, 16], "out_channels": 8, "input_width": 0,
                               "input_height": 0},
@@ -92,7 +93,7 @@ def test_a_missing_init_from_is_a_warning(root, tmp_path, caplog):
     recorded = yaml.safe_load((run / "config.yaml").read_text())
     recorded["init_from"] = str(tmp_path / "gone" / "checkpoint.pt")
     (run / "config.yaml").write_text(yaml.safe_dump(recorded))
-    with caplog.at_level(logging.WARNING, logger="fapc.eval_heldout"):
+    with caplog.at_level(logging.WARNING, logger="fapc.eval.heldout"):
         assert eval_heldout.training_seeds(run / "final.pt") == {4000}
     assert f"init_from '{tmp_path / 'gone' / 'checkpoint.pt'}'" in caplog.text
     assert "not checked" in caplog.text
@@ -133,7 +134,7 @@ def test_a_run_recorded_with_relative_paths_is_checked_from_anywhere(root, tmp_p
     assert eval_heldout.training_seeds(old / "runs" / "ft" / "final.pt") == {3000, 3001, 4000}
     moved = tmp_path / "moved"  # out no longer says where it was started: data not found
     shutil.copytree(old / "runs" / "run", moved)
-    with caplog.at_level(logging.WARNING, logger="fapc.eval_heldout"):
+    with caplog.at_level(logging.WARNING, logger="fapc.eval.heldout"):
         assert eval_heldout.training_seeds(moved / "final.pt") == set()
     assert "data.train 'data3', which is not found" in caplog.text
 
@@ -161,7 +162,7 @@ def test_the_shipped_record_is_checked_without_its_init_from(tmp_path, caplog):
     record = json.loads(DEFAULT_WEIGHTS.with_suffix(".json").read_text())
     record["config"]["init_from"] = str(tmp_path / "gone" / "fapc_light.pt")
     (tmp_path / "fapc_light.json").write_text(json.dumps(record))
-    caplog.set_level(logging.WARNING, logger="fapc.eval_heldout")
+    caplog.set_level(logging.WARNING, logger="fapc.eval.heldout")
     seeds = eval_heldout.training_seeds(tmp_path / "fapc_light.pt")
     assert not caplog.records
     assert {1000, 1039, 3000, 7031} <= seeds and 10000 not in seeds

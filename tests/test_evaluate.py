@@ -8,21 +8,11 @@ import numpy as np
 import pytest
 import torch
 
-from fapc import cli, eval_heldout, eval_plot, eval_report
+from fapc import cli
 from fapc.data.frame import Frame, Intrinsics
 from fapc.data.labels import IGNORE, NUM_CLASSES, NYU40, nyu40_to_class
 from fapc.data.synthetic import SensorConfig, SyntheticScan
-from fapc.eval_scans import Scan
-from fapc.eval_scoring import (
-    FusionCounter,
-    SceneTruth,
-    boundary_confusion,
-    boundary_mask,
-    frame_confusion,
-    neighbourhood_extent,
-    point_ground_truth,
-)
-from fapc.evaluate import (
+from fapc.eval import (
     ABLATIONS,
     BASELINE,
     EvalConfig,
@@ -32,6 +22,19 @@ from fapc.evaluate import (
     evaluate_scan,
     neighbourhood_sweep,
     with_neighbours,
+)
+from fapc.eval import heldout as eval_heldout
+from fapc.eval import plot as eval_plot
+from fapc.eval import report as eval_report
+from fapc.eval.scans import Scan
+from fapc.eval.scoring import (
+    FusionCounter,
+    SceneTruth,
+    boundary_confusion,
+    boundary_mask,
+    frame_confusion,
+    neighbourhood_extent,
+    point_ground_truth,
 )
 from fapc.geometry.backproject import backproject
 from fapc.metrics import (
@@ -609,7 +612,7 @@ def test_jobs_give_the_serial_figures(tmp_path, random_weights, capsys):
 def test_workers_get_their_thread_pools_from_the_environment(monkeypatch):
     """Spawned workers size their BLAS/OpenMP pools from the environment before our code
     runs: the pool sets it for them, keeps what the caller set, and restores the rest."""
-    from fapc import eval_parallel
+    from fapc.eval import parallel as eval_parallel
 
     monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
     monkeypatch.setenv("OPENBLAS_NUM_THREADS", "3")
@@ -692,7 +695,7 @@ def test_weights_trained_with_a_fusion_off_are_flagged(tmp_path, caplog):
     argv = ["evaluate", "--synthetic", "1", "--seed", "20000", "--frames", "1", "--width",
             "48", "--height", "36", "--points", "100", "--weights", str(weights),
             "--device", "cpu"]
-    with caplog.at_level(logging.WARNING, logger="fapc.eval_cli"):
+    with caplog.at_level(logging.WARNING, logger="fapc.eval.cli"):
         assert cli.main(argv) == 0
     assert "trained with 2D-3D fusion off and frame-to-frame fusion on" in caplog.text
 
@@ -858,7 +861,7 @@ def test_world_frames_score_the_same_scans_in_other_clients_conventions(tmp_path
 
 
 def test_an_unknown_world_view_is_refused():
-    from fapc.evaluate import world_variants
+    from fapc.eval import world_variants
 
     with pytest.raises(ValueError, match="--world-frames"):
         world_variants(["unity"], "given")
@@ -867,9 +870,9 @@ def test_an_unknown_world_view_is_refused():
 
 
 def test_calibration_figures_are_those_of_the_streamed_and_the_map_points(random_weights):
-    from fapc.calibration import reliability
     from fapc.data.labels import OUTSIDE_NYU40_IDS
-    from fapc.evaluate import segmenter_config
+    from fapc.eval import segmenter_config
+    from fapc.eval.calibration import reliability
 
     model = load_weights(random_weights, "cpu")
     model.temperature = 0.05  # an untrained model's confidences, spread out
@@ -930,7 +933,7 @@ def test_fapc_evaluate_scores_harsh_sensor_and_version_3_scans(tmp_path, random_
                      str(out_json)]) == 0
     report = json.loads(out_json.read_text())
     assert report["data"]["sensor"] == "harsh" and report["data"]["generator_version"] == 3
-    from fapc.eval_scans import SyntheticSpec
+    from fapc.eval.scans import SyntheticSpec
 
     scan = SyntheticSpec(20000, 2, 64, 48, "harsh", 3).load()
     plain = SyntheticSpec(20000, 2, 64, 48).load()

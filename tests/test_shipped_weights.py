@@ -6,8 +6,8 @@ import json
 
 import torch
 
-from fapc import eval_heldout
 from fapc.data.synthetic import scene_numbers
+from fapc.eval import heldout as eval_heldout
 from fapc.model import DEFAULT_WEIGHTS, ModelConfig, load_default_model
 
 RECORD = DEFAULT_WEIGHTS.with_suffix(".json")

@@ -750,7 +750,7 @@ def test_outlier_exposure_makes_points_outside_the_classes_unsure(outside_scans,
     floor = float(np.log(20))  # its least value, at the uniform distribution
     assert first.outlier > floor and last.outlier - floor < 0.5 * (first.outlier - floor)
     # the confidence the two models stream for the outside points of a scan
-    from fapc.eval_scoring import point_nyu40
+    from fapc.eval.scoring import point_nyu40
     from fapc.pipeline import OnlineSegmenter, SegmenterConfig
 
     conf = {}

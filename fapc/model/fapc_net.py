@@ -32,7 +32,7 @@ class FAPCNet(nn.Module):
         confidence: (N, classes) logits -> (N,) float32 confidence, (N,) int64 label.
 
     ``temperature`` (a float, not a parameter: 1.0 unless the weights file records a
-    fitted one, :mod:`fapc.calibrate`) divides the logits for the reported confidence
+    fitted one, :mod:`fapc.eval.calibrate`) divides the logits for the reported confidence
     only; labels, uncertainty and so the frame-to-frame fusion never see it.
     """
 

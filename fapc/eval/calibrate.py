@@ -4,7 +4,7 @@ The scans (``--data`` with label images, or ``--synthetic N`` rendered ones) are
 through the segmenter as ``fapc evaluate`` streams them; every frame's touched points give
 their logits, as streamed, and their ground-truth class. One temperature T > 0 minimises
 the negative log-likelihood of those classes under softmax(logits / T)
-(:func:`fapc.calibration.fit_temperature`). The new weights file is the old one with T
+(:func:`fapc.eval.calibration.fit_temperature`). The new weights file is the old one with T
 recorded (``temperature``), and the JSON beside it records the fit and the scans it used,
 so ``fapc evaluate`` refuses to score the calibrated weights on them.
 
@@ -43,7 +43,7 @@ class Streamed(NamedTuple):
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from fapc.eval_scans import HELD_OUT_SEED, SYNTHETIC_DEFAULTS
+    from fapc.eval.scans import HELD_OUT_SEED, SYNTHETIC_DEFAULTS
 
     src = parser.add_argument_group("scans to fit on (never the held-out evaluation set)")
     src.add_argument("--data", nargs="+", metavar="PATH",
@@ -85,10 +85,10 @@ def stream_logits(scans, model, points_per_frame: int = 4096, keep: int = 1024,
     frame (a draw from ``default_rng([seed, frame number])``) with a ground truth.
 
     Args:
-        scans: :class:`fapc.eval_scans.Scan` objects.
+        scans: :class:`fapc.eval.scans.Scan` objects.
     """
-    from fapc.eval_scoring import SceneTruth, point_ground_truth
-    from fapc.evaluate import FULL, EvalConfig, segmenter_config
+    from fapc.eval.evaluate import FULL, EvalConfig, segmenter_config
+    from fapc.eval.scoring import SceneTruth, point_ground_truth
     from fapc.pipeline import FrameError, OnlineSegmenter
 
     config = EvalConfig(points_per_frame=points_per_frame, device=device)
@@ -120,7 +120,7 @@ def stream_logits(scans, model, points_per_frame: int = 4096, keep: int = 1024,
 
 def _fit_record(streamed: Streamed, temperature: float) -> dict[str, Any]:
     """What the fit found: NLL and ECE of the fitted points at T = 1 and at T."""
-    from fapc.calibration import nll, reliability
+    from fapc.eval.calibration import nll, reliability
 
     def ece(t: float) -> float:
         z = streamed.logits.astype(np.float64) / t
@@ -154,13 +154,13 @@ def write_record(source: Path, out: Path, fit: dict[str, Any], described: dict,
     """``out``'s JSON beside it: the source's own record (when it has one) with the fit
     added, else a record that names the source as ``init_from`` (the held-out check
     follows it to the source's training records)."""
-    from fapc import eval_heldout
+    from fapc.eval import heldout
 
     calibration = {**fit, "from_weights": str(source.resolve()), "data": described,
                    "command": command}
     paired = source.with_suffix(".json")
     record: dict[str, Any]
-    if paired.is_file() and eval_heldout.training_records(source) == [paired]:
+    if paired.is_file() and heldout.training_records(source) == [paired]:
         record = json.loads(paired.read_text())
         record["weights"] = out.name
         if isinstance(record.get("commands"), list):
@@ -176,9 +176,9 @@ def write_record(source: Path, out: Path, fit: dict[str, Any], described: dict,
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from fapc import eval_scans
-    from fapc.calibration import fit_temperature
-    from fapc.evaluate import load_model
+    from fapc.eval.calibration import fit_temperature
+    from fapc.eval.evaluate import load_model
+    from fapc.eval.scans import from_args, load_scans
     from fapc.model import DEFAULT_WEIGHTS, save_weights, weights_meta
 
     source = args.weights or DEFAULT_WEIGHTS
@@ -194,13 +194,13 @@ def run(args: argparse.Namespace) -> int:
         if not args.data and args.seed is None:  # never evaluation's default scenes
             args.seed = CALIBRATION_SEED
         # the scans must not be training scans: the same check fapc evaluate makes
-        specs, described = eval_scans.from_args(args)
+        specs, described = from_args(args)
     except ValueError as err:
         print(f"fapc calibrate: error: {err}", file=sys.stderr)
         return 2
     model = load_model(args.weights, args.device, args.threads)
     previous = model.temperature
-    streamed = stream_logits(eval_scans.load_scans(specs), model, args.points, args.keep,
+    streamed = stream_logits(load_scans(specs), model, args.points, args.keep,
                              args.device)
     temperature = fit_temperature(streamed.logits, streamed.targets)
     fit = {**_fit_record(streamed, temperature), "previous_temperature": previous}

@@ -1,6 +1,6 @@
 """The scans ``fapc evaluate`` scores: held-out synthetic ones or recorded datasets.
 
-Kept apart from :mod:`fapc.evaluate` so that module holds only the measuring loop.
+Kept apart from :mod:`fapc.eval.evaluate` so that module holds only the measuring loop.
 """
 
 from __future__ import annotations
@@ -140,7 +140,7 @@ def from_args(args: argparse.Namespace,
     first checks that synthetic scans (``--synthetic``, and ``--data`` scans whose
     ``synthetic.json`` gives their seed) are held out from every weights file's training
     (``--weights``, ``--baseline-weights`` and ``extra_weights``, e.g. the ablation rows')."""
-    from fapc import eval_heldout
+    from fapc.eval import heldout
     from fapc.model import DEFAULT_WEIGHTS
 
     check_source_flags(args)
@@ -150,13 +150,13 @@ def from_args(args: argparse.Namespace,
                          if p is not None)
     if args.data:
         for path in rows:  # scans made by fapc data synth carry their seed
-            eval_heldout.check_data_held_out(list(args.data), path)
+            heldout.check_data_held_out(list(args.data), path)
         described = {"data": list(args.data), "max_frames": args.max_frames,
                      "label_map": args.label_map}
         return dataset_specs(args.data, args.max_frames, args.label_map), described
     checked = {}  # every row's training scenes must be held out, or that row is favoured
     for path in rows:
-        checked[path] = eval_heldout.check_held_out(args.seed, args.synthetic, path)
+        checked[path] = heldout.check_held_out(args.seed, args.synthetic, path)
         if not checked[path]:
             log.warning("no training scenes recorded beside %s: held-out status unverified",
                         path)

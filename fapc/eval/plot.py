@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from fapc.data.labels import CLASS_NAMES, PALETTE
-from fapc.eval_report import pooled
+from fapc.eval.report import pooled
 from fapc.metrics import scores
 
 

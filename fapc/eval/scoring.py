@@ -2,7 +2,7 @@
 ground truth, and per-point observation counts.
 
 Pure numpy on the data records (:class:`~fapc.data.Frame`, map ids and xyz); the
-measuring loop lives in :mod:`fapc.evaluate`, the metric definitions in :mod:`fapc.metrics`.
+measuring loop lives in :mod:`fapc.eval.evaluate`, the metric definitions in :mod:`fapc.metrics`.
 """
 
 from __future__ import annotations

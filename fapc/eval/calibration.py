@@ -1,6 +1,6 @@
 """How far a model's confidence can be trusted, and temperature scaling to fix it.
 
-Pure numpy on (confidence, correct) pairs; the measuring loop is :mod:`fapc.evaluate`.
+Pure numpy on (confidence, correct) pairs; the measuring loop is :mod:`fapc.eval.evaluate`.
 
 - **Confidence** is the softmax probability of the predicted label (the segmenter's
   ``confidence``, after the model's temperature), in [1/C, 1].

@@ -30,11 +30,11 @@ from typing import Any
 
 import numpy as np
 
-from fapc.calibration import ConfidenceHistogram, Reliability, reliability
 from fapc.data.frame import Frame
 from fapc.data.labels import IGNORE, OUTSIDE_NYU40_IDS, nyu40_to_class
-from fapc.eval_scans import Scan
-from fapc.eval_scoring import (
+from fapc.eval.calibration import ConfidenceHistogram, Reliability, reliability
+from fapc.eval.scans import Scan
+from fapc.eval.scoring import (
     FusionCounter,
     Reach,
     SceneTruth,
@@ -43,7 +43,7 @@ from fapc.eval_scoring import (
     neighbourhood_extent,
     point_nyu40,
 )
-from fapc.eval_worlds import UP_CHOICES, WORLD_VIEWS, WorldView
+from fapc.eval.worlds import UP_CHOICES, WORLD_VIEWS, WorldView
 from fapc.metrics import (
     Confusion,
     FusionCohort,
@@ -227,7 +227,7 @@ class ScanResult:
     # the online pixels near a ground-truth class boundary (EvalConfig.boundary_px)
     boundary: Confusion = field(default_factory=Confusion.empty)
     reach: Reach | None = None  # how far the neighbourhoods reach on the finished map
-    # confidence against correctness (fapc.calibration): of the points each frame
+    # confidence against correctness (fapc.eval.calibration): of the points each frame
     # touched, as streamed; and of the finished map's points (synthetic scans only)
     frame_calibration: Reliability = field(default_factory=Reliability.empty)
     map_calibration: Reliability | None = None

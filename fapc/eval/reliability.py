@@ -1,5 +1,5 @@
 """The calibration part of ``fapc evaluate``'s report: JSON, table lines and the
-reliability diagram (``--reliability OUT.png``). The figures are :mod:`fapc.calibration`'s.
+reliability diagram (``--reliability OUT.png``). The figures are :mod:`fapc.eval.calibration`'s.
 """
 
 from __future__ import annotations
@@ -11,8 +11,8 @@ from typing import Any
 
 import numpy as np
 
-from fapc.calibration import HIGH, ConfidenceHistogram, Reliability
 from fapc.data.labels import NYU40_NAMES, OUTSIDE_OBJECT_NYU40_IDS
+from fapc.eval.calibration import HIGH, ConfidenceHistogram, Reliability
 
 PROTOCOL = {
     "calibration": "confidence = the softmax probability of the label (after the weights' "

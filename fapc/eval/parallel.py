@@ -1,9 +1,9 @@
 """``fapc evaluate --jobs N``: the scans scored in N worker processes.
 
-Each worker loads every row's weights once (:class:`fapc.evaluate.WeightFiles`), then
+Each worker loads every row's weights once (:class:`fapc.eval.evaluate.WeightFiles`), then
 takes whole scans: it renders or reads the scan itself from its
-:class:`~fapc.eval_scans.ScanSpec`, runs every variant on it and sends the
-:class:`~fapc.evaluate.ScanResult` objects back. Every scan is scored on its own from the
+:class:`~fapc.eval.scans.ScanSpec`, runs every variant on it and sends the
+:class:`~fapc.eval.evaluate.ScanResult` objects back. Every scan is scored on its own from the
 same seeds, so the figures are the serial run's; the per-frame timings are not, since the
 workers share the machine's cores. Workers are spawned, not forked: a fork of a process
 whose torch thread pool is running can deadlock.
@@ -19,8 +19,8 @@ from concurrent.futures import ProcessPoolExecutor
 from contextlib import contextmanager
 from typing import Any
 
-from fapc.eval_scans import ScanSpec
-from fapc.evaluate import EvalConfig, ScanResult, Variant, WeightFiles, score_scan
+from fapc.eval.evaluate import EvalConfig, ScanResult, Variant, WeightFiles, score_scan
+from fapc.eval.scans import ScanSpec
 
 log = logging.getLogger(__name__)
 
@@ -44,7 +44,7 @@ def _score(spec: ScanSpec) -> tuple[str, dict[str, ScanResult]]:
 def evaluate_parallel(specs: Sequence[ScanSpec], variants: Sequence[Variant],
                       config: EvalConfig, files: WeightFiles,
                       jobs: int) -> dict[str, list[ScanResult]]:
-    """:func:`fapc.evaluate.evaluate` over ``specs`` in ``jobs`` processes; the results
+    """:func:`fapc.eval.evaluate.evaluate` over ``specs`` in ``jobs`` processes; the results
     are in the order of ``specs``, as the serial run gives them."""
     results: dict[str, list[ScanResult]] = {v.name: [] for v in variants}
     if not specs:

@@ -1,7 +1,7 @@
 """Tables and JSON of ``fapc evaluate`` (the figures themselves come from fapc.metrics;
-the plot is :mod:`fapc.eval_plot`).
+the plot is :mod:`fapc.eval.plot`).
 
-Kept apart from :mod:`fapc.evaluate` so that module holds only the measuring loop.
+Kept apart from :mod:`fapc.eval.evaluate` so that module holds only the measuring loop.
 """
 
 from __future__ import annotations
@@ -15,9 +15,9 @@ from typing import Any
 
 import numpy as np
 
-from fapc import eval_calibration
 from fapc.data.labels import CLASS_NAMES
-from fapc.evaluate import variant_model
+from fapc.eval import reliability
+from fapc.eval.evaluate import variant_model
 from fapc.metrics import (
     MIN_VERDICT_SCANS,
     Confusion,
@@ -55,7 +55,7 @@ PROTOCOL = {
     "verdict": "a comparison 'better' or 'worse' when its whole 95% interval is above or "
     f"below 0, else 'tie'; 'too few scans' under {MIN_VERDICT_SCANS} scans, where the "
     "bootstrap has too few distinct resamples for an interval",
-    **eval_calibration.PROTOCOL,
+    **reliability.PROTOCOL,
     "missing": "pixels with a ground-truth class but no projected map point are left out of "
     "accuracy/IoU and reported as coverage; 'strict' counts them as errors",
 }
@@ -144,7 +144,7 @@ def variant_dict(variant, results: Sequence) -> dict[str, Any]:
         "skipped": [f"{r.name} {s}" for r in results for s in r.skipped],
         "ms_per_frame": _num(total_ms / frames) if frames else None,
         "reach_m": _reach(results),
-        **eval_calibration.variant_part(lambda attr: pooled(results, attr)),
+        **reliability.variant_part(lambda attr: pooled(results, attr)),
         "stage_ms_per_frame": _stages(results, frames),
         "scans": [
             {
@@ -206,7 +206,7 @@ def build_report(results, variants, config, data: dict, weights: Path | None,
     """Every figure of an evaluation as a JSON-ready dict.
 
     ``ablation_weights``: separately trained weights of ablation rows, by
-    :data:`fapc.evaluate.TRAINED_ABLATIONS` key; ``trained``: the switches each weights
+    :data:`fapc.eval.evaluate.TRAINED_ABLATIONS` key; ``trained``: the switches each weights
     file records it was trained with (by label: "weights", "<key>_weights");
     ``baseline_weights``: the weights of the baseline row, if any.
     """
@@ -279,7 +279,7 @@ def _summary(name: str, v: dict[str, Any]) -> list[str]:
                      f"mIoU {_f(b['mean_iou'], 0)}")
     if p3 is not None:
         lines.append(f"  3D points: accuracy {_f(p3['accuracy'], 0)}, mIoU {_f(p3['mean_iou'], 0)}")
-    lines += eval_calibration.summary_lines(v)
+    lines += reliability.summary_lines(v)
     if v["stage_ms_per_frame"]:
         stages = ", ".join(f"{k} {ms:.1f}" for k, ms in v["stage_ms_per_frame"].items()
                            if ms is not None and k != "total")

@@ -1,7 +1,7 @@
 """The ``fapc evaluate`` command: its flags, their checks, and the run that prints the report.
 
-The measuring loop is :mod:`fapc.evaluate`; the scans come from :mod:`fapc.eval_scans`,
-the tables and JSON from :mod:`fapc.eval_report`.
+The measuring loop is :mod:`fapc.eval.evaluate`; the scans come from :mod:`fapc.eval.scans`,
+the tables and JSON from :mod:`fapc.eval.report`.
 """
 
 from __future__ import annotations
@@ -15,9 +15,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from fapc.eval_scans import HELD_OUT_SEED, SYNTHETIC_DEFAULTS
-from fapc.eval_worlds import UP_CHOICES, WORLD_VIEWS
-from fapc.evaluate import (
+from fapc.eval.evaluate import (
     ABLATIONS,
     BASELINE,
     FULL,
@@ -30,6 +28,8 @@ from fapc.evaluate import (
     neighbourhood_sweep,
     world_variants,
 )
+from fapc.eval.scans import HELD_OUT_SEED, SYNTHETIC_DEFAULTS
+from fapc.eval.worlds import UP_CHOICES, WORLD_VIEWS
 from fapc.pipeline.types import PIXEL_SAMPLINGS, RENDERS
 
 log = logging.getLogger(__name__)
@@ -205,13 +205,14 @@ def chosen_ablations(keys: Sequence[str] | None) -> tuple[Variant, ...]:
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from fapc import eval_calibration, eval_parallel, eval_plot, eval_report, eval_scans
+    from fapc.eval import parallel, plot, reliability, scans
+    from fapc.eval.report import build_report, format_report
     from fapc.model import DEFAULT_WEIGHTS
 
     if args.geometry:
-        from fapc import eval_geometry
+        from fapc.eval import geometry
 
-        return eval_geometry.run(args)
+        return geometry.run(args)
 
     try:
         for flag, path in (("--weights", args.weights),
@@ -246,7 +247,7 @@ def run(args: argparse.Namespace) -> int:
                              "--neighbourhood-sizes for euclidean)")
         if args.jobs < 1:
             raise ValueError(f"--jobs must be >= 1, got {args.jobs}")
-        specs, described = eval_scans.from_args(args, extra_weights=own.values())
+        specs, described = scans.from_args(args, extra_weights=own.values())
     except ValueError as err:  # bad settings or a seed range used in training
         print(f"fapc evaluate: error: {err}", file=sys.stderr)
         return 2
@@ -255,23 +256,23 @@ def run(args: argparse.Namespace) -> int:
         threads = max(1, (os.cpu_count() or 1) // args.jobs)
     files = WeightFiles(args.weights, own, args.baseline_weights, args.device, threads)
     if args.jobs > 1:
-        results = eval_parallel.evaluate_parallel(specs, variants, config, files, args.jobs)
+        results = parallel.evaluate_parallel(specs, variants, config, files, args.jobs)
     else:
-        results = evaluate_models(eval_scans.load_scans(specs), variants, config,
+        results = evaluate_models(scans.load_scans(specs), variants, config,
                                   files.models(variants))
-    report = eval_report.build_report(results, variants, config, described, args.weights,
+    report = build_report(results, variants, config, described, args.weights,
                                       own, trained, args.baseline_weights)
     report["torch_threads"] = threads if args.jobs > 1 else torch.get_num_threads()
     report["jobs"] = args.jobs
-    print(eval_report.format_report(report))
+    print(format_report(report))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(report, indent=1, allow_nan=False) + "\n")
         print(f"wrote {args.json}")
     if args.plot is not None:
-        eval_plot.plot_fusion_curves(results, variants, args.plot)
+        plot.plot_fusion_curves(results, variants, args.plot)
         print(f"wrote {args.plot}")
     if args.reliability is not None:
-        eval_calibration.plot_reliability(report, args.reliability)
+        reliability.plot_reliability(report, args.reliability)
         print(f"wrote {args.reliability}")
     return 0

@@ -30,9 +30,9 @@ from typing import Any
 
 import numpy as np
 
-from fapc.calibration import HIGH
 from fapc.data.frame import Frame
 from fapc.data.labels import CLASS_NAMES, IGNORE
+from fapc.eval.calibration import HIGH
 from fapc.geometry import (
     floor_and_desk,
     horizontal_planes,
@@ -329,7 +329,7 @@ def run(args) -> int:
 
     from fapc.data import open_source
     from fapc.data.source import pose_conventions
-    from fapc.evaluate import load_model
+    from fapc.eval.evaluate import load_model
     from fapc.pipeline import OnlineSegmenter, SegmenterConfig
 
     try:
