@@ -6,12 +6,9 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from typing import Annotated, Any, Literal
 
-import cv2
-import numpy as np
-
 from fapc.client._codec import ColorEncoding, DepthEncoding
 from fapc.config import Between, Count, Positive, PositiveInt, check, choices
-from fapc.data.frame import Frame
+from fapc.data.frame import Frame, resize_frame
 
 Policy = Literal["all", "latest"]
 POLICIES = choices(Policy)
@@ -61,25 +58,6 @@ class LoadConfig:
 
 
 # ---------------------------------------------------------------- frames
-
-def resize_frame(frame: Frame, width: int, height: int) -> Frame:
-    """The frame at ``width`` x ``height``: colour area-averaged, depth and labels nearest."""
-    if (frame.intrinsics.width, frame.intrinsics.height) == (width, height):
-        return frame
-    size = (width, height)
-
-    def nearest(img: np.ndarray | None) -> np.ndarray | None:
-        return None if img is None else cv2.resize(img, size, interpolation=cv2.INTER_NEAREST)
-
-    return replace(
-        frame,
-        color=cv2.resize(frame.color, size, interpolation=cv2.INTER_AREA),
-        depth=nearest(frame.depth),
-        label=nearest(frame.label),
-        instance=nearest(frame.instance),
-        intrinsics=frame.intrinsics.scaled(width, height),
-    )
-
 
 def open_scan(config: LoadConfig, num_frames: int) -> Any:
     """The frame source: the dataset at ``config.data`` or a synthetic scan."""

@@ -92,7 +92,7 @@ def load_frames(source: Any, config: DemoConfig) -> list[Frame]:
     """The frames to stream, read or rendered up front so the FPS is the service's."""
     from tqdm import tqdm
 
-    from fapc.client._loadconfig import resize_frame
+    from fapc.data.frame import resize_frame
 
     positions = range(0, len(source), config.stride)[: config.frames]
     frames = []

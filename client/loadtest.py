@@ -44,10 +44,9 @@ from fapc.client._loadconfig import (  # noqa: F401 (the load tester's API: re-e
     LoadConfig,
     load_frames,
     open_scan,
-    resize_frame,
 )
 from fapc.client._report import Sample, SessionLog
-from fapc.data.frame import Frame
+from fapc.data.frame import Frame, resize_frame  # noqa: F401 (the load tester's API)
 
 logger = logging.getLogger(__name__)
 

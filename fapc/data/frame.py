@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
+import cv2
 import numpy as np
 
 
@@ -97,6 +98,22 @@ class Frame:
     def validate(self) -> None:
         """Raise ``ValueError`` naming the field when the frame is malformed."""
         validate_frame(self)
+
+
+def resize_frame(frame: Frame, width: int, height: int) -> Frame:
+    """The frame at ``width`` x ``height`` (intrinsics scaled): colour area-averaged, depth,
+    labels and instances nearest (no blended depths or ids); the frame itself at its size."""
+    if (frame.intrinsics.width, frame.intrinsics.height) == (width, height):
+        return frame
+    size = (width, height)
+
+    def nearest(img: np.ndarray | None) -> np.ndarray | None:
+        return None if img is None else cv2.resize(img, size, interpolation=cv2.INTER_NEAREST)
+
+    return replace(frame, color=cv2.resize(frame.color, size, interpolation=cv2.INTER_AREA),
+                   depth=nearest(frame.depth), label=nearest(frame.label),
+                   instance=nearest(frame.instance), intrinsics=frame.intrinsics.scaled(width,
+                                                                                        height))
 
 
 def validate_frame(frame: Frame, *, rigid_tol: float = 1e-3) -> None:

@@ -6,7 +6,6 @@ import dataclasses
 from pathlib import Path
 from typing import NamedTuple
 
-import cv2
 import numpy as np
 
 from fapc.data.frame import Frame
@@ -85,23 +84,6 @@ def open_labelled(path: Path, frame_step: int, label_map: str | None) -> FrameSo
 def _draw_augment(rng: np.random.Generator) -> Augment:
     u = rng.uniform(-1.0, 1.0, 4)
     return Augment(gain=u[:3], contrast=float(u[3]), seed=int(rng.integers(2**31)))
-
-
-def frame_at_size(frame: Frame, width: int, height: int) -> Frame:
-    """The frame resized to width x height (intrinsics scaled); 0 or same size: as is."""
-    if width == 0 or (frame.width, frame.height) == (width, height):
-        return frame
-    size = (width, height)
-    label = frame.label
-    if label is not None:
-        label = cv2.resize(label, size, interpolation=cv2.INTER_NEAREST)
-    return dataclasses.replace(
-        frame,
-        color=cv2.resize(frame.color, size, interpolation=cv2.INTER_AREA),
-        depth=cv2.resize(frame.depth, size, interpolation=cv2.INTER_NEAREST),
-        intrinsics=frame.intrinsics.scaled(width, height),
-        label=label, instance=None,
-    )
 
 
 def augment(frame: Frame, aug: Augment, config) -> Frame:

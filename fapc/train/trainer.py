@@ -17,6 +17,7 @@ import torch.nn.functional as F
 import yaml
 
 from fapc.config import to_dict
+from fapc.data.frame import resize_frame
 from fapc.data.labels import IGNORE, NUM_CLASSES, is_outside, nyu40_to_class
 from fapc.data.source import pose_conventions
 from fapc.metrics import Confusion, confusion_matrix, scores
@@ -24,7 +25,7 @@ from fapc.model import FAPCNet, ModelConfig, prepare_inputs, resolve_device, sav
 from fapc.model.widen import widen_state, widens
 from fapc.pipeline import FrameError, OnlineSegmenter, SegmenterConfig
 from fapc.train.config import TrainConfig, absolute_paths
-from fapc.train.data import ScanBank, Sequence, augment, frame_at_size
+from fapc.train.data import ScanBank, Sequence, augment
 from fapc.train.run_folder import (
     first_line,
     previous_run,
@@ -217,7 +218,8 @@ class Trainer:
 
     def _frame(self, seq: Sequence, t: int):
         d = self.config.data
-        frame = frame_at_size(self.train_bank.frame(seq.scan, seq.indices[t]), d.width, d.height)
+        frame = self.train_bank.frame(seq.scan, seq.indices[t])
+        frame = resize_frame(frame, d.width, d.height) if d.width else frame
         return augment(frame, seq.augment, self.config.augment)
 
     def _encode(self, segs: list[OnlineSegmenter], frames: list) -> torch.Tensor:
