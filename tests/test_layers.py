@@ -86,6 +86,25 @@ def defined_names(path: Path) -> set[str]:
     return names
 
 
+def private_attributes(name: str, path: Path, mods: dict[str, Path]) -> Iterator[str]:
+    """``module._name`` uses of another module's private names (through its import)."""
+    tree = ast.parse(path.read_text())
+    aliases = {}
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            aliases |= {a.asname or a.name.split(".")[0]: a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom):
+            target = _resolve(name, path.name == "__init__.py", node)
+            aliases |= {a.asname or a.name: f"{target}.{a.name}" for a in node.names
+                        if f"{target}.{a.name}" in mods}
+    for node in ast.walk(tree):
+        if (isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name)
+                and node.value.id in aliases and node.attr.startswith("_")
+                and not node.attr.startswith("__")):
+            yield f"{path.relative_to(ROOT)}:{node.lineno}: private name {node.attr} of " \
+                  f"{aliases[node.value.id]}"
+
+
 def _edges(mods: dict[str, Path]) -> dict[str, set[str]]:
     """module -> the modules it imports (a name of a package that is a submodule counts as
     that submodule; a package's own __init__ only when a name is taken from it)."""
@@ -160,6 +179,7 @@ def findings() -> list[str]:
                   and imp.name not in defined[imp.target]):
                 out.append(f"{rel}:{imp.line}: {imp.name} imported through {imp.target}, "
                            "which does not define it")
+        out += private_attributes(module, path, mods)
     out += [f"import cycle: {' -> '.join(c)}" for c in cycles(mods)]
     return out
 
