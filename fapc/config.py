@@ -1,25 +1,15 @@
 """One typed configuration system: mappings -> frozen dataclasses, every value checked.
 
-A settings class is a frozen dataclass whose fields carry their type, their default and a
-comment; its ``__post_init__`` calls :func:`check`, which holds every field to its type:
-``Literal`` choices, ranges written into the type (``PositiveInt``, ``Annotated[float,
-Between(0, 1)]``), finite numbers, ``X | None``, tuples, nested settings::
-
-    @dataclass(frozen=True)
-    class LimitsConfig:
-        max_sessions: PositiveInt = 16  # open sessions at most
-        log_format: Literal["json", "text"] = "json"
-
-        def __post_init__(self) -> None:
-            check(self)
-
-:func:`load` builds one from a nested mapping (a YAML or JSON file, the environment with
-:func:`env_settings`, ``--set key=value`` with :func:`parse_sets`, named flags), merged
-first with :func:`merge` so rules across settings hold for the result. An unknown key is
-refused and every error names the setting's dotted path (``segmenter.render must be one
-of 'surface', 'splat', got 'x'``). Values given as text (the environment, ``--set``) are
-:class:`Text` and read as their field's type; values from a file must already be of it
-(an integer is taken for a float).
+A settings class is a frozen dataclass of typed, commented fields whose
+``__post_init__`` calls :func:`check`: ``Literal`` choices, ranges in the type
+(``PositiveInt``, ``Annotated[float, Between(0, 1)]``), finite numbers, ``X | None``,
+tuples, nested settings. :func:`load` builds one from a nested mapping (a YAML or JSON
+file, the environment with :func:`env_settings`, ``--set key=value`` with
+:func:`parse_sets`, flags), merged first with :func:`merge` so rules across settings hold
+for the result. An unknown key is refused and every error names the setting's dotted path
+(``segmenter.render must be one of ('surface', 'splat'), got 'x'``). Values given as
+:class:`Text` (the environment, ``--set``) are read as their field's type; values from a
+file must already be of it (an integer is taken for a float).
 """
 
 from __future__ import annotations
@@ -27,12 +17,13 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import functools
+import json
 import math
 import numbers
 import re
 import types
 import typing
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields, is_dataclass
 from pathlib import Path
 from typing import Annotated, Any, Literal, TypeVar, get_args, get_origin
@@ -60,23 +51,15 @@ class Between:
 
     def text(self, numbers: bool = False) -> str:
         """The range in words: ``>= 1``, ``in 0..65535``; of ``numbers`` (floats): ``a
-        finite number >= 0``, ``a finite number in [0, 1]``."""
-        low, high = _number(self.low), _number(self.high)
-        if self.low is not None and self.high is not None:
-            span = f"in [{low}, {high}]" if numbers else f"in {low}..{high}"
-        elif self.low is not None:
-            span = f"{'>' if self.above else '>='} {low}"
-        else:
-            span = f"at most {high}"
-        if numbers:  # a closed interval holds finite numbers only
-            return f"a number {span}" if self.high is not None else f"a finite number {span}"
-        return span
-
-
-def _number(value: float | None) -> str:
-    if value is None or not float(value).is_integer():
-        return f"{value:g}" if value is not None else ""
-    return str(int(value))
+        finite number >= 0``, ``a number in [0, 1]``."""
+        low, high = ("" if v is None else str(int(v)) if float(v).is_integer() else f"{v:g}"
+                     for v in (self.low, self.high))
+        if self.low is None:
+            return f"at most {high}" if not numbers else f"a finite number at most {high}"
+        if self.high is None:
+            bound = f"{'>' if self.above else '>='} {low}"
+            return f"a finite number {bound}" if numbers else bound
+        return f"a number in [{low}, {high}]" if numbers else f"in {low}..{high}"
 
 
 PositiveInt = Annotated[int, Between(1)]  # 1, 2, ...
@@ -87,9 +70,7 @@ Fraction = Annotated[float, Between(0, 1)]
 Port = Annotated[int, Between(0, 65535)]
 
 
-def choices(kind: Any) -> tuple[Any, ...]:
-    """The values of a ``Literal`` type: ``choices(Render) == ("surface", "splat")``."""
-    return get_args(kind)
+choices = get_args  # the values of a Literal type: choices(Render) == ("surface", "splat")
 
 
 # ---------------------------------------------------------------- checking values
@@ -227,17 +208,14 @@ class Text(str):
     """A value given as text (the environment, ``--set``): read as its setting's type."""
 
 
-def load(base: T | type[T], data: Mapping[str, Any], where: str = "",
-         renamed: Mapping[str, str] | None = None) -> T:
+def load(base: T | type[T], data: Mapping[str, Any], where: str = "") -> T:
     """A settings object: ``base`` (a settings class: its defaults; or an instance) with
     the nested mapping ``data`` applied. ``ValueError`` naming the setting's dotted path
-    (``where`` first) for an unknown key, a value not of its type or a broken rule;
-    ``renamed``: old dotted keys -> their names now (files written before a rename)."""
+    (``where`` first) for an unknown key, a value not of its type or a broken rule."""
     if not isinstance(data, Mapping):
         raise ValueError(f"{where.rstrip('.') or 'settings'} must be a mapping of settings, "
                          f"got {data!r}")
     cls = base if isinstance(base, type) else type(base)
-    data = _renamed(data, renamed or {}, where)
     known = {f.name: f for f in fields(cls) if f.init}
     values: dict[str, Any] = {}
     for key, value in data.items():
@@ -245,7 +223,7 @@ def load(base: T | type[T], data: Mapping[str, Any], where: str = "",
         if key not in known:
             raise ValueError(f"unknown setting {path!r} (known: {', '.join(sorted(known))})")
         current = _default(known[key]) if isinstance(base, type) else getattr(base, key)
-        values[key] = _value(value, _hints(cls)[key], current, path, renamed)
+        values[key] = _value(value, _hints(cls)[key], current, path)
     missing = [n for n, f in known.items() if n not in values and isinstance(base, type)
                and f.default is f.default_factory is dataclasses.MISSING]
     if missing:
@@ -272,23 +250,7 @@ def _default(f: dataclasses.Field) -> Any:
     return f.default_factory() if f.default_factory is not dataclasses.MISSING else None
 
 
-def _renamed(data: Mapping[str, Any], renamed: Mapping[str, str], where: str
-             ) -> Mapping[str, Any]:
-    """``data`` (the section at ``where``) with its keys renamed since read by their name now."""
-    out = dict(data)
-    for old, new in renamed.items():
-        section, _, key = old.rpartition(".")
-        if (f"{section}." if section else "") != where or key not in out:
-            continue
-        name = new.rpartition(".")[2]
-        if name in out:
-            raise ValueError(f"{where}{key} is the old name of {where}{name}: give one of them")
-        out[name] = out.pop(key)
-    return out
-
-
-def _value(value: Any, kind: Any, current: Any, path: str,
-           renamed: Mapping[str, str] | None) -> Any:
+def _value(value: Any, kind: Any, current: Any, path: str) -> Any:
     """``value`` as the field's type: settings from a mapping, text parsed, an integer
     taken for a float; anything else is left for :func:`check` to judge."""
     kind = _strip(kind)[0]
@@ -302,7 +264,7 @@ def _value(value: Any, kind: Any, current: Any, path: str,
     settings = [k for k in options if is_dataclass(k)]
     if settings and isinstance(value, Mapping):
         base = current if is_dataclass(current) else settings[0]
-        return load(base, value, f"{path}.", renamed)
+        return load(base, value, f"{path}.")
     if settings and len(options) == 1:
         raise ValueError(f"{path} must be a mapping of settings, got {value!r}")
     if _is_int(value) and _wants(kind, float) and not _wants(kind, int):
@@ -329,7 +291,7 @@ def _from_text(text: str, kind: Any, path: str) -> Any:
             value = yaml.safe_load(text)
         except yaml.YAMLError:
             raise ValueError(f"{path}: cannot read {str(text)!r} as {describe(kind)}") from None
-        return _value(value, kind, None, path, None)
+        return _value(value, kind, None, path)
     word = text.strip().lower()
     try:
         if kind is bool:
@@ -409,20 +371,15 @@ def parse_sets(items: Sequence[str]) -> dict[str, Text]:
     return out
 
 
-def leaves(cls: type, where: str = "") -> Iterator[str]:
-    """The dotted name of every setting of ``cls``, nested settings' fields included."""
-    for f in fields(cls):
-        kind = _strip(_hints(cls)[f.name])[0]
-        if is_dataclass(kind):
-            yield from leaves(kind, f"{where}{f.name}.")
-        else:
-            yield f"{where}{f.name}"
-
-
-def env_names(cls: type, prefix: str) -> dict[str, str]:
+def env_names(cls: type, prefix: str, where: str = "") -> dict[str, str]:
     """Every setting's environment variable -> its dotted key (``FAPC_LIMITS_MAX_SESSIONS``
-    -> ``limits.max_sessions``)."""
-    return {prefix + name.replace(".", "_").upper(): name for name in leaves(cls)}
+    -> ``limits.max_sessions``), nested settings' fields included."""
+    out = {}
+    for f in fields(cls):
+        kind, name = _strip(_hints(cls)[f.name])[0], f"{where}{f.name}"
+        out |= (env_names(kind, prefix, name + ".") if is_dataclass(kind)
+                else {prefix + name.replace(".", "_").upper(): name})
+    return out
 
 
 def env_settings(cls: type, env: Mapping[str, str], prefix: str) -> dict[str, Text]:
@@ -470,11 +427,4 @@ def read_yaml(path: str | Path, what: str) -> Any:
 
 def to_dict(obj: Any) -> dict[str, Any]:
     """A settings object as plain nested dicts and lists (what :func:`load` reads back)."""
-    def plain(value: Any) -> Any:
-        if isinstance(value, list | tuple):
-            return [plain(v) for v in value]
-        if isinstance(value, Mapping):
-            return {k: plain(v) for k, v in value.items()}
-        return value
-
-    return plain(dataclasses.asdict(obj))
+    return json.loads(json.dumps(dataclasses.asdict(obj)))

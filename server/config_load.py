@@ -65,4 +65,16 @@ def load_config(path: str | Path | None = None, *, env: Mapping[str, str] | None
              for k, v in (overrides or {}).items()}
     data = settings.merge(data, settings.nest(env_settings(os.environ if env is None else env)))
     data = settings.merge(data, settings.nest(given))
-    return settings.load(ServerConfig, data, renamed=RENAMED)
+    return settings.load(ServerConfig, _renamed(data))
+
+
+def _renamed(data: Mapping[str, Any]) -> Mapping[str, Any]:
+    """``data`` with the settings of :data:`RENAMED` under their names now."""
+    seg = data.get("segmenter")
+    if not isinstance(seg, Mapping) or "label_render" not in seg:
+        return data
+    if "render" in seg:
+        raise ValueError("segmenter.label_render is the old name of segmenter.render: give "
+                         "one of them")
+    seg = {("render" if k == "label_render" else k): v for k, v in seg.items()}
+    return {**data, "segmenter": seg}

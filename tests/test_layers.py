@@ -181,7 +181,7 @@ def findings() -> list[str]:
                            "which does not define it")
         out += private_attributes(module, path, mods)
     out += [f"import cycle: {' -> '.join(c)}" for c in cycles(mods)]
-    return out
+    return list(dict.fromkeys(out))
 
 
 # left to issue 24's server half (branch h24s), which moves these imports to errors.py

@@ -10,22 +10,17 @@ from typing import Any
 from fapc import config as settings
 from fapc.train.config import TrainConfig, config_from_dict, resolve_recorded, resume_changes
 
-# flag -> (the setting it sets, its type)
-FLAGS: dict[str, tuple[str, type]] = {
-    "data": ("data.train", str), "val_data": ("data.val", str),
-    "label_map": ("data.label_map", str),
-    "width": ("data.width", int), "height": ("data.height", int),
-    "steps": ("schedule.steps", int), "scenes": ("schedule.scenes_per_batch", int),
-    "frames": ("schedule.frames_per_sequence", int),
-    "history": ("schedule.history_frames", int),
-    "points": ("schedule.points_per_frame", int), "lr": ("schedule.lr", float),
-    "aux_weight": ("schedule.aux_weight", float), "val_every": ("val.every", int),
-    "preset": ("preset", str), "out": ("out", str), "seed": ("seed", int),
-    "device": ("device", str), "threads": ("threads", int),
-    "init_from": ("init_from", str), "neighbourhood": ("neighbourhood", str),
-    "pixel_sampling": ("pixel_sampling", str),
-    "outlier_weight": ("schedule.outlier_weight", float),
-    "harsh_sensor": ("augment.harsh_sensor", float),
+# flag -> the setting it sets (its value read as that setting's type)
+FLAGS = {
+    "data": "data.train", "val_data": "data.val", "label_map": "data.label_map",
+    "width": "data.width", "height": "data.height", "steps": "schedule.steps",
+    "scenes": "schedule.scenes_per_batch", "frames": "schedule.frames_per_sequence",
+    "history": "schedule.history_frames", "points": "schedule.points_per_frame",
+    "lr": "schedule.lr", "aux_weight": "schedule.aux_weight", "val_every": "val.every",
+    "preset": "preset", "out": "out", "seed": "seed", "device": "device",
+    "threads": "threads", "init_from": "init_from", "neighbourhood": "neighbourhood",
+    "pixel_sampling": "pixel_sampling", "outlier_weight": "schedule.outlier_weight",
+    "harsh_sensor": "augment.harsh_sensor",
 }
 
 
@@ -41,8 +36,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "config.yaml, checkpoint.pt, log.jsonl, best.pt and final.pt are "
                         "deleted (without it such a folder is refused)")
     parser.add_argument("--no-progress", action="store_true", help="no tqdm progress bar")
-    for flag, (name, kind) in FLAGS.items():
-        parser.add_argument(f"--{flag.replace('_', '-')}", dest=flag, type=kind, default=None,
+    for flag, name in FLAGS.items():
+        parser.add_argument(f"--{flag.replace('_', '-')}", dest=flag, default=None,
                             help=f"sets {name}")
 
 
@@ -55,7 +50,7 @@ def given_settings(args: argparse.Namespace) -> dict[str, Any]:
         if not isinstance(data, dict):
             raise ValueError(f"--config {args.config}: expected a mapping of settings, got "
                              f"a {type(data).__name__}")
-    flags = {name: getattr(args, flag) for flag, (name, _) in FLAGS.items()
+    flags = {name: settings.Text(getattr(args, flag)) for flag, name in FLAGS.items()
              if getattr(args, flag, None) is not None}
     data = settings.merge(data, settings.nest(settings.parse_sets(getattr(args, "set", []))))
     return settings.merge(data, settings.nest(flags))

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import os
 import re
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
@@ -26,6 +26,7 @@ from fapc.config import (
     flatten,
     load,
     nest,
+    to_dict,
 )
 from fapc.pipeline.types import NEIGHBOURHOODS, PIXEL_SAMPLINGS, Neighbourhood, PixelSampling
 
@@ -169,9 +170,6 @@ class TrainConfig:
         if not self.data.train:
             raise ValueError("data.train is required (--data)")
 
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
 
 def _check_resumed(resumed: list) -> None:
     """ValueError unless ``resumed`` is a list of {at_step, from_steps, steps} of integers
@@ -196,39 +194,25 @@ def config_from_dict(data: dict[str, Any]) -> TrainConfig:
 
 # what --resume may change: the length of the schedule, and where the run runs and writes
 RESUMABLE = ("schedule.steps", "threads", "device", "out")
-_MISSING = object()
-
-
-def _recorded(config: TrainConfig, name: str) -> Any:
-    node: Any = config
-    for key in name.split("."):
-        node = node.get(key, _MISSING) if isinstance(node, dict) else getattr(node, key,
-                                                                              _MISSING)
-        if node is _MISSING:
-            break
-    return node
 
 
 def resume_changes(given: dict[str, Any], recorded: TrainConfig) -> list[str]:
     """The given settings that differ from a run's recorded ones, other than
-    :data:`RESUMABLE`, as "name: given (recorded ...)" (paths compared absolute)."""
+    :data:`RESUMABLE`, as "name: given (recorded ...)" (each read as its type; paths
+    compared absolute)."""
+    typed, old = (flatten(to_dict(c)) for c in (config_from_dict(given), recorded))
     changes = []
     for name, value in flatten(given).items():
-        if name in RESUMABLE:
-            continue
+        value = typed.get(name, value)  # read as its type
         if name in PATHS and _is_path(name, value):
             value = os.path.abspath(value)
-        old = _recorded(recorded, name)
-        if _plain_value(value) != _plain_value(old):
-            shown = "not recorded" if old is _MISSING else f"recorded {old!r}"
+        if name not in RESUMABLE and value != old.get(name, _MISSING):
+            shown = f"recorded {old[name]!r}" if name in old else "not recorded"
             changes.append(f"{name}: {value!r} ({shown})")
     return changes
 
 
-def _plain_value(value: Any) -> Any:
-    if isinstance(value, list | tuple):
-        return [_plain_value(v) for v in value]
-    return value
+_MISSING = object()
 
 
 def trained_in(run_folder: str | Path, out: str) -> Path | None:
@@ -260,9 +244,9 @@ def absolute_paths(config: TrainConfig) -> TrainConfig:
     ``init_from``, ``out``) are absolute, resolved against the current folder: the
     recorded config.yaml then names the same files wherever it is read from (``--resume``
     from another folder, the held-out check of ``fapc evaluate``)."""
-    paths = {name: _recorded(config, name) for name in PATHS}
-    return load(config, nest({name: os.path.abspath(value) for name, value in paths.items()
-                              if _is_path(name, value)}))
+    values = flatten(to_dict(config))
+    return load(config, nest({name: os.path.abspath(values[name]) for name in PATHS
+                              if _is_path(name, values[name])}))
 
 
 def resolve_recorded(config: TrainConfig, config_file: Path) -> TrainConfig:
@@ -271,11 +255,11 @@ def resolve_recorded(config: TrainConfig, config_file: Path) -> TrainConfig:
     trained in (:func:`trained_in`), else to the current folder, else to the run folder.
     ValueError naming the setting when a training path is found in none of them; a
     missing ``init_from`` (not needed to resume) stays as recorded."""
-    run = config_file.parent
+    run, values = config_file.parent, flatten(to_dict(config))
     base = trained_in(run, config.out) if config.out else None
     found_at = {}
     for name in PATHS[:4]:
-        value = _recorded(config, name)
+        value = values[name]
         if not _is_path(name, value) or Path(value).is_absolute():
             continue
         tried = [b / value for b in (base, Path.cwd(), run) if b is not None]
