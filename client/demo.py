@@ -25,9 +25,8 @@ import argparse
 import json
 import os
 import sys
-import threading
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Annotated, Any
@@ -37,6 +36,7 @@ from fapc.client._client import Client
 from fapc.client._codec import COLOR_ENCODINGS, ColorEncoding, MapData, Session
 from fapc.client._demo_report import StreamStats, figures, miou_lines, summary_lines
 from fapc.client._errors import FapcError
+from fapc.client._stream import ReconnectPolicy
 from fapc.client._topview import ground_truth_points, write_picture
 from fapc.config import Between, Count, Positive, PositiveInt, check
 from fapc.data.frame import Frame
@@ -109,36 +109,6 @@ def load_frames(source: Any, config: DemoConfig) -> list[Frame]:
 
 # ---------------------------------------------------------------- streaming
 
-@dataclass
-class Window:
-    """At most ``limit`` frames sent and not yet answered (0 = no limit).
-
-    gRPC pulls requests from its own thread; :meth:`frames` blocks that thread until
-    :meth:`answered` frees a slot, and gives up once :meth:`close` was called.
-    """
-
-    limit: int
-    _slots: threading.Semaphore | None = None
-    _closed: bool = False
-
-    def __post_init__(self) -> None:
-        self._slots = threading.Semaphore(self.limit) if self.limit else None
-
-    def frames(self, frames: Sequence[Frame]) -> Iterator[Frame]:
-        for frame in frames:
-            while self._slots is not None and not self._slots.acquire(timeout=0.1):
-                if self._closed:
-                    return
-            yield frame
-
-    def answered(self) -> None:
-        if self._slots is not None:
-            self._slots.release()
-
-    def close(self) -> None:
-        self._closed = True
-
-
 def stream_scan(client: Client, session: Session, frames: Sequence[Frame],
                 config: DemoConfig) -> StreamStats:
     """Stream ``frames`` on ``session`` (a label image with each) and score them."""
@@ -147,15 +117,14 @@ def stream_scan(client: Client, session: Session, frames: Sequence[Frame],
     by_index = {f.index: f for f in frames}
     stats = StreamStats()
     bar = tqdm(total=len(frames), desc="streaming", unit="frame", disable=not config.progress)
-    window = Window(config.in_flight)
+    # at most in_flight frames sent and unanswered: the stream's window of unacknowledged
+    # frames; attempts=0: a demo shows failures, it does not reconnect past them
+    bounded = ReconnectPolicy(attempts=0, window_frames=config.in_flight)
     t0 = time.perf_counter()
     try:
-        # reconnect=None: a demo shows failures, and re-sent frames would free in-flight
-        # slots twice
-        for result in client.stream(session, window.frames(frames), fps=config.fps,
-                                    encoding=config.encoding, want_label_image=True,
-                                    reconnect=None):
-            window.answered()
+        for result in client.stream(session, frames, fps=config.fps, encoding=config.encoding,
+                                    want_label_image=True,
+                                    reconnect=bounded if config.in_flight else None):
             stats.add(result, by_index.get(result.frame_index))
             bar.update(1)
             if result.latency_ms is not None:
@@ -164,7 +133,6 @@ def stream_scan(client: Client, session: Session, frames: Sequence[Frame],
     except FapcError as e:
         stats.error = str(e)
     finally:
-        window.close()
         bar.close()
     stats.seconds = time.perf_counter() - t0
     return stats
