@@ -7,7 +7,7 @@ from dataclasses import dataclass, replace
 from typing import Annotated, Any, Literal
 
 from fapc.client._codec import ColorEncoding, DepthEncoding
-from fapc.config import Between, Count, Positive, PositiveInt, check, choices
+from fapc.config import Between, Count, Positive, PositiveInt, check, choices, sized
 from fapc.data.frame import Frame, resize_frame
 
 Policy = Literal["all", "latest"]
@@ -52,9 +52,7 @@ class LoadConfig:
         if self.fps is not None and self.timeout * self.fps <= 1:
             raise ValueError(f"timeout must be longer than a frame interval (1/fps = "
                              f"{1 / self.fps:g} s), got {self.timeout}")
-        if (self.width == 0) != (self.height == 0):
-            raise ValueError(f"width and height must both be > 0 or both 0, got "
-                             f"{self.width}x{self.height}")
+        sized(self, "")
 
 
 # ---------------------------------------------------------------- frames

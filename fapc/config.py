@@ -196,6 +196,15 @@ def check(obj: Any, where: str = "") -> None:
             raise ValueError(f"{where}{f.name} {problem}, got {value!r}")
 
 
+def sized(obj: Any, where: str, width: str = "width", height: str = "height") -> None:
+    """``ValueError`` unless the two size fields of ``obj`` (0 = as the input is) are both 0
+    or both > 0."""
+    w, h = getattr(obj, width), getattr(obj, height)
+    if (w == 0) != (h == 0):
+        raise ValueError(f"{where}{width} and {where}{height} must both be 0 or both > 0, "
+                         f"got {w}x{h}")
+
+
 def _wants(kind: Any, number: type) -> bool:
     """Whether ``kind`` (a union: one of its types) is ``number`` (int or float)."""
     kind = _strip(kind)[0]

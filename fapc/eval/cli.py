@@ -7,7 +7,6 @@ the tables and JSON from :mod:`fapc.eval.report`.
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import os
 import sys
@@ -206,7 +205,7 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from fapc.eval import parallel, plot, reliability, scans
-    from fapc.eval.report import build_report, format_report
+    from fapc.eval.report import build_report, format_report, write_json
     from fapc.model import DEFAULT_WEIGHTS
 
     if args.geometry:
@@ -265,10 +264,7 @@ def run(args: argparse.Namespace) -> int:
     report["torch_threads"] = threads if args.jobs > 1 else torch.get_num_threads()
     report["jobs"] = args.jobs
     print(format_report(report))
-    if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(report, indent=1, allow_nan=False) + "\n")
-        print(f"wrote {args.json}")
+    write_json(report, args.json)
     if args.plot is not None:
         plot.plot_fusion_curves(results, variants, args.plot)
         print(f"wrote {args.plot}")

@@ -33,6 +33,7 @@ import numpy as np
 from fapc.data.frame import Frame
 from fapc.data.labels import CLASS_NAMES, IGNORE
 from fapc.eval.calibration import HIGH
+from fapc.eval.report import write_json
 from fapc.geometry import (
     floor_and_desk,
     horizontal_planes,
@@ -363,10 +364,7 @@ def run(args) -> int:
         print(f"fapc evaluate: error: {err}", file=sys.stderr)
         return 2
     print(format_report(result))
-    if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=1, allow_nan=False) + "\n")
-        print(f"wrote {args.json}")
+    write_json(result, args.json)
     if args.picture is not None:
         picture(streamed, [i for i in shown if i in streamed.frames], args.picture, regions)
         print(f"wrote {args.picture}")

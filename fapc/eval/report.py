@@ -399,3 +399,11 @@ def format_report(report: dict[str, Any]) -> str:
 
 
 __all__ = ["build_report", "format_report", "pooled"]
+
+
+def write_json(report: dict[str, Any], path: Path | None) -> None:
+    """Write ``report`` to ``path`` as JSON (nothing for None) and say so."""
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(report, indent=1, allow_nan=False) + "\n")
+        print(f"wrote {path}")

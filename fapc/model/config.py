@@ -11,7 +11,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 from typing import Annotated, Any, Literal
 
-from fapc.config import Between, Count, Positive, PositiveInt, check, choices, load
+from fapc.config import Between, Count, Positive, PositiveInt, check, choices, load, sized
 from fapc.data.labels import NUM_CLASSES
 
 EncoderKind = Literal["fusenet", "light"]
@@ -41,8 +41,7 @@ class EncoderConfig:
 
     def __post_init__(self) -> None:
         check(self, "encoder.")
-        if (self.input_width == 0) != (self.input_height == 0):
-            raise ValueError("encoder.input_width and input_height must both be 0 or both > 0")
+        sized(self, "encoder.", "input_width", "input_height")
 
 
 @dataclass(frozen=True)

@@ -26,6 +26,7 @@ from fapc.config import (
     flatten,
     load,
     nest,
+    sized,
     to_dict,
 )
 from fapc.pipeline.types import NEIGHBOURHOODS, PIXEL_SAMPLINGS, Neighbourhood, PixelSampling
@@ -50,8 +51,7 @@ class DataConfig:
 
     def __post_init__(self) -> None:
         check(self, "data.")
-        if (self.width == 0) != (self.height == 0):
-            raise ValueError("data.width and data.height must both be 0 or both > 0")
+        sized(self, "data.")
 
 
 @dataclass(frozen=True)
