@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from fapc.cli import main as fapc_main
+from fapc.data import FrameSource, open_source
 from fapc.data.labels import NYU40
 from fapc.data.scannet import ScanNetReader
-from fapc.data.source import FrameSource, open_source
 from fapc.data.synthetic import (
     ROOM_TYPES,
     SensorConfig,
