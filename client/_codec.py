@@ -185,11 +185,11 @@ def session_config(
     ``camera_axes`` of the poses ("opencv" or "opengl"), ``world_up`` (a direction in the
     poses' world; None: the server estimates it) and ``floor_height`` (metres along it;
     None: estimated): docs/frames.md says what each source needs."""
-    for name, value, known in (("backlog", backlog, BACKLOGS),
-                               ("frame_errors", frame_errors, FRAME_ERRORS),
-                               ("camera_axes", camera_axes, CAMERA_AXES)):
+    for setting, value, known in (("backlog", backlog, BACKLOGS),
+                                  ("frame_errors", frame_errors, FRAME_ERRORS),
+                                  ("camera_axes", camera_axes, CAMERA_AXES)):
         if value not in known:
-            raise ValueError(f"{name} must be one of {sorted(known)}, got {value!r}")
+            raise ValueError(f"{setting} must be one of {sorted(known)}, got {value!r}")
     return pb.SessionConfig(
         intrinsics=intrinsics_to_pb(intrinsics),
         depth_scale=depth_scale,
