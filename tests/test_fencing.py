@@ -493,7 +493,7 @@ async def test_a_stream_left_attached_to_the_replica_that_lost_the_session_is_en
 
 def test_the_attached_stream_check_is_configurable_and_checked():
     assert SnapshotConfig().fence_check_s == 2.0
-    with pytest.raises(ValueError, match="fence_check_s must be >= 0"):
+    with pytest.raises(ValueError, match="fence_check_s must be a finite number >= 0"):
         SnapshotConfig(store="dir", path="x", fence_check_s=-1)
 
 
