@@ -16,6 +16,8 @@ from fapc.pipeline.types import SegmenterConfig
 
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
 MAX_MESSAGE_BYTES = 2**31 - 1  # gRPC's message size options are C ints
+# fapc.model.runtime.RUNTIMES, spelled here: importing fapc.model loads torch
+Runtime = Literal["auto", "torch", "onnxruntime", "openvino"]
 # SegmenterConfig fields each session sets from its SessionConfig (or the model's device)
 PER_SESSION = ("intrinsics", "max_points", "camera_axes", "world_up", "floor_height", "device")
 
@@ -65,6 +67,10 @@ class ModelSettings:
     weights: str = ""  # "" = the shipped weights; a path = that file; "untrained" = random
     device: str = "auto"  # "auto" (CUDA if present), "cpu", "cuda", "cuda:1", ...
     seed: int = 0  # torch seed of the "untrained" network (tests, service benchmarks)
+    # where the 2D encoder runs: "auto" (ONNX Runtime on CPU for the light encoder, else
+    # torch), "torch", "onnxruntime" or "openvino"; torch where the one named cannot run
+    # (CUDA, package missing): docs/model.md, "The encoder's runtime"
+    runtime: Runtime = "auto"
 
     def __post_init__(self) -> None:
         check(self)

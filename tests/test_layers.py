@@ -184,12 +184,8 @@ def findings() -> list[str]:
     return list(dict.fromkeys(out))
 
 
-# left to issue 24's server half (branch h24s), which moves these imports to errors.py
-NOT_YET = ("ServiceError imported through fapc.server.sessions",)
-
-
 def test_layers_private_names_and_cycles():
-    assert [f for f in findings() if not any(k in f for k in NOT_YET)] == []
+    assert findings() == []
 
 
 if __name__ == "__main__":

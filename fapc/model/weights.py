@@ -9,7 +9,6 @@ beside them recording how they were trained.
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import math
 import os
@@ -83,9 +82,13 @@ def _read_weights(path: str | Path) -> dict[str, Any]:
     return blob
 
 
-def load_weights(path: str | Path, device: str | torch.device | None = None) -> FAPCNet:
+def load_weights(path: str | Path, device: str | torch.device | None = None,
+                 runtime: str = "torch") -> FAPCNet:
     """A model in eval mode from a file written by :func:`save_weights`; ValueError for
-    a file that is not one."""
+    a file that is not one. ``runtime``: where its encoder runs at inference
+    (:meth:`FAPCNet.use_runtime`; "auto" = the measured best on the device). The library
+    runs torch unless asked (evaluation and training figures stay torch's); the server
+    and the demo take "auto" (``model.runtime``)."""
     blob = _read_weights(path)
     model = FAPCNet(ModelConfig.from_dict(blob["model_config"]))
     try:
@@ -94,7 +97,9 @@ def load_weights(path: str | Path, device: str | torch.device | None = None) -> 
         raise ValueError(f"{path}: its parameters do not fit its model config "
                          f"({str(err).splitlines()[0]})") from None
     model.temperature = _temperature(path, blob.get("temperature", 1.0))
-    return model.to(resolve_device(device)).eval()
+    model = model.to(resolve_device(device)).eval()
+    model.use_runtime(runtime)
+    return model
 
 
 def _temperature(path: str | Path, value: Any) -> float:
@@ -116,31 +121,15 @@ def weights_meta(path: str | Path) -> dict[str, Any]:
     return {k: v for k, v in blob.items() if k not in ("format", "model_config", "state_dict")}
 
 
-def load_default_model(device: str | torch.device | None = None) -> FAPCNet:
+def load_default_model(device: str | torch.device | None = None,
+                       runtime: str = "torch") -> FAPCNet:
     """The shipped light weights (``fapc/weights/fapc_light.pt``), eval mode.
 
     Args:
         device: "cpu", "cuda", a ``torch.device``, or ``None``/"auto" (CUDA if present).
+        runtime: where the encoder runs at inference, as :func:`load_weights`.
     """
     if not DEFAULT_WEIGHTS.exists():
         raise FileNotFoundError(f"shipped weights missing: {DEFAULT_WEIGHTS}")
     log.debug("loading %s", DEFAULT_WEIGHTS)
-    return load_weights(DEFAULT_WEIGHTS, device)
-
-
-def weights_digest(model: torch.nn.Module) -> str:
-    """SHA-256 (hex) of a model's parameters and buffers: names, dtypes, shapes and
-    values, wherever they live. Equal digests compute the same network; the service
-    records it in session snapshots, so a replica with other weights under the same name
-    refuses to continue a map whose stored features came from this one. A temperature
-    other than 1 (the map's stored confidences depend on it) is part of the digest; at 1
-    the digest is what it was before temperatures existed."""
-    digest = hashlib.sha256()
-    for name, tensor in sorted(model.state_dict().items()):
-        flat = tensor.detach().to("cpu").contiguous().reshape(-1)
-        digest.update(f"{name}|{flat.dtype}|{tuple(tensor.shape)}|".encode())
-        digest.update(flat.view(torch.uint8).numpy().tobytes())
-    temperature = float(getattr(model, "temperature", 1.0))
-    if temperature != 1.0:
-        digest.update(f"temperature|{temperature!r}".encode())
-    return digest.hexdigest()
+    return load_weights(DEFAULT_WEIGHTS, device, runtime)
