@@ -46,7 +46,7 @@ class LimitsConfig:
     max_frame_pixels: PositiveInt = 1920 * 1440
 
     def __post_init__(self) -> None:
-        check(self)
+        check(self, "limits.")
 
 
 @dataclass(frozen=True)
@@ -57,7 +57,7 @@ class WorkersConfig:
     torch_threads: Count = 0  # torch intra-op threads; 0 = max(1, cores // workers)
 
     def __post_init__(self) -> None:
-        check(self)
+        check(self, "workers.")
 
 
 @dataclass(frozen=True)
@@ -73,7 +73,7 @@ class ModelSettings:
     runtime: Runtime = "auto"
 
     def __post_init__(self) -> None:
-        check(self)
+        check(self, "model.")
 
 
 @dataclass(frozen=True)
@@ -84,7 +84,7 @@ class MetricsConfig:
     host: str = "0.0.0.0"  # address it listens on
 
     def __post_init__(self) -> None:
-        check(self)
+        check(self, "metrics.")
         if not -1 <= self.port <= 65535:
             raise ValueError(f"metrics.port must be in 0..65535, or -1 (off), got {self.port}")
 
@@ -104,7 +104,7 @@ class TlsConfig:
     reload_check_s: NonNegative = 10.0
 
     def __post_init__(self) -> None:
-        check(self)
+        check(self, "tls.")
         if bool(self.cert_file) != bool(self.key_file):
             raise ValueError("tls.cert_file and tls.key_file: set both or neither")
         if self.client_ca_file and not self.cert_file:
@@ -131,7 +131,7 @@ class AuthConfig:
     max_message_bytes: Count = 0  # one request of a principal at most
 
     def __post_init__(self) -> None:
-        check(self)
+        check(self, "auth.")
 
     @property
     def enabled(self) -> bool:
@@ -157,7 +157,7 @@ class SnapshotConfig:
     fence_check_s: NonNegative = 2.0
 
     def __post_init__(self) -> None:
-        check(self)
+        check(self, "snapshots.")
         if self.store == "dir" and not self.path:
             raise ValueError("snapshots.path: required with store 'dir'")
 
