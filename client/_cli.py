@@ -1,18 +1,10 @@
 """Command-line helpers shared by the client commands: how to reach a (secured) server.
 
-    add_connection_arguments(parser)          # --token, --token-file, --tls, --tls-ca, ...
-    args = parser.parse_args()
-    try:
-        options = connection_options(args)    # keyword arguments of Client / AsyncClient
-    except ValueError as e:
-        parser.error(str(e))
-    async with AsyncClient(args.target, **options) as client: ...
-
-Token sources, first found wins: ``--token``, ``--token-file`` (its first line: the secret
-stays out of ``ps``), the environment variable ``FAPC_TOKEN``. TLS is on with ``--tls``
-(the system's roots) or any of ``--tls-ca`` / ``--tls-cert`` + ``--tls-key`` (mTLS).
-``--tls-server-name NAME`` (with TLS only) checks the server's certificate for ``NAME``
-instead of the ``--target`` host: dialling an address the certificate does not carry.
+:func:`add_connection_arguments` adds ``--token``, ``--token-file``, ``--tls``,
+``--tls-ca``, ``--tls-cert``/``--tls-key`` and ``--tls-server-name`` (docs/security.md,
+"Command lines"); :func:`connection_options` turns them into the keyword arguments of
+``Client`` / ``AsyncClient``. A token comes from ``--token``, ``--token-file`` (its first
+line) or ``$FAPC_TOKEN``, the first found.
 """
 
 from __future__ import annotations

@@ -1,33 +1,7 @@
 """What a load test measured: per-frame samples -> statistics and a JSON report (what a
-person sees of it, text and picture: :mod:`fapc.client._report_view`).
-
-Definitions used throughout (docs/loadtest.md repeats them):
-
-- A *sample* is one result the client read: its session, frame index, the time it was
-  read (seconds since the run started), the client-measured end-to-end latency, its
-  status and the server's per-stage timings.
-- *Latency* runs to the moment the result was read, from the frame's *origin*: in a paced
-  run (``fps``, open loop) its scheduled send time, start + i/fps — a frame sent late
-  because the client fell behind (the server's answers were slow, an in-flight slot was
-  not free) counts the wait, which correcting for coordinated omission means; without
-  ``fps`` (closed loop) the moment it was handed to gRPC. ``latency_origin`` says which
-  (``scheduled`` or ``sent``); ``latency_from_send_ms`` is always from the hand-off.
-- *Send lag* (paced runs): how late each frame was handed to gRPC after its scheduled
-  send time. ``offered_fps`` is the rate asked for, ``send_fps`` the rate frames were
-  sent at over the measured part (the k-th result of a session answers its k-th frame,
-  due k/fps after the first).
-- The first ``warmup`` results of every session are recorded but left out of every figure.
-- Every frame a session planned to stream is either *not sent* (the stream ended, or the
-  session was never opened, before the frame was taken for sending), *unanswered* (taken
-  for sending, no result read: the call ended first) or answered by one result.
-- A session's *window* runs from the read time of its last warm-up result (or from the
-  moment its stream started when ``warmup`` is 0) to the read time of its last result.
-  Its FPS is processed frames after warm-up / window length.
-- Aggregate FPS is every session's processed frames after warm-up / the union window
-  (earliest window start to latest window end), so staggered sessions are not
-  over-counted. ``fps_sum`` (the sum of the sessions' FPS) is reported beside it.
-- Latency percentiles are over processed frames after warm-up only (a dropped frame's
-  answer says nothing about how long processing takes).
+person sees of it, text and picture: :mod:`fapc.client._report_view`). What each figure
+means (sample, latency from the schedule, send lag, session and union windows, warm-up):
+docs/loadtest.md, "What the figures mean".
 """
 
 from __future__ import annotations

@@ -1,19 +1,12 @@
 """What a ``StreamFrames`` stream decides, without its I/O: both clients drive it.
 
-A stream carries one session's frames over one call, or, with a :class:`ReconnectPolicy`,
-over as many as it takes: when a call ends ``UNAVAILABLE`` (a drain, a lost connection)
-the driver waits with backoff, calls ``ResumeSession`` through the same channel and
-re-sends the frames after the session's ``last_frame_index`` from the window: every
-frame sent and not yet in a durable snapshot (``FrameResult.snapshot_index``), at most
-``window_frames``; unacknowledged frames are always kept (sending waits when the window
-is full of them). The caller is given results in increasing frame index, each at most
-once; :class:`Recovery` counts what resumes cost: frames lost from the resumed state and
-frames fused but never answered (docs/sessions.md, "The client", says when each happens).
-
-The drivers (:class:`fapc.client.ResilientStream`, :class:`fapc.client.AsyncResilientStream`)
-only move messages: the calls, the sleeps, taking frames from the source. Everything
-they decide is a method here: :class:`StreamCore` for the stream, :class:`CallState` for
-one of its calls.
+With a :class:`ReconnectPolicy` a stream outlives its calls: after ``UNAVAILABLE`` it
+resumes the session and re-sends the frames after ``last_frame_index`` from its window;
+results come in increasing frame index, each at most once, and :class:`Recovery` counts
+what resumes cost (docs/sessions.md, "The client", has the rules). The drivers
+(:class:`fapc.client.ResilientStream`, :class:`fapc.client.AsyncResilientStream`) only
+move messages; every decision is a method of :class:`StreamCore` (the stream) or
+:class:`CallState` (one of its calls).
 """
 
 from __future__ import annotations

@@ -2,21 +2,12 @@
 
     fapc demo                          # a small synthetic scan, about a minute on 2 cores
     fapc demo --data scans/scene0000_00 --out demo-scannet
-    fapc demo --data /work/shared/data/tum_rgbd_fr1_xyz   # no labels: no mIoU
-    fapc demo --data scannet/scans/scene0000_00 --label-map scannet/scannetv2-labels.combined.tsv
     fapc demo --target fapc.example:50051 --tls-ca ca.pem --token-file token.txt
 
-It starts a server on a free local port (the production server, in a thread of this
-process; or uses the running one at ``--target``, credentials: :mod:`fapc.client._cli`),
-streams the scan's frames with a progress bar, and prints FPS, end-to-end
-latency and the 2D mIoU: each frame's label image (the map's labels projected into the
-frame, after the frame was fused: the paper's online protocol) against
-the frame's ground truth, over the 20 ScanNet classes: first the mean over the classes
-in the scan's ground truth, then the one that also counts the classes only predicted
-(:func:`fapc.client._demo_report.miou_lines`). Into ``--out`` it writes ``map.ply`` (the
-labelled map), ``topview.png`` (the map seen from above, coloured by label, beside the
-ground truth) and
-``demo.json`` (every printed figure; they are made in :mod:`fapc.client._demo_report`).
+It starts a server in a thread of this process (or uses the one at ``--target``),
+streams the scan, prints FPS, latency and the 2D mIoU (:mod:`fapc.client._demo_report`)
+and writes ``map.ply``, ``topview.png`` and ``demo.json`` into ``--out``: what each
+figure means, docs/loadtest.md, "``fapc demo``".
 """
 
 from __future__ import annotations
