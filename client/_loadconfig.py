@@ -4,9 +4,10 @@ session streams (read or rendered once, renumbered 0..M-1, resized)."""
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from typing import Annotated, Any, Literal
+from typing import Annotated, Literal
 
 from fapc.client._codec import ColorEncoding, DepthEncoding
+from fapc.client.replay import open_scan
 from fapc.config import Between, Count, Positive, PositiveInt, check, choices, sized
 from fapc.data.frame import Frame, resize_frame
 
@@ -57,21 +58,10 @@ class LoadConfig:
 
 # ---------------------------------------------------------------- frames
 
-def open_scan(config: LoadConfig, num_frames: int) -> Any:
-    """The frame source: the dataset at ``config.data`` or a synthetic scan."""
-    if config.data is not None:
-        from fapc.data import open_source
-
-        return open_source(config.data)
-    from fapc.data.synthetic import SyntheticScan
-
-    width, height = (config.width, config.height) if config.width else (320, 240)
-    return SyntheticScan(seed=config.seed, num_frames=num_frames, width=width, height=height)
-
-
 def load_frames(config: LoadConfig) -> list[Frame]:
     """``config.frames`` frames numbered 0..M-1 (the source replayed if it is shorter)."""
-    source = open_scan(config, config.frames)
+    width, height = (config.width, config.height) if config.width else (320, 240)
+    source = open_scan(config.data, config.seed, config.frames, width, height)
     if len(source) == 0:
         raise ValueError(f"{config.data or 'synthetic scan'} has no frames")
     base = [source[i] for i in range(min(len(source), config.frames))]

@@ -29,6 +29,7 @@ from fapc.client._demo_report import StreamStats, figures, miou_lines, summary_l
 from fapc.client._errors import FapcError
 from fapc.client._stream import ReconnectPolicy
 from fapc.client._topview import ground_truth_points, write_picture
+from fapc.client.replay import open_scan
 from fapc.config import Between, Count, Positive, PositiveInt, check
 from fapc.data.frame import Frame
 
@@ -69,14 +70,8 @@ class DemoConfig:
 
 def open_demo_source(config: DemoConfig) -> Any:
     """The frame source: the dataset at ``config.data`` or a synthetic scan."""
-    if config.data is not None:
-        from fapc.data import open_source
-
-        return open_source(config.data, label_map=config.label_map)
-    from fapc.data.synthetic import SyntheticScan
-
-    return SyntheticScan(seed=config.seed, num_frames=config.frames, width=config.width,
-                         height=config.height)
+    return open_scan(config.data, config.seed, config.frames, config.width, config.height,
+                     config.label_map)
 
 
 def load_frames(source: Any, config: DemoConfig) -> list[Frame]:

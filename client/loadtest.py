@@ -36,14 +36,13 @@ from fapc.client import _report_view as view
 from fapc.client._aio import AsyncClient
 from fapc.client._codec import COLOR_ENCODINGS, DEPTH_ENCODINGS, FrameResult
 from fapc.client._errors import DeadlineExceeded, FapcError
-from fapc.client._loadconfig import (  # noqa: F401 (the load tester's API: re-exported)
+from fapc.client._loadconfig import (
     DEFAULT_IN_FLIGHT,
     DEFAULT_TIMEOUT_S,
     POLICIES,
     UINT32_MAX,
     LoadConfig,
     load_frames,
-    open_scan,
 )
 from fapc.client._report import Sample, SessionLog
 from fapc.data.frame import Frame, resize_frame  # noqa: F401 (the load tester's API)

@@ -33,6 +33,19 @@ def open_frames(source: Any) -> Iterable[Frame]:
     return source
 
 
+def open_scan(data: str | None, seed: int, frames: int, width: int, height: int,
+              label_map: str | None = None) -> Any:
+    """The scan at ``data`` (:func:`fapc.data.open_source`), or a synthetic scan of
+    ``frames`` frames rendered at ``width`` x ``height`` when ``data`` is None."""
+    if data is not None:
+        from fapc.data import open_source
+
+        return open_source(data, label_map=label_map)
+    from fapc.data.synthetic import SyntheticScan
+
+    return SyntheticScan(seed=seed, num_frames=frames, width=width, height=height)
+
+
 def source_intrinsics(source: Any) -> Intrinsics | None:
     """The source's camera when it declares one (every :class:`FrameSource` does)."""
     k = getattr(source, "intrinsics", None)
