@@ -13,7 +13,8 @@ from fapc.data.frame import Frame, resize_frame
 
 Policy = Literal["all", "latest"]
 POLICIES = choices(Policy)
-UINT32_MAX = 2**32 - 1  # SessionConfig.points_per_frame is a uint32
+UINT32_MAX = 2**32 - 1
+Uint32 = Annotated[int, Between(0, UINT32_MAX)]  # SessionConfig.points_per_frame's type
 DEFAULT_TIMEOUT_S = 60.0  # --timeout: a stalled server ends a session's stream after this
 DEFAULT_IN_FLIGHT = 2  # unpaced runs: a closed loop, as a live client keeps it
 
@@ -34,8 +35,7 @@ class LoadConfig:
     #   client limit (gRPC flow control and the server's queue only); None = the default:
     #   DEFAULT_IN_FLIGHT unpaced (a closed loop), 0 with fps (an open loop: the server
     #   gets the offered rate, its backlog policy decides what waits)
-    # SessionConfig.points_per_frame; 0 = the server's default
-    points_per_frame: Annotated[int, Between(0, UINT32_MAX)] = 0
+    points_per_frame: Uint32 = 0  # SessionConfig.points_per_frame; 0 = the server's default
     timeout: Positive = DEFAULT_TIMEOUT_S  # seconds a session waits at most for its next
     #                                       result (and each unary call); then DEADLINE_EXCEEDED
     data: str | None = None  # a ScanNet export, .sens file or TUM folder; None = synthetic

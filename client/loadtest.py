@@ -18,7 +18,6 @@ import argparse
 import asyncio
 import contextlib
 import logging
-import math
 import os
 import platform
 import sys
@@ -40,11 +39,12 @@ from fapc.client._loadconfig import (
     DEFAULT_IN_FLIGHT,
     DEFAULT_TIMEOUT_S,
     POLICIES,
-    UINT32_MAX,
     LoadConfig,
+    Uint32,
     load_frames,
 )
 from fapc.client._report import Sample, SessionLog
+from fapc.config import Positive, problem
 from fapc.data.frame import Frame, resize_frame  # noqa: F401 (the load tester's API)
 
 logger = logging.getLogger(__name__)
@@ -209,41 +209,24 @@ async def run_load(target: str, config: LoadConfig, frames: Sequence[Frame] | No
 
 # ---------------------------------------------------------------- the command
 
-def _fps_arg(value: str) -> float | None:
-    return None if value == "max" else _positive("--fps", "a number or 'max'")(value)
-
-
-def _count_arg(flag: str, maximum: int = UINT32_MAX) -> Callable[[str], int]:
-    """An argparse type: a whole number in 0..maximum; the error names ``flag``."""
-    def parse(value: str) -> int:
+def _number_arg(flag: str, read: type, kind: Any, what: str) -> Callable[[str], Any]:
+    """An argparse type: a number (``read`` from the text) of settings type ``kind`` (its
+    range: ``Positive``, ``Uint32``); the error names ``flag``."""
+    def parse(value: str) -> Any:
         try:
-            n = int(value)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{flag} takes a whole number, got "
-                                             f"{value!r}") from None
-        if not 0 <= n <= maximum:
-            raise argparse.ArgumentTypeError(f"{flag} must be in 0..{maximum}, got {value}")
-        return n
-
-    return parse
-
-
-def _positive(flag: str, what: str) -> Callable[[str], float]:
-    """An argparse type: a finite number > 0; the error names ``flag``."""
-    def parse(value: str) -> float:
-        try:
-            number = float(value)
+            number = read(value)
         except ValueError:
             raise argparse.ArgumentTypeError(f"{flag} takes {what}, got {value!r}") from None
-        if not (number > 0 and math.isfinite(number)):
-            raise argparse.ArgumentTypeError(f"{flag} must be a finite number > 0, got "
-                                             f"{value}")
+        if (why := problem(number, kind)) is not None:
+            raise argparse.ArgumentTypeError(f"{flag} {why}, got {value}")
         return number
 
     return parse
 
 
-_timeout_arg = _positive("--timeout", "seconds")
+def _fps_arg(value: str) -> float | None:
+    return None if value == "max" else _number_arg("--fps", float, Positive,
+                                                   "a number or 'max'")(value)
 
 
 def _size_arg(value: str) -> tuple[int, int]:
@@ -294,15 +277,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--encoding", choices=COLOR_ENCODINGS, default="jpeg", help="colour encoding")
     p.add_argument("--depth-encoding", choices=DEPTH_ENCODINGS, default="png",
                    help="depth encoding")
-    p.add_argument("--points-per-frame", type=_count_arg("--points-per-frame"), default=0,
+    p.add_argument("--points-per-frame", default=0,
+                   type=_number_arg("--points-per-frame", int, Uint32, "a whole number"),
                    help="points sampled per frame; 0 = the server's default (default: 0)")
     p.add_argument("--in-flight", type=int, default=None, metavar="K",
                    help="at most K unanswered frames per session; 0 = no client limit, "
                         "every frame sent at once, so latency measures the queue in gRPC "
                         f"and the server (default: {DEFAULT_IN_FLIGHT}, a closed loop; 0 "
                         "when --fps is given, an open loop)")
-    p.add_argument("--timeout", type=_timeout_arg, default=DEFAULT_TIMEOUT_S,
-                   metavar="SECONDS",
+    p.add_argument("--timeout", type=_number_arg("--timeout", float, Positive, "seconds"),
+                   default=DEFAULT_TIMEOUT_S, metavar="SECONDS",
                    help="per frame: the longest a session waits for its next result (and "
                         "for each session call) before its stream ends as DEADLINE_EXCEEDED, "
                         f"counted in the errors; must exceed 1/--fps (default "
@@ -312,8 +296,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--weights", default=None,
                    help="--embedded: weights file or 'untrained' (default: the shipped ones)")
-    p.add_argument("--workers", type=_count_arg("--workers"), default=None,
-                   help="--embedded: worker pool size (default: the server's)")
+    p.add_argument("--workers", type=_number_arg("--workers", int, Uint32, "a whole number"),
+                   default=None, help="--embedded: worker pool size (default: the server's)")
     p.add_argument("--compare", nargs=2, metavar=("A.json", "B.json"),
                    help="print two reports side by side and exit")
     _cli.add_connection_arguments(p)

@@ -163,7 +163,7 @@ def _items_fit(value: Sequence[Any], args: tuple[Any, ...]) -> bool:
     return len(value) == len(args) and all(fits(v, k) for v, k in zip(value, args, strict=True))
 
 
-def _problem(value: Any, kind: Any) -> str | None:
+def problem(value: Any, kind: Any) -> str | None:
     """What is wrong with ``value`` as a ``kind`` ("must be >= 1"), None when nothing."""
     base, extra = _strip(kind)
     if _is_union(base):
@@ -171,7 +171,7 @@ def _problem(value: Any, kind: Any) -> str | None:
         if fits(value, base):
             return None
         if value is not None and len(others) == 1 and _fits_type(value, _strip(others[0])[0]):
-            return _problem(value, others[0])  # X | None given an X: X's own problem
+            return problem(value, others[0])  # X | None given an X: X's own problem
         return f"must be {describe(base)}"
     if not _fits_type(value, base):
         return f"must be {describe(base)}"
@@ -191,9 +191,9 @@ def check(obj: Any, where: str = "") -> None:
     hints = _hints(type(obj))
     for f in fields(obj):
         value = getattr(obj, f.name)
-        problem = _problem(value, hints[f.name])
-        if problem is not None:
-            raise ValueError(f"{where}{f.name} {problem}, got {value!r}")
+        why = problem(value, hints[f.name])
+        if why is not None:
+            raise ValueError(f"{where}{f.name} {why}, got {value!r}")
 
 
 def sized(obj: Any, where: str, width: str = "width", height: str = "height") -> None:
