@@ -22,6 +22,7 @@ import grpc
 from fapc.client import _codec as codec
 from fapc.client._errors import ServerUnavailable, from_rpc_error
 from fapc.client.replay import Encoding, Pacer, SendClock, SourceFailure, until
+from fapc.config import Count, NonNegative, PositiveInt, check
 from fapc.v1 import service_pb2 as pb
 
 logger = logging.getLogger(__name__)
@@ -33,18 +34,15 @@ ACKED_REMEMBERED = 100_000  # acknowledged indices kept to count losses (no snap
 class ReconnectPolicy:
     """How a stream reconnects (``attempts=0``: never; the first error is raised)."""
 
-    attempts: int = 8  # ResumeSession tries per interruption
-    backoff_s: float = 0.2  # wait before the first try, doubled each try
-    max_backoff_s: float = 5.0  # longest wait between tries
-    window_frames: int = 64  # frames held for re-sending (see the module docstring)
+    attempts: Count = 8  # ResumeSession tries per interruption
+    backoff_s: NonNegative = 0.2  # wait before the first try, doubled each try
+    max_backoff_s: NonNegative = 5.0  # longest wait between tries
+    window_frames: PositiveInt = 64  # frames held for re-sending (docs/sessions.md)
 
     def __post_init__(self) -> None:
-        if self.attempts < 0:
-            raise ValueError(f"attempts must be >= 0, got {self.attempts}")
-        if self.backoff_s < 0 or self.max_backoff_s < self.backoff_s:
+        check(self)
+        if self.max_backoff_s < self.backoff_s:
             raise ValueError(f"backoff_s must be in [0, max_backoff_s], got {self.backoff_s}")
-        if self.window_frames < 1:
-            raise ValueError(f"window_frames must be >= 1, got {self.window_frames}")
 
     def wait_s(self, attempt: int) -> float:
         return min(self.max_backoff_s, self.backoff_s * 2**attempt)

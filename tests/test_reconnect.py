@@ -86,6 +86,8 @@ def test_sync_stream_gives_up_after_its_attempts_when_nothing_can_resume(model, 
         assert results.recovery.reconnects == 0
     with pytest.raises(ValueError, match="window_frames"):
         ReconnectPolicy(window_frames=0)
+    with pytest.raises(ValueError, match="backoff_s must be a finite number >= 0, got nan"):
+        ReconnectPolicy(backoff_s=float("nan"))  # passed both comparisons, then slept nan s
 
 
 # ---------------------------------------------------------------- results lost on the way
