@@ -222,9 +222,6 @@ def aggregate_stats(logs: Sequence[SessionLog]) -> dict[str, Any]:
     windows = [w for w in (log.window() for log in logs) if w is not None]
     union = (min(w[0] for w in windows), max(w[1] for w in windows)) if windows else None
     per_session = [session_stats(log) for log in logs]
-    errors: Counter[str] = Counter()
-    for stats in per_session:
-        errors.update(stats["errors"])
     paced = any(log.fps is not None for log in logs)
     return {
         "sessions": len(logs),
@@ -243,7 +240,8 @@ def aggregate_stats(logs: Sequence[SessionLog]) -> dict[str, Any]:
         "in_flight_limit": max((log.in_flight for log in logs), default=0) or None,
         "send_fps": _finite_sum(s["send_fps"] for s in per_session) if paced else None,
         **_latency(measured, paced),
-        "errors": dict(sorted(errors.items())),
+        "errors": _errors([s for log in logs for s in log.samples],
+                          sum((log.stream_errors for log in logs), Counter())),
         "error_messages": _error_messages(logs),
     }
 
