@@ -139,6 +139,15 @@ def test_reading_the_config_loads_no_torch():
     assert out.strip() == "False"
 
 
+def test_the_runtime_choices_are_the_models():
+    """server/config.py spells model.runtime's choices (importing fapc.model loads torch)."""
+    from fapc.config import choices
+    from fapc.model.runtime import RUNTIMES
+    from fapc.server.config import Runtime
+
+    assert choices(Runtime) == RUNTIMES
+
+
 def test_every_float_setting_is_checked():
     assert {"limits.idle_timeout_s", "grace_s", "auth.max_fps", "auth.burst_s",
             "snapshots.every_s", "snapshots.fence_check_s", "snapshots.ttl_s",
