@@ -44,13 +44,13 @@ import torch
 
 from fapc.client import frame_request, session_config
 from fapc.client._aio import AsyncClient
-from fapc.client._embedded import EmbeddedServer, embedded_config, shipped_weights_present
 from fapc.client._report import write_json
 from fapc.client.loadtest import LoadConfig, load_frames, run_load
 from fapc.data.frame import Frame
 from fapc.pipeline import OnlineSegmenter, SegmenterConfig
 from fapc.server.app import load_model
 from fapc.server.config import ServerConfig
+from fapc.server.embedded import EmbeddedServer, embedded_config, shipped_weights_present
 from fapc.v1 import service_pb2 as pb
 from fapc.v1 import service_pb2_grpc as pb_grpc
 from fapc.wire import SESSION_HEADER

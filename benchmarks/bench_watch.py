@@ -35,9 +35,9 @@ import grpc
 import numpy as np
 
 from fapc.client import frame_request, session_config
-from fapc.client._embedded import EmbeddedServer, embedded_config, shipped_weights_present
 from fapc.client._report import write_json
 from fapc.client.loadtest import LoadConfig, load_frames
+from fapc.server.embedded import EmbeddedServer, embedded_config, shipped_weights_present
 from fapc.v1 import service_pb2 as pb
 from fapc.v1 import service_pb2_grpc as pb_grpc
 from fapc.wire import SESSION_HEADER

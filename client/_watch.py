@@ -1,5 +1,6 @@
 """Watching a session (``WatchSession``) without the I/O: the request, and how its
-messages are read. :meth:`Client.watch` and :meth:`AsyncClient.watch` only make the call.
+messages are read. :meth:`Client.watch` and :meth:`AsyncClient.watch` only make the call (as
+:mod:`fapc.client._calls` is for the unary calls: a watch is a stream without a deadline).
 
 An observer receives first the map so far (one :class:`~fapc.client.MapData`, assembled
 from its chunks), then one :class:`FrameUpdate` per frame the session answers, in order;
@@ -13,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fapc.client import _codec as codec
+from fapc.client._calls import SessionLike, map_chunk_points, session_id
 from fapc.client._errors import FapcError
 from fapc.v1 import service_pb2 as pb
 from fapc.wire import WireError, decode_color, pose_from_pb
@@ -29,12 +31,15 @@ class FrameUpdate:
     missed: int  # updates of this session not sent to this observer since its last one
 
 
-def watch_request(session_id: str, *, map: bool, color: bool, max_points_per_chunk: int
-                  ) -> pb.WatchRequest:
+def watch_request(session: SessionLike, max_message_bytes: int, *, map: bool, color: bool,
+                  max_points_per_chunk: int = 0) -> pb.WatchRequest:
+    """The request; map chunks are asked no larger than ``max_message_bytes`` (the
+    client's receive limit), as GetMap's."""
     if not isinstance(map, bool) or not isinstance(color, bool):
         raise TypeError(f"map and color must be bools, got {map!r} and {color!r}")
-    return pb.WatchRequest(session_id=session_id, map=map, color=color,
-                           max_points_per_chunk=max_points_per_chunk)
+    return pb.WatchRequest(session_id=session_id(session), map=map, color=color,
+                           max_points_per_chunk=map_chunk_points(max_message_bytes,
+                                                                 max_points_per_chunk))
 
 
 class WatchReader:

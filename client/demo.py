@@ -2,44 +2,36 @@
 
     fapc demo                          # a small synthetic scan, about a minute on 2 cores
     fapc demo --data scans/scene0000_00 --out demo-scannet
-    fapc demo --data /work/shared/data/tum_rgbd_fr1_xyz   # no labels: no mIoU
-    fapc demo --data scannet/scans/scene0000_00 --label-map scannet/scannetv2-labels.combined.tsv
     fapc demo --target fapc.example:50051 --tls-ca ca.pem --token-file token.txt
 
-It starts a server on a free local port (the production server, in a thread of this
-process; or uses the running one at ``--target``, credentials: :mod:`fapc.client._cli`),
-streams the scan's frames with a progress bar, and prints FPS, end-to-end
-latency and the 2D mIoU: each frame's label image (the map's labels projected into the
-frame, after the frame was fused: the paper's online protocol) against
-the frame's ground truth, over the 20 ScanNet classes: first the mean over the classes
-in the scan's ground truth, then the one that also counts the classes only predicted
-(:func:`fapc.client._demo_report.miou_lines`). Into ``--out`` it writes ``map.ply`` (the
-labelled map), ``topview.png`` (the map seen from above, coloured by label, beside the
-ground truth) and
-``demo.json`` (every printed figure; they are made in :mod:`fapc.client._demo_report`).
+It starts a server in a thread of this process (or uses the one at ``--target``),
+streams the scan, prints FPS, latency and the 2D mIoU (:mod:`fapc.client._demo_report`)
+and writes ``map.ply``, ``topview.png`` and ``demo.json`` into ``--out``: what each
+figure means, docs/loadtest.md, "``fapc demo``".
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import sys
-import threading
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 from fapc.client import _cli
 from fapc.client._client import Client
-from fapc.client._codec import COLOR_ENCODINGS, MapData, Session
+from fapc.client._codec import COLOR_ENCODINGS, ColorEncoding, MapData, Session
 from fapc.client._demo_report import StreamStats, figures, miou_lines, summary_lines
 from fapc.client._errors import FapcError
+from fapc.client._stream import ReconnectPolicy
 from fapc.client._topview import ground_truth_points, write_picture
 from fapc.client.follow import Follower, RerunSink, add_sink_arguments, sink_from_args
+from fapc.client.replay import open_scan
+from fapc.config import Between, Count, Positive, PositiveInt, check
 from fapc.data.frame import Frame
 
 DEFAULT_OUT = "fapc-demo"
@@ -53,16 +45,16 @@ class DemoConfig:
     # what a ScanNet export's label images hold: scannetv2-labels.combined.tsv, "nyu40",
     # or None to find out from the scan (fapc.data.scannet_labels)
     label_map: str | None = None
-    frames: int = 60  # frames streamed at most (synthetic: frames rendered)
-    stride: int = 1  # --data: every stride-th frame
-    width: int = 320  # synthetic render size; --data: resized to it when `resize`
-    height: int = 240
+    frames: PositiveInt = 60  # frames streamed at most (synthetic: frames rendered)
+    stride: PositiveInt = 1  # --data: every stride-th frame
+    width: Annotated[int, Between(8)] = 320  # synthetic render size; --data: resized to it
+    height: Annotated[int, Between(8)] = 240  # when `resize`
     resize: bool = False  # --data: resize frames to width x height
     seed: int = 0  # synthetic scan seed
-    fps: float | None = None  # target FPS; None = as fast as the server answers
-    in_flight: int = 2  # frames sent but unanswered at most (0 = no client limit)
-    encoding: str = "jpeg"  # colour on the wire
-    points_per_frame: int = 0  # 0 = the server's default
+    fps: Positive | None = None  # target FPS; None = as fast as the server answers
+    in_flight: Count = 2  # frames sent but unanswered at most (0 = no client limit)
+    encoding: ColorEncoding = "jpeg"  # colour on the wire
+    points_per_frame: Count = 0  # 0 = the server's default
     weights: str | None = None  # None = the shipped weights (untrained if missing)
     target: str | None = None  # HOST:PORT of a running server; None = start an embedded one
     out: str = DEFAULT_OUT  # output folder
@@ -71,17 +63,7 @@ class DemoConfig:
     rerun: RerunSink | None = None  # also log the scan to Rerun, as an observer (fapc view)
 
     def __post_init__(self) -> None:
-        if self.frames < 1 or self.stride < 1:
-            raise ValueError(f"frames and stride must be >= 1, got {self.frames}, {self.stride}")
-        if self.width < 8 or self.height < 8:
-            raise ValueError(f"width and height must be >= 8, got {self.width}x{self.height}")
-        if self.in_flight < 0:
-            raise ValueError(f"in_flight must be >= 0, got {self.in_flight}")
-        if self.fps is not None and not (self.fps > 0 and math.isfinite(self.fps)):
-            raise ValueError(f"fps must be a finite number > 0 or None (as fast as the "
-                             f"server answers), got {self.fps}")
-        if self.encoding not in COLOR_ENCODINGS:
-            raise ValueError(f"encoding must be one of {COLOR_ENCODINGS}, got {self.encoding!r}")
+        check(self)
         if self.target is not None and self.weights is not None:
             raise ValueError("weights: for the embedded server only, not with a target")
 
@@ -90,21 +72,15 @@ class DemoConfig:
 
 def open_demo_source(config: DemoConfig) -> Any:
     """The frame source: the dataset at ``config.data`` or a synthetic scan."""
-    if config.data is not None:
-        from fapc.data import open_source
-
-        return open_source(config.data, label_map=config.label_map)
-    from fapc.data.synthetic import SyntheticScan
-
-    return SyntheticScan(seed=config.seed, num_frames=config.frames, width=config.width,
-                         height=config.height)
+    return open_scan(config.data, config.seed, config.frames, config.width, config.height,
+                     config.label_map)
 
 
 def load_frames(source: Any, config: DemoConfig) -> list[Frame]:
     """The frames to stream, read or rendered up front so the FPS is the service's."""
     from tqdm import tqdm
 
-    from fapc.client.loadtest import resize_frame
+    from fapc.data.frame import resize_frame
 
     positions = range(0, len(source), config.stride)[: config.frames]
     frames = []
@@ -121,36 +97,6 @@ def load_frames(source: Any, config: DemoConfig) -> list[Frame]:
 
 # ---------------------------------------------------------------- streaming
 
-@dataclass
-class Window:
-    """At most ``limit`` frames sent and not yet answered (0 = no limit).
-
-    gRPC pulls requests from its own thread; :meth:`frames` blocks that thread until
-    :meth:`answered` frees a slot, and gives up once :meth:`close` was called.
-    """
-
-    limit: int
-    _slots: threading.Semaphore | None = None
-    _closed: bool = False
-
-    def __post_init__(self) -> None:
-        self._slots = threading.Semaphore(self.limit) if self.limit else None
-
-    def frames(self, frames: Sequence[Frame]) -> Iterator[Frame]:
-        for frame in frames:
-            while self._slots is not None and not self._slots.acquire(timeout=0.1):
-                if self._closed:
-                    return
-            yield frame
-
-    def answered(self) -> None:
-        if self._slots is not None:
-            self._slots.release()
-
-    def close(self) -> None:
-        self._closed = True
-
-
 def stream_scan(client: Client, session: Session, frames: Sequence[Frame],
                 config: DemoConfig) -> StreamStats:
     """Stream ``frames`` on ``session`` (a label image with each) and score them."""
@@ -159,15 +105,14 @@ def stream_scan(client: Client, session: Session, frames: Sequence[Frame],
     by_index = {f.index: f for f in frames}
     stats = StreamStats()
     bar = tqdm(total=len(frames), desc="streaming", unit="frame", disable=not config.progress)
-    window = Window(config.in_flight)
+    # at most in_flight frames sent and unanswered: the stream's window of unacknowledged
+    # frames; attempts=0: a demo shows failures, it does not reconnect past them
+    bounded = ReconnectPolicy(attempts=0, window_frames=config.in_flight)
     t0 = time.perf_counter()
     try:
-        # reconnect=None: a demo shows failures, and re-sent frames would free in-flight
-        # slots twice
-        for result in client.stream(session, window.frames(frames), fps=config.fps,
-                                    encoding=config.encoding, want_label_image=True,
-                                    reconnect=None):
-            window.answered()
+        for result in client.stream(session, frames, fps=config.fps, encoding=config.encoding,
+                                    want_label_image=True,
+                                    reconnect=bounded if config.in_flight else None):
             stats.add(result, by_index.get(result.frame_index))
             bar.update(1)
             if result.latency_ms is not None:
@@ -176,7 +121,6 @@ def stream_scan(client: Client, session: Session, frames: Sequence[Frame],
     except FapcError as e:
         stats.error = str(e)
     finally:
-        window.close()
         bar.close()
     stats.seconds = time.perf_counter() - t0
     return stats
@@ -329,13 +273,13 @@ def serve_and_stream(frames: Sequence[Frame], config: DemoConfig,
             served = _stream_on(client, frames, config)
         served.server.update(target=config.target, **_cli.describe(options))
         return served
-    from fapc.client._embedded import EmbeddedServer, embedded_config
+    from fapc.cli import embedded_server
 
     print(f"start-up starting the server, then {WARMUP_FRAMES} warm-up frames (a first run "
           "compiles the numba kernels here, ~15-30 s, once: they are cached) ...", flush=True)
-    server_config = embedded_config(weights=config.weights, max_sessions=4)
     before = kernels_compiled()
-    with EmbeddedServer(server_config, mode="thread") as server, Client(server.target) as client:
+    local = embedded_server(weights=config.weights, max_sessions=4)
+    with local as server, Client(server.target) as client:
         return _stream_on(client, frames, config, server.start_s, before)
 
 

@@ -16,12 +16,13 @@ import argparse
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import Annotated, Any
 
 from fapc.client import _cli
 from fapc.client._client import Client
 from fapc.client._codec import MapData, SessionInfo
 from fapc.client._errors import FapcError, SessionNotFound
+from fapc.config import Between, check
 from fapc.v1 import types_pb2 as tpb
 from fapc.wire import intrinsics_from_pb
 
@@ -35,13 +36,12 @@ class RerunSink:
     save: str | None = None  # .rrd path (headless)
     spawn: bool = False  # start a native viewer and stream to it
     web: bool = False  # serve the web viewer from this process
-    web_port: int = 9090  # its HTTP port (the data on a gRPC port beside it)
+    web_port: Annotated[int, Between(1, 65535)] = 9090  # its HTTP port (data: gRPC beside it)
 
     def __post_init__(self) -> None:
+        check(self, "rerun ")
         if (self.save is not None) + self.spawn + self.web != 1:
             raise ValueError("Rerun: give one of --save PATH, --spawn, --web")
-        if not 0 < self.web_port < 65536:
-            raise ValueError(f"--web-port must be a TCP port, got {self.web_port}")
 
     def open(self, name: str) -> Any:
         """A ``rerun.RecordingStream`` writing to this sink (ImportError without rerun)."""

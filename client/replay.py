@@ -3,21 +3,23 @@
 A source is anything of :mod:`fapc.data` (a ScanNet export, a ``.sens`` file, a TUM
 folder — given as a path, opened with :func:`fapc.data.open_source` — a
 :class:`~fapc.data.synthetic.SyntheticScan`) or any iterable of :class:`Frame`.
-Both clients use these pieces; only the sleeping differs (``time`` or ``asyncio``).
+Both clients use these pieces (the streams themselves: :mod:`fapc.client._stream`).
 """
 
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import itertools
 import math
 import time
-from collections.abc import AsyncIterable, AsyncIterator, Iterable, Iterator
+from collections.abc import AsyncIterable, AsyncIterator, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Annotated, Any, NamedTuple
 
-from fapc.client._codec import COLOR_ENCODINGS, DEPTH_ENCODINGS, frame_request
+from fapc.client._codec import ColorEncoding, DepthEncoding, frame_request
+from fapc.config import Between, Positive, check
 from fapc.data.frame import Frame, Intrinsics
 from fapc.v1 import service_pb2 as pb
 
@@ -29,6 +31,19 @@ def open_frames(source: Any) -> Iterable[Frame]:
 
         return open_source(source)
     return source
+
+
+def open_scan(data: str | None, seed: int, frames: int, width: int, height: int,
+              label_map: str | None = None) -> Any:
+    """The scan at ``data`` (:func:`fapc.data.open_source`), or a synthetic scan of
+    ``frames`` frames rendered at ``width`` x ``height`` when ``data`` is None."""
+    if data is not None:
+        from fapc.data import open_source
+
+        return open_source(data, label_map=label_map)
+    from fapc.data.synthetic import SyntheticScan
+
+    return SyntheticScan(seed=seed, num_frames=frames, width=width, height=height)
 
 
 def source_intrinsics(source: Any) -> Intrinsics | None:
@@ -134,36 +149,20 @@ class SendClock:
 class Encoding:
     """How frames go on the wire."""
 
-    color: str = "jpeg"  # jpeg, png or raw
-    depth: str = "png"  # png (16-bit) or raw uint16
-    depth_scale: float = 0.001  # metres per depth unit
-    jpeg_quality: int = 90
+    encoding: ColorEncoding = "jpeg"  # colour: jpeg, png or raw
+    depth_encoding: DepthEncoding = "png"  # png (16-bit) or raw uint16
+    depth_scale: Positive = 0.001  # metres per depth unit
+    jpeg_quality: Annotated[int, Between(0, 100)] = 90
     want_label_image: bool = False  # ask for every frame's label image
 
     def __post_init__(self) -> None:
         # checked here, before the call starts: an error inside gRPC's request thread
         # would only surface as a cancelled call
-        if self.color not in COLOR_ENCODINGS:
-            raise ValueError(f"encoding must be one of {COLOR_ENCODINGS}, got {self.color!r}")
-        if self.depth not in DEPTH_ENCODINGS:
-            raise ValueError(f"depth_encoding must be one of {DEPTH_ENCODINGS}, got "
-                             f"{self.depth!r}")
-        if not self.depth_scale > 0:
-            raise ValueError(f"depth_scale must be > 0 metres, got {self.depth_scale}")
-        if not 0 <= self.jpeg_quality <= 100:
-            raise ValueError(f"jpeg_quality must be in 0..100, got {self.jpeg_quality}")
+        check(self)
 
-
-def _encode(frame: Frame, session_id: str, first: bool, enc: Encoding) -> pb.FrameRequest:
-    return frame_request(
-        frame,
-        encoding=enc.color,
-        depth_encoding=enc.depth,
-        depth_scale=enc.depth_scale,
-        jpeg_quality=enc.jpeg_quality,
-        want_label_image=enc.want_label_image,
-        session_id=session_id if first else "",
-    )
+    def request(self, frame: Frame) -> pb.FrameRequest:
+        """``frame`` as a request (without the session id, which a call's first carries)."""
+        return frame_request(frame, **dataclasses.asdict(self))
 
 
 @dataclass
@@ -179,55 +178,10 @@ class SourceFailure:
             raise self.error
 
 
-def requests(
-    frames: Iterable[Frame], session_id: str, enc: Encoding, pacer: Pacer, clock: SendClock,
-    failure: SourceFailure,
-) -> Iterator[pb.FrameRequest]:
-    """Encoded, paced requests; the session id rides in the first one."""
-    try:
-        for i, frame in enumerate(frames):
-            request = _encode(frame, session_id, i == 0, enc)
-            due = pacer.next_due()
-            if (wait := until(due)) > 0:
-                time.sleep(wait)
-            clock.mark(request.index, due)
-            yield request
-    except Exception as e:
-        failure.error = e
-
-
-async def arequests(
-    frames: Iterable[Frame] | AsyncIterable[Frame],
-    session_id: str,
-    enc: Encoding,
-    pacer: Pacer,
-    clock: SendClock,
-    failure: SourceFailure,
-) -> AsyncIterator[pb.FrameRequest]:
-    """:func:`requests` for asyncio; ``frames`` may be a sync or an async iterable.
-
-    Frames are encoded in a worker thread (cv2 releases the GIL), so the event loop —
-    which may also run other sessions, or an embedded server — is not blocked for the
-    milliseconds a JPEG/PNG encode takes.
-    """
-    i = 0
-    try:
-        async for frame in _aiter(frames):
-            request = await asyncio.to_thread(_encode, frame, session_id, i == 0, enc)
-            i += 1
-            due = pacer.next_due()
-            if (wait := until(due)) > 0:
-                await asyncio.sleep(wait)
-            clock.mark(request.index, due)
-            yield request
-    except Exception as e:
-        failure.error = e
-
-
 _END = object()
 
 
-async def _aiter(frames: Iterable[Frame] | AsyncIterable[Frame]) -> AsyncIterator[Frame]:
+async def frames_async(frames: Iterable[Frame] | AsyncIterable[Frame]) -> AsyncIterator[Frame]:
     """An async view of the frames; a sync source (a reader decoding files, a synthetic
     scan rendering) is advanced in a worker thread, one frame at a time."""
     if isinstance(frames, AsyncIterable):

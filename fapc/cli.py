@@ -3,7 +3,9 @@
 Each subcommand lives in its own module, exposing ``add_arguments(parser)`` and
 ``run(args) -> int``; a module is imported only when its command runs, so
 ``fapc --help`` stays fast. This is the composition root of the installed tools:
-``demo`` lives in the client package, the others in :mod:`fapc`.
+``demo`` lives in the client package, the others in :mod:`fapc`; the local server that
+``fapc demo`` and ``fapc-loadtest --embedded`` start is named here too
+(:func:`embedded_server`), so the client package names no server module.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import importlib
 import logging
 import sys
 from collections.abc import Sequence
+from typing import Any
 
 from fapc._malloc import keep_freed_memory
 
@@ -20,12 +23,22 @@ from fapc._malloc import keep_freed_memory
 COMMANDS: tuple[tuple[str, str, str], ...] = (
     ("data info", "fapc.data.info", "detect a dataset's format and describe it"),
     ("data synth", "fapc.data.synthetic.cli", "render labelled synthetic scans (ScanNet layout)"),
-    ("train", "fapc.train", "train the networks on synthetic scans or ScanNet exports"),
-    ("evaluate", "fapc.eval_cli", "evaluate a model on held-out scans (mIoU, ablations)"),
-    ("calibrate", "fapc.calibrate", "fit the temperature of a model's confidences on scans"),
+    ("train", "fapc.train.cli", "train the networks on synthetic scans or ScanNet exports"),
+    ("evaluate", "fapc.eval.cli", "evaluate a model on held-out scans (mIoU, ablations)"),
+    ("calibrate", "fapc.eval.calibrate", "fit the temperature of a model's confidences on scans"),
     ("demo", "fapc.client.demo", "stream a scan through an embedded server and report"),
     ("view", "fapc.client.follow", "follow a session on a server, live, in Rerun"),
 )
+
+EMBEDDED_SERVER = "fapc.server.embedded"  # the local server of fapc demo and fapc-loadtest
+
+
+def embedded_server(*, mode: str = "thread", **settings: Any) -> Any:
+    """A local server, not yet started (``with embedded_server() as server:``, then
+    ``server.target``): :class:`fapc.server.embedded.EmbeddedServer` ``(mode=mode)`` of
+    :func:`fapc.server.embedded.embedded_config` ``(**settings)``, imported only here."""
+    embedded = importlib.import_module(EMBEDDED_SERVER)
+    return embedded.EmbeddedServer(embedded.embedded_config(**settings), mode=mode)
 
 
 def _usage(group: list[str]) -> str:

@@ -9,6 +9,7 @@ then :meth:`FAPCNet.classify` and :func:`uncertainty`.
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import math
 from pathlib import Path
@@ -37,7 +38,7 @@ class FAPCNet(nn.Module):
         confidence: (N, classes) logits -> (N,) float32 confidence, (N,) int64 label.
 
     ``temperature`` (a float, not a parameter: 1.0 unless the weights file records a
-    fitted one, :mod:`fapc.calibrate`) divides the logits for the reported confidence
+    fitted one, :mod:`fapc.eval.calibrate`) divides the logits for the reported confidence
     only; labels, uncertainty and so the frame-to-frame fusion never see it.
     """
 
@@ -99,8 +100,6 @@ class FAPCNet(nn.Module):
         why). ``cache``: folder of the ONNX exports (default ``runtime.cache_dir()``).
         The runtime runs the weights of this call: call it again after changing them.
         Training and anything with gradients always run the torch module."""
-        from fapc.model.weights import weights_digest  # weights.py imports this module
-
         self._encoder_run, self.runtime = None, "torch"
         enc, why = self.config.encoder, []
         for chosen in runtime_order(name, enc.kind, self.device):
@@ -182,3 +181,21 @@ def uncertainty(logits: torch.Tensor, kind: str = "entropy") -> torch.Tensor:
         top = logp.topk(2, dim=-1).values  # (N, 2), top[:, 0] >= top[:, 1]
         return top[:, 0] / top[:, 1].clamp(max=-1e-12)
     raise ValueError(f"uncertainty kind must be 'entropy' or 'top2_ratio', got {kind!r}")
+
+
+def weights_digest(model: torch.nn.Module) -> str:
+    """SHA-256 (hex) of a model's parameters and buffers: names, dtypes, shapes and
+    values, wherever they live. Equal digests compute the same network; the service
+    records it in session snapshots, so a replica with other weights under the same name
+    refuses to continue a map whose stored features came from this one. A temperature
+    other than 1 (the map's stored confidences depend on it) is part of the digest; at 1
+    the digest is what it was before temperatures existed."""
+    digest = hashlib.sha256()
+    for name, tensor in sorted(model.state_dict().items()):
+        flat = tensor.detach().to("cpu").contiguous().reshape(-1)
+        digest.update(f"{name}|{flat.dtype}|{tuple(tensor.shape)}|".encode())
+        digest.update(flat.view(torch.uint8).numpy().tobytes())
+    temperature = float(getattr(model, "temperature", 1.0))
+    if temperature != 1.0:
+        digest.update(f"temperature|{temperature!r}".encode())
+    return digest.hexdigest()
