@@ -103,6 +103,7 @@ class EmbeddedServer:
     start_timeout_s: float = 300.0  # model loading included
     port: int = 0
     start_s: float = 0.0  # seconds from start() to serving (model load included)
+    pid: int | None = None  # the server's process (mode "process"; benchmarks read its CPU)
     _stop: Callable[[], None] = field(default_factory=lambda: _nothing, init=False,
                                       repr=False)  # stops what start() started
 
@@ -174,6 +175,7 @@ class EmbeddedServer:
         process = ctx.Process(target=_process_main, args=(self.config, child),
                               name="fapc-embedded", daemon=True)
         process.start()
+        self.pid = process.pid
         child.close()
         self._stop = lambda: _stop_process(process, parent, self.config.grace_s)
         if not parent.poll(self.start_timeout_s):
