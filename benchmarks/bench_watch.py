@@ -193,7 +193,7 @@ def main() -> None:
     parser.add_argument("--json", metavar="OUT", help="also write every figure as JSON")
     args = parser.parse_args()
     frames_n = args.frames or (15 if args.quick else 40)
-    rounds = args.rounds or (2 if args.quick else 4)
+    rounds = args.rounds or (2 if args.quick else 8)
     frames = load_frames(LoadConfig(frames=frames_n + 3, warmup=3, width=WIDTH, height=HEIGHT,
                                     seed=7))
     requests = [frame_request(f, encoding="jpeg") for f in frames]
