@@ -3,8 +3,10 @@
 Everything that changes a session (a frame fused, skipped, dropped or rejected, a snapshot
 written, a stream attached or ended, the close) is done by its actor, one thing at a time:
 frames run strictly in order without locks, and a call that needs the session between two
-frames (GetMap's copy, ResumeSession's take-over, a close, the drain, the drop of a session
-another replica claimed) is a job in its mailbox, run after the frame in progress.
+frames (GetMap's copy, ResumeSession's take-over, an observer's attach, a close, the drain,
+the drop of a session another replica claimed) is a job in its mailbox, run after the frame
+in progress. Every answer of a frame is also offered to the session's observers
+(:mod:`fapc.server.watch`), whom the actor never waits for.
 
 The mailbox holds jobs first, then the attached stream's items in order, under the
 session's backlog policy (``SessionConfig.backlog``):
