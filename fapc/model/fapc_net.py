@@ -18,6 +18,7 @@ import torch
 from torch import nn
 
 from fapc.data.frame import Intrinsics
+from fapc.model.batching import EncoderBatcher
 from fapc.model.config import ModelConfig
 from fapc.model.encoder2d import build_encoder, prepare_inputs
 from fapc.model.pointconv import FusionAwarePointConv
@@ -57,6 +58,7 @@ class FAPCNet(nn.Module):
         self.classifier = nn.Linear(pc.feature_dim, self.config.num_classes)
         self.runtime = "torch"  # where encode_frame runs the encoder: see use_runtime
         self._encoder_run: EncoderRun | None = None
+        self.batcher: EncoderBatcher | None = None  # see use_batching
 
     @property
     def feature_2d_dim(self) -> int:
@@ -86,11 +88,22 @@ class FAPCNet(nn.Module):
         """
         rgb, d = prepare_inputs(color, depth, self.config.encoder, self.device, intrinsics,
                                 pose, floor)
-        run = self._encoder_run
-        if run is not None and not self.training and not torch.is_grad_enabled() \
-                and rgb.device.type == "cpu":
-            return run(rgb, d)[0]
-        return self.encode(rgb, d)[0]
+        if self.training or torch.is_grad_enabled():
+            return self.encode(rgb, d)[0]
+        return (self.batcher or self._infer)(rgb, d)[0]
+
+    def _infer(self, rgb: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
+        """The encoder without gradients, on the runtime of :meth:`use_runtime`."""
+        run = self._encoder_run if rgb.device.type == "cpu" else None
+        return (run or self.encode)(rgb, depth)
+
+    def use_batching(self, max_batch: int, wait_ms: float) -> None:
+        """From now on, :meth:`encode_frame` calls made at once from several threads (the
+        server's workers, one session each) run as one batch of up to ``max_batch``
+        frames of the same size that waited at most ``wait_ms`` for each other
+        (:mod:`fapc.model.batching`); ``max_batch`` 1 turns it off."""
+        self.batcher = EncoderBatcher(self._infer, max_batch, wait_ms / 1000) \
+            if max_batch > 1 else None
 
     def use_runtime(self, name: str = "auto", cache: Path | None = None) -> str:
         """Run :meth:`encode_frame`'s encoder on runtime ``name`` from now on ("auto",

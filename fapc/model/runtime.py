@@ -42,6 +42,7 @@ log = logging.getLogger(__name__)
 RUNTIMES = ("auto", "torch", "onnxruntime", "openvino")
 TOLERANCE = 1e-3  # max abs difference from torch's features on the probe input
 OPSET = 17
+BATCHED = ("rgb", "depth", "features")  # the inputs and output whose first axis is the batch
 # (1, 3, h, w) float32 normalised RGB, (1, D, h, w) float32 depth -> (1, C2d, h', w')
 EncoderRun = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
@@ -111,7 +112,7 @@ def _exported(encoder: nn.Module, inputs: tuple[torch.Tensor, ...], digest: str,
     """The ONNX file of ``encoder`` at the probe's input size: from the cache, else exported
     (atomically) into it; a cache folder that cannot be written gives a temporary one."""
     rgb, depth = inputs
-    name = (f"encoder-{digest[:24]}-{rgb.shape[3]}x{rgb.shape[2]}x{depth.shape[1]}"
+    name = (f"encoder-{digest[:24]}-Nx{rgb.shape[3]}x{rgb.shape[2]}x{depth.shape[1]}"
             f"-torch{torch.__version__.split('+')[0]}.onnx")
     path = folder / name
     if path.exists():
@@ -135,7 +136,8 @@ def _exported(encoder: nn.Module, inputs: tuple[torch.Tensor, ...], digest: str,
 
 
 def _export(encoder: nn.Module, inputs: tuple[torch.Tensor, ...]) -> bytes:
-    """ONNX bytes of ``encoder`` at the probe's input size (TorchScript exporter)."""
+    """ONNX bytes of ``encoder`` at the probe's image size, any batch size (TorchScript
+    exporter)."""
     try:
         import onnx  # noqa: F401  (the exporter needs it)
     except ImportError:
@@ -146,7 +148,8 @@ def _export(encoder: nn.Module, inputs: tuple[torch.Tensor, ...]) -> bytes:
         with torch.no_grad(), warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the exporter's deprecation and tracer notes
             torch.onnx.export(encoder, inputs, buf, input_names=["rgb", "depth"],
-                              output_names=["features"], opset_version=OPSET, dynamo=False)
+                              output_names=["features"], opset_version=OPSET, dynamo=False,
+                              dynamic_axes={n: {0: "batch"} for n in BATCHED})
     except Exception as err:  # an operator ONNX lacks (FuseNet's max_unpool2d), ...
         raise RuntimeUnavailable(f"the encoder cannot be exported to ONNX "
                                  f"({type(err).__name__}: {str(err).splitlines()[0]})") from None
