@@ -1,33 +1,7 @@
-"""What a load test measured: per-frame samples -> statistics and a JSON report (its text:
-:mod:`fapc.client._report_text`, its picture: :mod:`fapc.client._report_plot`).
-
-Definitions used throughout (docs/loadtest.md repeats them):
-
-- A *sample* is one result the client read: its session, frame index, the time it was
-  read (seconds since the run started), the client-measured end-to-end latency, its
-  status and the server's per-stage timings.
-- *Latency* runs to the moment the result was read, from the frame's *origin*: in a paced
-  run (``fps``, open loop) its scheduled send time, start + i/fps — a frame sent late
-  because the client fell behind (the server's answers were slow, an in-flight slot was
-  not free) counts the wait, which correcting for coordinated omission means; without
-  ``fps`` (closed loop) the moment it was handed to gRPC. ``latency_origin`` says which
-  (``scheduled`` or ``sent``); ``latency_from_send_ms`` is always from the hand-off.
-- *Send lag* (paced runs): how late each frame was handed to gRPC after its scheduled
-  send time. ``offered_fps`` is the rate asked for, ``send_fps`` the rate frames were
-  sent at over the measured part (the k-th result of a session answers its k-th frame,
-  due k/fps after the first).
-- The first ``warmup`` results of every session are recorded but left out of every figure.
-- Every frame a session planned to stream is either *not sent* (the stream ended, or the
-  session was never opened, before the frame was taken for sending), *unanswered* (taken
-  for sending, no result read: the call ended first) or answered by one result.
-- A session's *window* runs from the read time of its last warm-up result (or from the
-  moment its stream started when ``warmup`` is 0) to the read time of its last result.
-  Its FPS is processed frames after warm-up / window length.
-- Aggregate FPS is every session's processed frames after warm-up / the union window
-  (earliest window start to latest window end), so staggered sessions are not
-  over-counted. ``fps_sum`` (the sum of the sessions' FPS) is reported beside it.
-- Latency percentiles are over processed frames after warm-up only (a dropped frame's
-  answer says nothing about how long processing takes).
+"""What a load test measured: per-frame samples -> statistics and a JSON report (what a
+person sees of it, text and picture: :mod:`fapc.client._report_view`). What each figure
+means (sample, latency from the schedule, send lag, session and union windows, warm-up):
+docs/loadtest.md, "What the figures mean".
 """
 
 from __future__ import annotations
@@ -42,15 +16,15 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from fapc.client._report_text import (
-    compare_text,  # noqa: F401 (the load tester reads the text from here)
-    one_line,
-    summary_text,  # noqa: F401
-)
-
 REPORT_FORMAT = 2  # bumped when the JSON layout changes (2: latency from the schedule)
 STATUSES = ("processed", "dropped", "skipped", "rejected")
 MESSAGE_CHARS = 500  # an error message is cut here in the report
+
+
+def one_line(text: str, chars: int) -> str:
+    """``text`` on one line, cut to at most ``chars`` characters (ending "...")."""
+    text = " ".join(text.split())
+    return text if len(text) <= chars else text[:chars - 3] + "..."
 
 
 class Percentiles(NamedTuple):
@@ -248,9 +222,6 @@ def aggregate_stats(logs: Sequence[SessionLog]) -> dict[str, Any]:
     windows = [w for w in (log.window() for log in logs) if w is not None]
     union = (min(w[0] for w in windows), max(w[1] for w in windows)) if windows else None
     per_session = [session_stats(log) for log in logs]
-    errors: Counter[str] = Counter()
-    for stats in per_session:
-        errors.update(stats["errors"])
     paced = any(log.fps is not None for log in logs)
     return {
         "sessions": len(logs),
@@ -269,7 +240,8 @@ def aggregate_stats(logs: Sequence[SessionLog]) -> dict[str, Any]:
         "in_flight_limit": max((log.in_flight for log in logs), default=0) or None,
         "send_fps": _finite_sum(s["send_fps"] for s in per_session) if paced else None,
         **_latency(measured, paced),
-        "errors": dict(sorted(errors.items())),
+        "errors": _errors([s for log in logs for s in log.samples],
+                          sum((log.stream_errors for log in logs), Counter())),
         "error_messages": _error_messages(logs),
     }
 

@@ -79,7 +79,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                     f" (did you mean {closest}?)" if closest else "",
                     extra={"variable": name})
     from fapc._malloc import keep_freed_memory
-    from fapc.server.app import StartupError, serve  # torch and the model after the flags
+    from fapc.server.app import serve  # torch and the model after the flags
+    from fapc.server.errors import StartupError
 
     keep_freed_memory()  # the frames' tensors reuse the heap (fapc/_malloc.py)
 

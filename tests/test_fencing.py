@@ -45,14 +45,9 @@ from _servers import (
 from fapc.client import session_config
 from fapc.data.synthetic import SyntheticScan
 from fapc.server.config import SnapshotConfig
+from fapc.server.errors import SnapshotFenced, SnapshotStoreError
 from fapc.server.snapshot_redis import RedisStore, redacted
-from fapc.server.snapshots import (
-    MAGIC,
-    LocalDirStore,
-    SnapshotFenced,
-    SnapshotStoreError,
-    decode_snapshot,
-)
+from fapc.server.snapshots import MAGIC, LocalDirStore, decode_snapshot
 from fapc.v1 import service_pb2 as pb
 
 SID = "f" * 32
@@ -493,7 +488,7 @@ async def test_a_stream_left_attached_to_the_replica_that_lost_the_session_is_en
 
 def test_the_attached_stream_check_is_configurable_and_checked():
     assert SnapshotConfig().fence_check_s == 2.0
-    with pytest.raises(ValueError, match="fence_check_s must be >= 0"):
+    with pytest.raises(ValueError, match="fence_check_s must be a finite number >= 0"):
         SnapshotConfig(store="dir", path="x", fence_check_s=-1)
 
 
@@ -604,9 +599,10 @@ async def test_two_detections_in_flight_together_count_the_lost_session_once(
     async with serving(model, config) as a, serving(model, config) as b:
         sid, on_a, _ = await a_then_b(a, b, scan, frames)
         session = a.server.servicer.sessions.get(sid)
-        fence = a.server.servicer.fence
-        kept = await asyncio.gather(fence.check_many([session], "attached", background=True),
-                                    fence.check_many([session], "read"))
+        servicer = a.server.servicer
+        kept = await asyncio.gather(
+            servicer.check_many([session], "attached", background=True),
+            servicer.check_many([session], "read"))
         assert kept == [[False], [False]]
         assert (fenced_count(a, "attached") or 0) + (fenced_count(a, "read") or 0) == 1
         assert (await on_a.status())[0] == grpc.StatusCode.FAILED_PRECONDITION

@@ -85,9 +85,9 @@ def test_only_a_wider_light_encoder_is_a_widening():
 def test_fapc_train_starts_a_wider_encoder_from_narrow_weights(tmp_path, caplog):
     """init_from a narrower weights file with model.encoder.widths set: the run widens it
     instead of refusing the shapes, and its first state holds every trained value."""
-    from fapc._training import Trainer
     from fapc.data.synthetic import write_dataset
     from fapc.train import config_from_dict
+    from fapc.train.trainer import Trainer
 
     write_dataset(tmp_path / "train", scenes=1, frames=2, width=64, height=48, seed=11)
     narrow = trained_like()
@@ -97,7 +97,7 @@ def test_fapc_train_starts_a_wider_encoder_from_narrow_weights(tmp_path, caplog)
         "preset": "light", "model": {"encoder": {"widths": list(WIDE)}},
         "data": {"train": str(tmp_path / "train")}, "out": str(tmp_path / "run"),
         "init_from": str(path), "device": "cpu"})
-    with caplog.at_level("INFO", logger="fapc._training"):
+    with caplog.at_level("INFO", logger="fapc.train.trainer"):
         trainer = Trainer(config, progress=False)
     assert "widening the encoder [24, 48, 96, 128] -> [24, 64, 128, 160]" in caplog.text
     assert tuple(trainer.model.config.encoder.widths) == WIDE

@@ -8,7 +8,7 @@ from fapc.model.encoder2d import (
     init_weights,
     prepare_inputs,
 )
-from fapc.model.fapc_net import FAPCNet, uncertainty
+from fapc.model.fapc_net import FAPCNet, uncertainty, weights_digest
 from fapc.model.pixels import sample_pixel_features, sample_pixel_features_by_depth
 from fapc.model.pointconv import FusionAwarePointConv
 from fapc.model.weights import (
@@ -17,7 +17,6 @@ from fapc.model.weights import (
     load_weights,
     resolve_device,
     save_weights,
-    weights_digest,
     weights_meta,
 )
 

@@ -9,7 +9,6 @@ beside them recording how they were trained.
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import math
 import os
@@ -134,21 +133,3 @@ def load_default_model(device: str | torch.device | None = None,
         raise FileNotFoundError(f"shipped weights missing: {DEFAULT_WEIGHTS}")
     log.debug("loading %s", DEFAULT_WEIGHTS)
     return load_weights(DEFAULT_WEIGHTS, device, runtime)
-
-
-def weights_digest(model: torch.nn.Module) -> str:
-    """SHA-256 (hex) of a model's parameters and buffers: names, dtypes, shapes and
-    values, wherever they live. Equal digests compute the same network; the service
-    records it in session snapshots, so a replica with other weights under the same name
-    refuses to continue a map whose stored features came from this one. A temperature
-    other than 1 (the map's stored confidences depend on it) is part of the digest; at 1
-    the digest is what it was before temperatures existed."""
-    digest = hashlib.sha256()
-    for name, tensor in sorted(model.state_dict().items()):
-        flat = tensor.detach().to("cpu").contiguous().reshape(-1)
-        digest.update(f"{name}|{flat.dtype}|{tuple(tensor.shape)}|".encode())
-        digest.update(flat.view(torch.uint8).numpy().tobytes())
-    temperature = float(getattr(model, "temperature", 1.0))
-    if temperature != 1.0:
-        digest.update(f"temperature|{temperature!r}".encode())
-    return digest.hexdigest()
