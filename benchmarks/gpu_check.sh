@@ -15,6 +15,7 @@ print(f"torch {torch.__version__}, CUDA {torch.version.cuda}, {torch.cuda.get_de
 PY
 python -m pytest -q -p no:cacheprovider tests/test_pipeline.py tests/test_model.py tests/test_train.py 2>&1 | tail -3
 python benchmarks/bench_pipeline.py --device cuda --frames 60 --paper-frames 10 | tee "$out/bench_pipeline_cuda.txt"
+python benchmarks/bench_batching.py --device cuda --sessions 2 4 8 --wait-ms 2 5 --frames 30 | tee "$out/bench_batching_cuda.txt"
 fapc data synth --scenes 2 --frames 12 --width 160 --height 120 --seed 11 --out "$out/synth"
 fapc train --preset paper --data "$out/synth" --out "$out/paper_run" --steps 20 --scenes 2 \
     --frames 4 --points 2048 --device cuda --threads 0 --no-progress | tail -2

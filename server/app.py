@@ -182,6 +182,8 @@ class FapcServer:
             if model is None:
                 model, model_name = await asyncio.to_thread(_load_model_checked,
                                                             self.config.model)
+            wait_ms = self.config.model.batch_wait_ms
+            model.use_batching(self.servicer.workers if wait_ms > 0 else 1, wait_ms)
             with _Starting("model", "warm-up failed", errors=(RuntimeError, ValueError)):
                 warmed = await asyncio.to_thread(warm_up, model, self.config)
             if self.servicer.snapshots is not None:  # an unreachable store fails the start
@@ -208,6 +210,7 @@ class FapcServer:
         log.info("server ready", extra={"port": self.port, "model": model_name,
                                         "device": self.servicer.device,
                                         "runtime": model.runtime,
+                                        "batch_wait_ms": self.config.model.batch_wait_ms,
                                         "workers": self.servicer.workers,
                                         "torch_threads": self.servicer.torch_threads})
 

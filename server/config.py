@@ -71,6 +71,10 @@ class ModelSettings:
     # torch), "torch", "onnxruntime" or "openvino"; torch where the one named cannot run
     # (CUDA, package missing): docs/model.md, "The encoder's runtime"
     runtime: Runtime = "auto"
+    # 0 = off; > 0: frames of several sessions that reach the 2D encoder together run as one
+    # batch of up to workers frames, the first waiting at most this long (ms) for company
+    # (fapc/model/batching.py; pays on a GPU: docs/model.md, "Batching across sessions")
+    batch_wait_ms: NonNegative = 0.0
 
     def __post_init__(self) -> None:
         check(self, "model.")

@@ -31,6 +31,7 @@ from fapc.client import session_config
 from fapc.data.synthetic import SyntheticScan
 from fapc.pipeline import OnlineSegmenter, SegmenterConfig
 from fapc.server import LimitsConfig, codec
+from fapc.server.config import ModelSettings
 from fapc.v1 import service_pb2 as pb
 from fapc.wire import decode_color, decode_depth, decode_label_image, encode_label_image
 
@@ -129,6 +130,31 @@ async def test_four_parallel_sessions_equal_one_at_a_time(model):
         sequential = [await run(s.stub, f) for f in scans]
     assert parallel == sequential
     assert all(len(r) == 3 and r[0][0] for r in parallel)
+
+
+async def test_the_batched_encoder_answers_as_each_session_alone(model):
+    """model.batch_wait_ms: frames of sessions streaming at once share the encoder's
+    forwards, and every session gets the answers of a server without batching."""
+    scans = [list(SyntheticScan(seed, num_frames=3, width=W, height=H)) for seed in range(2)]
+    k = SyntheticScan(0, num_frames=1, width=W, height=H).intrinsics
+
+    async def run(stub, frames):
+        sid = (await stub.CreateSession(session_config(k, points_per_frame=POINTS))).session_id
+        results, error = await stream(stub, sid, [request(f, sid) for f in frames])
+        assert error is None
+        return [(arrays(r)[0].tolist(), arrays(r)[2].tolist()) for r in results]
+
+    async with serving(model) as s:
+        alone = await asyncio.gather(*(run(s.stub, f) for f in scans))
+    batched_config = replace(make_config(), model=ModelSettings(batch_wait_ms=50.0))
+    try:
+        async with serving(model, batched_config) as s:
+            batched = await asyncio.gather(*(run(s.stub, f) for f in scans))
+            assert model.batcher is not None and model.batcher.max_batch == 2  # workers
+            assert model.batcher.inputs >= 6  # every frame (and the warm-up) went through it
+    finally:
+        model.use_batching(1, 0)
+    assert batched == alone and all(len(r) == 3 for r in alone)
 
 
 async def test_label_image_and_invalid_pose(model, scan, frames):

@@ -97,6 +97,7 @@ def test_yaml_then_env_then_overrides(tmp_path):
     ({"tls.reload_check_s": "-1"}, r"tls\.reload_check_s must be a finite number >= 0, got -1"),
     ({"model.runtime": "tensorrt"}, r"model\.runtime must be one of \('auto', 'torch', "
                                     r"'onnxruntime', 'openvino'\), got 'tensorrt'"),
+    ({"model.batch_wait_ms": "nan"}, r"model\.batch_wait_ms must be a finite number >= 0"),
 ])
 def test_bad_settings_name_the_key(source, match):
     with pytest.raises(ValueError, match=match):
