@@ -55,21 +55,14 @@ class Metrics:
 
     def watch_certificate(self, credentials: ReloadingCredentials) -> None:
         """Export when the served certificate expires, and count its reloads."""
-        def expiry() -> float:
-            when = credentials.not_after
-            return float("nan") if when is None else when.timestamp()
-
         Gauge("fapc_tls_certificate_expiry_timestamp_seconds",
-              "notAfter of the served server certificate, Unix seconds (NaN: unread)",
-              registry=self.registry).set_function(expiry)
+              "notAfter of the served server certificate, Unix seconds",
+              registry=self.registry).set_function(lambda: credentials.not_after.timestamp())
         if credentials.config.client_ca_file:  # mTLS: the CAs that sign the clients
-            def ca_expiry() -> float:
-                when = credentials.client_ca_not_after
-                return float("nan") if when is None else when.timestamp()
-
             Gauge("fapc_tls_client_ca_expiry_timestamp_seconds",
-                  "Earliest notAfter of the client CA bundle's CAs, Unix seconds (NaN: "
-                  "unread)", registry=self.registry).set_function(ca_expiry)
+                  "Earliest notAfter of the client CA bundle's CAs, Unix seconds",
+                  registry=self.registry).set_function(
+                      lambda: credentials.client_ca_not_after.timestamp())
         for result in ("loaded", "refused"):  # at 0 from the start, so that increase()
             self.tls_reloads.labels(result)  # counts the first: a new series is no increase
         credentials.on_result = lambda result: self.tls_reloads.labels(result).inc()

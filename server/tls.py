@@ -1,15 +1,8 @@
-"""TLS of the gRPC port: server certificate, optionally verified client certificates (mTLS).
+"""TLS of the gRPC port: the server certificate, optionally verified client certificates.
 
-The files are checked when the server starts, and at each reload, with ``cryptography``:
-the chain parses and has not expired, the key parses, is unencrypted and is the key of the
-chain's first certificate, and is of a type gRPC's TLS library (BoringSSL) serves; the
-client CA bundle holds certificates. A mistake is a ``ValueError`` naming the setting, not
-a port that fails to bind or fails every handshake.
-
-The port re-reads the files when they change (:class:`ReloadingCredentials`, polled by the
-server): a renewed certificate is served from the next connection on, without a restart. A
-replacement that fails the same checks is refused with a warning and the previous
-certificate stays.
+The files are checked with ``cryptography`` at start and at each reload (a mistake is a
+``ValueError`` naming the setting) and re-read when they change (:class:`ReloadingCredentials`);
+docs/security.md says what is checked and how a renewal is served.
 """
 
 from __future__ import annotations
@@ -54,13 +47,10 @@ def _read(path: str, field: str) -> bytes:
     """The file's bytes; ``ValueError`` when the file is the reason, ``OSError`` when this
     host is (the process has no file descriptor left: a reload tries again)."""
     try:
-        data = Path(path).read_bytes()
+        return Path(path).read_bytes()
     except OSError as e:
         error = ValueError if e.errno in _FILE_ERRNOS else OSError
         raise error(f"tls.{field}: cannot read {path!r}: {e.strerror}") from None
-    if b"-----BEGIN" not in data:
-        raise ValueError(f"tls.{field}: {path!r} is not PEM")
-    return data
 
 
 def _certificates(pem: bytes, field: str, path: str) -> list[x509.Certificate]:
@@ -131,8 +121,6 @@ def check_files(config: TlsConfig, key: bytes, chain: bytes, ca: bytes | None) -
         raise ValueError(
             f"tls.key_file: {config.key_file!r} is not the key of the certificate in "
             f"tls.cert_file {config.cert_file!r}"
-            + (f" (nor of its type: {_kind(own)}, the certificate's {_kind(served)})"
-               if _kind(own) != _kind(served) else "")
             + (f" (it holds {keys} private keys; the first is used)" if keys > 1 else ""))
     if _kind(served) not in ("RSA", "Ed25519", *(f"EC {c}" for c in GRPC_CURVES)):
         what = "tls.cert_file, tls.key_file" + (", tls.client_ca_file" if ca else "")
@@ -144,20 +132,13 @@ def check_files(config: TlsConfig, key: bytes, chain: bytes, ca: bytes | None) -
         _certificates(ca, "client_ca_file", config.client_ca_file)
 
 
-def chain_not_after(chain: bytes) -> datetime.datetime | None:
-    """The earliest notAfter of a PEM chain's certificates, the server's or an intermediate
-    CA's: handshakes fail from then on (None: no certificate)."""
-    return min((c.not_valid_after_utc for c in x509.load_pem_x509_certificates(chain)),
-               default=None)
-
-
 class _Material(NamedTuple):
     """The checked contents of the TLS files."""
 
     key: bytes
     chain: bytes
     ca: bytes | None
-    not_after: datetime.datetime | None  # the chain's earliest (chain_not_after)
+    not_after: datetime.datetime  # the chain's earliest notAfter (an intermediate's too)
     ca_not_after: datetime.datetime | None  # the client CA bundle's earliest; None: none
 
 
@@ -168,8 +149,12 @@ def load_files(config: TlsConfig) -> _Material:
     chain = _read(config.cert_file, "cert_file")
     ca = _read(config.client_ca_file, "client_ca_file") if config.client_ca_file else None
     check_files(config, key, chain, ca)
-    return _Material(key, chain, ca, chain_not_after(chain),
-                     chain_not_after(ca) if ca is not None else None)
+    return _Material(key, chain, ca, _not_after(chain), _not_after(ca) if ca else None)
+
+
+def _not_after(pem: bytes) -> datetime.datetime:
+    """The earliest notAfter of a checked PEM bundle: handshakes fail from then on."""
+    return min(c.not_valid_after_utc for c in x509.load_pem_x509_certificates(pem))
 
 
 def _signature(paths: tuple[str, ...]) -> tuple[tuple[int, int, int, int] | None, ...]:
@@ -180,39 +165,28 @@ def _signature(paths: tuple[str, ...]) -> tuple[tuple[int, int, int, int] | None
     for path in paths:
         try:
             st = os.stat(path)
+            out.append((st.st_ino, st.st_mtime_ns, st.st_ctime_ns, st.st_size))
         except OSError:
             out.append(None)
-            continue
-        out.append((st.st_ino, st.st_mtime_ns, st.st_ctime_ns, st.st_size))
     return tuple(out)
 
 
 class ReloadingCredentials:
-    """The port's TLS credentials, re-read when the files change.
+    """The port's TLS credentials, re-read when the files change (docs/security.md).
 
-    :meth:`watch_forever` (the server runs it) calls :meth:`poll` every ``check_every_s``
-    in a thread: it compares the files' inode, time and size with those of the files it
-    serves; when they differ it reads and checks them like at start. A set that passes is
-    kept for gRPC, which asks :meth:`fetch` before each new connection's handshake and
-    serves it from that connection on (connections already open keep theirs). One that
-    fails (a key and certificate written one after the other and caught in between, an
-    expired certificate) is refused with a warning and the previous certificate stays,
-    until the files change again (or, when this host failed the check, not the files,
-    until a poll's check passes). Whether clients must present a certificate is fixed at
-    start: the client CA bundle can be replaced, not added or removed.
-
-    ``on_result("loaded" | "refused")`` is told of each reload (the metrics' counter).
+    :meth:`poll` (every ``check_every_s``, from :meth:`watch_forever`) reads and checks the
+    files when their :func:`_signature` changed; a set that passes is handed to gRPC by
+    :meth:`fetch` for the next connections, one that fails is refused with a warning and
+    the previous certificate stays. ``on_result("loaded" | "refused")`` counts reloads.
     """
 
     def __init__(self, config: TlsConfig, *, check_every_s: float = 10.0,
-                 clock: Callable[[], float] = time.monotonic,
                  on_result: Callable[[str], None] | None = None):
         self.config = config
         self.check_every_s = check_every_s
         self._paths = tuple(p for p in (config.key_file, config.cert_file,
                                         config.client_ca_file) if p)
-        self._clock = clock
-        self.on_result = on_result
+        self.on_result = on_result or (lambda result: None)
         self._polling = threading.Lock()  # one poll at a time; it reads the files
         self._handover = threading.Lock()  # guards _pending; held for no file reading
         self._served = _signature(self._paths)  # before reading: a change meanwhile shows
@@ -225,15 +199,13 @@ class ReloadingCredentials:
         self._warn_if_expiring()
 
     @property
-    def not_after(self) -> datetime.datetime | None:
-        """When the served chain expires: its certificate's or an intermediate's notAfter,
-        the earlier (None: its dates could not be read)."""
+    def not_after(self) -> datetime.datetime:
+        """When the served chain expires (its earliest notAfter)."""
         return self._material.not_after
 
     @property
     def client_ca_not_after(self) -> datetime.datetime | None:
-        """When the first CA of the client CA bundle expires: clients whose certificates
-        it signed are refused from then on (None: no bundle, or no date read)."""
+        """When the client CA bundle's first CA expires (None: no bundle)."""
         return self._material.ca_not_after
 
     def credentials(self) -> grpc.ServerCredentials:
@@ -254,8 +226,7 @@ class ReloadingCredentials:
         return pending
 
     async def watch_forever(self) -> None:
-        """:meth:`poll` every ``check_every_s``, off the event loop, until cancelled: a
-        renewal is checked, counted and warned of whether or not clients connect."""
+        """:meth:`poll` every ``check_every_s``, off the event loop, until cancelled."""
         while True:
             await asyncio.sleep(self.check_every_s)
             await asyncio.to_thread(self.poll)
@@ -295,7 +266,7 @@ class ReloadingCredentials:
             log.info("tls: serving the new certificate of %r from the next connection on "
                      "(valid until %s)", self.config.cert_file, _date(material.not_after))
         self._warn_if_expiring()
-        self._tell("loaded")
+        self.on_result("loaded")
 
     def _refuse(self, signature: tuple, error: ValueError | OSError) -> None:
         """Keep the served set; warn and count once per change of the files. A failure
@@ -310,72 +281,54 @@ class ReloadingCredentials:
         log.warning("tls: the changed files are refused, the previous certificate stays "
                     "(valid until %s): %s", _date(self.not_after), error)
         if not again:
-            self._tell("refused")
+            self.on_result("refused")
 
     def _warn_if_expiring(self) -> None:
         """A warning when the served certificate, or a CA of the client CA bundle, is
         within EXPIRY_WARNING of expiring; again a day later while nothing replaces it."""
-        if self._due(self.not_after, self._warned_at):
-            self._warned_at = self._clock()
+        if _due(self.not_after, self._warned_at):
+            self._warned_at = time.monotonic()
             log.warning("tls.cert_file: %r expires on %s (in %.1f days); replace the files: "
                         "the server re-reads them", self.config.cert_file,
                         _date(self.not_after), _days_left(self.not_after))
-        if self._due(self.client_ca_not_after, self._ca_warned_at):
-            self._ca_warned_at = self._clock()
+        if _due(self.client_ca_not_after, self._ca_warned_at):
+            self._ca_warned_at = time.monotonic()
             log.warning("tls.client_ca_file: %r holds a CA that expires on %s (in %.1f "
                         "days): clients whose certificates it signed are refused from then "
                         "on; add its successor to the bundle: the server re-reads it",
                         self.config.client_ca_file, _date(self.client_ca_not_after),
                         _days_left(self.client_ca_not_after))
 
-    def _due(self, not_after: datetime.datetime | None, warned_at: float | None) -> bool:
-        """Whether ``not_after`` is close enough to warn of, and not warned of today."""
-        if not_after is None:
-            return False
-        left = not_after - datetime.datetime.now(datetime.UTC)
-        return left < EXPIRY_WARNING and (warned_at is None or
-                                          self._clock() - warned_at >= 86400)
 
-    def _tell(self, result: str) -> None:
-        if self.on_result is not None:
-            self.on_result(result)
+def _due(not_after: datetime.datetime | None, warned_at: float | None) -> bool:
+    """Whether ``not_after`` is close enough to warn of, and not warned of today."""
+    return (not_after is not None and _days_left(not_after) < EXPIRY_WARNING.days
+            and (warned_at is None or time.monotonic() - warned_at >= 86400))
 
 
 def _configuration(m: _Material) -> grpc.ServerCertificateConfiguration:
     return grpc.ssl_server_certificate_configuration([(m.key, m.chain)], root_certificates=m.ca)
 
 
-def _days_left(when: datetime.datetime | None) -> float:
-    if when is None:
-        return 0.0
-    left = when - datetime.datetime.now(datetime.UTC)
-    return max(left.total_seconds(), 0.0) / 86400
+def _days_left(when: datetime.datetime) -> float:
+    return max((when - datetime.datetime.now(datetime.UTC)).total_seconds(), 0.0) / 86400
 
 
-def _date(when: datetime.datetime | None) -> str:
-    return "an unread date" if when is None else f"{when:%Y-%m-%d %H:%M:%S} UTC"
+def _date(when: datetime.datetime) -> str:
+    return f"{when:%Y-%m-%d %H:%M:%S} UTC"
 
 
 def server_credentials(config: TlsConfig) -> ReloadingCredentials | None:
-    """The port's credentials, re-read when the files change; ``None`` = plaintext (no
-    certificate configured).
-
-    With ``client_ca_file`` every client must present a certificate signed by that CA
-    (a client without one cannot connect). ``ValueError`` naming the setting when a file
-    cannot be read or used (:func:`check_files`).
-    """
+    """The port's credentials, re-read when the files change; ``None`` = plaintext.
+    ``ValueError`` naming the setting when a file cannot be read or used."""
     if not config.enabled:
         return None
     return ReloadingCredentials(config, check_every_s=config.reload_check_s)
-
-
 def add_port(server: grpc.aio.Server, address: str,
              credentials: grpc.ServerCredentials | None) -> int:
     """Listen on ``address`` (TLS with ``credentials``, else plaintext); the bound port.
-
-    ``OSError`` when gRPC cannot bind it, with the reason a plain socket gets (gRPC only
-    logs it): in use, no privilege for a port below 1024, not an address of this host.
-    """
+    ``OSError`` with the reason a plain socket gets when gRPC cannot bind it (gRPC only
+    logs why)."""
     try:
         if credentials is None:
             port = server.add_insecure_port(address)
