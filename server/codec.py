@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import time
 from collections.abc import Iterator
-from typing import NamedTuple
 
 import grpc
 import numpy as np
@@ -31,6 +30,8 @@ MESSAGE_OVERHEAD = 4096  # bytes kept free in each map chunk for framing and sma
 MIN_CHUNK_POINTS = 1024  # GetMap chunks at least (a smaller ask is read as this): few chunks
 MAX_CHUNK_BYTES = 4 << 20  # GetMap chunks at most: each takes the event loop a few ms only
 RESULT_BYTES_PER_POINT = 8 + 12 + 1 + 4  # id i64, xyz f32, label u8, confidence f32
+_MAP_DTYPES = {"xyz": np.float32, "color": np.uint8, "labels": np.uint8,  # MapChunk arrays
+               "confidence": np.float32, "observations": np.int32, "frames_observed": np.int32}
 
 
 def result_bytes_bound(points_per_frame: int, points: bool, width: int, height: int,
@@ -68,21 +69,10 @@ def check_result_size(cfg: pb.SessionConfig, k: Intrinsics, max_message_bytes: i
             + (", no label image" if label_image else "") + " or results without points")
 
 
-class DecodedFrame(NamedTuple):
-    """A request decoded; ``frame.pose`` is ``None`` when the request marked it invalid."""
-
-    frame: Frame
-    pose_invalid: bool  # the client marked the pose invalid (answer SKIPPED)
-
-
-def decode_frame(
-    request: pb.FrameRequest, session_k: Intrinsics, depth_scale: float
-) -> DecodedFrame:
-    """Decode a frame of a session; :class:`WireError` naming the field when malformed.
-
-    Resolutions are checked against the session before images are decoded; the pose
-    only for shape here (finite and rigid is the pipeline's check).
-    """
+def decode_frame(request: pb.FrameRequest, session_k: Intrinsics, depth_scale: float) -> Frame:
+    """Decode a frame of a session (``pose`` None: the client marked it invalid);
+    :class:`WireError` naming the field when malformed. Resolutions are checked before
+    images are decoded; the pose only for shape (finite and rigid: the pipeline's check)."""
     expect = (session_k.width, session_k.height)
     if not request.HasField("depth") or not request.depth.data:
         raise WireError("depth", "is missing (empty frame?)")
@@ -98,28 +88,16 @@ def decode_frame(
         if (k.width, k.height) != expect:
             raise WireError("intrinsics", f"are for {k.width}x{k.height}, the session is "
                             f"{expect[0]}x{expect[1]}")
-    pose = pose_from_pb(request.pose, "pose")
-    frame = Frame(color=color, depth=depth, intrinsics=k, pose=pose,
-                  timestamp=float(request.timestamp), index=int(request.index))
-    return DecodedFrame(frame, pose is None)
+    return Frame(color=color, depth=depth, intrinsics=k, pose=pose_from_pb(request.pose, "pose"),
+                 timestamp=float(request.timestamp), index=int(request.index))
 
 
-def frame_result(
-    request: pb.FrameRequest,
-    out: FrameOutput,
-    *,
-    points: bool,
-    frames_dropped: int,
-) -> pb.FrameResult:
+def frame_result(request: pb.FrameRequest, out: FrameOutput, *, points: bool,
+                 frames_dropped: int) -> pb.FrameResult:
     """The answer to a fused frame; arrays only when the session asked for points."""
-    msg = pb.FrameResult(
-        index=request.index,
-        timestamp=request.timestamp,
-        status=pb.FRAME_STATUS_PROCESSED,
-        num_points=len(out.point_ids),
-        map_points=out.map_points,
-        frames_dropped=frames_dropped,
-    )
+    msg = pb.FrameResult(index=request.index, timestamp=request.timestamp,
+                         status=pb.FRAME_STATUS_PROCESSED, num_points=len(out.point_ids),
+                         map_points=out.map_points, frames_dropped=frames_dropped)
     if points:
         msg.point_ids.CopyFrom(array_to_pb(out.point_ids.astype(np.int64, copy=False)))
         msg.xyz.CopyFrom(array_to_pb(out.xyz.astype(np.float32, copy=False)))
@@ -138,12 +116,12 @@ def step_frame(seg: OnlineSegmenter, request: pb.FrameRequest, cfg: pb.SessionCo
     frame raises ServiceError naming the field, the map unchanged."""
     t0 = time.perf_counter()
     try:
-        decoded = decode_frame(request, k, cfg.depth_scale)
+        frame = decode_frame(request, k, cfg.depth_scale)
     except WireError as e:
         raise ServiceError(grpc.StatusCode.INVALID_ARGUMENT,
                            f"frame {request.index}: {e}") from None
     decode_ms = (time.perf_counter() - t0) * 1000.0
-    if decoded.pose_invalid:
+    if frame.pose is None:  # marked invalid: SKIPPED
         return None
     if request.want_label_image and not cfg.results.label_image:  # this frame's own ask
         try:
@@ -152,8 +130,7 @@ def step_frame(seg: OnlineSegmenter, request: pb.FrameRequest, cfg: pb.SessionCo
             raise ServiceError(e.code, f"frame {request.index}: want_label_image: "
                                f"{e.message}") from None
     try:
-        out = seg.step(decoded.frame,
-                       label_image=request.want_label_image or cfg.results.label_image)
+        out = seg.step(frame, label_image=request.want_label_image or cfg.results.label_image)
     except FrameError as e:
         raise ServiceError(grpc.StatusCode.INVALID_ARGUMENT, str(e)) from None
     t1 = time.perf_counter()
@@ -164,10 +141,8 @@ def step_frame(seg: OnlineSegmenter, request: pb.FrameRequest, cfg: pb.SessionCo
     return msg
 
 
-def status_result(
-    request_index: int, timestamp: float, status: int, *, map_points: int,
-    frames_dropped: int, code: int = 0, message: str = "",
-) -> pb.FrameResult:
+def status_result(request_index: int, timestamp: float, status: int, *, map_points: int,
+                  frames_dropped: int, code: int = 0, message: str = "") -> pb.FrameResult:
     """A result without points: DROPPED, SKIPPED or REJECTED (with its error status)."""
     msg = pb.FrameResult(index=request_index, timestamp=timestamp, status=status,
                          map_points=map_points, frames_dropped=frames_dropped)
@@ -198,17 +173,8 @@ def map_chunks(points: MapPoints, per_chunk: int) -> Iterator[pb.MapChunk]:
     total = len(points.xyz)
     for start in range(0, max(total, 1), per_chunk):
         end = min(total, start + per_chunk)
-        part = slice(start, end)
-        yield pb.MapChunk(
-            offset=start,
-            num_points=end - start,
-            total_points=total,
-            xyz=array_to_pb(points.xyz[part].astype(np.float32, copy=False)),
-            color=array_to_pb(points.color[part].astype(np.uint8, copy=False)),
-            labels=array_to_pb(points.labels[part].astype(np.uint8, copy=False)),
-            confidence=array_to_pb(points.confidence[part].astype(np.float32, copy=False)),
-            observations=array_to_pb(points.observations[part].astype(np.int32, copy=False)),
-            frames_observed=array_to_pb(points.frames_observed[part].astype(np.int32,
-                                                                           copy=False)),
-            point_ids=array_to_pb(np.arange(start, end, dtype=np.int64)),  # id = row
-        )
+        arrays = {name: array_to_pb(getattr(points, name)[start:end].astype(dtype, copy=False))
+                  for name, dtype in _MAP_DTYPES.items()}
+        yield pb.MapChunk(offset=start, num_points=end - start, total_points=total,
+                          point_ids=array_to_pb(np.arange(start, end, dtype=np.int64)),  # = row
+                          **arrays)
