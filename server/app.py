@@ -183,11 +183,11 @@ class FapcServer:
                 model, model_name = await asyncio.to_thread(_load_model_checked,
                                                             self.config.model)
             with _Starting("model", "warm-up failed", errors=(RuntimeError, ValueError)):
-                warmed = await asyncio.to_thread(warm_up, model, self.config)
+                row_bytes = await asyncio.to_thread(warm_up, model, self.config)
             if self.servicer.snapshots is not None:  # an unreachable store fails the start
                 with _Starting(_store_setting(self.config)):
                     await asyncio.to_thread(self.servicer.snapshots.check)
-            self.servicer.load(model, model_name or "custom", warmed.point_row_bytes)
+            self.servicer.load(model, model_name or "custom", row_bytes)
             metrics = self.config.metrics
             with _Starting("metrics.port", f"cannot listen on {metrics.host}:{metrics.port}"):
                 self.servicer.metrics.serve_http(metrics.host, metrics.port)

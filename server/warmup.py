@@ -1,19 +1,14 @@
-"""Warm-up at start-up: one synthetic scan through the frame path before health is SERVING.
+"""Warm-up at start-up: two synthetic frames through the frame path before health is SERVING.
 
-The first frame a process steps compiles the numba kernels of the map and the label vote
-(about 20 s on the project's 2-core machine with numba's on-disk cache empty; they are
-loaded from the cache, about 1 s, on later starts) and lets torch initialise its kernels.
-A server that said SERVING before that answered its first client's first frame 10-25x
-slower than the rest. :func:`warm_up` runs those once per process, model and segmenter
-settings, on two small synthetic frames (the second re-observes the first's points, with
-a label image), decoded from the wire as a client's would be, then a map read.
+The first frame a process steps compiles the numba kernels (about 20 s with numba's cache
+empty, 1 s from it) and initialises torch's: served to a client, it was 10-25x slower than
+the rest. :func:`warm_up` runs them once per process, model and segmenter settings.
 """
 
 from __future__ import annotations
 
 import logging
 import time
-from typing import NamedTuple
 
 import numpy as np
 
@@ -34,16 +29,11 @@ K = Intrinsics(140.0, 140.0, (WIDTH - 1) / 2, (HEIGHT - 1) / 2, WIDTH, HEIGHT)
 _warmed: dict[str, int] = {}  # warmed up in this process (kernels are per process): row bytes
 
 
-class WarmUp(NamedTuple):
-    seconds: float  # 0.0 when this process was warm already
-    point_row_bytes: int  # one map point's per-point arrays with this model and settings
-
-
-def warm_up(model: FAPCNet, config: ServerConfig) -> WarmUp:
-    """Step the synthetic frames; what it took, and what a map point takes at the least."""
+def warm_up(model: FAPCNet, config: ServerConfig) -> int:
+    """Step the synthetic frames; the bytes one map point's arrays take at the least."""
     key = f"{model.config.to_dict()}|{model.device}|{config.segmenter}"
     if key in _warmed:
-        return WarmUp(0.0, _warmed[key])
+        return _warmed[key]
     log.info("warming up: two synthetic frames through the pipeline (the first start on a "
              "machine compiles the numba kernels, later ones load them from numba's cache)",
              extra={"device": str(model.device)})
@@ -64,10 +54,9 @@ def warm_up(model: FAPCNet, config: ServerConfig) -> WarmUp:
     list(codec.map_chunks(seg.map_points(), 1 << 16))
     lo, hi = seg.tree.xyz.min(axis=0), seg.tree.xyz.max(axis=0)
     seg.tree.points_in_box(lo, hi, method="cells")  # the label vote's way in a big map
-    seconds = time.perf_counter() - t0
     _warmed[key] = seg.tree.row_bytes(include_slots=True)
-    log.info("warm-up done", extra={"seconds": round(seconds, 2)})
-    return WarmUp(seconds, _warmed[key])
+    log.info("warm-up done", extra={"seconds": round(time.perf_counter() - t0, 2)})
+    return _warmed[key]
 
 
 def _request(index: int, near: float, far: float, scale: float) -> pb.FrameRequest:
