@@ -18,7 +18,7 @@ import contextlib
 import logging
 import signal
 import time
-from collections.abc import Awaitable, Callable
+from collections.abc import Awaitable, Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -84,30 +84,23 @@ def server_options(config: ServerConfig) -> list[tuple[str, Any]]:
     ]
 
 
-class _Starting:
-    """``with _Starting(setting): step()`` turns the step's ``errors`` into a StartupError,
-    ``"{setting}: {doing}: {error}{hint}"`` (the error's text alone if it names the setting)."""
-
-    def __init__(self, setting: str, doing: str = "", hint: str = "",
-                 errors: tuple[type[Exception], ...] = (OSError, ValueError)):
-        self.setting, self.doing, self.hint, self.errors = setting, doing, hint, errors
-
-    def __enter__(self) -> None:
-        return None
-
-    def __exit__(self, kind: type[BaseException] | None, error: BaseException | None,
-                 traceback: object) -> bool:
-        if error is None or not isinstance(error, self.errors) or isinstance(
-                error, StartupError):
-            return False
-        log.debug("start-up step failed", extra={"setting": self.setting},
-                  exc_info=(kind, error, error.__traceback__))
+@contextlib.contextmanager
+def _starting(setting: str, doing: str = "", hint: str = "",
+              errors: tuple[type[Exception], ...] = (OSError, ValueError)) -> Iterator[None]:
+    """Turn the step's ``errors`` into a StartupError ``"{setting}: {doing}: {error}{hint}"``
+    (the error's text alone where it names the setting already)."""
+    try:
+        yield
+    except StartupError:
+        raise
+    except errors as error:
+        log.debug("start-up step failed", extra={"setting": setting}, exc_info=True)
         text = str(error) or type(error).__name__
-        if self.doing:
-            text = f"{self.doing}: {text}"
-        if not text.startswith(self.setting):
-            text = f"{self.setting}: {text}"
-        raise StartupError(f"{text}{self.hint}") from error
+        if doing:
+            text = f"{doing}: {text}"
+        if not text.startswith(setting):
+            text = f"{setting}: {text}"
+        raise StartupError(f"{text}{hint}") from error
 
 
 def _store_setting(config: ServerConfig) -> str:
@@ -118,7 +111,7 @@ def _store_setting(config: ServerConfig) -> str:
 
 def _load_model_checked(settings: ModelSettings) -> tuple[FAPCNet, str]:
     """:func:`load_model`, a failure a StartupError naming model.device or model.weights."""
-    with _Starting("model.device", hint=" (see --device: auto, cpu, cuda, cuda:N)",
+    with _starting("model.device", hint=" (see --device: auto, cpu, cuda, cuda:N)",
                    errors=(RuntimeError, ValueError)):
         resolve_device(settings.device)
     try:
@@ -133,21 +126,19 @@ def _load_model_checked(settings: ModelSettings) -> tuple[FAPCNet, str]:
 
 class FapcServer:
     """A running FAPC server: the grpc.aio server, the servicer, health and metrics.
-
-    Construction reads the principals and TLS files and binds the port; it raises
-    :class:`StartupError` (naming the setting) and leaves nothing behind when one fails.
-    """
+    Construction reads the principals and TLS files and binds the port, or raises
+    :class:`StartupError` naming the setting and leaves nothing behind."""
 
     def __init__(self, config: ServerConfig):
         self.config = config
-        with _Starting("auth.principals_file"):
+        with _starting("auth.principals_file"):
             interceptors = [*auth.server_interceptors(config.auth), guards.WireGuard()]
-        with _Starting("tls"):
+        with _starting("tls"):
             self.tls = tls.server_credentials(config.tls)  # None: plaintext
         self.grpc = grpc.aio.server(options=server_options(config), interceptors=interceptors)
         threads = torch.get_num_threads()  # the servicer sets it, then opens the store
         try:
-            with _Starting(_store_setting(config)):  # a "dir" store makes its folder
+            with _starting(_store_setting(config)):  # a "dir" store makes its folder
                 self.servicer = SegmentationServicer(config)
         except StartupError:
             torch.set_num_threads(threads)
@@ -161,7 +152,7 @@ class FapcServer:
                  reflection.SERVICE_NAME)
         reflection.enable_server_reflection(names, self.grpc)
         try:
-            with _Starting("port"):
+            with _starting("port"):
                 self.port = tls.add_port(self.grpc, f"{config.host}:{config.port}",
                                          self.tls and self.tls.credentials())
         except StartupError:
@@ -182,14 +173,14 @@ class FapcServer:
             if model is None:
                 model, model_name = await asyncio.to_thread(_load_model_checked,
                                                             self.config.model)
-            with _Starting("model", "warm-up failed", errors=(RuntimeError, ValueError)):
+            with _starting("model", "warm-up failed", errors=(RuntimeError, ValueError)):
                 row_bytes = await asyncio.to_thread(warm_up, model, self.config)
             if self.servicer.snapshots is not None:  # an unreachable store fails the start
-                with _Starting(_store_setting(self.config)):
+                with _starting(_store_setting(self.config)):
                     await asyncio.to_thread(self.servicer.snapshots.check)
             self.servicer.load(model, model_name or "custom", row_bytes)
             metrics = self.config.metrics
-            with _Starting("metrics.port", f"cannot listen on {metrics.host}:{metrics.port}"):
+            with _starting("metrics.port", f"cannot listen on {metrics.host}:{metrics.port}"):
                 self.servicer.metrics.serve_http(metrics.host, metrics.port)
         except BaseException:
             await self.grpc.stop(0)  # do not leave a port open that can never serve
@@ -228,22 +219,14 @@ class FapcServer:
         self.servicer.shutdown()
         log.info("server stopped", extra={"port": self.port})
 
-    async def wait_for_termination(self) -> None:
-        await self.grpc.wait_for_termination()
-
 
 async def create_server(
     config: ServerConfig, *, model: FAPCNet | None = None, model_name: str = ""
 ) -> tuple[FapcServer, int]:
-    """A started server and its port (``config.port = 0`` picks a free one).
-
-    Raises :class:`StartupError` naming the setting when a file, a port, the snapshot
-    store or the model cannot be used; nothing is left listening then.
-
-    Args:
-        model: share an already loaded network (tests, embedded servers); ``None`` loads
-            ``config.model``.
-    """
+    """A started server and its port (``config.port = 0`` picks a free one). ``model``:
+    share a loaded network (``None``: load ``config.model``). :class:`StartupError` naming
+    the setting when a file, a port, the store or the model cannot be used; nothing is left
+    listening then."""
     server = FapcServer(config)
     await server.start(model, model_name)
     return server, server.port
@@ -255,8 +238,7 @@ async def serve(config: ServerConfig) -> None:
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):
-        with contextlib.suppress(NotImplementedError):
-            loop.add_signal_handler(sig, stop.set)
+        loop.add_signal_handler(sig, stop.set)
     await stop.wait()
     log.info("signal received: draining", extra={"grace_s": config.grace_s})
     await server.stop()
