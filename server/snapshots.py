@@ -1,28 +1,12 @@
 """Session snapshots: one checksummed blob per session, and the stores that keep them.
 
-A snapshot holds a session's whole state: the segmenter's (map, trees, feature memory,
-frame counter, settings: ``OnlineSegmenter.state_bytes``), the effective
-``SessionConfig``, the owner principal and the session's counters, among them the last
-frame index it includes (what a resuming client re-sends after).
-
-Blob layout (every integer little-endian)::
+Blob layout (every integer little-endian; docs/sessions.md)::
 
     b"FAPCSNAP" | sha256(rest) (32 bytes) | rest
-    rest = uint32 header length | UTF-8 JSON header | segmenter state bytes
+    rest = uint32 header length | UTF-8 JSON header | OnlineSegmenter.state_bytes()
 
-:func:`decode_snapshot` verifies the checksum first, so a torn or altered blob is a
-:class:`SnapshotCorrupt` naming the session, never a half-restored session; an intact
-blob of another format version is a :class:`SnapshotIncompatible`. Stores only
-move bytes: :class:`LocalDirStore` (a folder, one file per session, written atomically)
-and :class:`~fapc.server.snapshot_redis.RedisStore` (one key per session, shared by
-every replica that reaches it).
-
-**Fencing.** A store also keeps each session's *ownership epoch*, which ``claim``
-increments atomically; a replica creating or resuming a session claims it, and its
-``put``/``delete`` carry that epoch: once another replica has claimed the session the
-store refuses them (:class:`SnapshotFenced`). Without an ownership record (a snapshot
-from before fencing) the epoch is 0. The header's ``epoch`` (absent in older blobs, read
-as 0) only records which owner wrote the blob.
+A store also keeps each session's ownership epoch; ``put``/``delete`` under an older
+epoch than the stored one are refused (:class:`SnapshotFenced`; docs/sessions.md, Fencing).
 """
 
 from __future__ import annotations
@@ -205,15 +189,8 @@ def check_id(session_id: str) -> str:
 
 class LocalDirStore:
     """One folder; per session ``<id>.snap`` (the blob), ``<id>.owner`` (its epoch) and
-    ``<id>.lock`` (``flock``-ed by claims, writes and deletes: processes sharing the folder
-    must see each other's ``flock``, as on one host's disk or volume).
-
-    Files are written through a temporary file, fsync and rename: a reader sees the old
-    version or the new one, never a partial file (a crash leaves the writes it interrupted
-    as ``.tmp`` files, never read, and removed by the next store opened on the folder once
-    :data:`STALE_TMP_S` old). A blob is staged outside the lock; the epoch check and rename
-    are inside.
-    """
+    ``<id>.lock`` (``flock``-ed by claims, writes and deletes). Files are written through
+    a temporary file, fsync and rename (docs/sessions.md)."""
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
@@ -224,9 +201,8 @@ class LocalDirStore:
         self._remove_stale_tmp()
 
     def _remove_stale_tmp(self) -> None:
-        """Delete the temporary files of writers killed before their rename (each one a
-        whole snapshot: left alone they fill the volume, crash after crash). Only old ones:
-        another replica sharing the folder may be staging a file right now."""
+        """Delete the temporary files of writers killed before their rename; only old ones
+        (another replica sharing the folder may be staging one now)."""
         cutoff = time.time() - STALE_TMP_S
         try:
             entries = list(os.scandir(self.path))
@@ -242,14 +218,11 @@ class LocalDirStore:
                              extra={"file": entry.path})
 
     def setup(self) -> StoreSetup:
-        """Nothing to report: the files are fsynced and kept as long as the volume, of any
-        size."""
-        return StoreSetup()
+        return StoreSetup()  # nothing to report: fsynced files of any size
 
     def ping(self) -> None:
         """Raise :class:`SnapshotStoreError` unless a file can be written, made durable and
-        removed in the folder (a read-only or full volume fails here, at start, rather
-        than at every CreateSession)."""
+        removed in the folder (a read-only or full volume fails at start)."""
         try:
             probe = self._stage("probe", b"fapc store probe\n")
             self._sync_dir()
@@ -274,8 +247,8 @@ class LocalDirStore:
 
     @contextlib.contextmanager
     def _locked(self, session_id: str) -> Iterator[None]:
-        """Hold the session's lock file (exclusive ``flock``). ``delete`` unlinks it while
-        holding it: a waiter then locked on the unlinked inode sees that and retries."""
+        """Hold the session's lock file (``flock``); a waiter that got the lock of a file
+        ``delete`` unlinked meanwhile retries."""
         path = self.path / f"{check_id(session_id)}.lock"
         while True:
             fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
