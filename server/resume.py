@@ -1,15 +1,9 @@
 """Taking and restoring session snapshots: when, into which store, and back.
 
-:class:`Snapshotter` is the server's side of :mod:`fapc.server.snapshots`: it says when a
-session is due (every ``every_frames`` frames or ``every_s`` seconds) and writes the blobs a
-session's actor takes between two frames (:meth:`Session.state_snapshot`);
-:func:`restored_session` turns a snapshot back into a :class:`Session` with the same id,
-counters and map.
-
-Fencing: a session created or resumed here claims the next ownership epoch in the store
-(:func:`claim_new`, :func:`resume_from_store`) and every write passes it; a refused one
-drops the session here (its actor does), and :func:`stale_many` finds sessions another
-replica claimed since, for calls on them (docs/sessions.md).
+:class:`Snapshotter` says when a session is due and writes the blobs its actor takes
+between two frames; :func:`resume_from_store` restores one as a :class:`Session`. A session
+created or resumed here claims the next ownership epoch (:func:`claim_new`), and
+:func:`stale_many` finds sessions another replica claimed since (docs/sessions.md).
 """
 
 from __future__ import annotations
@@ -57,20 +51,9 @@ log = logging.getLogger(__name__)
 ID_TRIES = 4  # ids tried for a new session: the proposed one, then random ones
 
 
-def open_store(config: SnapshotConfig) -> SnapshotStore | None:
-    """The configured store; ``None`` when snapshots are off."""
-    if config.store == "dir":
-        return LocalDirStore(config.path)
-    if config.store == "redis":
-        return RedisStore(config.redis_url, prefix=config.redis_prefix, ttl_s=config.ttl_s)
-    return None
-
-
 class Snapshotter:
-    """Writes and reads one server's session snapshots (``config``: when; ``store``: where).
-
-    Every I/O runs on ``pool`` (the server's worker threads), off the event loop.
-    """
+    """Writes and reads one server's session snapshots (``config``: when; ``store``: where),
+    every I/O on ``pool`` (the server's worker threads), off the event loop."""
 
     def __init__(self, config: SnapshotConfig, store: SnapshotStore, pool: ThreadPoolExecutor,
                  metrics: Metrics | None = None):
@@ -78,7 +61,6 @@ class Snapshotter:
         self.store = store
         self.pool = pool
         self.metrics = metrics
-        self.written = 0  # snapshots written since the server started
         self.failed = 0  # snapshot writes that failed (logged; the session goes on)
         self.model_digest = ""  # weights_digest of the served model, set once it is loaded
         self.setup = StoreSetup()  # what the store's configuration says, read by check()
@@ -86,8 +68,13 @@ class Snapshotter:
     @classmethod
     def from_config(cls, config: SnapshotConfig, pool: ThreadPoolExecutor,
                     metrics: Metrics | None = None) -> Snapshotter | None:
-        store = open_store(config)
-        return cls(config, store, pool, metrics) if store is not None else None
+        """The configured store's; ``None`` when snapshots are off."""
+        if config.store == "dir":
+            return cls(config, LocalDirStore(config.path), pool, metrics)
+        if config.store == "redis":
+            store = RedisStore(config.redis_url, prefix=config.redis_prefix, ttl_s=config.ttl_s)
+            return cls(config, store, pool, metrics)
+        return None
 
     def _count(self, why: str, result: str, seconds: float | None = None) -> None:
         if self.metrics is not None:
@@ -122,17 +109,12 @@ class Snapshotter:
     async def _run(self, fn, *args):
         return await asyncio.get_running_loop().run_in_executor(self.pool, fn, *args)
 
-    async def claim(self, session_id: str) -> int:
-        """The session's next ownership epoch (``ServiceError(UNAVAILABLE)``: no store)."""
+    async def claim(self, session_id: str, unused: bool = False) -> int | bool:
+        """The session's next ownership epoch; ``unused``: epoch 1 of an id the store has
+        never seen, False when it has. ``ServiceError(UNAVAILABLE)``: no store."""
         try:
-            return await self._run(self.store.claim, session_id)
-        except SnapshotStoreError as e:
-            raise ServiceError(grpc.StatusCode.UNAVAILABLE, str(e)) from None
-
-    async def claim_unused(self, session_id: str) -> bool:
-        """Epoch 1 of an id the store has never seen; False when it has (as :meth:`claim`)."""
-        try:
-            return await self._run(self.store.claim_unused, session_id)
+            claim = self.store.claim_unused if unused else self.store.claim
+            return await self._run(claim, session_id)
         except SnapshotStoreError as e:
             raise ServiceError(grpc.StatusCode.UNAVAILABLE, str(e)) from None
 
@@ -146,9 +128,8 @@ class Snapshotter:
         return await self._run(self.store.currents, list(session_ids))
 
     async def write(self, snap: SessionSnapshot, why: str) -> bool:
-        """Write ``snap`` (a session's actor took it between two frames) under its epoch.
-        True when written; a failed write is logged and returns False (the session goes
-        on); a refused one raises :class:`SnapshotFenced` (another replica owns it)."""
+        """Write ``snap`` under its epoch: True when written, False when it failed (logged;
+        the session goes on); :class:`SnapshotFenced` when another replica owns it."""
         t0 = time.perf_counter()
         data = await self._run(encode_snapshot, snap)  # a SHA-256 over the whole map
         try:
@@ -162,7 +143,6 @@ class Snapshotter:
             log.error("snapshot failed", extra={"session": snap.session_id, "why": why,
                                                 "error": str(e)})
             return False
-        self.written += 1
         self._count(why, "written", time.perf_counter() - t0)
         log.info("snapshot written", extra={
             "session": snap.session_id, "why": why, "last_index": snap.last_index,
@@ -172,19 +152,14 @@ class Snapshotter:
         return True
 
     async def load(self, session_id: str) -> SessionSnapshot | None:
-        """The session's latest snapshot; ``None`` when the store has none.
-
-        Raises :class:`SnapshotCorrupt` (checksum, format, another session's snapshot),
-        :class:`SnapshotIncompatible` (another format version) or
-        :class:`SnapshotStoreError`.
-        """
-        loop = asyncio.get_running_loop()
-        data = await loop.run_in_executor(self.pool, self.store.get, session_id)
+        """The session's latest snapshot; ``None`` when the store has none. Raises
+        :class:`SnapshotRefused` (corrupt, another version or session) or
+        :class:`SnapshotStoreError`."""
+        data = await self._run(self.store.get, session_id)
         if data is None:
             return None
         where = f"snapshot of session {session_id} in {self.store.describe()}"
-        # its checksum is a SHA-256 over the whole map: off the event loop, as the encode
-        snap = await loop.run_in_executor(self.pool, decode_snapshot, data, where)
+        snap = await self._run(decode_snapshot, data, where)  # a SHA-256 over the whole map
         if snap.session_id != session_id:  # a blob copied or restored under a wrong name
             raise SnapshotCorrupt(f"{where}: holds session {snap.session_id!r}, not "
                                   f"{session_id!r}: filed under another session's id",
@@ -204,16 +179,14 @@ class Snapshotter:
 
 async def claim_new(snapshots: Snapshotter | None, manager: SessionManager,
                     session: Session) -> None:
-    """CreateSession: claim the new session's first epoch; without the store, no session
-    (``UNAVAILABLE``: its snapshots could not be fenced).
-
-    A proposed id the store already knows belongs to a session live or resumable on some
-    replica: claiming it would fence that session out, so this one gets a random id."""
+    """CreateSession: claim the new session's first epoch (``UNAVAILABLE`` without the
+    store). A proposed id the store knows already is another session's (claiming it would
+    fence that one out): this one gets a random id."""
     if snapshots is None:
         return
     try:
         for _ in range(ID_TRIES):
-            if await snapshots.claim_unused(session.id):
+            if await snapshots.claim(session.id, unused=True):
                 session.epoch = 1
                 return
             manager.renew_id(session, "the proposed id is in use in the snapshot store")
@@ -227,35 +200,31 @@ async def claim_new(snapshots: Snapshotter | None, manager: SessionManager,
 
 async def stale_many(snapshots: Snapshotter | None, sessions: Sequence[Session], why: str,
                      background: bool = False) -> list[SessionFenced | None]:
-    """For calls on sessions open here (``why``: resume, read, stream, attached, close,
-    for the log): the error to drop each with when another replica claimed it since, else
-    None (an
-    unreachable store or a damaged record: None, this replica keeps it). One store request
-    for all; ``background``: see :meth:`Snapshotter.owner_epochs`."""
+    """For calls on sessions open here: the error to drop each with when another replica
+    claimed it since, else None (an unreachable store or a damaged record: this replica
+    keeps it). One store request for all; ``background``: see
+    :meth:`Snapshotter.owner_epochs`. ``why`` (resume, read, stream, attached, close) is
+    the caller's."""
     claimed = [s for s in sessions if s.epoch != 0] if snapshots is not None else []
     current: dict[str, int | None] = {}
-    if claimed:
-        try:
+    try:
+        if claimed:
             epochs = await snapshots.owner_epochs([s.id for s in claimed], background)
-        except (SnapshotStoreError, ValueError) as e:
-            log.warning("epoch check failed", extra={
-                "session": claimed[0].id if len(claimed) == 1 else f"{len(claimed)} sessions",
-                "error": str(e)})
-            epochs = [None] * len(claimed)
-        else:
-            for session, epoch in zip(claimed, epochs, strict=True):
-                if epoch is None:
-                    log.warning("epoch check failed", extra={
-                        "session": session.id, "error": "the stored ownership record is "
-                        f"not an epoch ({snapshots.store.describe()})"})
-        current = dict(zip((s.id for s in claimed), epochs, strict=True))
+            current = dict(zip((s.id for s in claimed), epochs, strict=True))
+    except (SnapshotStoreError, ValueError) as e:
+        log.warning("epoch check failed", extra={
+            "session": claimed[0].id if len(claimed) == 1 else f"{len(claimed)} sessions",
+            "error": str(e)})
+    for session_id in (sid for sid, epoch in current.items() if epoch is None):
+        log.warning("epoch check failed", extra={
+            "session": session_id, "error": "the stored ownership record is not an epoch "
+            f"({snapshots.store.describe()})"})
     out = []
     for session in sessions:
         epoch = current.get(session.id)
-        if epoch is None or epoch == session.epoch:  # unknown or still ours
-            out.append(session.fenced)
-        else:
-            out.append(session.fenced or SessionFenced(session.id, session.epoch, epoch))
+        stale = epoch is not None and epoch != session.epoch  # claimed by another since
+        out.append(session.fenced or (SessionFenced(session.id, session.epoch, epoch)
+                                      if stale else None))
     return out
 
 
@@ -288,18 +257,11 @@ async def resume_from_store(snapshots: Snapshotter | None, manager: SessionManag
                             principal_limit: int = 0) -> Session:
     """ResumeSession for a session not open here: its latest snapshot, restored and opened.
 
-    ``principal`` (None: authentication off) must own it; another principal's snapshot is
-    answered exactly as a missing one. The room it takes (``max_sessions``, and the
-    principal's ``principal_limit`` sessions, 0: none) is held from the first check on,
-    so resumes at once cannot together pass a limit. The snapshot is checked and
-    restored (owner, format, model and weights, the map state, room here) before the
-    session is claimed, so a refused resume fences nobody, then read again after the
-    claim: the state is the last one its previous owner wrote before it lost the claim
-    (restored anew only when that write came in between). Errors are
-    :class:`ServiceError`: NOT_FOUND (no store, no snapshot), DATA_LOSS (corrupt, another
-    session's), UNAVAILABLE (store unreachable), FAILED_PRECONDITION (another format
-    version, model or weights, a state this release cannot read), RESOURCE_EXHAUSTED
-    (max_sessions).
+    ``principal`` (None: auth off) must own it: another's is answered as a missing one.
+    Its room (``max_sessions``, ``principal_limit``, 0: none) is held from the first check
+    on; it is checked and restored before the claim (a refused resume fences nobody), and
+    read again after it (docs/sessions.md). :class:`ServiceError`: NOT_FOUND, DATA_LOSS,
+    UNAVAILABLE, FAILED_PRECONDITION, RESOURCE_EXHAUSTED.
     """
     if snapshots is None:
         raise ServiceError(grpc.StatusCode.NOT_FOUND,
@@ -365,11 +327,8 @@ def check_model(snap: SessionSnapshot, model_name: str, model_digest: str = "") 
 
 def restored_session(snap: SessionSnapshot, model: FAPCNet, model_name: str,
                      model_digest: str = "") -> Session:
-    """Worker thread: the :class:`Session` a snapshot describes, its segmenter restored.
-
-    ``ServiceError(FAILED_PRECONDITION)`` when this server cannot continue it (another
-    model or weights, a state its pipeline cannot read).
-    """
+    """Worker thread: the :class:`Session` a snapshot describes, its segmenter restored;
+    ``ServiceError(FAILED_PRECONDITION)`` when this server cannot continue it."""
     check_model(snap, model_name, model_digest)
     cfg = pb.SessionConfig.FromString(snap.config)
     try:
