@@ -62,10 +62,9 @@ class SessionManager:
         return len(self._open)
 
     def warn_of_outgrowing(self, max_blob_bytes: int | None, setting: str) -> None:
-        """Start-up warnings, at ``point_row_bytes`` a point: the limits let the maps need
-        more than this machine's memory; or a session outgrow the largest snapshot the
-        store takes (``max_blob_bytes``, ``setting``; None: no bound), after which it goes
-        on unsnapshotted and a drain loses what it fused since."""
+        """Start-up warnings, at ``point_row_bytes`` a point: the limits let the maps outgrow
+        this machine's memory, or a session the largest snapshot the store takes
+        (``max_blob_bytes``, its ``setting``; None: no bound)."""
         lim, row = self.config.limits, self.point_row_bytes
         points = lim.max_points_total or lim.max_sessions * lim.max_points_per_session
         need, have = points * row, physical_memory_bytes()
@@ -170,9 +169,9 @@ class SessionManager:
                                           "map_points": session.final[0]})
 
     def adopt(self, session: Session, held_points: int = 0) -> Session:
-        """Open a session restored from a snapshot (same id); the one already open here
-        when a concurrent resume won. ``RESOURCE_EXHAUSTED`` at ``max_sessions``.
-        ``held_points``: what :meth:`holding_points` holds for it."""
+        """Open a session restored from a snapshot (``held_points``: what
+        :meth:`holding_points` holds for it); the one open here when a concurrent resume
+        won. ``RESOURCE_EXHAUSTED`` at ``max_sessions``."""
         current = self._open.get(session.id)
         if current is not None:
             current.epoch = max(current.epoch, session.epoch)  # this replica's latest claim
@@ -190,10 +189,8 @@ class SessionManager:
     @contextlib.contextmanager
     def resuming(self, session_id: str, principal: str, principal_limit: int
                  ) -> Iterator[None]:
-        """Hold a session's room (``max_sessions``, the principal's limit) while it is
-        resumed from the store: the checks and the hold happen together, so resumes in
-        flight at once cannot pass a limit between their checks and their adoption.
-        ``RESOURCE_EXHAUSTED`` when there is no room."""
+        """Check and hold a session's room (``max_sessions``, the principal's limit) while
+        it is resumed from the store; ``RESOURCE_EXHAUSTED`` when there is none."""
         if session_id not in self._open:
             self.check_room(session_id)
             self.check_principal(principal, principal_limit)
@@ -218,16 +215,15 @@ class SessionManager:
             self._points_resuming -= held
 
     def points_held(self) -> int:
-        """Map points the open sessions hold room for (each its ``max_points``), and the
-        resumes in flight."""
+        """Map points the open sessions (each its ``max_points``) and resumes hold room for."""
         return sum(int(s.config.max_points) for s in self._open.values()) \
             + self._points_resuming
 
     def check_points_room(self, max_points: int, session_id: str = "", held: int = 0
                           ) -> None:
         """``RESOURCE_EXHAUSTED`` when a session of ``max_points`` more would pass
-        ``limits.max_points_total`` (``session_id``: one being resumed, if open already
-        it holds its room; ``held``: what is held for it already)."""
+        ``limits.max_points_total`` (``session_id``: one resumed, which holds its room if
+        open already; ``held``: what is held for it)."""
         total = self.config.limits.max_points_total
         if not total or session_id in self._open:
             return
@@ -252,8 +248,7 @@ class SessionManager:
                                f"max_sessions: {limit} sessions are open; {then}")
 
     def idle(self) -> list[Session]:
-        """Open sessions without activity for longer than the idle timeout (one whose actor
-        is at work, a frame or a GetMap in progress, is busy, not idle)."""
+        """Open sessions idle for longer than the idle timeout, their actors not at work."""
         return [s for s in list(self._open.values()) if s.idle() and not s.busy]
 
     def stop(self) -> None:
