@@ -1,8 +1,5 @@
-"""The Redis snapshot store: one key per session, shared by every replica that reaches it.
-
-Same contract as :class:`fapc.server.snapshots.LocalDirStore` (see that module for the
-blob and the fencing rules); the ownership epoch's check and the write are one Lua script.
-"""
+"""The Redis snapshot store: one key per session, shared by every replica that reaches it
+(the contract of :class:`fapc.server.snapshots.LocalDirStore`)."""
 
 from __future__ import annotations
 
@@ -65,13 +62,8 @@ return epoch
 
 class RedisStore:
     """One Redis key per session (``prefix + id``) and its epoch (``prefix + "owner:" +
-    id``), both expiring ``ttl_s`` after the last write or claim (0: never; such a write
-    or claim also takes away an expiry a store with ``ttl_s`` gave them: the two keys
-    always expire together).
-
-    The epoch check and the write are one Lua script, so they are atomic on the server
-    (a single Redis, not a cluster: the two keys may hash to different slots).
-    """
+    id``), expiring together ``ttl_s`` after the last write or claim (0: never). The epoch
+    check and the write are one Lua script: atomic on a single Redis (not a cluster)."""
 
     def __init__(self, url: str, *, prefix: str = "fapc:snapshot:", ttl_s: float = 0.0,
                  timeout_s: float = 5.0):
@@ -181,13 +173,9 @@ class RedisStore:
             raise self._fail("reach the server", e) from None
 
     def setup(self) -> StoreSetup:
-        """What this Redis's configuration means for the sessions (read at start; CONFIG is
-        renamed or refused on many managed services: then nothing is known, logged at
-        INFO). Each problem is a way to lose ownership records: a record gone reads as
-        "closed by another replica", so every replica would drop the sessions it serves,
-        their maps intact in memory (docs/sessions.md). From here on :meth:`put` refuses a
-        blob over ``proto-max-bulk-len`` itself, naming it; Redis would drop the
-        connection."""
+        """What this Redis's configuration means for the sessions (docs/sessions.md; nothing
+        where CONFIG is refused, as on many managed services). From here on :meth:`put`
+        refuses a blob over ``proto-max-bulk-len`` itself (Redis would drop the connection)."""
         import redis
 
         try:
