@@ -239,6 +239,16 @@ class LocalDirStore:
     def _fail(self, what: str, e: OSError) -> SnapshotStoreError:
         return SnapshotStoreError(f"snapshot store {self.path}: cannot {what}: {e}")
 
+    @contextlib.contextmanager
+    def _io(self, what: str) -> Iterator[None]:
+        """An ``OSError`` inside (not already the store's) becomes: cannot ``what``."""
+        try:
+            yield
+        except SnapshotStoreError:
+            raise
+        except OSError as e:
+            raise self._fail(what, e) from None
+
     def _gone(self) -> SnapshotStoreError:
         return SnapshotStoreError(f"snapshot store {self.path}: the folder is gone")
 
@@ -303,6 +313,12 @@ class LocalDirStore:
         except OSError as e:
             raise self._fail(f"read {path.name}", e) from None
 
+    def _check_epoch(self, session_id: str, epoch: int) -> None:
+        """:class:`SnapshotFenced` unless ``epoch`` is the stored one (the lock held)."""
+        current = self._epoch(session_id)
+        if current != epoch:
+            raise SnapshotFenced(self.describe(), session_id, epoch, current)
+
     def claim(self, session_id: str) -> int:
         return self._claim(session_id, unused_only=False)
 
@@ -312,20 +328,15 @@ class LocalDirStore:
     def _claim(self, session_id: str, unused_only: bool) -> int:
         """Write the next epoch and return it; 0 (nothing written) when ``unused_only`` and
         the id has a record."""
-        try:
-            with self._locked(session_id):
-                current = self._epoch(session_id)
-                # a snapshot without a record (written before fencing) is resumable too
-                if unused_only and (current != 0 or self.file(session_id).exists()):
-                    return 0
-                record = json.dumps({"owner_record": 1, "epoch": current + 1}).encode()
-                os.replace(self._stage(session_id, record), self.owner_file(session_id))
-                self._sync_dir()
-                return current + 1
-        except SnapshotStoreError:
-            raise
-        except OSError as e:
-            raise self._fail(f"claim {session_id}", e) from None
+        with self._io(f"claim {session_id}"), self._locked(session_id):
+            current = self._epoch(session_id)
+            # a snapshot without a record (written before fencing) is resumable too
+            if unused_only and (current != 0 or self.file(session_id).exists()):
+                return 0
+            record = json.dumps({"owner_record": 1, "epoch": current + 1}).encode()
+            os.replace(self._stage(session_id, record), self.owner_file(session_id))
+            self._sync_dir()
+            return current + 1
 
     def current(self, session_id: str) -> int:
         return self._epoch(session_id)
@@ -345,17 +356,12 @@ class LocalDirStore:
         final = self.file(session_id)
         tmp = None
         try:
-            tmp = self._stage(session_id, data)
-            with self._locked(session_id):
-                current = self._epoch(session_id)
-                if current != epoch:
-                    raise SnapshotFenced(self.describe(), session_id, epoch, current)
-                os.replace(tmp, final)
-            self._sync_dir()
-        except SnapshotStoreError:
-            raise
-        except OSError as e:
-            raise self._fail(f"write {final.name}", e) from None
+            with self._io(f"write {final.name}"):
+                tmp = self._stage(session_id, data)
+                with self._locked(session_id):
+                    self._check_epoch(session_id, epoch)
+                    os.replace(tmp, final)
+                self._sync_dir()
         finally:
             if tmp is not None:
                 tmp.unlink(missing_ok=True)  # gone after the rename; left when refused
@@ -370,16 +376,9 @@ class LocalDirStore:
             raise self._fail(f"read {session_id}", e) from None
 
     def delete(self, session_id: str, epoch: int) -> None:
-        try:
-            with self._locked(session_id):
-                current = self._epoch(session_id)
-                if current != epoch:
-                    raise SnapshotFenced(self.describe(), session_id, epoch, current)
-                self.file(session_id).unlink(missing_ok=True)
-                self.owner_file(session_id).unlink(missing_ok=True)
-                (self.path / f"{session_id}.lock").unlink(missing_ok=True)
-                self._sync_dir()  # else a power loss can bring a closed session back
-        except SnapshotStoreError:
-            raise
-        except OSError as e:
-            raise self._fail(f"delete {session_id}", e) from None
+        with self._io(f"delete {session_id}"), self._locked(session_id):
+            self._check_epoch(session_id, epoch)
+            self.file(session_id).unlink(missing_ok=True)
+            self.owner_file(session_id).unlink(missing_ok=True)
+            (self.path / f"{session_id}.lock").unlink(missing_ok=True)
+            self._sync_dir()  # else a power loss can bring a closed session back
