@@ -102,26 +102,27 @@ class RedisStore:
         if answer != -1:
             raise SnapshotFenced(self.describe(), session_id, epoch, int(answer))
 
-    def claim(self, session_id: str) -> int:
+    def _call(self, what: str, fn, *args, **kwargs):
+        """``fn(*args, **kwargs)``; a Redis or socket error is a store error: cannot ``what``."""
         try:
-            return int(self._claim(keys=[self.owner_key(session_id), self.key(session_id)],
-                                   args=[self._ttl_ms]))
+            return fn(*args, **kwargs)
         except self._errors as e:
-            raise self._fail(f"claim {session_id}", e) from None
+            raise self._fail(what, e) from None
+
+    def claim(self, session_id: str) -> int:
+        keys = [self.owner_key(session_id), self.key(session_id)]
+        return int(self._call(f"claim {session_id}", self._claim, keys=keys,
+                              args=[self._ttl_ms]))
 
     def claim_unused(self, session_id: str) -> bool:
-        try:
-            # neither an epoch nor a snapshot (one written before fencing has no epoch)
-            keys = [self.owner_key(session_id), self.key(session_id)]
-            return bool(self._claim_unused(keys=keys, args=[self._ttl_ms]))
-        except self._errors as e:
-            raise self._fail(f"claim {session_id}", e) from None
+        # neither an epoch nor a snapshot (one written before fencing has no epoch)
+        keys = [self.owner_key(session_id), self.key(session_id)]
+        return bool(self._call(f"claim {session_id}", self._claim_unused, keys=keys,
+                               args=[self._ttl_ms]))
 
     def current(self, session_id: str) -> int:
-        try:
-            value = self._redis.get(self.owner_key(session_id))
-        except self._errors as e:
-            raise self._fail(f"read the epoch of {session_id}", e) from None
+        value = self._call(f"read the epoch of {session_id}", self._redis.get,
+                           self.owner_key(session_id))
         epoch = _epoch(value)
         if epoch is None:
             raise self._not_epoch(session_id)
@@ -130,10 +131,8 @@ class RedisStore:
     def currents(self, session_ids: Sequence[str]) -> list[int | None]:
         if not session_ids:
             return []
-        try:  # one MGET: one round trip however many sessions
-            values = self._redis.mget([self.owner_key(s) for s in session_ids])
-        except self._errors as e:
-            raise self._fail(f"read the epochs of {len(session_ids)} sessions", e) from None
+        values = self._call(f"read the epochs of {len(session_ids)} sessions",  # one MGET
+                            self._redis.mget, [self.owner_key(s) for s in session_ids])
         return [_epoch(v) for v in values]
 
     def put(self, session_id: str, data: bytes, epoch: int) -> None:
@@ -143,34 +142,24 @@ class RedisStore:
                 f"{len(data)} bytes are over the largest value this Redis takes "
                 f"(proto-max-bulk-len {self._max_blob})")
         keys = [self.key(session_id), self.owner_key(session_id)]
-        try:
-            answer = self._put(keys=keys, args=[data, int(epoch), self._ttl_ms])
-        except self._errors as e:
-            raise self._fail(f"write {session_id}", e) from None
+        answer = self._call(f"write {session_id}", self._put, keys=keys,
+                            args=[data, int(epoch), self._ttl_ms])
         self._checked(session_id, epoch, answer)
 
     def get(self, session_id: str, size: int = -1) -> bytes | None:
-        try:
-            if size >= 0:  # GETRANGE answers b"" for a missing key
-                return self._redis.getrange(self.key(session_id), 0, size - 1) or None
-            return self._redis.get(self.key(session_id))
-        except self._errors as e:
-            raise self._fail(f"read {session_id}", e) from None
+        key, what = self.key(session_id), f"read {session_id}"
+        if size >= 0:  # GETRANGE answers b"" for a missing key
+            return self._call(what, self._redis.getrange, key, 0, size - 1) or None
+        return self._call(what, self._redis.get, key)
 
     def delete(self, session_id: str, epoch: int) -> None:
         keys = [self.key(session_id), self.owner_key(session_id)]
-        try:
-            answer = self._delete(keys=keys, args=[int(epoch)])
-        except self._errors as e:
-            raise self._fail(f"delete {session_id}", e) from None
+        answer = self._call(f"delete {session_id}", self._delete, keys=keys, args=[int(epoch)])
         self._checked(session_id, epoch, answer)
 
     def ping(self) -> None:
         """Raise :class:`SnapshotStoreError` unless the server answers."""
-        try:
-            self._redis.ping()
-        except self._errors as e:
-            raise self._fail("reach the server", e) from None
+        self._call("reach the server", self._redis.ping)
 
     def setup(self) -> StoreSetup:
         """What this Redis's configuration means for the sessions (docs/sessions.md; nothing
