@@ -209,12 +209,11 @@ class ReloadingCredentials:
         return self._material.ca_not_after
 
     def credentials(self) -> grpc.ServerCredentials:
-        m = self._material
-        if self.check_every_s == 0:  # tls.reload_check_s 0: the files as read at start
-            return grpc.ssl_server_credentials(
-                [(m.key, m.chain)], root_certificates=m.ca, require_client_auth=m.ca is not None)
+        """Served from :meth:`fetch` (with ``check_every_s`` 0 nothing polls: the files as
+        read at start)."""
         return grpc.dynamic_ssl_server_credentials(
-            _configuration(m), self.fetch, require_client_authentication=m.ca is not None)
+            _configuration(self._material), self.fetch,
+            require_client_authentication=self._material.ca is not None)
 
     def fetch(self) -> grpc.ServerCertificateConfiguration | None:
         """The set :meth:`poll` loaded since gRPC last asked, else None (no change).
