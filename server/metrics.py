@@ -71,14 +71,12 @@ class Metrics:
         for stage, ms in timings_ms.items():
             self.stage_seconds.labels(stage).observe(ms / 1000.0)
 
-    def serve_http(self, host: str, port: int) -> int | None:
-        """Start the /metrics endpoint (port 0 = free port); returns its port, None if off."""
-        if port < 0:
-            return None
-        self._http, _thread = start_http_server(port, addr=host, registry=self.registry)
-        self.http_port = int(self._http.server_port)
-        log.info("metrics endpoint up", extra={"metrics_port": self.http_port})
-        return self.http_port
+    def serve_http(self, host: str, port: int) -> None:
+        """Start the /metrics endpoint on ``port`` (0: a free one, then ``http_port``; -1: off)."""
+        if port >= 0:
+            self._http, _thread = start_http_server(port, addr=host, registry=self.registry)
+            self.http_port = int(self._http.server_port)
+            log.info("metrics endpoint up", extra={"metrics_port": self.http_port})
 
     def stop_http(self) -> None:
         if self._http is not None:
