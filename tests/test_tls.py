@@ -141,6 +141,27 @@ def test_a_certificate_close_to_expiry_is_warned_of(ca, tmp_path, caplog):
     assert "(in 3.0 days)" in caplog.text
 
 
+async def test_reload_check_s_0_serves_the_files_as_read_at_start(model, ca, tmp_path):
+    cert, key = tmp_path / "server.pem", tmp_path / "server.key"
+    first = ca.issue("localhost", server=True)
+    cert.write_bytes(first.cert)
+    key.write_bytes(first.key)
+    tls = TlsConfig(cert_file=str(cert), key_file=str(key), reload_check_s=0)
+    server, port = await create_server(config(tls), model=model, model_name="untrained")
+    try:
+        renewed = CA("the renewing CA").issue("localhost", server=True)
+        _replace(key, renewed.key)
+        _replace(cert, renewed.cert)
+        await asyncio.sleep(0.2)
+        for _ in range(2):  # new connections: still the certificate read at start
+            async with AsyncClient(f"localhost:{port}", root_certificates=ca.pem,
+                                   timeout=5) as client:
+                await client.list_sessions()
+        assert _reloads(server, "loaded") == 0
+    finally:
+        await server.stop(0)
+
+
 async def test_a_renewal_caught_mid_write_never_gives_grpc_a_key_of_another_certificate(
         model, ca, tmp_path, capfd):
     """Files renewed key first, then certificate, while new connections keep coming: every
