@@ -190,7 +190,9 @@ class FapcServer:
         self._tasks.append(asyncio.create_task(
             _every(reap_s, self.servicer.expire_idle, "idle reaper")))
         if self.tls is not None and self.tls.check_every_s > 0:  # renewals, expiry warnings
-            self._tasks.append(asyncio.create_task(self.tls.watch_forever()))
+            self._tasks.append(asyncio.create_task(_every(
+                self.tls.check_every_s, lambda: asyncio.to_thread(self.tls.poll),
+                "TLS file check")))
         if self.servicer.snapshots is not None and self.config.snapshots.fence_check_s > 0:
             self._tasks.append(asyncio.create_task(_every(
                 self.config.snapshots.fence_check_s, self.servicer.check_streams,

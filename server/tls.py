@@ -7,7 +7,6 @@ docs/security.md says what is checked and how a renewal is served.
 
 from __future__ import annotations
 
-import asyncio
 import datetime
 import errno
 import logging
@@ -174,7 +173,7 @@ def _signature(paths: tuple[str, ...]) -> tuple[tuple[int, int, int, int] | None
 class ReloadingCredentials:
     """The port's TLS credentials, re-read when the files change (docs/security.md).
 
-    :meth:`poll` (every ``check_every_s``, from :meth:`watch_forever`) reads and checks the
+    :meth:`poll` (the server calls it every ``check_every_s``) reads and checks the
     files when their :func:`_signature` changed; a set that passes is handed to gRPC by
     :meth:`fetch` for the next connections, one that fails is refused with a warning and
     the previous certificate stays. ``on_result("loaded" | "refused")`` counts reloads.
@@ -223,12 +222,6 @@ class ReloadingCredentials:
         with self._handover:
             pending, self._pending = self._pending, None
         return pending
-
-    async def watch_forever(self) -> None:
-        """:meth:`poll` every ``check_every_s``, off the event loop, until cancelled."""
-        while True:
-            await asyncio.sleep(self.check_every_s)
-            await asyncio.to_thread(self.poll)
 
     def poll(self) -> None:
         """Look at the files now; never raises (a failure is logged, the served set stays)."""
