@@ -48,12 +48,9 @@ UNTRAINED = "untrained"
 
 
 def load_model(settings: ModelSettings) -> tuple[FAPCNet, str]:
-    """The shared network and its name: shipped weights, a weights file, or untrained.
-
-    ``untrained`` is a randomly initialised light network (seeded): real computation
-    with meaningless labels, for tests and service benchmarks that must not depend on a
-    weights file.
-    """
+    """The shared network and its name: shipped weights, a weights file, or ``untrained``
+    (a seeded random light network: real computation, meaningless labels, for tests and
+    service benchmarks)."""
     if settings.weights == UNTRAINED:
         torch.manual_seed(settings.seed)
         model = FAPCNet(ModelConfig.light()).to(resolve_device(settings.device)).eval()
@@ -66,12 +63,9 @@ def load_model(settings: ModelSettings) -> tuple[FAPCNet, str]:
 
 
 def server_options(config: ServerConfig) -> list[tuple[str, Any]]:
-    """Message size and keepalive of the server (matching the client's, see channel_options).
-
-    The server pings idle connections every 60 s so a client that vanished without
-    closing its TCP connection is noticed (its stream cancelled) within ~80 s, and
-    accepts client pings every 20 s or slower.
-    """
+    """Message size and keepalive (matching the client's channel_options): idle connections
+    are pinged every 60 s, so a vanished client's stream is cancelled within ~80 s; client
+    pings are accepted every 20 s or slower."""
     size = config.limits.max_message_bytes
     return [
         ("grpc.max_send_message_length", size),

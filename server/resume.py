@@ -200,11 +200,9 @@ async def claim_new(snapshots: Snapshotter | None, manager: SessionManager,
 
 async def stale_many(snapshots: Snapshotter | None, sessions: Sequence[Session], why: str,
                      background: bool = False) -> list[SessionFenced | None]:
-    """For calls on sessions open here: the error to drop each with when another replica
-    claimed it since, else None (an unreachable store or a damaged record: this replica
-    keeps it). One store request for all; ``background``: see
-    :meth:`Snapshotter.owner_epochs`. ``why`` (resume, read, stream, attached, close) is
-    the caller's."""
+    """For calls on sessions open here (``why``: the caller's): the error to drop each with
+    when another replica claimed it since, else None (also when the store cannot tell).
+    One store request for all; ``background``: see :meth:`Snapshotter.owner_epochs`."""
     claimed = [s for s in sessions if s.epoch != 0] if snapshots is not None else []
     current: dict[str, int | None] = {}
     try:

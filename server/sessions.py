@@ -135,10 +135,8 @@ class SessionManager:
         return secrets.token_hex(16)
 
     def get(self, session_id: str, principal: str | None = None) -> Session:
-        """The open session; ``ServiceError(NOT_FOUND)`` saying whether it was closed.
-
-        With ``principal``, another principal's session is answered exactly as an unknown
-        id (so ids cannot be probed)."""
+        """The open session; ``ServiceError(NOT_FOUND)`` saying whether it was closed. With
+        ``principal``, another principal's session is answered as an unknown id."""
         session = self._open.get(session_id)
         if session is not None and principal is not None and session.principal != principal:
             raise ServiceError(grpc.StatusCode.NOT_FOUND,

@@ -215,10 +215,9 @@ class ReloadingCredentials:
             require_client_authentication=self._material.ca is not None)
 
     def fetch(self) -> grpc.ServerCertificateConfiguration | None:
-        """The set :meth:`poll` loaded since gRPC last asked, else None (no change).
-
-        gRPC calls it before every handshake, on its own threads, holding the GIL and the
-        port's lock: it reads no file and never raises."""
+        """The set :meth:`poll` loaded since gRPC last asked, else None (no change). gRPC
+        calls it before every handshake, holding its port's lock: it reads no file, never
+        raises."""
         with self._handover:
             pending, self._pending = self._pending, None
         return pending
