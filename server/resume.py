@@ -48,8 +48,6 @@ from fapc.wire import WireError, intrinsics_from_pb
 
 log = logging.getLogger(__name__)
 
-ID_TRIES = 4  # ids tried for a new session: the proposed one, then random ones
-
 
 class Snapshotter:
     """Writes and reads one server's session snapshots (``config``: when; ``store``: where),
@@ -185,14 +183,11 @@ async def claim_new(snapshots: Snapshotter | None, manager: SessionManager,
     if snapshots is None:
         return
     try:
-        for _ in range(ID_TRIES):
-            if await snapshots.claim(session.id, unused=True):
-                session.epoch = 1
-                return
+        if await snapshots.claim(session.id, unused=True):
+            session.epoch = 1
+        else:  # a random id instead: 128 random bits are no other session's
             manager.renew_id(session, "the proposed id is in use in the snapshot store")
-        raise ServiceError(grpc.StatusCode.UNAVAILABLE,
-                           f"snapshot store {snapshots.store.describe()}: no unused session "
-                           f"id in {ID_TRIES} tries")
+            session.epoch = await snapshots.claim(session.id)
     except ServiceError:
         await session.close("not created: the snapshot store is unreachable")
         raise
