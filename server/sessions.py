@@ -138,18 +138,14 @@ class SessionManager:
         """The open session; ``ServiceError(NOT_FOUND)`` saying whether it was closed. With
         ``principal``, another principal's session is answered as an unknown id."""
         session = self._open.get(session_id)
-        if session is not None and principal is not None and session.principal != principal:
-            raise ServiceError(grpc.StatusCode.NOT_FOUND,
-                               f"session {shown_id(session_id)} is unknown")
-        if session is not None:
-            return session
+        owner = session.principal if session is not None else self._gone_owner.get(session_id)
+        if principal is None or owner == principal:  # another's: as an unknown id
+            if session is not None:
+                return session
+            if why := self._gone.get(session_id):
+                raise ServiceError(grpc.StatusCode.NOT_FOUND, f"session {session_id} was {why}")
         if not session_id:
             raise ServiceError(grpc.StatusCode.NOT_FOUND, "session_id: missing")
-        why = self._gone.get(session_id)
-        if why and principal is not None and self._gone_owner.get(session_id) != principal:
-            why = ""  # another principal's closed session: as unknown
-        if why:
-            raise ServiceError(grpc.StatusCode.NOT_FOUND, f"session {session_id} was {why}")
         raise ServiceError(grpc.StatusCode.NOT_FOUND, f"session {shown_id(session_id)} is unknown")
 
     def forget(self, session: Session) -> None:
