@@ -1,8 +1,5 @@
-"""The Redis snapshot store: one key per session, shared by every replica that reaches it.
-
-Same contract as :class:`fapc.server.snapshots.LocalDirStore` (see that module for the
-blob and the fencing rules); the ownership epoch's check and the write are one Lua script.
-"""
+"""The Redis snapshot store: one key per session, shared by every replica that reaches it
+(the contract of :class:`fapc.server.snapshots.LocalDirStore`)."""
 
 from __future__ import annotations
 
@@ -65,13 +62,8 @@ return epoch
 
 class RedisStore:
     """One Redis key per session (``prefix + id``) and its epoch (``prefix + "owner:" +
-    id``), both expiring ``ttl_s`` after the last write or claim (0: never; such a write
-    or claim also takes away an expiry a store with ``ttl_s`` gave them: the two keys
-    always expire together).
-
-    The epoch check and the write are one Lua script, so they are atomic on the server
-    (a single Redis, not a cluster: the two keys may hash to different slots).
-    """
+    id``), expiring together ``ttl_s`` after the last write or claim (0: never). The epoch
+    check and the write are one Lua script: atomic on a single Redis (not a cluster)."""
 
     def __init__(self, url: str, *, prefix: str = "fapc:snapshot:", ttl_s: float = 0.0,
                  timeout_s: float = 5.0):
@@ -110,26 +102,27 @@ class RedisStore:
         if answer != -1:
             raise SnapshotFenced(self.describe(), session_id, epoch, int(answer))
 
-    def claim(self, session_id: str) -> int:
+    def _call(self, what: str, fn, *args, **kwargs):
+        """``fn(*args, **kwargs)``; a Redis or socket error is a store error: cannot ``what``."""
         try:
-            return int(self._claim(keys=[self.owner_key(session_id), self.key(session_id)],
-                                   args=[self._ttl_ms]))
+            return fn(*args, **kwargs)
         except self._errors as e:
-            raise self._fail(f"claim {session_id}", e) from None
+            raise self._fail(what, e) from None
+
+    def claim(self, session_id: str) -> int:
+        keys = [self.owner_key(session_id), self.key(session_id)]
+        return int(self._call(f"claim {session_id}", self._claim, keys=keys,
+                              args=[self._ttl_ms]))
 
     def claim_unused(self, session_id: str) -> bool:
-        try:
-            # neither an epoch nor a snapshot (one written before fencing has no epoch)
-            keys = [self.owner_key(session_id), self.key(session_id)]
-            return bool(self._claim_unused(keys=keys, args=[self._ttl_ms]))
-        except self._errors as e:
-            raise self._fail(f"claim {session_id}", e) from None
+        # neither an epoch nor a snapshot (one written before fencing has no epoch)
+        keys = [self.owner_key(session_id), self.key(session_id)]
+        return bool(self._call(f"claim {session_id}", self._claim_unused, keys=keys,
+                               args=[self._ttl_ms]))
 
     def current(self, session_id: str) -> int:
-        try:
-            value = self._redis.get(self.owner_key(session_id))
-        except self._errors as e:
-            raise self._fail(f"read the epoch of {session_id}", e) from None
+        value = self._call(f"read the epoch of {session_id}", self._redis.get,
+                           self.owner_key(session_id))
         epoch = _epoch(value)
         if epoch is None:
             raise self._not_epoch(session_id)
@@ -138,10 +131,8 @@ class RedisStore:
     def currents(self, session_ids: Sequence[str]) -> list[int | None]:
         if not session_ids:
             return []
-        try:  # one MGET: one round trip however many sessions
-            values = self._redis.mget([self.owner_key(s) for s in session_ids])
-        except self._errors as e:
-            raise self._fail(f"read the epochs of {len(session_ids)} sessions", e) from None
+        values = self._call(f"read the epochs of {len(session_ids)} sessions",  # one MGET
+                            self._redis.mget, [self.owner_key(s) for s in session_ids])
         return [_epoch(v) for v in values]
 
     def put(self, session_id: str, data: bytes, epoch: int) -> None:
@@ -151,43 +142,29 @@ class RedisStore:
                 f"{len(data)} bytes are over the largest value this Redis takes "
                 f"(proto-max-bulk-len {self._max_blob})")
         keys = [self.key(session_id), self.owner_key(session_id)]
-        try:
-            answer = self._put(keys=keys, args=[data, int(epoch), self._ttl_ms])
-        except self._errors as e:
-            raise self._fail(f"write {session_id}", e) from None
+        answer = self._call(f"write {session_id}", self._put, keys=keys,
+                            args=[data, int(epoch), self._ttl_ms])
         self._checked(session_id, epoch, answer)
 
     def get(self, session_id: str, size: int = -1) -> bytes | None:
-        try:
-            if size >= 0:  # GETRANGE answers b"" for a missing key
-                return self._redis.getrange(self.key(session_id), 0, size - 1) or None
-            return self._redis.get(self.key(session_id))
-        except self._errors as e:
-            raise self._fail(f"read {session_id}", e) from None
+        key, what = self.key(session_id), f"read {session_id}"
+        if size >= 0:  # GETRANGE answers b"" for a missing key
+            return self._call(what, self._redis.getrange, key, 0, size - 1) or None
+        return self._call(what, self._redis.get, key)
 
     def delete(self, session_id: str, epoch: int) -> None:
         keys = [self.key(session_id), self.owner_key(session_id)]
-        try:
-            answer = self._delete(keys=keys, args=[int(epoch)])
-        except self._errors as e:
-            raise self._fail(f"delete {session_id}", e) from None
+        answer = self._call(f"delete {session_id}", self._delete, keys=keys, args=[int(epoch)])
         self._checked(session_id, epoch, answer)
 
     def ping(self) -> None:
         """Raise :class:`SnapshotStoreError` unless the server answers."""
-        try:
-            self._redis.ping()
-        except self._errors as e:
-            raise self._fail("reach the server", e) from None
+        self._call("reach the server", self._redis.ping)
 
     def setup(self) -> StoreSetup:
-        """What this Redis's configuration means for the sessions (read at start; CONFIG is
-        renamed or refused on many managed services: then nothing is known, logged at
-        INFO). Each problem is a way to lose ownership records: a record gone reads as
-        "closed by another replica", so every replica would drop the sessions it serves,
-        their maps intact in memory (docs/sessions.md). From here on :meth:`put` refuses a
-        blob over ``proto-max-bulk-len`` itself, naming it; Redis would drop the
-        connection."""
+        """What this Redis's configuration means for the sessions (docs/sessions.md; nothing
+        where CONFIG is refused, as on many managed services). From here on :meth:`put`
+        refuses a blob over ``proto-max-bulk-len`` itself (Redis would drop the connection)."""
         import redis
 
         try:
