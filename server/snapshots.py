@@ -1,28 +1,12 @@
 """Session snapshots: one checksummed blob per session, and the stores that keep them.
 
-A snapshot holds a session's whole state: the segmenter's (map, trees, feature memory,
-frame counter, settings: ``OnlineSegmenter.state_bytes``), the effective
-``SessionConfig``, the owner principal and the session's counters, among them the last
-frame index it includes (what a resuming client re-sends after).
-
-Blob layout (every integer little-endian)::
+Blob layout (every integer little-endian; docs/sessions.md)::
 
     b"FAPCSNAP" | sha256(rest) (32 bytes) | rest
-    rest = uint32 header length | UTF-8 JSON header | segmenter state bytes
+    rest = uint32 header length | UTF-8 JSON header | OnlineSegmenter.state_bytes()
 
-:func:`decode_snapshot` verifies the checksum first, so a torn or altered blob is a
-:class:`SnapshotCorrupt` naming the session, never a half-restored session; an intact
-blob of another format version is a :class:`SnapshotIncompatible`. Stores only
-move bytes: :class:`LocalDirStore` (a folder, one file per session, written atomically)
-and :class:`~fapc.server.snapshot_redis.RedisStore` (one key per session, shared by
-every replica that reaches it).
-
-**Fencing.** A store also keeps each session's *ownership epoch*, which ``claim``
-increments atomically; a replica creating or resuming a session claims it, and its
-``put``/``delete`` carry that epoch: once another replica has claimed the session the
-store refuses them (:class:`SnapshotFenced`). Without an ownership record (a snapshot
-from before fencing) the epoch is 0. The header's ``epoch`` (absent in older blobs, read
-as 0) only records which owner wrote the blob.
+A store also keeps each session's ownership epoch; ``put``/``delete`` under an older
+epoch than the stored one are refused (:class:`SnapshotFenced`; docs/sessions.md, Fencing).
 """
 
 from __future__ import annotations
@@ -205,15 +189,8 @@ def check_id(session_id: str) -> str:
 
 class LocalDirStore:
     """One folder; per session ``<id>.snap`` (the blob), ``<id>.owner`` (its epoch) and
-    ``<id>.lock`` (``flock``-ed by claims, writes and deletes: processes sharing the folder
-    must see each other's ``flock``, as on one host's disk or volume).
-
-    Files are written through a temporary file, fsync and rename: a reader sees the old
-    version or the new one, never a partial file (a crash leaves the writes it interrupted
-    as ``.tmp`` files, never read, and removed by the next store opened on the folder once
-    :data:`STALE_TMP_S` old). A blob is staged outside the lock; the epoch check and rename
-    are inside.
-    """
+    ``<id>.lock`` (``flock``-ed by claims, writes and deletes). Files are written through
+    a temporary file, fsync and rename (docs/sessions.md)."""
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
@@ -224,9 +201,8 @@ class LocalDirStore:
         self._remove_stale_tmp()
 
     def _remove_stale_tmp(self) -> None:
-        """Delete the temporary files of writers killed before their rename (each one a
-        whole snapshot: left alone they fill the volume, crash after crash). Only old ones:
-        another replica sharing the folder may be staging a file right now."""
+        """Delete the temporary files of writers killed before their rename; only old ones
+        (another replica sharing the folder may be staging one now)."""
         cutoff = time.time() - STALE_TMP_S
         try:
             entries = list(os.scandir(self.path))
@@ -242,14 +218,11 @@ class LocalDirStore:
                              extra={"file": entry.path})
 
     def setup(self) -> StoreSetup:
-        """Nothing to report: the files are fsynced and kept as long as the volume, of any
-        size."""
-        return StoreSetup()
+        return StoreSetup()  # nothing to report: fsynced files of any size
 
     def ping(self) -> None:
         """Raise :class:`SnapshotStoreError` unless a file can be written, made durable and
-        removed in the folder (a read-only or full volume fails here, at start, rather
-        than at every CreateSession)."""
+        removed in the folder (a read-only or full volume fails at start)."""
         try:
             probe = self._stage("probe", b"fapc store probe\n")
             self._sync_dir()
@@ -266,6 +239,16 @@ class LocalDirStore:
     def _fail(self, what: str, e: OSError) -> SnapshotStoreError:
         return SnapshotStoreError(f"snapshot store {self.path}: cannot {what}: {e}")
 
+    @contextlib.contextmanager
+    def _io(self, what: str) -> Iterator[None]:
+        """An ``OSError`` inside (not already the store's) becomes: cannot ``what``."""
+        try:
+            yield
+        except SnapshotStoreError:
+            raise
+        except OSError as e:
+            raise self._fail(what, e) from None
+
     def _gone(self) -> SnapshotStoreError:
         return SnapshotStoreError(f"snapshot store {self.path}: the folder is gone")
 
@@ -274,8 +257,8 @@ class LocalDirStore:
 
     @contextlib.contextmanager
     def _locked(self, session_id: str) -> Iterator[None]:
-        """Hold the session's lock file (exclusive ``flock``). ``delete`` unlinks it while
-        holding it: a waiter then locked on the unlinked inode sees that and retries."""
+        """Hold the session's lock file (``flock``); a waiter that got the lock of a file
+        ``delete`` unlinked meanwhile retries."""
         path = self.path / f"{check_id(session_id)}.lock"
         while True:
             fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
@@ -330,6 +313,12 @@ class LocalDirStore:
         except OSError as e:
             raise self._fail(f"read {path.name}", e) from None
 
+    def _check_epoch(self, session_id: str, epoch: int) -> None:
+        """:class:`SnapshotFenced` unless ``epoch`` is the stored one (the lock held)."""
+        current = self._epoch(session_id)
+        if current != epoch:
+            raise SnapshotFenced(self.describe(), session_id, epoch, current)
+
     def claim(self, session_id: str) -> int:
         return self._claim(session_id, unused_only=False)
 
@@ -339,20 +328,15 @@ class LocalDirStore:
     def _claim(self, session_id: str, unused_only: bool) -> int:
         """Write the next epoch and return it; 0 (nothing written) when ``unused_only`` and
         the id has a record."""
-        try:
-            with self._locked(session_id):
-                current = self._epoch(session_id)
-                # a snapshot without a record (written before fencing) is resumable too
-                if unused_only and (current != 0 or self.file(session_id).exists()):
-                    return 0
-                record = json.dumps({"owner_record": 1, "epoch": current + 1}).encode()
-                os.replace(self._stage(session_id, record), self.owner_file(session_id))
-                self._sync_dir()
-                return current + 1
-        except SnapshotStoreError:
-            raise
-        except OSError as e:
-            raise self._fail(f"claim {session_id}", e) from None
+        with self._io(f"claim {session_id}"), self._locked(session_id):
+            current = self._epoch(session_id)
+            # a snapshot without a record (written before fencing) is resumable too
+            if unused_only and (current != 0 or self.file(session_id).exists()):
+                return 0
+            record = json.dumps({"owner_record": 1, "epoch": current + 1}).encode()
+            os.replace(self._stage(session_id, record), self.owner_file(session_id))
+            self._sync_dir()
+            return current + 1
 
     def current(self, session_id: str) -> int:
         return self._epoch(session_id)
@@ -372,17 +356,12 @@ class LocalDirStore:
         final = self.file(session_id)
         tmp = None
         try:
-            tmp = self._stage(session_id, data)
-            with self._locked(session_id):
-                current = self._epoch(session_id)
-                if current != epoch:
-                    raise SnapshotFenced(self.describe(), session_id, epoch, current)
-                os.replace(tmp, final)
-            self._sync_dir()
-        except SnapshotStoreError:
-            raise
-        except OSError as e:
-            raise self._fail(f"write {final.name}", e) from None
+            with self._io(f"write {final.name}"):
+                tmp = self._stage(session_id, data)
+                with self._locked(session_id):
+                    self._check_epoch(session_id, epoch)
+                    os.replace(tmp, final)
+                self._sync_dir()
         finally:
             if tmp is not None:
                 tmp.unlink(missing_ok=True)  # gone after the rename; left when refused
@@ -397,16 +376,9 @@ class LocalDirStore:
             raise self._fail(f"read {session_id}", e) from None
 
     def delete(self, session_id: str, epoch: int) -> None:
-        try:
-            with self._locked(session_id):
-                current = self._epoch(session_id)
-                if current != epoch:
-                    raise SnapshotFenced(self.describe(), session_id, epoch, current)
-                self.file(session_id).unlink(missing_ok=True)
-                self.owner_file(session_id).unlink(missing_ok=True)
-                (self.path / f"{session_id}.lock").unlink(missing_ok=True)
-                self._sync_dir()  # else a power loss can bring a closed session back
-        except SnapshotStoreError:
-            raise
-        except OSError as e:
-            raise self._fail(f"delete {session_id}", e) from None
+        with self._io(f"delete {session_id}"), self._locked(session_id):
+            self._check_epoch(session_id, epoch)
+            self.file(session_id).unlink(missing_ok=True)
+            self.owner_file(session_id).unlink(missing_ok=True)
+            (self.path / f"{session_id}.lock").unlink(missing_ok=True)
+            self._sync_dir()  # else a power loss can bring a closed session back
