@@ -42,6 +42,7 @@ from fapc.client._errors import (
     SnapshotCorrupt,
 )
 from fapc.client._stream import ReconnectPolicy, Recovery
+from fapc.client._watch import FrameUpdate
 from fapc.client.ply import read_ply, write_ply
 from fapc.wire import SESSION_HEADER
 
@@ -54,6 +55,7 @@ __all__ = [
     "DeadlineExceeded",
     "FapcError",
     "FrameResult",
+    "FrameUpdate",
     "InvalidFrame",
     "Limits",
     "MapData",

@@ -23,8 +23,9 @@ from fapc.client import _calls as calls
 from fapc.client import _codec as codec
 from fapc.client._calls import SessionLike, session_id
 from fapc.client._channel import Connection
-from fapc.client._errors import ServerUnavailable, closed_by_client
+from fapc.client._errors import ServerUnavailable, closed_by_client, from_rpc_error
 from fapc.client._stream import CallState, ReconnectPolicy, ResumingHandle, StreamCore
+from fapc.client._watch import FrameUpdate, WatchReader, watch_request
 from fapc.client.replay import Encoding, Pacer, awith_camera, frames_async, open_frames
 from fapc.data.frame import Frame, Intrinsics
 from fapc.data.source import pose_conventions
@@ -90,6 +91,26 @@ class AsyncClient(Connection):
         """The session's whole labelled map (``.write_ply(path)`` writes it)."""
         return await self._unary(calls.get_map(session, self.max_message_bytes,
                                                max_points_per_chunk))
+
+    async def watch(self, session: SessionLike, *, map: bool = True, color: bool = False,
+                    max_points_per_chunk: int = 0, timeout: float | None = None
+                    ) -> AsyncIterator[codec.MapData | FrameUpdate]:
+        """As :meth:`Client.watch`: ``async for update in client.watch(session)``."""
+        request = watch_request(session, self.max_message_bytes, map=map, color=color,
+                                max_points_per_chunk=max_points_per_chunk)
+        sid = request.session_id
+        call = self._stub.WatchSession(request, timeout=timeout, metadata=self._metadata_for(sid))
+        reader = WatchReader()
+        try:
+            async for msg in call:
+                if (update := reader.read(msg)) is not None:
+                    yield update
+        except grpc.RpcError as e:
+            raise from_rpc_error(e) from None
+        except asyncio.CancelledError as e:
+            raise closed_by_client(f"session {sid}", e) from None
+        finally:
+            call.cancel()
 
     def stream(self, session: SessionLike, frames: Frames, *, fps: float | None = None,
                encoding: str = "jpeg", depth_encoding: str = "png", depth_scale: float = 0.001,

@@ -17,8 +17,9 @@ from fapc.client import _calls as calls
 from fapc.client import _codec as codec
 from fapc.client._calls import SessionLike, session_id
 from fapc.client._channel import Connection
-from fapc.client._errors import ServerUnavailable
+from fapc.client._errors import ServerUnavailable, from_rpc_error
 from fapc.client._stream import CallState, ReconnectPolicy, Recovery, ResumingHandle, StreamCore
+from fapc.client._watch import FrameUpdate, WatchReader, watch_request
 from fapc.client.replay import Encoding, Pacer, open_frames, with_camera
 from fapc.data.frame import Frame, Intrinsics
 from fapc.data.source import pose_conventions
@@ -140,6 +141,28 @@ class Client(Connection):
         """The session's whole labelled map (``.write_ply(path)`` writes it); chunks are
         asked no larger than this client's receive limit."""
         return self._unary(calls.get_map(session, self.max_message_bytes, max_points_per_chunk))
+
+    def watch(self, session: SessionLike, *, map: bool = True, color: bool = False,
+              max_points_per_chunk: int = 0, timeout: float | None = None
+              ) -> Iterator[codec.MapData | FrameUpdate]:
+        """Follow a session another call streams: the map so far (one :class:`MapData`,
+        unless ``map`` is false), then one :class:`FrameUpdate` per frame it answers
+        (its colour image too with ``color``), until the session closes
+        (:class:`SessionNotFound`) or the server drains (:class:`ServerUnavailable`).
+        Leaving the loop cancels the call; nothing waits for a slow reader."""
+        request = watch_request(session, self.max_message_bytes, map=map, color=color,
+                                max_points_per_chunk=max_points_per_chunk)
+        sid = request.session_id
+        call = self._stub.WatchSession(request, timeout=timeout, metadata=self._metadata_for(sid))
+        reader = WatchReader()
+        try:
+            for msg in call:
+                if (update := reader.read(msg)) is not None:
+                    yield update
+        except grpc.RpcError as e:
+            raise from_rpc_error(e) from None
+        finally:
+            call.cancel()
 
     # ------------------------------------------------------------ frames
 

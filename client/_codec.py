@@ -107,6 +107,8 @@ class Limits:
     max_queued_frames: int
     max_points_total: int = 0  # all sessions' maps together; 0 = no bound
     max_frame_pixels: int = 0  # a session's camera width x height at most; 0 = not said
+    max_observers_per_session: int = 0  # WatchSession calls on one session at most
+    max_observers: int = 0  # WatchSession calls on the server at most
 
 
 @dataclass(frozen=True)
@@ -143,6 +145,8 @@ class SessionInfo:
     memory_bytes: int
     snapshot_index: int | None = None  # last index the latest snapshot covers; None: none
     world: WorldInfo | None = None  # world up and floor, given or estimated; None: closed
+    observers: int = 0  # WatchSession calls attached now
+    config: pb.SessionConfig | None = None  # the effective config (camera, conventions)
 
 
 @dataclass(frozen=True)

@@ -44,6 +44,8 @@ class LimitsConfig:
     # a session's camera width x height at most, pixels: what one frame may take to decode
     # (images are checked against it first); 1920 x 1440 by default
     max_frame_pixels: PositiveInt = 1920 * 1440
+    max_observers_per_session: Count = 8  # WatchSession calls on one session at most (0: none)
+    max_observers: Count = 64  # WatchSession calls on the server at most (0: none)
 
     def __post_init__(self) -> None:
         check(self, "limits.")

@@ -62,6 +62,7 @@ def test_yaml_then_env_then_overrides(tmp_path):
     ({"limits.max_session": "3"}, "unknown setting 'limits.max_session'"),
     ({"limits.max_sessions": "many"}, "limits.max_sessions: cannot read 'many' as int"),
     ({"limits.max_sessions": "0"}, "limits.max_sessions must be >= 1"),
+    ({"limits.max_observers": "-1"}, "limits.max_observers must be >= 0"),
     ({"limits": "3"}, "limits must be a mapping of settings, got 3"),
     ({"log_format": "xml"}, r"log_format must be one of \('json', 'text'\), got 'xml'"),
     ({"port": "70000"}, "port must be in 0..65535"),
