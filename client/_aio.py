@@ -98,8 +98,7 @@ class AsyncClient(Connection):
         """As :meth:`Client.watch`: ``async for update in client.watch(session)``."""
         request = watch_request(session, self.max_message_bytes, map=map, color=color,
                                 max_points_per_chunk=max_points_per_chunk)
-        sid = request.session_id
-        call = self._stub.WatchSession(request, timeout=timeout, metadata=self._metadata_for(sid))
+        call = self._start_watch(request, timeout)
         reader = WatchReader()
         try:
             async for msg in call:
@@ -108,7 +107,7 @@ class AsyncClient(Connection):
         except grpc.RpcError as e:
             raise from_rpc_error(e) from None
         except asyncio.CancelledError as e:
-            raise closed_by_client(f"session {sid}", e) from None
+            raise closed_by_client(f"session {request.session_id}", e) from None
         finally:
             call.cancel()
 

@@ -107,6 +107,11 @@ class Connection:
         return self._stub.StreamFrames(requests, timeout=timeout,
                                        metadata=self._metadata_for(sid))
 
+    def _start_watch(self, request: Any, timeout: float | None) -> Any:
+        """A ``WatchSession`` call of ``request`` (a ``WatchRequest``)."""
+        return self._stub.WatchSession(request, timeout=timeout,
+                                       metadata=self._metadata_for(request.session_id))
+
     def _metadata_for(self, sid: str = "") -> Metadata:
         """Every call's metadata, plus the session header a proxy routes on (``sid``);
         :class:`Cancelled` once the client is closed (every call starts here: gRPC's own

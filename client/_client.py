@@ -152,8 +152,7 @@ class Client(Connection):
         Leaving the loop cancels the call; nothing waits for a slow reader."""
         request = watch_request(session, self.max_message_bytes, map=map, color=color,
                                 max_points_per_chunk=max_points_per_chunk)
-        sid = request.session_id
-        call = self._stub.WatchSession(request, timeout=timeout, metadata=self._metadata_for(sid))
+        call = self._start_watch(request, timeout)
         reader = WatchReader()
         try:
             for msg in call:
