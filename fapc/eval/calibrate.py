@@ -43,7 +43,7 @@ class Streamed(NamedTuple):
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from fapc.eval.scans import HELD_OUT_SEED, SYNTHETIC_DEFAULTS
+    from fapc.eval.scans import HELD_OUT_SEED, SYNTHETIC_DEFAULTS, add_render_arguments
 
     src = parser.add_argument_group("scans to fit on (never the held-out evaluation set)")
     src.add_argument("--data", nargs="+", metavar="PATH",
@@ -58,14 +58,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                      help=f"first synthetic scene (default {CALIBRATION_SEED}: neither "
                      f"training nor evaluation's held-out set, which starts at {HELD_OUT_SEED})")
     src.add_argument("--frames", type=int, default=None, help=f"default {d['frames']}")
-    src.add_argument("--width", type=int, default=None, help=f"default {d['width']}")
-    src.add_argument("--height", type=int, default=None, help=f"default {d['height']}")
-    src.add_argument("--sensor", default=None, choices=("default", "harsh", "ideal"),
-                     help="the synthetic scans' sensor (fapc.data.synthetic.SensorConfig): "
-                     "'harsh' adds what real RGB-D cameras do (default: 'default')")
-    src.add_argument("--generator-version", type=int, default=None, choices=(2, 3),
-                     help="synthetic generator version: 3 adds objects outside the 20 "
-                     "classes (default 2, the held-out sets' own)")
+    add_render_arguments(src)
     parser.add_argument("--weights", type=Path, default=None,
                         help="weights to calibrate (default: the shipped light weights)")
     parser.add_argument("--out", type=Path, required=True,

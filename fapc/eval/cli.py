@@ -27,7 +27,7 @@ from fapc.eval.evaluate import (
     neighbourhood_sweep,
     world_variants,
 )
-from fapc.eval.scans import HELD_OUT_SEED, SYNTHETIC_DEFAULTS
+from fapc.eval.scans import HELD_OUT_SEED, SYNTHETIC_DEFAULTS, add_render_arguments
 from fapc.eval.worlds import UP_CHOICES, WORLD_VIEWS
 from fapc.pipeline.types import PIXEL_SAMPLINGS, RENDERS
 
@@ -53,14 +53,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                      help=f"first synthetic seed (default {HELD_OUT_SEED}: not used in training)")
     src.add_argument("--frames", type=int, default=None,
                      help=f"frames per synthetic scan (default {d['frames']})")
-    src.add_argument("--width", type=int, default=None, help=f"default {d['width']}")
-    src.add_argument("--height", type=int, default=None, help=f"default {d['height']}")
-    src.add_argument("--sensor", default=None, choices=("default", "harsh", "ideal"),
-                     help="the synthetic scans' sensor (fapc.data.synthetic.SensorConfig): "
-                     "'harsh' adds what real RGB-D cameras do (default: 'default')")
-    src.add_argument("--generator-version", type=int, default=None, choices=(2, 3),
-                     help="synthetic generator version: 3 adds objects outside the 20 "
-                     "classes (default 2, the held-out sets' own)")
+    add_render_arguments(src)
     parser.add_argument("--weights", type=Path, default=None,
                         help="weights file (default: the shipped light weights)")
     parser.add_argument("--ablation-weights", nargs="+", default=[], metavar="KEY=PATH",

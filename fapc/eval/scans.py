@@ -10,6 +10,7 @@ import logging
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from fapc.data.frame import Frame
 
@@ -76,6 +77,21 @@ class DatasetSpec:
 
 
 ScanSpec = SyntheticSpec | DatasetSpec
+
+
+def add_render_arguments(group: Any) -> None:
+    """The synthetic scans' size, sensor and generator flags on ``group`` (an argparse
+    parser or argument group), shared by ``fapc evaluate`` and ``fapc calibrate``
+    (None = :data:`SYNTHETIC_DEFAULTS`' value)."""
+    d = SYNTHETIC_DEFAULTS
+    group.add_argument("--width", type=int, default=None, help=f"default {d['width']}")
+    group.add_argument("--height", type=int, default=None, help=f"default {d['height']}")
+    group.add_argument("--sensor", default=None, choices=("default", "harsh", "ideal"),
+                       help="the synthetic scans' sensor (fapc.data.synthetic.SensorConfig): "
+                       "'harsh' adds what real RGB-D cameras do (default: 'default')")
+    group.add_argument("--generator-version", type=int, default=None, choices=(2, 3),
+                       help="synthetic generator version: 3 adds objects outside the 20 "
+                       "classes (default 2, the held-out sets' own)")
 
 
 def synthetic_specs(count: int, seed: int, frames: int, width: int, height: int,
