@@ -115,19 +115,21 @@ async def test_session_life_cycle_matches_the_pipeline_in_process(model, scan, f
         assert not (await s.stub.ListSessions(pb.ListSessionsRequest())).sessions
 
 
+async def ids_and_labels(stub, frames) -> list[tuple[list, list]]:
+    """Each result's point ids and labels, ``frames`` streamed through a new session."""
+    sid = (await stub.CreateSession(session_config(frames[0].intrinsics,
+                                                   points_per_frame=POINTS))).session_id
+    results, error = await stream(stub, sid, [request(f, sid) for f in frames])
+    assert error is None
+    return [(arrays(r)[0].tolist(), arrays(r)[2].tolist()) for r in results]
+
+
 async def test_four_parallel_sessions_equal_one_at_a_time(model):
     scans = [list(SyntheticScan(seed, num_frames=3, width=W, height=H)) for seed in range(4)]
-    k = SyntheticScan(0, num_frames=1, width=W, height=H).intrinsics
-
-    async def run(stub, frames):
-        sid = (await stub.CreateSession(session_config(k, points_per_frame=POINTS))).session_id
-        results, error = await stream(stub, sid, [request(f, sid) for f in frames])
-        assert error is None
-        return [(arrays(r)[0].tolist(), arrays(r)[2].tolist()) for r in results]
 
     async with serving(model) as s:
-        parallel = await asyncio.gather(*(run(s.stub, f) for f in scans))
-        sequential = [await run(s.stub, f) for f in scans]
+        parallel = await asyncio.gather(*(ids_and_labels(s.stub, f) for f in scans))
+        sequential = [await ids_and_labels(s.stub, f) for f in scans]
     assert parallel == sequential
     assert all(len(r) == 3 and r[0][0] for r in parallel)
 
@@ -136,20 +138,13 @@ async def test_the_batched_encoder_answers_as_each_session_alone(model):
     """model.batch_wait_ms: frames of sessions streaming at once share the encoder's
     forwards, and every session gets the answers of a server without batching."""
     scans = [list(SyntheticScan(seed, num_frames=3, width=W, height=H)) for seed in range(2)]
-    k = SyntheticScan(0, num_frames=1, width=W, height=H).intrinsics
-
-    async def run(stub, frames):
-        sid = (await stub.CreateSession(session_config(k, points_per_frame=POINTS))).session_id
-        results, error = await stream(stub, sid, [request(f, sid) for f in frames])
-        assert error is None
-        return [(arrays(r)[0].tolist(), arrays(r)[2].tolist()) for r in results]
 
     async with serving(model) as s:
-        alone = await asyncio.gather(*(run(s.stub, f) for f in scans))
+        alone = await asyncio.gather(*(ids_and_labels(s.stub, f) for f in scans))
     batched_config = replace(make_config(), model=ModelSettings(batch_wait_ms=50.0))
     try:
         async with serving(model, batched_config) as s:
-            batched = await asyncio.gather(*(run(s.stub, f) for f in scans))
+            batched = await asyncio.gather(*(ids_and_labels(s.stub, f) for f in scans))
             assert model.batcher is not None and model.batcher.max_batch == 2  # workers
             assert model.batcher.inputs >= 6  # every frame (and the warm-up) went through it
     finally:
