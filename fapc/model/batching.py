@@ -76,7 +76,8 @@ class EncoderBatcher:
             stacked = (batch.rgb[0], batch.depth[0]) if len(batch.rgb) == 1 else \
                 (torch.cat(batch.rgb), torch.cat(batch.depth))
             batch.output = self.run(*stacked)
-            self.inputs, self.forwards = self.inputs + len(batch.rgb), self.forwards + 1
+            with self._lock:  # batches of other sizes finish on other threads
+                self.inputs, self.forwards = self.inputs + len(batch.rgb), self.forwards + 1
         except BaseException as err:  # every caller of the batch sees the error
             batch.error = err
         finally:
